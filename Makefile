@@ -1,0 +1,17 @@
+# `make run` and `make test` install whatever is missing first (scripts/setup.sh).
+VENV ?= .venv
+ARGS ?=
+
+.PHONY: setup run test bench
+
+setup:
+	VENV=$(VENV) scripts/setup.sh
+
+run: setup
+	$(VENV)/bin/luigi --module workflow FullPipeline --local-scheduler $(ARGS)
+
+test: setup
+	$(VENV)/bin/python -m pytest -q $(ARGS)
+
+bench: setup
+	$(VENV)/bin/python bench/bench_label_transfer.py

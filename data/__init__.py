@@ -1,0 +1,1 @@
+"""Data formats shared by every stage: class table, tables, PLY, label maps, datasets, cameras."""

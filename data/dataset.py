@@ -1,0 +1,127 @@
+"""A dataset folder as the contract fixes it: images/, optional labels/, camera.txt, gt/.
+
+Images are known by their file stem (`0000.jpg` -> `0000`): label maps, masks and ground-truth
+cameras are matched to images by stem.
+"""
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from data.cameras import CameraSet, Intrinsics, parse_camera_line
+from data.io import InputError, read_label_map, read_rgb
+
+IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
+
+
+def scaled_size(width: int, height: int, max_image_size: int) -> tuple[int, int]:
+    """Size after downscaling so that the longest side is at most max_image_size (never upscale)."""
+    if max_image_size <= 0 or max(width, height) <= max_image_size:
+        return width, height
+    scale = max_image_size / max(width, height)
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
+def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    if (image.shape[1], image.shape[0]) == tuple(size):
+        return image
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def resize_labels(labels: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    if (labels.shape[1], labels.shape[0]) == tuple(size):
+        return labels
+    return cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST)
+
+
+class Dataset:
+    """Read-only view of a dataset folder; every accessor fails with a message naming the file."""
+
+    def __init__(self, root, name: str | None = None):
+        self.root = Path(root).expanduser().resolve()
+        self.name = name or self.root.name
+        if not self.root.is_dir():
+            raise InputError(f"dataset folder {self.root} does not exist; pass --dataset PATH of a "
+                             "folder that holds images/")
+
+    @property
+    def images_dir(self) -> Path:
+        return self.root / "images"
+
+    @property
+    def labels_dir(self) -> Path:
+        return self.root / "labels"
+
+    @cached_property
+    def image_paths(self) -> list[Path]:
+        if not self.images_dir.is_dir():
+            raise InputError(f"dataset {self.root} has no images/ folder: put the photos in "
+                             f"{self.images_dir}")
+        paths = sorted(p for p in self.images_dir.iterdir()
+                       if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+        if not paths:
+            raise InputError(f"{self.images_dir} holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))}, "
+                             "any letter case): add the photos there")
+        stems: dict[str, Path] = {}
+        for path in paths:
+            if path.stem in stems:
+                raise InputError(f"{path.name} and {stems[path.stem].name} in {self.images_dir} share the "
+                                 "name stem; rename one, images are matched to labels by stem")
+            stems[path.stem] = path
+        return paths
+
+    @property
+    def image_names(self) -> list[str]:
+        return [p.stem for p in self.image_paths]
+
+    def image_path(self, name: str) -> Path:
+        return next(p for p in self.image_paths if p.stem == name)
+
+    def read_image(self, name: str, max_image_size: int = 0) -> tuple[np.ndarray, tuple[int, int]]:
+        """RGB image downscaled on read, and its original (width, height)."""
+        image = read_rgb(self.image_path(name))
+        original = (image.shape[1], image.shape[0])
+        return resize_image(image, scaled_size(*original, max_image_size)), original
+
+    @property
+    def has_labels(self) -> bool:
+        return self.labels_dir.is_dir()
+
+    def label_path(self, name: str) -> Path:
+        return self.labels_dir / f"{name}.png"
+
+    def read_labels(self, name: str, original_size: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
+        """Ground-truth label map of an image (checked against its original size), resized to size."""
+        path = self.label_path(name)
+        if not path.is_file():
+            raise InputError(f"no label map {path} for image {self.image_path(name).name}: every image "
+                             "needs one to use --segmenter gt (or pass a model as --segmenter)")
+        labels = read_label_map(path, expected_shape=(original_size[1], original_size[0]))
+        return resize_labels(labels, size)
+
+    @cached_property
+    def intrinsics(self) -> Intrinsics | None:
+        """The known calibration from camera.txt at the stored resolution, if the dataset has one."""
+        path = self.root / "camera.txt"
+        if not path.is_file():
+            return None
+        return parse_camera_line(path.read_text(), source=str(path))
+
+    @property
+    def gt_sparse_dir(self) -> Path:
+        return self.root / "gt" / "sparse"
+
+    def gt_cameras(self) -> CameraSet | None:
+        """Ground-truth cameras (names as stems), or None when the dataset has none."""
+        if not self.gt_sparse_dir.is_dir():
+            return None
+        cameras = CameraSet.from_colmap_model(self.gt_sparse_dir)
+        cameras.names = [Path(n).stem for n in cameras.names]
+        return cameras
+
+    @property
+    def gt_points_path(self) -> Path:
+        return self.root / "gt" / "points.ply"

@@ -1,0 +1,103 @@
+"""Point clouds as binary little-endian PLY, with the contract's `label` and `votes` properties.
+
+Written with numpy structured arrays (one write, no per-point loop); read back for any PLY
+whose vertex properties are scalars (ours, Open3D's, CloudCompare's binary output).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from data.io import atomic_path
+
+_PLY_TYPES = {
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "uchar": "u1", "uint8": "u1", "char": "i1", "int8": "i1",
+    "ushort": "u2", "uint16": "u2", "short": "i2", "int16": "i2",
+    "uint": "u4", "uint32": "u4", "int": "i4", "int32": "i4",
+}
+_NUMPY_TO_PLY = {"f4": "float", "f8": "double", "u1": "uchar", "i1": "char",
+                 "u2": "ushort", "i2": "short", "u4": "uint", "i4": "int"}
+
+
+def write_ply(path, xyz: np.ndarray, rgb: np.ndarray | None = None, normals: np.ndarray | None = None,
+              labels: np.ndarray | None = None, votes: np.ndarray | None = None, **extra) -> None:
+    """Write points with optional colours, normals, labels (uchar) and votes (uint16)."""
+    n = len(xyz)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if rgb is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    if labels is not None:
+        fields += [("label", "u1")]
+    if votes is not None:
+        fields += [("votes", "<u2")]
+    for name, values in extra.items():
+        fields += [(name, np.asarray(values).dtype.newbyteorder("<").str)]
+    vertices = np.empty(n, dtype=fields)
+    vertices["x"], vertices["y"], vertices["z"] = np.asarray(xyz, dtype=np.float64).T
+    if normals is not None:
+        vertices["nx"], vertices["ny"], vertices["nz"] = np.asarray(normals).T
+    if rgb is not None:
+        vertices["red"], vertices["green"], vertices["blue"] = np.asarray(rgb).T
+    if labels is not None:
+        vertices["label"] = labels
+    if votes is not None:
+        vertices["votes"] = np.minimum(votes, np.iinfo(np.uint16).max)
+    for name, values in extra.items():
+        vertices[name] = values
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    for name, dtype in fields:
+        header.append(f"property {_NUMPY_TO_PLY[np.dtype(dtype).str[1:]]} {name}")
+    header.append("end_header")
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(vertices.tobytes())
+
+
+def read_ply(path) -> dict[str, np.ndarray]:
+    """Read the vertex element of a PLY as {property name: array}."""
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise ValueError(f"{path} is not a PLY file")
+        fmt, n_vertices, fields, in_vertex = None, 0, [], False
+        while True:
+            line = f.readline()
+            if not line:
+                raise ValueError(f"{path}: PLY header has no end_header")
+            words = line.decode("ascii").split()
+            if not words:
+                continue
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                in_vertex = words[1] == "vertex"
+                if in_vertex:
+                    n_vertices = int(words[2])
+                elif not fields:
+                    raise ValueError(f"{path}: vertex must be the first PLY element")
+            elif words[0] == "property" and in_vertex:
+                if words[1] == "list":
+                    raise ValueError(f"{path}: list properties on vertices are not supported")
+                fields.append((words[2], _PLY_TYPES[words[1]]))
+            elif words[0] == "end_header":
+                break
+        if fmt == "binary_little_endian":
+            dtype = np.dtype([(name, "<" + t) for name, t in fields])
+            vertices = np.frombuffer(f.read(dtype.itemsize * n_vertices), dtype=dtype, count=n_vertices)
+        elif fmt == "ascii":
+            dtype = np.dtype([(name, t) for name, t in fields])
+            vertices = np.loadtxt(f, dtype=dtype, max_rows=n_vertices, ndmin=1)
+        else:
+            raise ValueError(f"{path}: PLY format {fmt} is not supported")
+    return {name: np.array(vertices[name]) for name, _ in fields}
+
+
+def ply_xyz(vertices: dict[str, np.ndarray]) -> np.ndarray:
+    return np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float64)
+
+
+def ply_rgb(vertices: dict[str, np.ndarray]) -> np.ndarray | None:
+    if "red" not in vertices:
+        return None
+    return np.stack([vertices["red"], vertices["green"], vertices["blue"]], axis=1).astype(np.uint8)

@@ -1,0 +1,298 @@
+"""Evaluate: what each stage achieved, measured against ground truth wherever the dataset has it.
+
+The report's numbers are computed here or read from the stages' own tables; a metric that cannot
+be computed (no ground truth) is None, never invented.
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from luigi.util import inherits
+
+from data.cameras import CameraSet
+from data.classes import UNLABELED, colourise
+from data.dataset import Dataset
+from data.io import read_json, read_table, write_json, write_png
+from data.ply import ply_rgb, ply_xyz, read_ply
+from tasks.base import Stage, stage_record
+from tasks.evaluate_segmentation import score_against_labels, segmentation_report, write_confusion
+from tasks.features import Features
+from tasks.ingest import Ingest, IngestedImages
+from tasks.label_transfer import LabelTransfer
+from tasks.mask import Mask
+from tasks.match import ConstrainedMatch
+from tasks.mvs import MVS
+from tasks.segment import Segment, SegmentedImages
+from tasks.sfm import SfM, SparseModel, pose_errors
+
+# Distances are scored at tau = 1 % of the scene's size (its box diagonal).
+TAU_FRACTION = 0.01
+
+
+def nearest_distances(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance from each query point to its nearest reference point, and that point's index."""
+    if len(reference) == 0 or len(query) == 0:
+        return np.full(len(query), np.inf), np.full(len(query), -1, dtype=np.int64)
+    tree = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(reference.astype(np.float32)))
+    tree.knn_index()
+    indices, sq_dist = tree.knn_search(o3d.core.Tensor(query.astype(np.float32)), 1)
+    return np.sqrt(sq_dist.numpy()[:, 0].astype(np.float64)), indices.numpy()[:, 0].astype(np.int64)
+
+
+def cloud_scores(points: np.ndarray, truth: np.ndarray, tau: float) -> dict:
+    """Accuracy (share of points within tau of the truth), completeness (share of the truth within
+    tau of the points) and their harmonic mean, the F-score of the Tanks-and-Temples protocol."""
+    if len(points) == 0:
+        return {"accuracy": 0.0, "completeness": 0.0, "fscore": 0.0, "tau": tau}
+    to_truth, _ = nearest_distances(points, truth)
+    to_points, _ = nearest_distances(truth, points)
+    accuracy = float(np.mean(to_truth <= tau))
+    completeness = float(np.mean(to_points <= tau))
+    fscore = 2 * accuracy * completeness / (accuracy + completeness) if accuracy + completeness else 0.0
+    return {"accuracy": accuracy, "completeness": completeness, "fscore": fscore, "tau": tau}
+
+
+def label_accuracy(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, truth_labels: np.ndarray,
+                   tau: float) -> float | None:
+    """Share of labelled points whose label is that of the nearest ground-truth point; points
+    farther than tau from any ground truth (nothing to compare with) are left out."""
+    labelled = labels != UNLABELED
+    if not labelled.any() or len(truth) == 0:
+        return None
+    distance, nearest = nearest_distances(points[labelled], truth)
+    near = distance <= tau
+    if not near.any():
+        return None
+    return float(np.mean(labels[labelled][near] == truth_labels[nearest[near]]))
+
+
+def inside_box(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> np.ndarray:
+    """Which points lie in the scene's box grown by margin."""
+    lo, hi = np.asarray(bbox_min) - margin, np.asarray(bbox_max) + margin
+    return np.all((points >= lo) & (points <= hi), axis=1)
+
+
+def outside_box_fraction(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> float:
+    """Share of points outside the scene's box (grown by margin)."""
+    if len(points) == 0:
+        return 0.0
+    return float(np.mean(~inside_box(points, bbox_min, bbox_max, margin)))
+
+
+def label_overlay(image: np.ndarray, labels: np.ndarray, alpha: float = 0.5) -> np.ndarray:
+    """The photo with its labels blended on top in the contract's colours."""
+    colours = colourise(labels).astype(np.float32)
+    blended = (1 - alpha) * image.astype(np.float32) + alpha * colours
+    return np.clip(blended, 0, 255).astype(np.uint8)
+
+
+def render_points(points: np.ndarray, colours: np.ndarray, cameras: CameraSet, i: int,
+                  splat_radius: int = 1, background=(32, 32, 32)) -> np.ndarray:
+    """Render a point cloud from camera i with a z-buffer: the nearest point colours each pixel
+    (far points are drawn first and overwritten), each point splatted over a small square."""
+    width, height = int(cameras.widths[i]), int(cameras.heights[i])
+    uv, depth = cameras.project(i, points)
+    keep = (depth > 0) & np.all(np.isfinite(uv), axis=1)
+    cols = np.floor(uv[keep, 0]).astype(np.int64)
+    rows = np.floor(uv[keep, 1]).astype(np.int64)
+    offsets = [(dy, dx) for dy in range(-splat_radius, splat_radius + 1)
+               for dx in range(-splat_radius, splat_radius + 1)]
+    rows = np.concatenate([rows + dy for dy, _ in offsets])
+    cols = np.concatenate([cols + dx for _, dx in offsets])
+    depth = np.tile(depth[keep], len(offsets))
+    colours = np.tile(colours[keep], (len(offsets), 1))
+    inside = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
+    order = np.argsort(-depth[inside], kind="stable")
+    canvas = np.empty((height, width, 3), dtype=np.uint8)
+    canvas[:] = background
+    canvas[rows[inside][order], cols[inside][order]] = colours[inside][order]
+    return canvas
+
+
+# --- the Luigi task -------------------------------------------------------------------------
+
+ARTEFACTS = {  # report key -> (input key, path inside that stage's folder)
+    "sparse_ply": ("sfm", "sparse.ply"),
+    "dense_ply": ("mvs", "dense.ply"),
+    "sparse_labeled_ply": ("transfer", "sparse_labeled.ply"),
+    "dense_labeled_ply": ("transfer", "dense_labeled.ply"),
+    "colmap_model": ("sfm", "model"),
+    "labels_dir": ("segment", "labels"),
+    "masks_dir": ("mask", "masks"),
+    "confidence_dir": ("segment", "confidence"),
+    "images_dir": ("ingest", "images"),
+    "pairs_table": ("match", "pairs.parquet"),
+}
+OVERLAY_IMAGES = 4
+
+
+class GroundTruth:
+    """What a dataset knows of the truth: cameras, labelled surface points, the scene's box."""
+
+    def __init__(self, dataset: Dataset):
+        self.cameras = dataset.gt_cameras()
+        self.xyz = self.labels = None
+        if dataset.gt_points_path.is_file():
+            points = read_ply(dataset.gt_points_path)
+            self.xyz, self.labels = ply_xyz(points), points.get("label")
+        scene_file = dataset.root / "gt" / "scene.json"
+        self.scene = read_json(scene_file) if scene_file.is_file() else {}
+        if "size" in self.scene:
+            self.size = float(self.scene["size"])
+        elif self.xyz is not None and len(self.xyz):
+            self.size = float(np.linalg.norm(self.xyz.max(0) - self.xyz.min(0)))
+        else:
+            self.size = None
+
+    @property
+    def tau(self) -> float | None:
+        return TAU_FRACTION * self.size if self.size else None
+
+
+def similarity(transform):
+    """x_truth = s R x + t as a function of (N, 3) points."""
+    s, R, t = transform
+    return lambda points: s * points @ np.asarray(R).T + np.asarray(t)
+
+
+def sfm_block(images: IngestedImages, sparse: SparseModel, truth: GroundTruth) -> tuple[dict, object]:
+    """SfM statistics, and pose errors after a robust similarity alignment onto gt/sparse; also
+    returns that alignment (None without ground-truth cameras)."""
+    block = {"images": len(images.names), "registered": len(sparse.cameras),
+             "points3d": int(len(sparse.points_xyz)),
+             "mean_reprojection_error": sparse.mean_reprojection_error,
+             "rotation_error_deg_median": None, "position_error_median": None}
+    if truth.cameras is None:
+        return block, None
+    errors = pose_errors(sparse.cameras, truth.cameras)
+    transform = errors.pop("transform", None)
+    block.update(errors)
+    return block, similarity(transform) if transform is not None else None
+
+
+def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_truth) -> dict:
+    """Dense cloud statistics and, with ground truth, accuracy / completeness / F-score at tau.
+
+    Accuracy is scored on the points inside the scene's box grown by tau (the ground truth's
+    extent, as benchmarks crop to their evaluation volume); `outside_scene_box_pct` says how many
+    were left out, and `sky_points_pct` counts those above the ground (ground beyond the box is
+    real surface; anything else out there is sky or noise)."""
+    block = {"dense_points": int(len(dense_xyz)),
+             "removed_by_mask_pct": mvs_stats.get("removed_by_mask_pct"),
+             "rejected_by_label": mvs_stats.get("rejected_by_label"),
+             "accuracy": None, "completeness": None, "fscore": None, "tau": truth.tau,
+             "outside_scene_box_pct": None, "sky_points_pct": None}
+    if to_truth is None or truth.xyz is None or not truth.tau:
+        return block
+    aligned = to_truth(dense_xyz)
+    scored = aligned
+    if "bbox_min" in truth.scene:
+        inside = inside_box(aligned, truth.scene["bbox_min"], truth.scene["bbox_max"], truth.tau)
+        above_ground = aligned[:, 2] > truth.scene.get("ground_z", 0.0) + truth.tau
+        block["outside_scene_box_pct"] = 100 * float(np.mean(~inside)) if len(aligned) else 0.0
+        block["sky_points_pct"] = 100 * float(np.mean(~inside & above_ground)) if len(aligned) else 0.0
+        scored = aligned[inside]
+    scores = cloud_scores(scored, truth.xyz, truth.tau)
+    scores["completeness"] = cloud_scores(aligned, truth.xyz, truth.tau)["completeness"]
+    accuracy, completeness = scores["accuracy"], scores["completeness"]
+    scores["fscore"] = 2 * accuracy * completeness / (accuracy + completeness) if accuracy + completeness else 0.0
+    block.update(scores)
+    return block
+
+
+def transfer_block(xyz: np.ndarray, transfer_dir: Path, kind: str, truth: GroundTruth, to_truth) -> dict:
+    table = read_table(transfer_dir / f"{kind}_labels.parquet")
+    labels = table.column("label").to_numpy()
+    ambiguous = table.column("ambiguous").to_numpy(zero_copy_only=False)
+    n = len(labels)
+    block = {"points": n,
+             "labeled_pct": 100 * float(np.mean(labels != UNLABELED)) if n else None,
+             "ambiguous_pct": 100 * float(np.mean(ambiguous)) if n else None,
+             "accuracy": None}
+    if to_truth is not None and truth.labels is not None and truth.tau and n:
+        block["accuracy"] = label_accuracy(to_truth(xyz), labels, truth.xyz, truth.labels, truth.tau)
+    return block
+
+
+def write_pictures(images: IngestedImages, segmentation: SegmentedImages, cameras: CameraSet,
+                   dense: dict, out_dir: Path) -> dict:
+    """Label overlays for a few images, and the labelled dense cloud rendered from a camera."""
+    pictures = {}
+    step = max(1, len(images.names) // OVERLAY_IMAGES)
+    for name in images.names[::step][:OVERLAY_IMAGES]:
+        path = out_dir / "pictures" / f"overlay_{name}.png"
+        write_png(path, label_overlay(images.read(name), segmentation.labels(name)))
+        pictures[f"overlay_{name}"] = path
+    xyz = ply_xyz(dense)
+    if len(cameras) and len(xyz):
+        view = len(cameras) // 2
+        for key, colours in (("dense_labels", colourise(dense["label"])), ("dense_rgb", ply_rgb(dense))):
+            path = out_dir / "pictures" / f"render_{key}.png"
+            write_png(path, render_points(xyz, colours, cameras, view))
+            pictures[f"render_{key}"] = path
+    return pictures
+
+
+@inherits(LabelTransfer)
+class Evaluate(Stage):
+    """report.json: every stage's figures, against ground truth wherever the dataset has it."""
+    stage = "evaluate"
+
+    def requires(self):
+        return {"ingest": self.clone(Ingest), "segment": self.clone(Segment), "features": self.clone(Features),
+                "match": self.clone(ConstrainedMatch), "mask": self.clone(Mask), "sfm": self.clone(SfM),
+                "mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer)}
+
+    def build(self, out_dir: Path) -> dict:
+        started = time.perf_counter()
+        dataset = self.dataset_reader()
+        dirs = {key: self.input_dir(key) for key in self.requires()}
+        images = IngestedImages(dirs["ingest"])
+        segmentation = SegmentedImages(dirs["segment"])
+        sparse = SparseModel(dirs["sfm"])
+        dense = read_ply(dirs["transfer"] / "dense_labeled.ply")
+        dense_xyz = ply_xyz(dense)
+        truth = GroundTruth(dataset)
+
+        confusion = score_against_labels(dataset, images, segmentation)
+        if confusion is not None:
+            write_confusion(confusion, out_dir / "pictures", title=f"{self.segmenter} on {dataset.name}")
+        sfm, to_truth = sfm_block(images, sparse, truth)
+        report = {
+            "dataset": dataset.name,
+            "config_id": self.config_id(),
+            "segmenter": self.segmenter,
+            "semantic": self.semantic,
+            "scene_size": truth.size,
+            "segmentation": segmentation_report(confusion),
+            "matching": stage_record(dirs["match"])["summary"],
+            "sfm": sfm,
+            "mvs": mvs_block(dense_xyz, read_json(dirs["mvs"] / "mvs.json"), truth, to_truth),
+            "label_transfer": {
+                "sparse": transfer_block(sparse.points_xyz, dirs["transfer"], "sparse", truth, to_truth),
+                "dense": transfer_block(dense_xyz, dirs["transfer"], "dense", truth, to_truth)},
+            "timings_s": {key: stage_record(path)["seconds"] for key, path in dirs.items()},
+        }
+        artefacts = {key: dirs[stage] / inner for key, (stage, inner) in ARTEFACTS.items()}
+        artefacts.update(write_pictures(images, segmentation, sparse.cameras, dense, out_dir))
+        if confusion is not None:
+            artefacts["confusion_png"] = out_dir / "pictures" / "confusion.png"
+        report["artefacts"] = {key: os.path.relpath(path, out_dir) for key, path in artefacts.items()}
+        report["timings_s"]["evaluate"] = time.perf_counter() - started
+        write_json(out_dir / "report.json", report)
+        return {"report": "report.json"}
+
+
+def publish_report(evaluate_dir: Path, destination: Path) -> None:
+    """Copy an Evaluate folder's report.json to destination, its paths made relative to there."""
+    report = read_json(Path(evaluate_dir) / "report.json")
+    report["artefacts"] = {key: os.path.relpath(Path(evaluate_dir) / path, destination.parent)
+                           for key, path in report["artefacts"].items()}
+    write_json(destination, report)
+    failure = destination.with_name("failure.json")
+    if failure.is_file():
+        failure.unlink()

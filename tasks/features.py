@@ -1,0 +1,233 @@
+"""Features: keypoints and descriptors of one image (pure core; the Luigi task wraps it).
+
+Keypoints are (N, 4) float32 rows `x, y, scale, orientation` in COLMAP's pixel convention (the
+top-left pixel's centre is at (0.5, 0.5)), ready for `pycolmap.Database.write_keypoints`.
+
+- "sift": COLMAP's own CPU SIFT (`pycolmap.FeatureExtractor`, VLFeat-based, L1-root normalised
+  descriptors stored as uint8), the same features `pycolmap.extract_features` would compute.
+  COLMAP's `max_num_features` limits detections *before* a detection is given up to two
+  orientations, so it returns more rows than asked; we keep the `max_features` of largest scale
+  (COLMAP itself drops the finest scales first), which keeps brute-force matching time bounded.
+- "orb": OpenCV's ORB (as in the semantic photogrammetry paper), 32-byte binary descriptors,
+  coordinates shifted by +0.5 from OpenCV's integer pixel centres; scale is OpenCV's keypoint
+  `size` / 2 (radius of the described patch), orientation in radians.
+"""
+from __future__ import annotations
+
+import tempfile
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Callable, Iterable
+
+import cv2
+import luigi
+import numpy as np
+import pyarrow as pa
+from luigi.util import inherits
+
+from data.io import InputError, read_rgb, read_table, write_table
+from tasks.base import Stage, shared_parameter
+from tasks.ingest import Ingest, IngestedImages
+
+METHODS = ("sift", "orb")
+SIFT_DIM = 128
+ORB_DIM = 32
+
+_local = threading.local()
+
+
+def _sift_extractor(max_features: int):
+    """One COLMAP SIFT extractor per thread and per feature budget (creation costs ~ms, reuse is safe)."""
+    import pycolmap
+    cache = getattr(_local, "sift", None)
+    if cache is None:
+        cache = _local.sift = {}
+    if max_features not in cache:
+        options = pycolmap.FeatureExtractionOptions()
+        options.num_threads = 1
+        options.sift.max_num_features = int(max_features)
+        cache[max_features] = pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
+    return cache[max_features]
+
+
+def _as_uint8_image(rgb: np.ndarray) -> np.ndarray:
+    image = np.asarray(rgb)
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[:, :, :3]
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+        raise ValueError(f"expected an (H, W) or (H, W, 3) image, got shape {image.shape}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.dtype != np.uint8:
+        if np.issubdtype(image.dtype, np.floating) and image.max(initial=0) <= 1.0:
+            image = image * 255.0
+        image = np.clip(image, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(image)
+
+
+def _keep_largest_scales(keypoints: np.ndarray, descriptors: np.ndarray, max_features: int):
+    if max_features <= 0 or len(keypoints) <= max_features:
+        return keypoints, descriptors
+    # stable: among equal scales (a detection's two orientations) the earlier row wins
+    order = np.argsort(-keypoints[:, 2], kind="stable")[:max_features]
+    order.sort()
+    return keypoints[order], descriptors[order]
+
+
+def extract_features(rgb: np.ndarray, method: str = "sift",
+                     max_features: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints (N, 4) float32 [x, y, scale, orientation] and descriptors (N, D) uint8.
+
+    `rgb` is an (H, W, 3) RGB or (H, W) grey uint8 image. SIFT: D = 128 (COLMAP CPU SIFT);
+    ORB: D = 32 (cv2.ORB_create). At most `max_features` rows (<= 0: no limit for SIFT beyond
+    COLMAP's default detection budget).
+    """
+    method = method.lower()
+    image = _as_uint8_image(rgb)
+    if method == "sift":
+        import pycolmap
+        budget = max_features if max_features > 0 else 8192
+        # COLMAP's own RGB -> grey conversion, as in pycolmap.extract_features
+        bitmap = pycolmap.Bitmap.from_array(image)
+        if not bitmap.is_grey:
+            bitmap = bitmap.clone_as_grey()
+        keypoints, descriptors = _sift_extractor(budget).extract(bitmap)
+        kp = pycolmap.keypoints_to_matrix(keypoints).astype(np.float32, copy=False)
+        desc = np.asarray(descriptors.todict()["data"], dtype=np.uint8)
+        if len(kp) == 0:
+            return np.zeros((0, 4), np.float32), np.zeros((0, SIFT_DIM), np.uint8)
+        return _keep_largest_scales(kp, desc, max_features)
+    if method == "orb":
+        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        orb = cv2.ORB_create(nfeatures=max(int(max_features), 1) if max_features > 0 else 100000)
+        cv_keypoints, descriptors = orb.detectAndCompute(grey, None)
+        if descriptors is None or len(cv_keypoints) == 0:
+            return np.zeros((0, 4), np.float32), np.zeros((0, ORB_DIM), np.uint8)
+        kp = np.array([(k.pt[0] + 0.5, k.pt[1] + 0.5, k.size / 2.0, np.deg2rad(k.angle))
+                       for k in cv_keypoints], dtype=np.float32).reshape(-1, 4)
+        kp, desc = kp, np.ascontiguousarray(descriptors, dtype=np.uint8)
+        if max_features > 0 and len(kp) > max_features:
+            kp, desc = kp[:max_features], desc[:max_features]
+        return kp, desc
+    raise ValueError(f"unknown feature method {method!r}; use one of {', '.join(METHODS)}")
+
+
+def extract_many(load: Callable[[str], np.ndarray], names: Iterable[str], method: str = "sift",
+                 max_features: int = 8192, num_threads: int = 2) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """`extract_features` over many images from a loader; returns {name: (keypoints, descriptors)}.
+
+    `load(name)` returns the RGB image of `name`, called inside the worker so that only
+    `num_threads` images are in memory at once. ORB runs in parallel threads (OpenCV releases the
+    GIL); pycolmap's SIFT holds the GIL, so for SIFT over files prefer `extract_folder`, which
+    runs COLMAP's own multi-threaded extractor.
+    """
+    names = list(names)
+
+    def work(name):
+        return name, extract_features(load(name), method=method, max_features=max_features)
+
+    if num_threads <= 1 or len(names) <= 1 or method.lower() == "sift":
+        return dict(work(n) for n in names)
+    with ThreadPoolExecutor(max_workers=num_threads) as pool:
+        return dict(pool.map(work, names))
+
+
+def affine_to_keypoints(affine: np.ndarray) -> np.ndarray:
+    """COLMAP's stored keypoints (N, 6) [x, y, a11, a12, a21, a22] -> (N, 4) [x, y, scale, orientation]."""
+    affine = np.asarray(affine, np.float64).reshape(len(affine), -1)
+    if affine.shape[1] == 4:
+        return affine.astype(np.float32)
+    if affine.shape[1] == 2:
+        return np.hstack([affine, np.ones((len(affine), 1)), np.zeros((len(affine), 1))]).astype(np.float32)
+    x, y, a11, a12, a21, a22 = affine.T
+    scale = (np.hypot(a11, a21) + np.hypot(a12, a22)) / 2
+    return np.stack([x, y, scale, np.arctan2(a21, a11)], axis=1).astype(np.float32)
+
+
+def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_features: int = 8192,
+                   num_threads: int = -1) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Features of image files under `image_dir`, keyed by file stem (the image name).
+
+    SIFT runs `pycolmap.extract_features` (COLMAP's multi-threaded CPU extractor, the same
+    features as `extract_features` gives per image) into a scratch database and reads them back;
+    ORB runs `extract_features` in threads. Same conventions and `max_features` cap as
+    `extract_features`.
+    """
+    image_dir = Path(image_dir)
+    files = list(files)
+    stems = [Path(f).stem for f in files]
+    if len(set(stems)) != len(stems):
+        raise ValueError("image files must have distinct stems")
+    for f in files:
+        if not (image_dir / f).is_file():
+            raise InputError(f"image {image_dir / f} does not exist")
+    if method.lower() != "sift":
+        threads = num_threads if num_threads > 0 else 2
+        by_stem = dict(zip(stems, files))
+        return extract_many(lambda s: read_rgb(image_dir / by_stem[s]), stems, method, max_features, threads)
+    import pycolmap
+    options = pycolmap.FeatureExtractionOptions()
+    options.num_threads = int(num_threads)
+    options.sift.max_num_features = int(max_features) if max_features > 0 else 8192
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="features-") as tmp:
+        database = Path(tmp) / "features.db"
+        pycolmap.extract_features(str(database), str(image_dir), image_names=files,
+                                  camera_mode=pycolmap.CameraMode.PER_IMAGE, extraction_options=options,
+                                  device=pycolmap.Device.cpu)
+        with pycolmap.Database.open(str(database)) as db:
+            for stem, f in zip(stems, files):
+                image = db.read_image_with_name(f)
+                if image is None:
+                    raise InputError(f"COLMAP could not read image {image_dir / f}: replace or remove it")
+                if db.num_keypoints_for_image(image.image_id) == 0:
+                    out[stem] = (np.zeros((0, 4), np.float32), np.zeros((0, SIFT_DIM), np.uint8))
+                    continue
+                kp = affine_to_keypoints(db.read_keypoints(image.image_id))
+                desc = np.asarray(db.read_descriptors(image.image_id).todict()["data"], np.uint8)
+                out[stem] = _keep_largest_scales(kp, desc, max_features)
+    return out
+
+
+# --- the Luigi task -------------------------------------------------------------------------
+
+def write_features(path: Path, keypoints: np.ndarray, descriptors: np.ndarray) -> None:
+    columns = {name: keypoints[:, i] for i, name in enumerate(("x", "y", "scale", "orientation"))}
+    width = descriptors.shape[1]
+    columns["descriptor"] = pa.FixedSizeBinaryArray.from_buffers(
+        pa.binary(width), len(descriptors), [None, pa.py_buffer(np.ascontiguousarray(descriptors).tobytes())])
+    write_table(path, columns)
+
+
+def read_features(features_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints (N, 4) float32 and descriptors (N, D) uint8 of one image."""
+    table = read_table(Path(features_dir) / "keypoints" / f"{name}.parquet")
+    keypoints = np.stack([table.column(c).to_numpy() for c in ("x", "y", "scale", "orientation")], axis=1)
+    column = table.column("descriptor").combine_chunks()
+    width = column.type.byte_width
+    descriptors = np.frombuffer(column.buffers()[1], dtype=np.uint8)[
+        column.offset * width:(column.offset + len(column)) * width].reshape(len(column), width)
+    return keypoints.astype(np.float32), descriptors
+
+
+@inherits(Ingest)
+class Features(Stage):
+    stage = "features"
+    feature_type = shared_parameter(luigi.ChoiceParameter, "feature_type", "sift", choices=["sift", "orb"],
+                                    description="keypoint detector and descriptor")
+    max_features = shared_parameter(luigi.IntParameter, "max_features", 8192)
+
+    def requires(self):
+        return {"ingest": self.clone(Ingest)}
+
+    def build(self, out_dir: Path) -> dict:
+        images = IngestedImages(self.input_dir("ingest"))
+        self.progress(0, len(images.names), f"{self.feature_type} features")
+        features = extract_folder(images.dir / "images", [images.path(n).name for n in images.names],
+                                  self.feature_type, self.max_features)
+        for name, (keypoints, descriptors) in features.items():
+            write_features(out_dir / "keypoints" / f"{name}.parquet", keypoints, descriptors)
+        counts = [len(keypoints) for keypoints, _ in features.values()]
+        self.progress(len(counts), len(images.names), f"{int(np.mean(counts))} keypoints per image")
+        return {"images": len(counts), "mean_keypoints": float(np.mean(counts))}

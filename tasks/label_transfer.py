@@ -1,0 +1,515 @@
+"""LabelTransfer, pure core: give 3D points the class that the images' label maps vote for.
+
+Two ways in:
+- `transfer_labels` (dense points, no visibility lists): every point is projected into every
+  camera; a view counts when the point lies in front of the camera, inside the image, and is not
+  occluded according to a per-camera z-buffer. The view votes with the label under the
+  projection, weighted by that pixel's segmentation confidence.
+- `transfer_from_tracks` (sparse SfM points): each track observation is a vote; the track already
+  says the point is visible there, so no z-buffer.
+`transfer_labels_loop` is the same method as `transfer_labels` written as a plain per-point,
+per-camera Python loop: the reference for the tests and the benchmark's baseline.
+
+Semantics shared by all three (the tests pin them):
+- Pixels follow COLMAP's convention (`data.cameras`): the projection (u, v) falls in pixel
+  (row, col) = (floor(v), floor(u)); a view needs depth > 0 and 0 <= u < width, 0 <= v < height.
+  The camera model is `CameraSet.project`'s (distortion applied when dist != 0); `project` here
+  computes the same thing faster, and the loop reference calls `CameraSet.project` itself.
+- Z-buffer: each in-image point covers the (2r+1) x (2r+1) square of pixels around its own pixel
+  (r = `splat_radius`, clipped to the image); a pixel's z-buffer depth is the least depth of the
+  points covering it. A point is visible in a view when depth <= zbuffer(own pixel) *
+  (1 + `depth_tolerance`), depths and product in float32 (relative precision 6e-8, far below any
+  useful tolerance). Points outside the image or behind the camera neither vote nor occlude.
+- Label 0 (unlabeled) pixels do not vote, nor do pixels of confidence 0 or with an id outside
+  the class table (e.g. 255 "void"; `data.classes.colourise` also shows them as unlabeled). `votes` counts the views
+  that voted. Weights are the confidences when `use_confidence` and confidences are given, else 1.
+- The label with the largest summed weight wins; when the top two sums are exactly equal the point
+  stays 0 and `ambiguous` is set. `agreement` is the top label's share of the point's total vote
+  weight (0 where nothing voted; for a tie, the share of either tied label).
+- Weights are summed in float64 in camera order (observation order for tracks), so the vectorised
+  and the loop versions give bit-identical sums and therefore the same ties.
+
+How `transfer_labels` is fast (measured on this 2-core machine; bench/bench_label_transfer.py):
+- camera by camera, points in chunks of `chunk_size` (cache-sized): `cv2.transform` for the 3x4
+  product (`CameraSet.project`'s numpy matmul is several times slower, and its OpenBLAS threads
+  stall on a loaded machine), then the in-image test and flat pixel indices;
+- the nearest-depth image is `np.minimum.at` on flat indices (numpy >= 1.25 has a fast path for
+  it: ~1-4 ms per million points, no faster alternative found: sorting costs 30-60 ms);
+- the square splat of radius r is exactly a min-filter of that image: one `cv2.erode`, whatever r;
+- visibility and votes are gathers (`take`, `flatnonzero` + `take`: several times faster than
+  boolean masks here); a point falls on one pixel per camera, so adding its vote is a plain
+  gather-add-scatter with no repeated index (no `np.add.at`); the vote table is class-major
+  (C, N) so the final tally is contiguous passes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pathlib import Path
+
+import cv2
+import luigi
+import numpy as np
+import pyarrow as pa
+from luigi.util import inherits
+
+from data.cameras import CameraSet
+from data.classes import NUM_CLASSES, UNLABELED
+from data.io import write_table
+from data.ply import ply_rgb, ply_xyz, read_ply, write_ply
+from tasks.base import Stage
+from tasks.mvs import MVS
+from tasks.segment import Segment, SegmentedImages
+from tasks.sfm import SfM, SparseModel
+
+
+@dataclass(frozen=True)
+class TransferParams:
+    """How views are accepted and weighted.
+
+    depth_tolerance: relative; visible when depth <= zbuffer * (1 + depth_tolerance).
+    splat_radius: pixels; each point occludes the (2r+1)^2 square around its pixel (0 = one pixel).
+    use_confidence: weight votes by the per-pixel segmentation confidence (when given).
+    chunk_size: points projected at once (bounds the projection's temporaries).
+    """
+    depth_tolerance: float = 0.01
+    splat_radius: int = 1
+    use_confidence: bool = True
+    chunk_size: int = 65_536
+
+    def __post_init__(self):
+        for name in ("splat_radius", "chunk_size"):  # accept 1.0 for 1
+            value = getattr(self, name)
+            if isinstance(value, float) and value.is_integer():
+                object.__setattr__(self, name, int(value))
+        if not self.depth_tolerance >= 0:
+            raise ValueError(f"depth_tolerance must be >= 0, got {self.depth_tolerance}")
+        if int(self.splat_radius) != self.splat_radius or self.splat_radius < 0:
+            raise ValueError(f"splat_radius must be a non-negative integer, got {self.splat_radius}")
+        if int(self.chunk_size) != self.chunk_size or self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size}")
+
+
+@dataclass
+class TransferResult:
+    """Per point: labels uint8, votes uint16 (views that voted), agreement float32 (winner's share
+    of the vote weight), ambiguous bool (exact tie between the top two -> label 0)."""
+    labels: np.ndarray
+    votes: np.ndarray
+    agreement: np.ndarray
+    ambiguous: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+# --------------------------------------------------------------------------- input checks
+
+def _check_points(points) -> np.ndarray:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be an (N, 3) array, got shape {points.shape}")
+    if points.dtype != np.float64 and points.dtype != np.float32:
+        points = points.astype(np.float64)
+    return points
+
+
+def _check_maps(cameras: CameraSet, label_maps, confidences, params: TransferParams):
+    """Validate label maps / confidences against the cameras; return (label maps, weight maps or
+    None, number of label bins)."""
+    if len(label_maps) != len(cameras):
+        raise ValueError(f"{len(label_maps)} label maps for {len(cameras)} cameras: give one per camera, "
+                         "in the CameraSet's order")
+    use_conf = params.use_confidence and confidences is not None
+    if use_conf and len(confidences) != len(cameras):
+        raise ValueError(f"{len(confidences)} confidence maps for {len(cameras)} cameras: give one per "
+                         "camera or None")
+    maps, weights = [], [] if use_conf else None
+    for i in range(len(cameras)):
+        shape = (int(cameras.heights[i]), int(cameras.widths[i]))
+        labels = np.asarray(label_maps[i])
+        if labels.shape != shape:
+            raise ValueError(f"label map {i} ({cameras.names[i]}) has shape {labels.shape}, but its camera "
+                             f"is {shape[1]}x{shape[0]}: label maps must be (height, width) at the "
+                             "cameras' resolution")
+        if labels.dtype != np.uint8:
+            if labels.size and (labels.min() < 0 or labels.max() > 255):
+                raise ValueError(f"label map {i} ({cameras.names[i]}) holds values outside 0..255")
+            labels = labels.astype(np.uint8)
+        if labels.size and labels.max() >= NUM_CLASSES:
+            # Ids outside the class table (e.g. 255 = "void") are unlabeled, as in colourise.
+            labels = np.where(labels < NUM_CLASSES, labels, np.uint8(UNLABELED))
+        maps.append(np.ascontiguousarray(labels))
+        if use_conf:
+            conf = np.ascontiguousarray(confidences[i], dtype=np.float32)
+            if conf.shape != shape:
+                raise ValueError(f"confidence map {i} ({cameras.names[i]}) has shape {conf.shape}, "
+                                 f"expected {shape}")
+            if conf.size and not (conf.min() >= 0 and conf.max() < np.inf):  # NaN fails too
+                raise ValueError(f"confidence map {i} ({cameras.names[i]}) holds negative, NaN or "
+                                 "infinite values; confidences must lie in [0, 1]")
+            weights.append(conf)
+    return maps, weights, NUM_CLASSES
+
+
+# --------------------------------------------------------------------------- vote tally
+
+def _tally(weight_sums: np.ndarray, votes: np.ndarray) -> TransferResult:
+    """Winner, tie flag and agreement from class-major (C, N) float64 weight sums and per-point
+    vote counts. Row 0 (unlabeled) is ignored: the vectorised path parks label-0 votes there.
+    (Class-major: every step below is a contiguous pass; numpy's reductions along a short last
+    axis of an (N, C) table are several times slower.)
+    """
+    n_bins, n = weight_sums.shape
+    per_class = weight_sums[1:]
+    top = per_class.max(axis=0) if n_bins > 1 else np.zeros(n)
+    winner = np.zeros(n, np.uint8)
+    at_top = np.zeros(n, np.uint8)
+    for k in range(n_bins - 1, 0, -1):
+        hit = weight_sums[k] == top
+        np.copyto(winner, k, where=hit)
+        at_top += hit
+    total = per_class.sum(axis=0) if n_bins > 1 else np.zeros(n)
+    voted = top > 0
+    ambiguous = voted & (at_top >= 2)
+    labels = np.where(voted & ~ambiguous, winner, UNLABELED).astype(np.uint8)
+    agreement = np.zeros(n, np.float32)
+    np.divide(top, total, out=agreement, where=voted, casting="unsafe")
+    return TransferResult(labels, _votes_u16(votes), agreement, ambiguous)
+
+
+def _votes_u16(votes: np.ndarray) -> np.ndarray:
+    return np.minimum(votes, np.iinfo(np.uint16).max).astype(np.uint16)
+
+
+# --------------------------------------------------------------------------- dense: z-buffer
+
+def transfer_labels(points, cameras: CameraSet, label_maps, confidences=None,
+                    params: TransferParams = TransferParams()) -> TransferResult:
+    """Label every point by a z-buffered vote of all cameras (no visibility lists needed).
+
+    points (N, 3) world coordinates; label_maps[i] uint8 (height_i, width_i) for camera i;
+    confidences[i] float32 in [0, 1] of the same shape, or None. Memory: a (C, N) float64 vote
+    table (C = 8 classes: 64 MB per million points), an int32 id + int32 pixel + float32 depth
+    record of the camera at hand's in-image points (12 MB per million), float64 points (a copy
+    only if they are not already float64), one float32 z-buffer and its eroded copy, and
+    temporaries for `chunk_size` points; label and confidence maps are read in place.
+    """
+    points = _check_points(points)
+    maps, weights, n_bins = _check_maps(cameras, label_maps, confidences, params)
+    n = len(points)
+    sums = np.zeros((n_bins, n), np.float64)  # class-major: sums[label, point]
+    votes = np.zeros(n, np.int32)
+    if n == 0 or len(cameras) == 0:
+        return _tally(sums, votes)
+    flat_sums = sums.reshape(-1)
+    points3 = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)  # cv2's layout
+    index_type = np.int32 if n * n_bins < 2**31 else np.int64
+    # The in-image points of the camera at hand: id, flat pixel index, depth.
+    ids = np.empty(n, index_type)
+    pixels = np.empty(n, np.int64 if int(np.max(cameras.widths * cameras.heights)) >= 2**31
+                      else np.int32)
+    depths = np.empty(n, np.float32)
+    kernel = np.ones((2 * params.splat_radius + 1,) * 2, np.uint8) if params.splat_radius else None
+    scale = np.float32(1.0 + params.depth_tolerance)
+    for i in range(len(cameras)):
+        h, w = int(cameras.heights[i]), int(cameras.widths[i])
+        count, zbuf = _project_and_zbuffer(points3, cameras, i, params.chunk_size, ids, pixels, depths)
+        if count == 0:
+            continue
+        if kernel is not None:  # the square splat is a min-filter of the nearest-depth image
+            zbuf = cv2.erode(zbuf.reshape(h, w), kernel, borderType=cv2.BORDER_CONSTANT,
+                             borderValue=np.inf).reshape(-1)
+        zbuf *= scale  # float32, the same product the loop forms: zbuffer * (1 + tolerance)
+        # (take and flatnonzero + take: several times faster than [] and boolean masks here)
+        visible = np.flatnonzero(depths[:count] <= zbuf.take(pixels[:count]))
+        point_id, pixel = ids.take(visible), pixels.take(visible)
+        label = maps[i].reshape(-1).take(pixel)
+        # Every visible point adds its weight to its label's row of the table; label 0 goes to
+        # row 0, which the tally ignores, and weight 0 adds nothing: cheaper than filtering.
+        # Each point falls on one pixel per camera, so no index repeats: gather, add, scatter is
+        # exact (no np.add.at needed).
+        flat = label.astype(point_id.dtype)
+        flat *= n
+        flat += point_id
+        if weights is None:
+            weight = 1.0
+            votes[point_id] += label != UNLABELED
+        else:
+            weight = weights[i].reshape(-1).take(pixel)
+            votes[point_id] += (label != UNLABELED) & (weight > 0)
+        gathered = flat_sums.take(flat)
+        gathered += weight
+        flat_sums.put(flat, gathered)
+    return _tally(sums, votes)
+
+
+def project(cameras: CameraSet, i: int, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Project world points into camera i: (u, v, depth), float64, COLMAP pixels.
+
+    The model of `CameraSet.project` (pose, OpenCV radial-tangential distortion, K), equal to it
+    to rounding (a test holds them together), only faster: `cv2.transform` does the 3x4 product
+    ~10x faster than numpy's matmul here and never starts BLAS threads (OpenBLAS's threads stall
+    badly on a loaded 2-core machine), and the distortion runs on contiguous arrays in place.
+    """
+    points3 = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        return _project_chunk(points3, _projection(cameras, i))
+
+
+def _projection(cameras: CameraSet, i: int):
+    """What `_project_chunk` needs for camera i: (3x4 matrix, dist or None, K)."""
+    K = cameras.K[i].astype(np.float64)
+    if cameras.is_distorted(i):
+        return cameras.cam_from_world[i].astype(np.float64), cameras.dist[i].astype(np.float64), K
+    # No distortion: fold K into the pose, (u d, v d, d) = K [R | t] X.
+    return K @ cameras.cam_from_world[i].astype(np.float64), None, K
+
+
+def _project_chunk(points3, projection):
+    matrix, dist, K = projection
+    h = cv2.transform(points3, matrix).reshape(-1, 3)
+    depth = h[:, 2]
+    x = h[:, 0] / depth
+    y = h[:, 1] / depth
+    if dist is None:
+        return x, y, depth
+    # OpenCV's (k1, k2, p1, p2, k3) model, as data.cameras.distort computes it.
+    k1, k2, p1, p2, k3 = (float(c) for c in dist)
+    r2 = x * x
+    r2 += y * y
+    radial = r2 * k3
+    radial += k2
+    radial *= r2
+    radial += k1
+    radial *= r2
+    radial += 1.0
+    u = x * radial
+    v = y * radial
+    if p1 or p2:
+        xy2 = x * y
+        xy2 *= 2.0
+        u += p1 * xy2
+        v += p2 * xy2
+        x *= x
+        x *= 2.0
+        x += r2
+        u += p2 * x  # p2 (r2 + 2 x^2)
+        y *= y
+        y *= 2.0
+        y += r2
+        v += p1 * y  # p1 (r2 + 2 y^2)
+    u *= K[0, 0]
+    u += K[0, 2]
+    v *= K[1, 1]
+    v += K[1, 2]
+    return u, v, depth
+
+
+def _project_and_zbuffer(points3, cameras: CameraSet, i: int, chunk: int, ids, pixels, depths):
+    """Project all points into camera i chunk by chunk; record the in-image points' ids, flat
+    pixel indices and depths in ids/pixels/depths; return their count and the per-pixel nearest
+    depth, float32 (inf where nothing lands)."""
+    h, w = int(cameras.heights[i]), int(cameras.widths[i])
+    projection = _projection(cameras, i)
+    zbuf = np.full(h * w, np.inf, np.float32)  # float32: half the cache traffic, ~12 % faster
+    count = 0
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for start in range(0, len(points3), chunk):
+            u, v, depth = _project_chunk(points3[start:start + chunk], projection)
+            inside = depth > 0  # NaN and inf fail every test below
+            inside &= u >= 0
+            inside &= u < w
+            inside &= v >= 0
+            inside &= v < h
+            sel = np.flatnonzero(inside)
+            k = len(sel)
+            if k == 0:
+                continue
+            end = count + k
+            pixel = pixels[count:end]
+            np.multiply(v.take(sel).astype(pixel.dtype), w, out=pixel)  # u, v >= 0: trunc = floor
+            pixel += u.take(sel).astype(pixel.dtype)
+            depths[count:end] = depth.take(sel)  # rounded to float32
+            np.add(sel, start, out=ids[count:end], casting="unsafe")
+            np.minimum.at(zbuf, pixel, depths[count:end])
+            count = end
+    return count, zbuf
+
+
+# --------------------------------------------------------------------------- sparse: tracks
+
+def transfer_from_tracks(n_points: int, point_index, camera_index, xy, label_maps, confidences=None,
+                         params: TransferParams = TransferParams(), cameras: CameraSet | None = None
+                         ) -> TransferResult:
+    """Label sparse points from their track observations: observation m says point
+    point_index[m] is seen by camera camera_index[m] at xy[m] = (u, v) in COLMAP pixels.
+
+    Each observation inside its image votes with the label at (floor(v), floor(u)) (label 0 and
+    confidence 0 do not vote). No z-buffer: the track already says the point is visible. Image
+    sizes come from the label maps (or from `cameras`, when given, to check them). Only
+    `params.use_confidence` matters here. A point observed twice in one image votes twice.
+    """
+    point_index = np.asarray(point_index, dtype=np.int64).reshape(-1)
+    camera_index = np.asarray(camera_index, dtype=np.int64).reshape(-1)
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    if not len(point_index) == len(camera_index) == len(xy):
+        raise ValueError(f"point_index ({len(point_index)}), camera_index ({len(camera_index)}) and xy "
+                         f"({len(xy)}) must have one row per observation")
+    n_cams = len(label_maps)
+    if len(point_index) and (point_index.min() < 0 or point_index.max() >= n_points):
+        raise ValueError(f"point_index must lie in 0..{n_points - 1}")
+    if len(camera_index) and (camera_index.min() < 0 or camera_index.max() >= n_cams):
+        raise ValueError(f"camera_index must lie in 0..{n_cams - 1} (one label map per camera)")
+    if cameras is None:
+        cameras = _sizes_only(label_maps)
+    maps, weights, n_bins = _check_maps(cameras, label_maps, confidences, params)
+
+    widths = np.asarray(cameras.widths, np.int64)[camera_index]
+    heights = np.asarray(cameras.heights, np.int64)[camera_index]
+    u, v = xy[:, 0], xy[:, 1]
+    with np.errstate(invalid="ignore"):
+        inside = (u >= 0) & (u < widths) & (v >= 0) & (v < heights)  # NaN fails
+    sel = np.flatnonzero(inside)
+    pixel = v[sel].astype(np.int64) * widths[sel] + u[sel].astype(np.int64)  # u, v >= 0: floor
+    # Look labels and weights up camera by camera, in place, so observation order is kept.
+    label = np.zeros(len(sel), np.uint8)
+    weight = np.ones(len(sel))
+    cams_of_sel = camera_index[sel]
+    order = np.argsort(cams_of_sel, kind="stable")
+    bounds = np.searchsorted(cams_of_sel[order], np.arange(n_cams + 1))
+    for c in range(n_cams):
+        group = order[bounds[c]:bounds[c + 1]]
+        if len(group) == 0:
+            continue
+        label[group] = maps[c].reshape(-1).take(pixel[group])
+        if weights is not None:
+            weight[group] = weights[c].reshape(-1).take(pixel[group])
+    keep = np.flatnonzero((label != UNLABELED) & (weight > 0))
+    pid = point_index[sel].take(keep)
+    # bincount adds in observation order: float64 sums, repeated (point, label) pairs allowed.
+    sums = np.bincount(label.take(keep).astype(np.int64) * n_points + pid, weights=weight.take(keep),
+                       minlength=n_points * n_bins).reshape(n_bins, n_points)
+    votes = np.bincount(pid, minlength=n_points)
+    return _tally(sums, votes)
+
+
+def _sizes_only(label_maps) -> CameraSet:
+    """A stand-in CameraSet that carries only image sizes (for `_check_maps`)."""
+    shapes = [np.shape(m) for m in label_maps]
+    if any(len(s) != 2 for s in shapes):
+        raise ValueError("label maps must be single-channel (height, width) arrays")
+    n = len(shapes)
+    return CameraSet([str(i) for i in range(n)], np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 5)),
+                     np.zeros((n, 3, 4)), np.array([s[1] for s in shapes], np.int64),
+                     np.array([s[0] for s in shapes], np.int64))
+
+
+# --------------------------------------------------------------------------- reference loop
+
+def transfer_labels_loop(points, cameras: CameraSet, label_maps, confidences=None,
+                         params: TransferParams = TransferParams()) -> TransferResult:
+    """`transfer_labels` as a plain per-point, per-camera Python loop (the reference; slow).
+
+    Pass 1, per camera: project each point, splat its depth into the z-buffer square by square.
+    Pass 2, per point: for each camera in order, test visibility and add the label's weight.
+    """
+    points = _check_points(points)
+    maps, weights, n_bins = _check_maps(cameras, label_maps, confidences, params)
+    n, r = len(points), params.splat_radius
+    scale = np.float32(1.0 + params.depth_tolerance)
+    hits = []      # per camera: point -> (row, col, depth) or None
+    zbuffers = []  # per camera: {row * width + col: nearest depth}; absent = inf
+    for i in range(len(cameras)):
+        h, w = int(cameras.heights[i]), int(cameras.widths[i])
+        zbuf = {}
+        hit = [None] * n
+        for j in range(n):
+            uv, depth = cameras.project(i, points[j:j + 1])
+            u, v, d = float(uv[0, 0]), float(uv[0, 1]), float(depth[0])
+            if not (d > 0 and 0 <= u < w and 0 <= v < h):
+                continue
+            row, col = int(np.floor(v)), int(np.floor(u))
+            d = float(np.float32(d))  # depths are compared in float32
+            hit[j] = (row, col, d)
+            for rr in range(max(0, row - r), min(h, row + r + 1)):
+                for cc in range(max(0, col - r), min(w, col + r + 1)):
+                    key = rr * w + cc
+                    if d < zbuf.get(key, float("inf")):
+                        zbuf[key] = d
+        hits.append(hit)
+        zbuffers.append((zbuf, w))
+    sums = np.zeros((n_bins, n), np.float64)
+    votes = np.zeros(n, np.int64)
+    for j in range(n):
+        acc = [0.0] * n_bins
+        count = 0
+        for i in range(len(cameras)):
+            hit = hits[i][j]
+            if hit is None:
+                continue
+            row, col, d = hit
+            zbuf, w = zbuffers[i]
+            if not d <= float(np.float32(zbuf[row * w + col]) * scale):
+                continue  # occluded
+            label = int(maps[i][row, col])
+            weight = 1.0 if weights is None else float(weights[i][row, col])
+            if label == UNLABELED or not weight > 0:
+                continue
+            acc[label] += weight
+            count += 1
+        sums[:, j] = acc
+        votes[j] = count
+    return _tally(sums, votes)
+
+
+# --- the Luigi task -------------------------------------------------------------------------
+
+POINT_LABELS_SCHEMA = pa.schema([("label", pa.uint8()), ("votes", pa.uint16()),
+                                 ("agreement", pa.float32()), ("ambiguous", pa.bool_())])
+
+
+def write_result(out_dir: Path, kind: str, xyz, rgb, result: TransferResult) -> None:
+    """The labelled PLY of the contract and the per-point table beside it."""
+    write_ply(out_dir / f"{kind}_labeled.ply", xyz, rgb, labels=result.labels, votes=result.votes)
+    write_table(out_dir / f"{kind}_labels.parquet",
+                {"label": result.labels, "votes": result.votes, "agreement": result.agreement,
+                 "ambiguous": result.ambiguous}, POINT_LABELS_SCHEMA)
+
+
+def summary(result: TransferResult) -> dict:
+    n = len(result)
+    return {"points": n,
+            "labeled_pct": 100 * float(np.mean(result.labels != UNLABELED)) if n else None,
+            "ambiguous_pct": 100 * float(np.mean(result.ambiguous)) if n else None}
+
+
+@inherits(MVS)
+class LabelTransfer(Stage):
+    """Labels for every sparse point (from its track) and dense point (z-buffered votes)."""
+    stage = "transfer"
+    depth_tolerance = luigi.FloatParameter(default=0.01, description="relative z-buffer depth tolerance")
+    splat_radius = luigi.IntParameter(default=1, description="z-buffer splat radius in pixels")
+
+    def requires(self):
+        return {"segment": self.clone(Segment), "sfm": self.clone(SfM), "mvs": self.clone(MVS)}
+
+    def build(self, out_dir: Path) -> dict:
+        segmentation = SegmentedImages(self.input_dir("segment"))
+        sparse = SparseModel(self.input_dir("sfm"))
+        cameras = sparse.cameras
+        label_maps = [segmentation.labels(name) for name in cameras.names]
+        confidences = [segmentation.confidence(name) for name in cameras.names]
+        params = TransferParams(depth_tolerance=self.depth_tolerance, splat_radius=self.splat_radius)
+
+        sparse_result = transfer_from_tracks(len(sparse.points_xyz), sparse.track_point_index,
+                                             sparse.track_camera_index, sparse.track_xy, label_maps,
+                                             confidences, params, cameras=cameras)
+        write_result(out_dir, "sparse", sparse.points_xyz, sparse.points_rgb, sparse_result)
+        self.progress(1, 2, f"sparse: {len(sparse_result)} points")
+
+        dense = read_ply(self.input_dir("mvs") / "dense.ply")
+        dense_result = transfer_labels(ply_xyz(dense), cameras, label_maps, confidences, params)
+        write_result(out_dir, "dense", ply_xyz(dense), ply_rgb(dense), dense_result)
+        self.progress(2, 2, f"dense: {len(dense_result)} points")
+        return {"sparse": summary(sparse_result), "dense": summary(dense_result)}

@@ -1,0 +1,65 @@
+"""Mask: the pixels left out of dense matching, from each image's labels.
+
+Sky has no depth and moving or thin things (people, cars, foliage) give unreliable stereo, so the
+configured classes are masked, optionally dilated to swallow the mixed pixels on their borders.
+`--semantic false` writes empty masks: the no-semantics baseline masks nothing.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import luigi
+import numpy as np
+import pyarrow as pa
+from luigi.util import inherits
+
+from data.classes import class_ids
+from data.io import read_label_map, write_png, write_table
+from tasks.base import Stage, semantic_parameter, shared_parameter
+from tasks.segment import Segment, SegmentedImages
+
+MASKS_SCHEMA = pa.schema([("name", pa.string()), ("masked_fraction", pa.float32())])
+
+
+def class_mask(labels: np.ndarray, masked_ids, dilation_px: int = 0) -> np.ndarray:
+    """True where the label is one of masked_ids, grown by dilation_px pixels (a disc)."""
+    mask = np.isin(labels, np.asarray(list(masked_ids), dtype=labels.dtype))
+    if dilation_px > 0 and mask.any():
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilation_px + 1, 2 * dilation_px + 1))
+        mask = cv2.dilate(mask.astype(np.uint8), disc) > 0
+    return mask
+
+
+def write_masks(labels_dir: Path, names: list[str], masked_ids, dilation_px: int, out_dir: Path) -> dict:
+    """Write masks/<name>.png (255 = excluded) and return the masks table's columns."""
+    rows = {"name": [], "masked_fraction": []}
+    for name in names:
+        labels = read_label_map(labels_dir / f"{name}.png")
+        mask = class_mask(labels, masked_ids, dilation_px)
+        write_png(out_dir / "masks" / f"{name}.png", mask.astype(np.uint8) * 255)
+        rows["name"].append(name)
+        rows["masked_fraction"].append(float(mask.mean()))
+    return rows
+
+
+@inherits(Segment)
+class Mask(Stage):
+    stage = "mask"
+    mask_classes = shared_parameter(luigi.ListParameter, "mask_classes", ["sky"],
+                                    description="classes left out of dense matching")
+    mask_dilation = shared_parameter(luigi.IntParameter, "mask_dilation", 2,
+                                     description="pixels by which masks grow")
+    semantic = semantic_parameter()
+
+    def requires(self):
+        return {"segment": self.clone(Segment)}
+
+    def build(self, out_dir: Path) -> dict:
+        masked_ids = class_ids(self.mask_classes) if self.semantic else []
+        segmentation = SegmentedImages(self.input_dir("segment"))
+        rows = write_masks(segmentation.labels_dir, segmentation.names, masked_ids, self.mask_dilation, out_dir)
+        write_table(out_dir / "masks.parquet", rows, MASKS_SCHEMA)
+        return {"classes": list(self.mask_classes) if self.semantic else [],
+                "masked_fraction": float(np.mean(rows["masked_fraction"]))}
+

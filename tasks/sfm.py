@@ -1,0 +1,407 @@
+"""SfM: COLMAP incremental mapping on the verified matches, tables of the model, pose errors (pure core).
+
+- `reconstruct`: pycolmap.incremental_mapping on a database written by `tasks.match.verify_matches`;
+  a known calibration (cameras with the prior-focal flag) is held fixed unless `refine_intrinsics`;
+  the largest model is kept and written (binary) to `out_dir`.
+- `reconstruction_tables`: cameras, images, points and tracks as numpy columns, ready for
+  `data.io.write_table`.
+- `write_sparse_ply`: the 3D points with their colours, via `data.ply.write_ply`.
+- `pose_errors`: robust similarity alignment of estimated camera centres onto ground truth, then
+  per-image rotation and position errors.
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import shutil
+from pathlib import Path
+
+import luigi
+import numpy as np
+from luigi.util import inherits
+
+from data.cameras import CameraSet
+from data.io import InputError, column_2d, read_table, write_table
+from data.ply import write_ply
+from tasks.base import Stage, semantic_parameter
+from tasks.ingest import Ingest, IngestedImages
+from tasks.match import ConstrainedMatch, database_path
+
+log = logging.getLogger("semantic_photogrammetry")
+
+
+def _stem(name: str) -> str:
+    return Path(name).stem
+
+
+def mapping_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: int = -1):
+    """COLMAP's IncrementalPipelineOptions (defaults), with intrinsics fixed when asked, seeded."""
+    import pycolmap
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = int(num_threads)
+    if seed is not None:
+        options.random_seed = int(seed)
+        options.mapper.random_seed = int(seed)
+        options.triangulation.random_seed = int(seed)
+    if fixed_intrinsics:
+        options.ba_refine_focal_length = False
+        options.ba_refine_principal_point = False
+        options.ba_refine_extra_params = False
+        options.mapper.abs_pose_refine_focal_length = False
+        options.mapper.abs_pose_refine_extra_params = False
+    return options
+
+
+def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = False,
+                seed: int | None = 0, num_threads: int = -1, min_registered: int = 2,
+                options=None):
+    """Incremental mapping; returns the largest pycolmap.Reconstruction (also written to out_dir).
+
+    When the database's cameras carry a known calibration (prior focal flag, as `verify_matches`
+    sets from camera.txt) it is held fixed (no focal, principal point or distortion refinement)
+    unless `refine_intrinsics`; guessed cameras get COLMAP's default refinement (focal and
+    distortion). Fewer than `min_registered` registered images raise `data.io.InputError` naming
+    the images that did not register. `options` (IncrementalPipelineOptions) overrides all that.
+    """
+    import pycolmap
+    database_path, out_dir = Path(database_path), Path(out_dir)
+    if not database_path.is_file():
+        raise FileNotFoundError(f"no COLMAP database at {database_path}")
+    with pycolmap.Database.open(str(database_path)) as db:
+        cameras = db.read_all_cameras()
+        names = sorted(im.name for im in db.read_all_images())
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+        id_to_name = {im.image_id: im.name for im in db.read_all_images()}
+    known = bool(cameras) and all(c.has_prior_focal_length for c in cameras)
+    if options is None:
+        options = mapping_options(fixed_intrinsics=known and not refine_intrinsics,
+                                  seed=seed, num_threads=num_threads)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    work = out_dir / ".models"
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir()
+    try:
+        models = pycolmap.incremental_mapping(str(database_path), str(image_dir), str(work), options)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    best = None
+    if models:
+        best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    registered = set() if best is None else {best.images[i].name for i in best.reg_image_ids()}
+    if len(registered) < min_registered:
+        _raise_not_registered(names, registered, pair_ids, inliers, id_to_name, database_path)
+    missing = [n for n in names if n not in registered]
+    if missing:
+        log.warning("SfM: %d of %d images did not register: %s", len(missing), len(names),
+                    ", ".join(_stem(n) for n in missing))
+    best.write(str(out_dir))
+    return best
+
+
+def _raise_not_registered(names, registered, pair_ids, inliers, id_to_name, database_path):
+    import pycolmap
+    verified = {n: 0 for n in names}
+    for pair_id, count in zip(pair_ids, inliers):
+        if count > 0:
+            for image_id in pycolmap.pair_id_to_image_pair(pair_id):
+                verified[id_to_name[image_id]] += 1
+    lonely = [_stem(n) for n in names if verified[n] == 0]
+    failed = [_stem(n) for n in names if n not in registered]
+    detail = f" ({', '.join(lonely)} share no verified matches with any other image)" if lonely else ""
+    raise InputError(
+        f"SfM registered {len(registered)} of {len(names)} images (database {database_path}); "
+        f"not registered: {', '.join(failed)}{detail}. Make sure the photos show the same scene with "
+        "plenty of overlap (neighbouring views sharing well over half of their content, taken from "
+        "different positions rather than by rotating on the spot), remove unrelated photos, try a "
+        "larger --max-image-size, or run with --semantic false if the label constraint removed the matches")
+
+
+def reconstruction_tables(rec, all_names: list[str] | None = None) -> dict[str, dict]:
+    """The model as tables ({table: {column: array or list}}) for `data.io.write_table`.
+
+    cameras: camera_id, model, width, height, params.
+    images: name (stem), file, image_id, camera_id, registered, qvec (w, x, y, z) and tvec
+      (world-to-camera), cam_from_world (3x4 row-major, 12 values), camera_model, camera_params,
+      num_points2D, num_observations (keypoints with a 3D point). Unregistered images get NaN poses;
+      `all_names` (stems or file names) adds rows for images the model does not know at all.
+    points: point3D_id, xyz, rgb, error (mean reprojection error, px), track_length.
+    tracks: point3D_id, image (stem), point2D_idx, x, y (COLMAP pixels).
+    """
+    cams = sorted(rec.cameras.values(), key=lambda c: c.camera_id)
+    cameras = {
+        "camera_id": np.array([c.camera_id for c in cams], np.int64),
+        "model": [c.model.name for c in cams],
+        "width": np.array([c.width for c in cams], np.int64),
+        "height": np.array([c.height for c in cams], np.int64),
+        "params": [list(map(float, c.params)) for c in cams],
+    }
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    rows = {k: [] for k in ("name", "file", "image_id", "camera_id", "registered", "qvec", "tvec",
+                            "cam_from_world", "camera_model", "camera_params", "num_points2D",
+                            "num_observations")}
+    for im in images:
+        camera = rec.cameras[im.camera_id]
+        if im.has_pose:
+            pose = im.cam_from_world()
+            x, y, z, w = pose.rotation.quat
+            qvec, tvec = [w, x, y, z], list(pose.translation)
+            matrix = pose.matrix().reshape(-1)
+        else:
+            qvec, tvec, matrix = [np.nan] * 4, [np.nan] * 3, np.full(12, np.nan)
+        rows["name"].append(_stem(im.name))
+        rows["file"].append(im.name)
+        rows["image_id"].append(im.image_id)
+        rows["camera_id"].append(im.camera_id)
+        rows["registered"].append(bool(im.has_pose))
+        rows["qvec"].append(qvec)
+        rows["tvec"].append(tvec)
+        rows["cam_from_world"].append(matrix)
+        rows["camera_model"].append(camera.model.name)
+        rows["camera_params"].append(list(map(float, camera.params)))
+        rows["num_points2D"].append(im.num_points2D())
+        rows["num_observations"].append(im.num_points3D if im.has_pose else 0)
+    known = set(rows["name"])
+    for name in all_names or []:
+        if _stem(name) not in known:
+            rows["name"].append(_stem(name))
+            rows["file"].append(name)
+            rows["image_id"].append(-1)
+            rows["camera_id"].append(-1)
+            rows["registered"].append(False)
+            rows["qvec"].append([np.nan] * 4)
+            rows["tvec"].append([np.nan] * 3)
+            rows["cam_from_world"].append(np.full(12, np.nan))
+            rows["camera_model"].append("")
+            rows["camera_params"].append([])
+            rows["num_points2D"].append(0)
+            rows["num_observations"].append(0)
+    images_table = {
+        "name": rows["name"], "file": rows["file"],
+        "image_id": np.array(rows["image_id"], np.int64),
+        "camera_id": np.array(rows["camera_id"], np.int64),
+        "registered": np.array(rows["registered"], bool),
+        "qvec": np.array(rows["qvec"], np.float64).reshape(-1, 4),
+        "tvec": np.array(rows["tvec"], np.float64).reshape(-1, 3),
+        "cam_from_world": np.array(rows["cam_from_world"], np.float64).reshape(-1, 12),
+        "camera_model": rows["camera_model"], "camera_params": rows["camera_params"],
+        "num_points2D": np.array(rows["num_points2D"], np.int64),
+        "num_observations": np.array(rows["num_observations"], np.int64),
+    }
+    ids = sorted(rec.points3D.keys())
+    n = len(ids)
+    xyz = np.empty((n, 3), np.float64)
+    rgb = np.empty((n, 3), np.uint8)
+    error = np.empty(n, np.float64)
+    track_length = np.empty(n, np.int64)
+    t_pid, t_img, t_idx, t_xy = [], [], [], []
+    stems = {im.image_id: _stem(im.name) for im in images}
+    xy_of = {im.image_id: None for im in images}
+    for k, pid in enumerate(ids):
+        point = rec.points3D[pid]
+        xyz[k] = point.xyz
+        rgb[k] = point.color
+        error[k] = point.error
+        elements = point.track.elements
+        track_length[k] = len(elements)
+        for el in elements:
+            if xy_of[el.image_id] is None:
+                xy_of[el.image_id] = np.array([p.xy for p in rec.images[el.image_id].points2D]).reshape(-1, 2)
+            t_pid.append(pid)
+            t_img.append(stems[el.image_id])
+            t_idx.append(el.point2D_idx)
+            t_xy.append(xy_of[el.image_id][el.point2D_idx])
+    t_xy = np.array(t_xy, np.float64).reshape(-1, 2)
+    points = {"point3D_id": np.array(ids, np.int64), "xyz": xyz, "rgb": rgb, "error": error,
+              "track_length": track_length}
+    tracks = {"point3D_id": np.array(t_pid, np.int64), "image": t_img,
+              "point2D_idx": np.array(t_idx, np.int64), "x": t_xy[:, 0], "y": t_xy[:, 1]}
+    return {"cameras": cameras, "images": images_table, "points": points, "tracks": tracks}
+
+
+def write_sparse_ply(rec, path) -> int:
+    """Write the model's 3D points (xyz, rgb) as binary PLY; returns the number of points."""
+    ids = sorted(rec.points3D.keys())
+    xyz = np.array([rec.points3D[i].xyz for i in ids], np.float64).reshape(-1, 3)
+    rgb = np.array([rec.points3D[i].color for i in ids], np.uint8).reshape(-1, 3)
+    write_ply(path, xyz, rgb=rgb)
+    return len(ids)
+
+
+# ----------------------------------------------------------------------------- pose errors
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True):
+    """Least-squares similarity dst ~ s R src + t (Umeyama 1991). Returns (s, R, t)."""
+    src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var_s = (xs ** 2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var_s) if with_scale and var_s > 0 else 1.0
+    t = mu_d - s * R @ mu_s
+    return s, R, t
+
+
+def _rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Angle (deg) of rotation matrices (..., 3, 3)."""
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1) / 2
+    axis = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                     R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    sin = np.linalg.norm(axis, axis=-1) / 2   # atan2 stays precise near 0 and 180 deg
+    return np.degrees(np.arctan2(sin, cos))
+
+
+def _project_so3(M: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    return U @ D @ Vt
+
+
+def _align(ce, ct, Re, Rt, threshold, max_iterations, rng):
+    """Robust similarity (s, R, t, inliers) mapping estimated centres ce onto true centres ct."""
+    n = len(ce)
+    spread = np.sqrt(((ct - ct.mean(0)) ** 2).sum(1).mean())
+
+    def spans_a_plane(x):
+        sv = np.linalg.svd(x - x.mean(0), compute_uv=False)
+        return sv[0] > 0 and sv[1] > 1e-3 * sv[0]
+
+    if n < 3 or not (spans_a_plane(ce) and spans_a_plane(ct)):
+        # too few or collinear centres: the rotation comes from the orientations
+        # (world_t_from_world_e = Rt^T Re, chordal mean), scale and shift from the centres
+        R = _project_so3(sum(rt.T @ re for re, rt in zip(Re, Rt)))
+        xs, xd = ce - ce.mean(0), ct - ct.mean(0)
+        denom = (xs ** 2).sum()
+        s = float(((xs @ R.T) * xd).sum() / denom) if denom > 0 else 1.0
+        t = ct.mean(0) - s * R @ ce.mean(0)
+        return s, R, t, np.ones(n, bool)
+    if threshold is None:
+        threshold = 0.05 * spread
+    samples = list(itertools.combinations(range(n), 3))
+    if len(samples) > max_iterations:
+        samples = [tuple(rng.choice(n, 3, replace=False)) for _ in range(max_iterations)]
+    best_inliers, best_score = None, (-1, np.inf)
+    for sample in samples:
+        idx = list(sample)
+        s, R, t = umeyama(ce[idx], ct[idx])
+        err = np.linalg.norm(s * ce @ R.T + t - ct, axis=1)
+        inliers = err < threshold
+        score = (int(inliers.sum()), float(np.minimum(err, threshold).sum()))
+        if score[0] > best_score[0] or (score[0] == best_score[0] and score[1] < best_score[1]):
+            best_inliers, best_score = inliers, score
+    inliers = best_inliers
+    if inliers.sum() < 3:
+        inliers = np.ones(n, bool)
+    for _ in range(10):  # local optimisation: refit on the inliers until they settle
+        s, R, t = umeyama(ce[inliers], ct[inliers])
+        err = np.linalg.norm(s * ce @ R.T + t - ct, axis=1)
+        new = err < threshold
+        if new.sum() < 3 or np.array_equal(new, inliers):
+            break
+        inliers = new
+    return s, R, t, inliers
+
+
+def pose_errors(estimated: CameraSet, truth: CameraSet, threshold: float | None = None,
+                max_iterations: int = 1000, seed: int = 0) -> dict:
+    """Pose errors of estimated cameras against ground truth, matched by name (file stem).
+
+    Estimated centres are aligned to the true ones by a similarity found with RANSAC over
+    3-point Umeyama fits (every triple when there are few) and refined on its inliers
+    (`threshold` in truth units; default 5 % of the true centres' RMS spread). With fewer than
+    three (or collinear) centres the rotation comes from the orientations instead. Errors are then
+    taken for every matched image: rotation error = angle of R_true R_est_aligned^T (deg), position
+    error = |aligned centre - true centre| (truth units).
+    Returns registered (truth images present in `estimated`), num_truth, aligned_inliers, scale,
+    transform ((s, R, t): x_truth = s R x_est + t; absent when no image matched),
+    per_image {name: {rotation_error_deg, position_error}}, and median/max of both (None when no
+    image matched; position errors need at least two).
+    """
+    est_index = {_stem(n): i for i, n in enumerate(estimated.names)}
+    truth_names = [_stem(n) for n in truth.names]
+    common = [n for n in truth_names if n in est_index]
+    result = {"registered": len(common), "num_truth": len(truth_names), "aligned_inliers": 0,
+              "scale": None, "per_image": {}, "missing": [n for n in truth_names if n not in est_index],
+              "rotation_error_deg_median": None, "rotation_error_deg_max": None,
+              "position_error_median": None, "position_error_max": None}
+    if not common:
+        return result
+    ie = np.array([est_index[n] for n in common])
+    it = np.array([truth_names.index(n) for n in common])
+    ce, ct = estimated.centers[ie], truth.centers[it]
+    Re, Rt = estimated.R[ie], truth.R[it]
+    s, R, t, inliers = _align(ce, ct, Re, Rt, threshold, max_iterations, np.random.default_rng(seed))
+    # camera orientation in the truth frame: R_e_aligned = R_e R^T
+    rot_err = _rotation_angle_deg(Rt @ np.transpose(Re @ R.T, (0, 2, 1)))
+    pos_err = np.linalg.norm(s * ce @ R.T + t - ct, axis=1)
+    has_positions = len(common) >= 2
+    for k, name in enumerate(common):
+        result["per_image"][name] = {"rotation_error_deg": float(rot_err[k]),
+                                     "position_error": float(pos_err[k]) if has_positions else None}
+    result.update({
+        "aligned_inliers": int(inliers.sum()), "scale": float(s), "transform": (s, R, t),
+        "rotation_error_deg_median": float(np.median(rot_err)),
+        "rotation_error_deg_max": float(rot_err.max()),
+        "position_error_median": float(np.median(pos_err)) if has_positions else None,
+        "position_error_max": float(pos_err.max()) if has_positions else None,
+    })
+    return result
+
+
+# ----------------------------------------------------------------------------- the Luigi task
+class SparseModel:
+    """Read access to an SfM folder: registered cameras (names as stems), points and tracks."""
+
+    def __init__(self, sfm_dir: Path):
+        import pycolmap
+        self.dir = Path(sfm_dir)
+        self.reconstruction = pycolmap.Reconstruction(str(self.dir / "model"))
+        self.cameras = CameraSet.from_reconstruction(self.reconstruction)
+        self.cameras.names = [_stem(n) for n in self.cameras.names]
+        points = read_table(self.dir / "points.parquet")
+        self.points_xyz = column_2d(points, "xyz")
+        self.points_rgb = column_2d(points, "rgb").astype(np.uint8)
+        tracks = read_table(self.dir / "tracks.parquet")
+        row_of_point = {pid: k for k, pid in enumerate(points.column("point3D_id").to_pylist())}
+        camera_of_image = {name: k for k, name in enumerate(self.cameras.names)}
+        self.track_point_index = np.array([row_of_point[p] for p in tracks.column("point3D_id").to_pylist()], np.int64)
+        self.track_camera_index = np.array([camera_of_image[n] for n in tracks.column("image").to_pylist()], np.int64)
+        self.track_xy = np.stack([tracks.column("x").to_numpy(), tracks.column("y").to_numpy()], axis=1)
+
+    @property
+    def mean_reprojection_error(self) -> float:
+        return float(self.reconstruction.compute_mean_reprojection_error())
+
+
+@inherits(ConstrainedMatch)
+class SfM(Stage):
+    """Cameras and sparse points: incremental mapping on our own verified matches."""
+    stage = "sfm"
+    semantic = semantic_parameter()
+    refine_intrinsics = luigi.BoolParameter(default=False, parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+                                            description="refine a known camera.txt calibration in SfM")
+
+    def requires(self):
+        return {"ingest": self.clone(Ingest), "match": self.clone(ConstrainedMatch)}
+
+    def build(self, out_dir: Path) -> dict:
+        images = IngestedImages(self.input_dir("ingest"))
+        kind = "constrained" if self.semantic else "unconstrained"
+        database = out_dir / "database.db"
+        shutil.copyfile(database_path(self.input_dir("match"), kind), database)
+        self.progress(0, 1, f"incremental mapping on {kind} matches")
+        reconstruction = reconstruct(database, images.dir / "images", out_dir / "model",
+                                     refine_intrinsics=self.refine_intrinsics)
+        database.unlink()
+        tables = reconstruction_tables(reconstruction, [images.path(n).name for n in images.names])
+        for name, columns in tables.items():
+            write_table(out_dir / f"{name}.parquet", columns)
+        write_sparse_ply(reconstruction, out_dir / "sparse.ply")
+        registered = reconstruction.num_reg_images()
+        self.progress(1, 1, f"{registered}/{len(images.names)} images registered")
+        return {"matches": kind, "images": len(images.names), "registered": registered,
+                "points3d": reconstruction.num_points3D()}

@@ -1,0 +1,43 @@
+"""Evaluate's metrics on inputs with exact answers."""
+import numpy as np
+import pytest
+
+from data.cameras import CameraSet
+from tasks.evaluate import cloud_scores, label_accuracy, label_overlay, outside_box_fraction, render_points
+
+
+def test_cloud_scores_exact():
+    truth = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
+    points = np.array([[0.0, 0.05, 0], [1, 0.05, 0], [10, 0, 0]])
+    scores = cloud_scores(points, truth, tau=0.1)
+    assert scores["accuracy"] == pytest.approx(2 / 3)
+    assert scores["completeness"] == pytest.approx(2 / 4)
+    assert scores["fscore"] == pytest.approx(2 * (2 / 3) * 0.5 / (2 / 3 + 0.5))
+    assert cloud_scores(np.zeros((0, 3)), truth, 0.1)["fscore"] == 0.0
+
+
+def test_label_accuracy_ignores_unlabelled_and_far_points():
+    truth = np.array([[0.0, 0, 0], [1, 0, 0]])
+    truth_labels = np.array([1, 2], np.uint8)
+    points = np.array([[0.0, 0, 0.01], [1, 0, 0.01], [1, 0, 0.02], [5, 5, 5]])
+    labels = np.array([1, 1, 0, 3], np.uint8)
+    assert label_accuracy(points, labels, truth, truth_labels, tau=0.1) == pytest.approx(0.5)
+    assert label_accuracy(points, np.zeros(4, np.uint8), truth, truth_labels, tau=0.1) is None
+
+
+def test_outside_box_fraction():
+    points = np.array([[0.0, 0, 0], [0.5, 0.5, 0.5], [2, 0, 0], [0, 0, 100]])
+    assert outside_box_fraction(points, [0, 0, 0], [1, 1, 1]) == 0.5
+
+
+def test_render_points_nearest_point_wins():
+    K = np.array([[[10.0, 0, 5], [0, 10, 5], [0, 0, 1]]])
+    pose = np.concatenate([np.eye(3), np.zeros((3, 1))], axis=1)[None]
+    cams = CameraSet(["a"], K, np.zeros((1, 5)), pose, np.array([10]), np.array([10]))
+    points = np.array([[0.0, 0, 2], [0.0, 0, 1]])  # both project to the centre pixel (5, 5)
+    colours = np.array([[255, 0, 0], [0, 255, 0]], np.uint8)
+    image = render_points(points, colours, cams, 0, splat_radius=1)
+    assert image[5, 5].tolist() == [0, 255, 0]
+    assert image[0, 0].tolist() == [32, 32, 32]
+    overlay = label_overlay(np.zeros((1, 1, 3), np.uint8), np.array([[4]], np.uint8), alpha=1.0)
+    assert overlay[0, 0].tolist() == [255, 255, 0]

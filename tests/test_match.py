@@ -1,0 +1,176 @@
+"""ConstrainedMatch: exact answers of the ratio test, the label constraint, pairs, the database."""
+import numpy as np
+import pytest
+
+from data.cameras import Intrinsics
+from tasks.match import (descriptor_metric, keypoint_labels, match_all, match_descriptors,
+                         select_pairs, verify_matches, write_database)
+
+
+def _f(rows):
+    """Hand-made L2 descriptors: 2-D rows padded to 4 columns."""
+    rows = np.asarray(rows, np.float32)
+    return np.hstack([rows, np.zeros((len(rows), 4 - rows.shape[1]), np.float32)])
+
+
+def test_ratio_test_keeps_and_drops():
+    desc2 = _f([[0, 0], [10, 0], [0, 10]])
+    desc1 = _f([[1, 0],     # 1 vs 9: ratio 0.11, kept -> 0
+                [5, 0],     # 5 vs 5: ambiguous, dropped
+                [0, 6]])    # 4 vs 6: ratio 0.667, dropped at 0.65, kept at 0.7 -> 2
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65), [[0, 0]])
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.7), [[0, 0], [2, 2]])
+    out = match_descriptors(desc1, desc2)
+    assert out.dtype == np.int32 and out.shape == (1, 2)
+    # the test is strict: exactly at the ratio is dropped
+    np.testing.assert_array_equal(match_descriptors(_f([[0, 4]]), _f([[0, 0], [0, 10]]), 4 / 6 + 1e-6), [[0, 0]])
+    assert len(match_descriptors(_f([[0, 4]]), _f([[0, 0], [0, 12]]), 0.5)) == 0
+
+
+def test_cross_check_and_uniqueness():
+    desc2 = _f([[0, 0], [4, 0]])
+    desc1 = _f([[-3, 0],    # 3 vs 7: passes the ratio test, to 0
+                [1.9, 0]])  # 1.9 vs 2.1: fails it, but is descriptor 0's nearest neighbour
+    assert len(match_descriptors(desc1, desc2, 0.65, cross_check=True)) == 0
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65, cross_check=False), [[0, 0]])
+    # without cross-check each descriptor of image 2 is used at most once (the closest wins)
+    desc1 = _f([[-3, 0], [-1, 0], [5, 0]])
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65, cross_check=False), [[1, 0], [2, 1]])
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65, cross_check=True), [[1, 0], [2, 1]])
+
+
+def test_lone_candidate_passes_and_empty_inputs():
+    np.testing.assert_array_equal(match_descriptors(_f([[1, 0], [7, 7]]), _f([[0, 0]])), [[0, 0]])
+    assert match_descriptors(np.zeros((0, 4), np.float32), _f([[0, 0]])).shape == (0, 2)
+    assert match_descriptors(_f([[0, 0]]), np.zeros((0, 4), np.float32)).shape == (0, 2)
+
+
+def test_constraint_never_crosses_labels():
+    desc2 = _f([[0, 0], [1, 0], [10, 10]])
+    labels2 = np.array([1, 2, 0])
+    desc1 = _f([[0.1, 0], [0.9, 0], [10, 9]])
+    labels1 = np.array([2, 1, 0])
+    # unconstrained: plain nearest neighbours
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65), [[0, 0], [1, 1], [2, 2]])
+    # constrained: each row has one candidate of its label; the matches swap to the labelled ones
+    constrained = match_descriptors(desc1, desc2, 0.65, labels1, labels2)
+    np.testing.assert_array_equal(constrained, [[0, 1], [1, 0], [2, 2]])
+    # label 0 (unlabeled) only matches label 0
+    np.testing.assert_array_equal(
+        match_descriptors(desc1, desc2, 0.65, np.array([2, 1, 1]), labels2), [[0, 1], [1, 0]])
+    # a label that the other image lacks matches nothing
+    assert len(match_descriptors(desc1, desc2, 0.65, np.array([5, 5, 5]), labels2)) == 0
+    with pytest.raises(ValueError, match="both images"):
+        match_descriptors(desc1, desc2, 0.65, labels1, None)
+
+
+def test_constraint_on_random_descriptors():
+    rng = np.random.default_rng(0)
+    desc2 = rng.integers(0, 60, (400, 128)).astype(np.uint8)
+    perm = rng.permutation(400)
+    desc1 = np.clip(desc2[perm].astype(int) + rng.integers(-3, 4, (400, 128)), 0, 255).astype(np.uint8)
+    labels2 = rng.integers(0, 4, 400).astype(np.uint8)
+    labels1 = labels2[perm].copy()
+    labels1[:50] = (labels1[:50] + 1) % 4  # 50 keypoints whose label disagrees with their twin
+    plain = match_descriptors(desc1, desc2)
+    constrained = match_descriptors(desc1, desc2, labels1=labels1, labels2=labels2)
+    assert len(plain) == 400 and np.array_equal(plain[:, 1], perm)
+    assert np.all(labels1[constrained[:, 0]] == labels2[constrained[:, 1]])
+    correct = constrained[:, 1] == perm[constrained[:, 0]]
+    assert correct.sum() == 350 and not np.isin(np.arange(50), constrained[correct, 0]).any()
+    # one label everywhere: the constraint changes nothing
+    ones = np.ones(400, np.uint8)
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, labels1=ones, labels2=ones), plain)
+    # match_all over pairs
+    out = match_all({"a": desc1, "b": desc2}, [("a", "b")], labels={"a": labels1, "b": labels2})
+    np.testing.assert_array_equal(out[("a", "b")], constrained)
+
+
+def test_hamming_for_binary_descriptors():
+    base = np.zeros((3, 32), np.uint8)
+    base[1, :4] = 255    # 32 bits from row 0
+    base[2, 4:12] = 255  # 64 bits from row 0, 96 from row 1
+    query = base.copy()
+    query[:, 31] ^= 1    # one bit off each
+    assert descriptor_metric(query) == "hamming" and descriptor_metric(np.zeros((1, 128), np.uint8)) == "l2"
+    np.testing.assert_array_equal(match_descriptors(query, base), [[0, 0], [1, 1], [2, 2]])
+    # a query halfway between two descriptors is ambiguous
+    half = base[:1].copy()
+    half[0, :2] = 255    # 16 bits from row 0 and from row 1
+    assert len(match_descriptors(half, base)) == 0
+
+
+def test_keypoint_labels_nearest_pixel():
+    labels = np.arange(12, dtype=np.uint8).reshape(3, 4)
+    kp = np.array([[0.5, 0.5, 1, 0], [1.99, 0.01, 1, 0], [3.5, 2.5, 1, 0], [10, -3, 1, 0]], np.float32)
+    np.testing.assert_array_equal(keypoint_labels(kp, labels), [0, 1, 11, 3])
+    assert keypoint_labels(np.zeros((0, 4)), labels).shape == (0,)
+
+
+def test_select_pairs():
+    names = [f"{i:04d}" for i in range(6)]
+    ex = select_pairs(names)
+    assert len(ex) == 15 and ex[0] == ("0000", "0001") and len(set(ex)) == 15
+    seq = select_pairs(names, "sequential", window=2)
+    assert seq == [("0000", "0001"), ("0000", "0002"), ("0001", "0002"), ("0001", "0003"),
+                   ("0002", "0003"), ("0002", "0004"), ("0003", "0004"), ("0003", "0005"),
+                   ("0004", "0005")]
+    assert select_pairs(names, "auto", exhaustive_max=6) == ex
+    assert len(select_pairs(names, "auto", window=1, exhaustive_max=5)) == 5
+    assert select_pairs(["a"]) == []
+    with pytest.raises(ValueError):
+        select_pairs(names, "vocabtree")
+
+
+def _synthetic_views(n_points=300, seed=0):
+    """Two views of random 3D points with exact correspondences (COLMAP pixels)."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[400.0, 0, 320], [0, 400, 240], [0, 0, 1]])
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 7], (n_points, 3))
+    views = []
+    for cx in (0.0, 0.6):
+        x = (X - [cx, 0, 0]) @ K.T
+        views.append((x[:, :2] / x[:, 2:]).astype(np.float32))
+    kps = {n: np.hstack([v, np.ones((n_points, 1), np.float32), np.zeros((n_points, 1), np.float32)])
+           for n, v in zip("ab", views)}
+    return K, kps
+
+
+def test_verify_matches_writes_database(tmp_path):
+    import pycolmap
+    K, kps = _synthetic_views()
+    matches = {("a", "b"): np.stack([np.arange(300), np.arange(300)], 1)}
+    images = [{"name": "a", "width": 640, "height": 480}, {"name": "b", "width": 640, "height": 480}]
+    intr = Intrinsics("PINHOLE", 1280, 960, (800.0, 800.0, 640.0, 480.0))
+    table = verify_matches(tmp_path / "db.db", images, kps, matches, intr)
+    assert table["image1"] == ["a"] and table["image2"] == ["b"] and table["matches"] == [300]
+    assert table["inliers"][0] >= 295 and table["config"] == ["CALIBRATED"]
+    with pycolmap.Database.open(str(tmp_path / "db.db")) as db:
+        cameras = db.read_all_cameras()
+        assert len(cameras) == 1 and cameras[0].has_prior_focal_length
+        np.testing.assert_allclose(cameras[0].params, [400, 400, 320, 240])
+        assert db.num_images() == 2 and db.num_frames() == 2 and db.num_rigs() == 1
+        assert sorted(im.name for im in db.read_all_images()) == ["a.png", "b.png"]
+        assert db.num_keypoints_for_image(1) == 300 and db.num_verified_image_pairs() == 1
+    # without intrinsics: one guessed SIMPLE_RADIAL camera shared by same-size images;
+    # matches given as (b, a) are stored the other way round
+    desc = {n: np.zeros((300, 128), np.uint8) for n in "ab"}
+    table = verify_matches(tmp_path / "db2.db", images, kps, {("b", "a"): matches[("a", "b")]}, None,
+                           descriptors=desc)
+    assert table["image1"] == ["b"] and table["inliers"][0] >= 295
+    with pycolmap.Database.open(str(tmp_path / "db2.db")) as db:
+        cameras = db.read_all_cameras()
+        assert len(cameras) == 1 and cameras[0].model.name == "SIMPLE_RADIAL"
+        assert not cameras[0].has_prior_focal_length and db.num_descriptors_for_image(2) == 300
+        np.testing.assert_allclose(cameras[0].params, [768, 320, 240, 0])
+
+
+def test_write_database_rejects_bad_input(tmp_path):
+    from data.io import InputError
+    _, kps = _synthetic_views()
+    images = [{"name": "a", "width": 640, "height": 480}, {"name": "b", "width": 480, "height": 640}]
+    with pytest.raises(InputError, match="aspect ratio"):
+        write_database(tmp_path / "db.db", images, kps, {}, Intrinsics("PINHOLE", 640, 480, (400, 400, 320, 240)))
+    images[1] = {"name": "b", "width": 640, "height": 480}
+    with pytest.raises(ValueError, match="out of range"):
+        write_database(tmp_path / "db.db", images, kps, {("a", "b"): np.array([[0, 300]])})

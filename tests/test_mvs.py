@@ -1,0 +1,408 @@
+"""MVS core on a known-geometry scene: textured planes rendered exactly into a few cameras.
+
+The scene is a wall (z = 10, "building") with a smaller panel in front of it (z = 8,
+"obstacle"), seen by cameras on a horizontal line at z = 0 that look at the wall. Images are
+rendered by intersecting every pixel ray with the planes (nearest hit wins) and sampling a
+smooth random texture, so depths, labels and visibility are known exactly.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from data.cameras import CameraSet
+from data.classes import CLASS_ID
+from tasks.mvs import (MVSParams, compute_depth_map, depth_range, fuse_depth_maps, run_mvs,
+                       select_neighbours)
+
+W, H = 320, 240
+F = 300.0
+
+
+def _texture(rng, size):
+    import cv2
+    tex = np.zeros((size, size), np.float32)
+    for sigma, weight in ((1.5, 1.0), (4.0, 1.0), (12.0, 0.7)):
+        noise = rng.standard_normal((size, size)).astype(np.float32)
+        layer = cv2.GaussianBlur(noise, (0, 0), sigma)
+        tex += weight * layer / layer.std()
+    tex = (tex - tex.min()) / (tex.max() - tex.min())
+    rgb = np.stack([tex, 0.6 * tex + 0.2, 1.0 - 0.5 * tex], axis=-1)
+    return (rgb * 255).astype(np.uint8)
+
+
+class Plane:
+    def __init__(self, origin, e1, e2, extent, texture, label, texel):
+        self.origin = np.asarray(origin, float)
+        self.e1, self.e2 = np.asarray(e1, float), np.asarray(e2, float)
+        self.normal = np.cross(self.e1, self.e2)
+        self.extent = extent
+        self.texture = texture
+        self.label = label
+        self.texel = texel              # metres per texture pixel
+
+    def distance(self, X):
+        """Distance of points to the plane rectangle's supporting plane, inf outside the rectangle."""
+        rel = X - self.origin
+        a, b = rel @ self.e1, rel @ self.e2
+        inside = (a >= -0.05) & (a <= self.extent[0] + 0.05) & (b >= -0.05) & (b <= self.extent[1] + 0.05)
+        return np.where(inside, np.abs(rel @ self.normal), np.inf)
+
+
+def _look_at(C, target):
+    z = np.asarray(target, float) - C
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return np.concatenate([R, (-R @ C)[:, None]], axis=1)
+
+
+def _cameras(centres, targets):
+    n = len(centres)
+    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
+    poses = np.stack([_look_at(np.asarray(c, float), t) for c, t in zip(centres, targets)])
+    return CameraSet([f"{k:04d}" for k in range(n)], np.repeat(K[None], n, 0), np.zeros((n, 5)), poses,
+                     np.full(n, W), np.full(n, H))
+
+
+def _render(cameras, planes):
+    """Images, label maps and exact depth maps of the planes in every camera."""
+    import cv2
+    images, labels, depths = [], [], []
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    for k in range(len(cameras)):
+        K, R, t = cameras.K[k], cameras.R[k], cameras.t[k]
+        C = cameras.centers[k]
+        rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+        rays_w = rays_c @ R                     # R^T ray
+        best = np.full((H, W), np.inf)
+        image = np.zeros((H, W, 3), np.uint8)
+        label = np.zeros((H, W), np.uint8)
+        for plane in planes:
+            denom = rays_w @ plane.normal
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lam = ((plane.origin - C) @ plane.normal) / denom      # depth along z = 1 ray
+            P = C + rays_w * lam[..., None]
+            rel = P - plane.origin
+            a, b = rel @ plane.e1, rel @ plane.e2
+            hit = (lam > 0) & (a >= 0) & (a <= plane.extent[0]) & (b >= 0) & (b <= plane.extent[1]) & (lam < best)
+            colour = cv2.remap(plane.texture, (a / plane.texel - 0.5).astype(np.float32),
+                               (b / plane.texel - 0.5).astype(np.float32), cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REFLECT)
+            image[hit] = colour[hit]
+            label[hit] = plane.label
+            best[hit] = lam[hit]
+        depths.append(np.where(np.isfinite(best), best, 0.0).astype(np.float32))
+        images.append(image)
+        labels.append(label)
+    return images, labels, depths
+
+
+def _sparse(cameras, depths, rng, n=400):
+    """Sparse points: random visible surface pixels of every view, with all views that see them."""
+    xyz = []
+    for k in range(len(cameras)):
+        r = rng.integers(0, H, n)
+        c = rng.integers(0, W, n)
+        d = depths[k][r, c]
+        ok = d > 0
+        K = cameras.K[k]
+        Xc = np.stack([(c[ok] + 0.5 - K[0, 2]) / K[0, 0], (r[ok] + 0.5 - K[1, 2]) / K[1, 1],
+                       np.ones(ok.sum())], 1) * d[ok, None]
+        xyz.append((Xc - cameras.t[k]) @ cameras.R[k])
+    xyz = np.concatenate(xyz)
+    point_index, camera_index = [], []
+    for k in range(len(cameras)):
+        uv, z = cameras.project(k, xyz)
+        c, r = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        inside = (z > 0) & (c >= 0) & (c < W) & (r >= 0) & (r < H)
+        vis = np.zeros(len(xyz), bool)
+        vis[inside] = np.abs(depths[k][r[inside], c[inside]] - z[inside]) < 0.01 * z[inside]
+        point_index.append(np.flatnonzero(vis))
+        camera_index.append(np.full(vis.sum(), k))
+    return xyz, np.concatenate(point_index), np.concatenate(camera_index)
+
+
+def build_scene():
+    rng = np.random.default_rng(7)
+    wall = Plane((-8, -6, 10), (1, 0, 0), (0, 1, 0), (16, 12), _texture(rng, 800), CLASS_ID["building"], 0.02)
+    panel = Plane((-1.5, -1, 8), (1, 0, 0), (0, 1, 0), (3, 2), _texture(rng, 300), CLASS_ID["obstacle"], 0.01)
+    planes = [wall, panel]
+    centres = [(-2.0, 0, 0), (-1.0, 0, 0), (0.0, 0, 0), (1.0, 0, 0), (2.0, 0, 0)]
+    cameras = _cameras(centres, [(0, 0, 10)] * len(centres))
+    images, labels, depths = _render(cameras, planes)
+    xyz, point_index, camera_index = _sparse(cameras, depths, rng)
+    return dict(planes=planes, cameras=cameras, images=images, labels=labels, depths=depths,
+                xyz=xyz, point_index=point_index, camera_index=camera_index)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene()
+
+
+def _on_planes(planes, X):
+    return np.min(np.stack([p.distance(X) for p in planes]), axis=0)
+
+
+def _rel_depth_error(result_depth, truth):
+    ok = (result_depth > 0) & (truth > 0)
+    return np.abs(result_depth[ok] - truth[ok]) / truth[ok], ok
+
+
+def test_neighbours_prefer_wide_enough_baselines():
+    # cameras on a line looking at a wall 10 m away, plus one that only moves forward
+    centres = [(-3.0, 0, 0), (-1.5, 0, 0), (0.0, 0, 0), (0.2, 0, 0), (1.5, 0, 0), (3.0, 0, 0),
+               (0.0, 0, 4.0), (30.0, 0, 10.0)]
+    targets = [(0, 0, 10)] * 7 + [(0, 0, 10)]
+    cameras = _cameras(centres, targets)
+    rng = np.random.default_rng(1)
+    xyz = np.stack([rng.uniform(-3, 3, 500), rng.uniform(-2, 2, 500), np.full(500, 10.0)], 1)
+    point_index = np.tile(np.arange(500), len(centres))
+    camera_index = np.repeat(np.arange(len(centres)), 500)
+    nb = select_neighbours(cameras, xyz, point_index, camera_index, n_neighbours=2,
+                           min_angle_deg=4.0, max_angle_deg=40.0, ideal_angle_deg=15.0)
+    # from the centre: the 1.5 m neighbours (8.5 deg) lose to the 3 m ones (16.7 deg); the 0.2 m
+    # one is below min_angle, the forward one tilts the rectification, the far one is > 40 deg
+    assert sorted(nb[2]) == [0, 5]
+    assert 3 not in nb[2] and 6 not in nb[2] and 7 not in nb[2]
+    assert 6 not in sum(nb, [])
+    assert all(i not in n for i, n in enumerate(nb))
+    # the camera at 0.2 m still finds partners on both sides
+    assert len(nb[3]) == 2
+    dmin, dmax = depth_range(cameras, 2, xyz, point_index, camera_index, margin=0.0, percentiles=(0, 100))
+    assert dmin == pytest.approx(10.0, rel=1e-6) and dmax == pytest.approx(10.0, rel=1e-6)
+
+
+def test_depth_map_lies_on_the_planes(scene):
+    cams = scene["cameras"]
+    params = MVSParams()
+    nb = select_neighbours(cams, scene["xyz"], scene["point_index"], scene["camera_index"], 2)
+    assert sorted(nb[2]) == [0, 4]
+    res = compute_depth_map(2, nb[2], cams, scene["images"], [None] * 5, scene["labels"], params,
+                            sparse=(scene["xyz"], scene["point_index"], scene["camera_index"]))
+    err, ok = _rel_depth_error(res.depth, scene["depths"][2])
+    assert ok.mean() > 0.6, ok.mean()                      # most of the image gets a depth
+    assert np.median(err) < 0.002
+    assert np.mean(err < 0.01) > 0.98
+    assert res.stats["pairs"] == 2
+    # normals of the fronto-parallel planes face the camera
+    n = res.normals[res.depth > 0]
+    assert np.median(n[:, 2]) < -0.95
+    assert np.all(res.normals[res.depth == 0] == 0)
+
+
+def test_neighbour_on_the_left_and_distortion(scene):
+    """A single pair whose neighbour lies to the left, with distorted cameras, still works."""
+    cams = scene["cameras"]
+    import cv2
+    dist = np.array([-0.08, 0.02, 0.0, 0.0, 0.0])
+    images = []
+    K = cams.K_opencv(0)
+    # distort the rendered images: sample the pinhole image at the undistorted positions
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    pts = cv2.undistortPoints(np.stack([u.ravel(), v.ravel()], 1).reshape(-1, 1, 2), K, dist, P=K,
+                              criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)).reshape(H, W, 2)
+    for img in scene["images"]:
+        images.append(cv2.remap(img, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
+                                cv2.INTER_LINEAR))
+    dcams = CameraSet(cams.names, cams.K, np.repeat(dist[None], len(cams), 0), cams.cam_from_world,
+                      cams.widths, cams.heights)
+    res = compute_depth_map(3, [1], dcams, images, None, None, MVSParams(), depth_range_i=(6.0, 14.0))
+    # truth in the distorted camera: depth at the undistorted pixel of the pinhole render
+    truth = cv2.remap(scene["depths"][3], pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
+                      cv2.INTER_NEAREST)
+    err, ok = _rel_depth_error(res.depth, truth)
+    assert ok.mean() > 0.4, ok.mean()
+    assert np.median(err) < 0.003
+    assert np.mean(err < 0.01) > 0.95
+
+
+def test_fused_points_on_planes_and_masked_region_empty(scene):
+    cams, planes = scene["cameras"], scene["planes"]
+    # mask a world rectangle on the wall (like sky) in every view: x in [3, 6], y in [-5, -2]
+    masks = []
+    for k in range(len(cams)):
+        K, C = cams.K[k], cams.centers[k]
+        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        rays_w = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ cams.R[k]
+        P = C + rays_w * ((10 - C[2]) / rays_w[..., 2])[..., None]
+        masks.append((P[..., 0] >= 3) & (P[..., 0] <= 6) & (P[..., 1] >= -5) & (P[..., 1] <= -2))
+    cloud = run_mvs(cams, scene["images"], masks, scene["labels"], scene["xyz"], scene["point_index"],
+                    scene["camera_index"], MVSParams())
+    assert len(cloud) > 50_000
+    d = _on_planes(planes, cloud.xyz.astype(np.float64))
+    # 8-10 m away, disparities of 30-60 px: 1 % of depth is 10 cm
+    assert np.mean(d < 0.10) > 0.99
+    assert np.mean(d < 0.03) > 0.95
+    assert np.median(d) < 0.01
+    X = cloud.xyz
+    inside = (X[:, 0] > 3.05) & (X[:, 0] < 5.95) & (X[:, 1] > -4.95) & (X[:, 1] < -2.05)
+    assert inside.sum() == 0
+    st = cloud.stats
+    assert st["removed_by_mask"] > 0
+    assert 0 < st["removed_by_mask_pct"] < 100
+    assert st["removed_by_mask_pct"] == pytest.approx(100 * st["removed_by_mask"] / st["valid_depth_estimates"])
+    assert cloud.rgb.dtype == np.uint8 and cloud.normals.shape == cloud.xyz.shape
+    assert np.all(cloud.support >= 2)
+    import json
+    json.dumps(cloud.stats)                               # plain types, ready for stage.json
+
+
+def test_label_mismatch_rejects_depths(scene):
+    cams = scene["cameras"]
+    labels = [lab.copy() for lab in scene["labels"]]
+    # neighbour 0 calls the whole panel "window" while the reference says "obstacle"
+    labels[0][labels[0] == CLASS_ID["obstacle"]] = CLASS_ID["window"]
+    panel_ref = scene["labels"][2] == CLASS_ID["obstacle"]
+    args = (2, [0, 4], cams, scene["images"], None)
+    sparse = (scene["xyz"], scene["point_index"], scene["camera_index"])
+    on = compute_depth_map(*args, labels, MVSParams(label_check=True, min_consistent_pairs=2), sparse=sparse)
+    off = compute_depth_map(*args, labels, MVSParams(label_check=False, min_consistent_pairs=2), sparse=sparse)
+    assert on.stats["rejected_by_label"] > 0.5 * panel_ref.sum()
+    assert off.stats["rejected_by_label"] == 0
+    assert (off.depth[panel_ref] > 0).mean() > 0.5
+    # with both pairs required, the panel loses its depths; the wall keeps them
+    assert (on.depth[panel_ref] > 0).mean() < 0.05
+    wall_ref = scene["labels"][2] == CLASS_ID["building"]
+    assert (on.depth[wall_ref] > 0).mean() > 0.5
+    # unlabeled pixels are never rejected
+    unl = [np.zeros_like(lab) for lab in labels]
+    res = compute_depth_map(*args, unl, MVSParams(), sparse=sparse)
+    assert res.stats["rejected_by_label"] == 0
+
+
+def test_fusion_requires_agreeing_views(scene):
+    cams = scene["cameras"]
+    depths = [d.copy() for d in scene["depths"]]
+    normals = [np.zeros(d.shape + (3,), np.float32) for d in depths]
+    # a bogus blob in view 1 that no other view confirms
+    depths[1][10:40, 10:40] = 3.0
+    cloud = fuse_depth_maps(cams, depths, normals, scene["images"], scene["labels"], MVSParams(min_views=2))
+    d = _on_planes(scene["planes"], cloud.xyz.astype(np.float64))
+    assert np.all(d < 1e-3)
+    # exact depths: every point lies on a plane and duplicates are merged (fewer points than pixels)
+    assert len(cloud) < 0.6 * sum((dd > 0).sum() for dd in scene["depths"])
+    assert cloud.stats["rejected_by_views"] >= 900
+
+
+def test_sparse_camera_sets_fall_back_to_wider_pairs():
+    # four cameras 25 degrees apart around a wall: nothing within max_angle, all within the fallback
+    angles = np.radians([-37.5, -12.5, 12.5, 37.5])
+    centres = [(20 * np.sin(a), 0.0, 10 - 20 * np.cos(a)) for a in angles]
+    cameras = _cameras(centres, [(0, 0, 10)] * 4)
+    rng = np.random.default_rng(2)
+    xyz = np.stack([rng.uniform(-3, 3, 300), rng.uniform(-2, 2, 300), np.full(300, 10.0)], 1)
+    point_index = np.tile(np.arange(300), 4)
+    camera_index = np.repeat(np.arange(4), 300)
+    strict = select_neighbours(cameras, xyz, point_index, camera_index, 2, max_angle_deg=20.0,
+                               fallback_max_angle_deg=20.0)
+    assert strict == [[], [], [], []]
+    nb = select_neighbours(cameras, xyz, point_index, camera_index, 2, max_angle_deg=20.0,
+                           fallback_max_angle_deg=40.0)
+    assert sorted(nb[1]) == [0, 2]
+    assert nb[0] == [1]                                   # 50 degrees to camera 2 is too wide
+
+
+def test_depth_range_ignores_points_at_infinity(scene):
+    cams = scene["cameras"]
+    xyz = np.concatenate([scene["xyz"], [[0.0, 0.0, 1e5]]])             # a "cloud" feature
+    far = len(xyz) - 1
+    point_index = np.concatenate([scene["point_index"], [far, far]])
+    camera_index = np.concatenate([scene["camera_index"], [2, 3]])
+    dmin, dmax = depth_range(cams, 2, xyz, point_index, camera_index, percentiles=(0, 100), margin=0.0)
+    assert 7.5 < dmin < 8.5 and 9.5 < dmax < 11.0
+
+
+def test_run_mvs_downscales_and_checks_sizes(scene):
+    cams = scene["cameras"]
+    args = (scene["xyz"], scene["point_index"], scene["camera_index"])
+    cloud = run_mvs(cams, scene["images"], None, None, *args, MVSParams(max_image_size=200))
+    assert cloud.stats["scale"] == pytest.approx(200 / W)
+    assert len(cloud) > 10_000
+    d = _on_planes(scene["planes"], cloud.xyz.astype(np.float64))
+    assert np.mean(d < 0.15) > 0.98
+    progress = []
+    with pytest.raises(ValueError, match="0001"):
+        bad = list(scene["images"])
+        bad[1] = bad[1][:, :-10]
+        run_mvs(cams, bad, None, None, *args, MVSParams(), progress=lambda *a: progress.append(a))
+    assert progress == []
+
+
+def test_colmap_fusion_backend(scene, tmp_path):
+    from tasks.mvs import fuse_depth_maps_colmap
+    cams = scene["cameras"]
+    normals = []
+    for k, d in enumerate(scene["depths"]):
+        n = np.zeros(d.shape + (3,), np.float32)
+        n[d > 0] = cams.R[k] @ np.array([0.0, 0.0, -1.0])    # the planes face -z in the world
+        normals.append(n)
+    cloud = fuse_depth_maps_colmap(cams, scene["depths"], normals, scene["images"], scene["xyz"],
+                                   scene["point_index"], scene["camera_index"], MVSParams(), workdir=tmp_path)
+    assert len(cloud) > 10_000
+    d = _on_planes(scene["planes"], cloud.xyz.astype(np.float64))
+    assert np.mean(d < 0.01) > 0.99
+
+
+def _triangulated_sparse(cameras, images, max_gap=2):
+    """Sparse points from SIFT matches triangulated with the exact cameras (pairs up to max_gap apart)."""
+    import cv2
+    sift = cv2.SIFT_create(1500)
+    feats = [sift.detectAndCompute(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), None) for im in images]
+    matcher = cv2.BFMatcher()
+    xyz, point_index, camera_index = [], [], []
+    count = 0
+    for a in range(len(cameras)):
+        for b in range(a + 1, min(len(cameras), a + max_gap + 1)):
+            if feats[a][1] is None or feats[b][1] is None:
+                continue
+            m = matcher.knnMatch(feats[a][1], feats[b][1], k=2)
+            good = [x[0] for x in m if len(x) == 2 and x[0].distance < 0.75 * x[1].distance]
+            if len(good) < 8:
+                continue
+            pa = np.array([feats[a][0][g.queryIdx].pt for g in good]) + 0.5
+            pb = np.array([feats[b][0][g.trainIdx].pt for g in good]) + 0.5
+            X = cv2.triangulatePoints(cameras.K[a] @ cameras.cam_from_world[a],
+                                      cameras.K[b] @ cameras.cam_from_world[b], pa.T, pb.T)
+            X = (X[:3] / X[3]).T
+            ua, za = cameras.project(a, X)
+            ub, zb = cameras.project(b, X)
+            err = np.maximum(np.linalg.norm(ua - pa, axis=1), np.linalg.norm(ub - pb, axis=1))
+            X = X[(za > 0) & (zb > 0) & (err < 1.5)]
+            idx = count + np.arange(len(X))
+            count += len(X)
+            xyz.append(X)
+            point_index += [idx, idx]
+            camera_index += [np.full(len(X), a), np.full(len(X), b)]
+    return np.concatenate(xyz), np.concatenate(point_index), np.concatenate(camera_index)
+
+
+def test_synthetic_scene_small(tmp_path_factory):
+    """The project's synthetic facade, 6 views at 320x240, sky masked: accurate and nearly sky-free."""
+    synthetic = pytest.importorskip("data.synthetic")
+    from data.classes import CLASS_ID
+    from data.dataset import Dataset
+    from data.io import read_json
+    from data.ply import ply_xyz, read_ply
+    from tasks.evaluate import cloud_scores, outside_box_fraction
+    root = tmp_path_factory.mktemp("synthetic_mvs")
+    synthetic.generate_scene(root, synthetic.SceneConfig(n_views=6, width=320, height=240))
+    ds = Dataset(root)
+    cameras = ds.gt_cameras()
+    images = [ds.read_image(name)[0] for name in cameras.names]
+    labels = [ds.read_labels(name, (320, 240), (320, 240)) for name in cameras.names]
+    masks = [lab == CLASS_ID["sky"] for lab in labels]
+    xyz, point_index, camera_index = _triangulated_sparse(cameras, images)
+    cloud = run_mvs(cameras, images, masks, labels, xyz, point_index, camera_index, MVSParams())
+    scene_info = read_json(root / "gt" / "scene.json")
+    truth = ply_xyz(read_ply(root / "gt" / "points.ply"))
+    scores = cloud_scores(cloud.xyz.astype(np.float64), truth, 0.01 * scene_info["size"])
+    assert scores["accuracy"] > 0.95, scores
+    assert scores["fscore"] > 0.5, scores
+    above = cloud.xyz[:, 2] > scene_info["bbox_max"][2]                 # sky lies above the box
+    assert above.mean() < 0.005
+    assert outside_box_fraction(cloud.xyz, scene_info["bbox_min"], scene_info["bbox_max"]) < 0.02
+    assert cloud.stats["removed_by_mask"] > 0

@@ -1,0 +1,116 @@
+"""The whole pipeline on a small built-in scene: one end-to-end run, a cached rerun, a changed
+parameter that reruns exactly the stages after it, and bad input that fails with a clear record."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import luigi
+import numpy as np
+import pytest
+
+from data.io import read_json, write_png
+from data.ply import read_ply
+
+STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "evaluate")
+
+
+@pytest.fixture(scope="module")
+def small_scene_config():
+    """The built-in scene at a test size, set the way luigi.cfg would set it."""
+    config = luigi.configuration.get_config()
+    saved = {key: config.get("BuiltinScene", key, None) for key in ("views", "width", "height")}
+    for key, value in (("views", "8"), ("width", "480"), ("height", "360")):
+        config.set("BuiltinScene", key, value)
+    yield
+    for key, value in saved.items():
+        if value is not None:
+            config.set("BuiltinScene", key, value)
+
+
+def run(task) -> bool:
+    return luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+
+
+def stage_dirs(run_dir: Path) -> dict[str, list[str]]:
+    return {stage: sorted(p.name for p in run_dir.glob(f"{stage}-*")) for stage in STAGES}
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory, small_scene_config):
+    from workflow import FullPipeline
+    output = tmp_path_factory.mktemp("output")
+    task = FullPipeline(output=str(output), max_image_size=480)
+    assert run(task), "FullPipeline failed on the built-in scene"
+    return output, task
+
+
+def test_end_to_end_report(first_run):
+    output, _ = first_run
+    run_dir = output / "synthetic"
+    report = read_json(run_dir / "report.json")
+    for key in ("dataset", "artefacts", "segmentation", "matching", "sfm", "mvs", "label_transfer", "timings_s"):
+        assert key in report
+    for key, path in report["artefacts"].items():
+        assert (run_dir / path).exists(), f"artefact {key} missing: {path}"
+    assert report["sfm"]["registered"] == report["sfm"]["images"] == 8
+    assert report["sfm"]["rotation_error_deg_median"] < 0.5
+    assert report["sfm"]["position_error_median"] < 0.01 * report["scene_size"]
+    assert report["segmentation"]["accuracy"] == pytest.approx(1.0)  # segmenter gt scores itself exactly
+    assert report["matching"]["good_matches_constrained"] > 0 and report["matching"]["inlier_ratio_constrained"] > 0.5
+    assert report["mvs"]["dense_points"] > 10_000
+    assert report["mvs"]["removed_by_mask_pct"] > 0  # the sky is masked
+    assert report["mvs"]["fscore"] > 0.4
+    dense = report["label_transfer"]["dense"]
+    assert dense["accuracy"] > 0.9 and dense["ambiguous_pct"] < 5
+    cloud = read_ply(run_dir / report["artefacts"]["dense_labeled_ply"])
+    assert {"x", "y", "z", "red", "green", "blue", "label", "votes"} <= set(cloud)
+    assert cloud["label"].dtype == np.uint8 and cloud["votes"].dtype == np.uint16
+    assert set(report["timings_s"]) >= set(STAGES)
+
+
+def test_rerun_is_cached_and_changed_mask_reruns_only_downstream(first_run):
+    from workflow import FullPipeline
+    output, task = first_run
+    run_dir = output / "synthetic"
+    before = stage_dirs(run_dir)
+    assert all(len(v) == 1 for v in before.values())
+    assert FullPipeline(output=str(output), max_image_size=480).complete()
+
+    assert run(FullPipeline(output=str(output), max_image_size=480, mask_classes=["sky", "obstacle"]))
+    after = stage_dirs(run_dir)
+    for stage in STAGES:
+        expected = 2 if stage in ("mask", "mvs", "transfer", "evaluate") else 1
+        assert len(after[stage]) == expected, f"{stage}: {after[stage]}"
+    report = read_json(run_dir / "report.json")
+    assert report["config_id"] != read_json(next(run_dir.glob(f"{before['evaluate'][0]}/report.json")))["config_id"]
+
+
+def test_bad_dataset_fails_with_its_file_named(tmp_path):
+    from workflow import FullPipeline
+    dataset = tmp_path / "broken"
+    (dataset / "images").mkdir(parents=True)
+    write_png(dataset / "images" / "a.png", np.zeros((40, 40, 3), np.uint8))
+    (dataset / "images" / "b.jpg").write_bytes(b"not a jpeg")
+    output = tmp_path / "out"
+    assert not run(FullPipeline(dataset=str(dataset), output=str(output)))
+    failure = read_json(output / "broken" / "failure.json")
+    assert "b.jpg" in failure["error"] and failure["stage"] == "ingest"
+    assert not list((output / "broken").glob("ingest-*")), "nothing half-written stays behind"
+
+
+def test_batch_reports_failed_dataset_and_runs_the_others(tmp_path, first_run):
+    from workflow import BatchPipeline
+    output, _ = first_run
+    survey = tmp_path / "survey"
+    shutil.copytree(next((output / "builtin").glob("*/synthetic")), survey / "synthetic")
+    (survey / "empty" / "images").mkdir(parents=True)
+    batch_output = tmp_path / "batch"
+    assert not run(BatchPipeline(survey_root=str(survey), output=str(batch_output)))
+    summary = read_json(batch_output / "summary.json")
+    rows = {row["name"]: row for row in summary["datasets"]}
+    assert rows["synthetic"]["status"] == "ok" and rows["synthetic"]["report"] == "synthetic/report.json"
+    assert rows["empty"]["status"] == "failed" and "holds no images" in rows["empty"]["error"]
+    assert (batch_output / "summary.parquet").is_file()
+    json.dumps(summary)

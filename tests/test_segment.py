@@ -1,0 +1,303 @@
+"""Segment core: model configs, their errors, and predictions by tiny hand-built models and the shared one.
+
+The tiny ONNX models are written byte by byte (a few protobuf fields), so the tests need no `onnx`
+package: input -> [Transpose] -> MatMul(W) -> Add(B) -> [Transpose] -> logits.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from data.classes import CLASS_ID
+from data.dataset import resize_image, resize_labels, scaled_size
+from data.io import InputError, read_rgb
+from tasks.evaluate_segmentation import confusion_matrix, segmentation_scores
+from tasks.segment import MODELS_DIR, ModelConfig, OnnxSegmenter
+
+# ---------------------------------------------------------------------------------------------
+# A minimal ONNX writer (protobuf wire format: varints and length-delimited fields).
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        low, n = n & 0x7F, n >> 7
+        out.append(low | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _field(number: int, value) -> bytes:
+    if isinstance(value, int):
+        return _varint(number << 3) + _varint(value)
+    if isinstance(value, str):
+        value = value.encode()
+    return _varint(number << 3 | 2) + _varint(len(value)) + value
+
+
+def _tensor(name: str, array) -> bytes:  # TensorProto: dims, data_type FLOAT, name, raw_data
+    a = np.ascontiguousarray(array, np.float32)
+    return b"".join(_field(1, d) for d in a.shape) + _field(2, 1) + _field(8, name) + _field(9, a.tobytes())
+
+
+def _value_info(name: str, shape) -> bytes:  # ValueInfoProto with a float tensor type
+    dims = b"".join(_field(1, _field(1, d) if isinstance(d, int) else _field(2, d)) for d in shape)
+    return _field(1, name) + _field(2, _field(1, _field(1, 1) + _field(2, dims)))
+
+
+def _node(op: str, inputs, outputs, perm=None) -> bytes:
+    body = b"".join(_field(1, i) for i in inputs) + b"".join(_field(2, o) for o in outputs) + _field(4, op)
+    if perm is not None:  # AttributeProto "perm", type INTS
+        body += _field(5, _field(1, "perm") + _field(20, 7) + b"".join(_field(8, p) for p in perm))
+    return body
+
+
+def tiny_onnx(path: Path, weights, bias, in_shape, out_shape, input_name="image", output_name="logits",
+              nchw=False) -> Path:
+    """Per-pixel linear classifier: logits = x @ weights + bias, in NHWC or NCHW."""
+    nodes, x = [], input_name
+    if nchw:
+        nodes.append(_node("Transpose", [x], ["x_nhwc"], perm=[0, 2, 3, 1]))
+        x = "x_nhwc"
+    nodes.append(_node("MatMul", [x, "W"], ["mm"]))
+    nodes.append(_node("Add", ["mm", "B"], ["y_nhwc" if nchw else output_name]))
+    if nchw:
+        nodes.append(_node("Transpose", ["y_nhwc"], [output_name], perm=[0, 3, 1, 2]))
+    graph = (b"".join(_field(1, n) for n in nodes) + _field(2, "tiny")
+             + _field(5, _tensor("W", weights)) + _field(5, _tensor("B", bias))
+             + _field(11, _value_info(input_name, in_shape)) + _field(12, _value_info(output_name, out_shape)))
+    model = _field(1, 8) + _field(2, "tests") + _field(7, graph) + _field(8, _field(1, "") + _field(2, 17))
+    path.write_bytes(model)
+    return path
+
+
+# Model classes: 0 = red pixels, 1 = green, 2 = no strong colour, 3 = blue. With no colour the
+# probabilities are exactly (0.4, 0.3, 0.3, ~0): model class 0 is the argmax, but classes 1 and 2
+# both map to building, whose summed probability 0.6 must win.
+WEIGHTS = np.array([[20, 0, 0, 0], [0, 20, 0, 0], [0, 0, 0, 60]], np.float32)
+BIAS = np.log(np.array([0.4, 0.3, 0.3, 1e-12], np.float32))
+CLASS_MAP = {"sky": [0], "building": [1, 2]}  # model class 3 -> default_class (ground)
+
+
+def write_config(folder: Path, onnx_name="tiny.onnx", **overrides) -> Path:
+    config = {"name": "tiny", "onnx_path": onnx_name, "input_name": "image", "output_name": "logits",
+              "layout": "NHWC", "input_size": [16, 16], "mean": [0, 0, 0], "std": [1, 1, 1],
+              "num_classes": 4, "class_map": CLASS_MAP, "default_class": "ground"}
+    config.update(overrides)
+    config = {k: v for k, v in config.items() if v is not ...}
+    path = folder / "tiny.json"
+    path.write_text(json.dumps(config))
+    return path
+
+
+@pytest.fixture()
+def tiny(tmp_path):
+    """(config path, onnx path) of a static 16x16 NHWC tiny model."""
+    onnx = tiny_onnx(tmp_path / "tiny.onnx", WEIGHTS, BIAS, [1, 16, 16, 3], [1, 16, 16, 4])
+    return write_config(tmp_path), onnx
+
+
+def two_colour_image(h=30, w=40) -> np.ndarray:
+    image = np.zeros((h, w, 3), np.uint8)
+    image[:, : w // 2] = (255, 0, 0)   # red: sky
+    image[:, w // 2:] = (0, 0, 255)    # blue: ground (through default_class)
+    return image
+
+
+SKY, BUILDING, GROUND = CLASS_ID["sky"], CLASS_ID["building"], CLASS_ID["ground"]
+
+# ---------------------------------------------------------------------------------------------
+# ModelConfig
+
+
+def test_load_by_path_resolves_the_onnx_beside_the_json(tiny):
+    config_path, onnx = tiny
+    config = ModelConfig.load(str(config_path))
+    assert config.onnx_path == onnx.resolve() and config.config_path == config_path.resolve()
+    assert config.input_size == (16, 16) and config.layout == "NHWC" and config.output_layout == "NHWC"
+    assert config.class_map == {0: SKY, 1: BUILDING, 2: BUILDING}
+    assert config.default_class == GROUND and config.resize_mode == "resize" and config.keep_aspect
+    assert len(config.digest()) == 64 and json.dumps(config.to_dict())
+
+
+def test_unknown_name_lists_the_shipped_models():
+    with pytest.raises(InputError) as error:
+        ModelConfig.load("no-such-model")
+    message = str(error.value)
+    assert "no-such-model" in message and "deeplabv3-ade20k" in message and str(MODELS_DIR) in message
+
+
+def test_missing_json_path_is_named(tmp_path):
+    with pytest.raises(InputError, match="missing.json"):
+        ModelConfig.load(str(tmp_path / "missing.json"))
+
+
+def test_missing_onnx_is_named(tmp_path):
+    config_path = write_config(tmp_path, onnx_name="weights/absent.onnx")
+    with pytest.raises(InputError, match=r"weights/absent\.onnx.*does not exist"):
+        ModelConfig.load(config_path)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"class_map": {"roof": [1]}}, "'roof' is not a class"),
+    ({"class_map": {"sky": [0], "building": [0]}}, "mapped to both"),
+    ({"class_map": {"sky": [7]}}, "names model class 7 but num_classes is 4"),
+    ({"layout": "HWC"}, "layout 'HWC'"),
+    ({"resize_mode": "crop"}, "resize_mode 'crop'"),
+    ({"input_name": ...}, "lacks input_name"),
+    ({"resize_mode": "tile", "input_size": None}, "needs a fixed input_size"),
+])
+def test_bad_config_fields(tiny, overrides, message):
+    config_path = write_config(tiny[0].parent, **overrides)
+    with pytest.raises(InputError, match=message):
+        ModelConfig.load(config_path)
+
+
+def test_unreadable_json(tmp_path):
+    path = tmp_path / "broken.json"
+    path.write_text("{not json")
+    with pytest.raises(InputError, match="broken.json is not readable JSON"):
+        ModelConfig.load(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# OnnxSegmenter: validation against the model
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"output_name": "scores"}, r"has outputs \['logits'\].*wrong outputs"),
+    ({"input_name": "pixels"}, r"has inputs \['image'\]"),
+    ({"num_classes": 151}, "has 4 classes but its config.* says num_classes 151"),
+    ({"num_classes": None, "class_map": {"sky": [9]}}, "maps model class 9"),
+    ({"input_size": [32, 32]}, "takes 16x16"),
+    ({"layout": "NCHW"}, "has 16 channels"),
+])
+def test_model_that_does_not_fit_its_config(tiny, overrides, message):
+    config = ModelConfig.load(write_config(tiny[0].parent, **overrides))
+    with pytest.raises(InputError, match=message) as error:
+        OnnxSegmenter(config, threads=1)
+    assert "tiny.onnx" in str(error.value)
+
+
+def test_corrupt_onnx_file(tmp_path):
+    (tmp_path / "tiny.onnx").write_bytes(b"this is not a model")
+    with pytest.raises(InputError, match="cannot load ONNX model .*tiny.onnx"):
+        OnnxSegmenter(ModelConfig.load(write_config(tmp_path)), threads=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# OnnxSegmenter: predictions
+
+
+def test_probabilities_of_model_classes_are_summed_per_class_of_ours(tiny):
+    segmenter = OnnxSegmenter(ModelConfig.load(tiny[0]), threads=1)
+    labels, confidence = segmenter.predict(np.zeros((10, 12, 3), np.uint8))
+    assert labels.shape == (10, 12) and labels.dtype == np.uint8 and confidence.dtype == np.float32
+    assert (labels == BUILDING).all()  # 0.3 + 0.3 beats the single 0.4 of "sky"
+    np.testing.assert_allclose(confidence, 0.6, atol=1e-5)
+
+
+@pytest.mark.parametrize("overrides", [{}, {"keep_aspect": False}, {"resize_mode": "tile", "tile_overlap": 4}])
+def test_whole_and_tiled_predictions_follow_the_image(tiny, overrides):
+    segmenter = OnnxSegmenter(ModelConfig.load(write_config(tiny[0].parent, **overrides)), threads=1)
+    image = two_colour_image(30, 40)
+    labels, confidence = segmenter.predict(image)
+    assert labels.shape == (30, 40) and confidence.shape == (30, 40)
+    assert (labels[:, :16] == SKY).all() and (labels[:, 24:] == GROUND).all()
+    assert 0 <= confidence.min() and confidence.max() <= 1
+    assert confidence[:, :16].min() > 0.99
+
+
+def test_any_size_nchw_model_is_exact_at_the_image_resolution(tmp_path):
+    tiny_onnx(tmp_path / "tiny.onnx", WEIGHTS, BIAS, ["N", 3, "H", "W"], ["N", 4, "H", "W"], nchw=True)
+    config = ModelConfig.load(write_config(tmp_path, layout="NCHW", output_layout="NCHW", input_size=None,
+                                           size_divisor=8))
+    segmenter = OnnxSegmenter(config, threads=1)
+    labels, _ = segmenter.predict(two_colour_image(30, 41))  # padded to 32x48 for the model
+    assert labels.shape == (30, 41)
+    assert (labels[:, :20] == SKY).all() and (labels[:, 20:] == GROUND).all()
+
+
+def test_predict_batch_equals_predict(tmp_path):
+    tiny_onnx(tmp_path / "tiny.onnx", WEIGHTS, BIAS, ["N", 16, 16, 3], ["N", 16, 16, 4])
+    segmenter = OnnxSegmenter(ModelConfig.load(write_config(tmp_path)), threads=1)
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for h, w in ((20, 30), (9, 9), (40, 17))]
+    batch = segmenter.predict_batch(images, batch_size=2)
+    for image, (labels, confidence) in zip(images, batch):
+        one_labels, one_confidence = segmenter.predict(image)
+        np.testing.assert_array_equal(labels, one_labels)
+        np.testing.assert_allclose(confidence, one_confidence, atol=1e-6)
+
+
+def test_normalisation_follows_mean_and_std(tiny):
+    config = ModelConfig.load(write_config(tiny[0].parent, mean=[0.5, 0.5, 0.5], std=[0.5, 0.25, 0.5]))
+    segmenter = OnnxSegmenter(config, threads=1)
+    x = segmenter._normalise(np.array([[[0, 255, 255]]], np.uint8))
+    np.testing.assert_allclose(x[0, 0], [-1.0, 2.0, 1.0], atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# The shared ADE20K model on real photos (skipped without ../shared)
+
+# LabelMeFacade colours (RGB) -> our classes; "various" (0, 0, 0) stays 0 = ignored.
+LABELME_COLOURS = {(128, 0, 0): "building", (128, 0, 128): "obstacle", (128, 128, 0): "door",
+                   (128, 128, 128): "ground", (128, 64, 0): "ground", (0, 128, 128): "sky",
+                   (0, 128, 0): "vegetation", (0, 0, 128): "window"}
+
+
+def labelme_labels(path: Path) -> np.ndarray:
+    rgb = cv2.imread(str(path), cv2.IMREAD_COLOR)[..., ::-1].astype(np.int32)
+    code = (rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2]
+    labels = np.zeros(code.shape, np.uint8)
+    for (r, g, b), name in LABELME_COLOURS.items():
+        labels[code == (r << 16 | g << 8 | b)] = CLASS_ID[name]
+    return labels
+
+
+@pytest.fixture(scope="module")
+def ade_segmenter(shared_dir):
+    return OnnxSegmenter(ModelConfig.load("deeplabv3-ade20k"))
+
+
+def test_shipped_class_map_agrees_with_the_model_labels(shared_dir):
+    config = ModelConfig.load("deeplabv3-ade20k")
+    labels_txt = config.onnx_path.parent / "labels.txt"
+    names = dict(line.split("\t") for line in labels_txt.read_text().splitlines() if line.strip())
+    ours = {name.strip(): config.class_map.get(int(i), config.default_class) for i, name in names.items()}
+    expected = {"wall": "building", "building": "building", "house": "building", "skyscraper": "building",
+                "column": "building", "windowpane": "window", "door": "door", "sky": "sky",
+                "tree": "vegetation", "plant": "vegetation", "flower": "vegetation", "grass": "ground",
+                "road": "ground", "sidewalk": "ground", "floor": "ground", "earth": "ground",
+                "person": "obstacle", "car": "obstacle", "pole": "obstacle", "signboard": "obstacle",
+                "fence": "obstacle", "bicycle": "obstacle", "truck": "obstacle", "bus": "obstacle",
+                "streetlight": "obstacle"}
+    assert {k: ours[k] for k in expected} == {k: CLASS_ID[v] for k, v in expected.items()}
+    assert config.num_classes == 151 and config.input_size == (513, 513)
+
+
+# Pooled pixel accuracy measured on these four images at 512 px: 0.905 (sky F1 0.89, building 0.92); margin 0.055.
+MIN_ACCURACY = 0.85
+
+
+def test_shared_model_on_labelmefacade(shared_dir, ade_segmenter):
+    root = shared_dir / "segmentation" / "labelmefacade"
+    names = [line.strip() for line in (root / "test.txt").read_text().splitlines() if line.strip()][:4]
+    confusion = np.zeros((8, 8), np.int64)
+    for name in names:
+        image = read_rgb(root / name)
+        truth = labelme_labels(root / "labels" / f"{Path(name).stem}.png")
+        size = scaled_size(image.shape[1], image.shape[0], 512)
+        image, truth = resize_image(image, size), resize_labels(truth, size)
+        labels, confidence = ade_segmenter.predict(image)
+        assert labels.shape == truth.shape and confidence.shape == truth.shape
+        assert confidence.min() >= 0 and confidence.max() <= 1
+        confusion += confusion_matrix(labels, truth)
+    scores = segmentation_scores(confusion)
+    per_class = scores["per_class"]
+    assert per_class["sky"]["f1"] > 0.8 and per_class["building"]["f1"] > 0.8
+    assert scores["accuracy"] > MIN_ACCURACY, scores

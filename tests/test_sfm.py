@@ -1,0 +1,176 @@
+"""SfM: a small real subset registers with small pose errors; clear errors; exact pose_errors."""
+import numpy as np
+import pytest
+
+from data.cameras import CameraSet
+from data.io import InputError, read_table, write_png, write_table
+from data.ply import read_ply
+from tasks.features import extract_folder, extract_many
+from tasks.match import match_all, select_pairs, verify_matches
+from tasks.sfm import pose_errors, reconstruct, reconstruction_tables, umeyama, write_sparse_ply
+
+SUBSET = ["0000", "0001", "0002", "0003", "0004"]
+SIZE = 800
+
+
+@pytest.fixture(scope="module")
+def herzjesu(shared_dir, tmp_path_factory):
+    """herzjesu-p8, five images at 800 px: features and matches computed once (skips without ../shared)."""
+    from data.dataset import Dataset
+    ds = Dataset(shared_dir / "datasets" / "herzjesu-p8")
+    root = tmp_path_factory.mktemp("herzjesu")
+    image_dir = root / "images"
+    images = {}
+    for name in SUBSET:
+        rgb, _ = ds.read_image(name, SIZE)
+        write_png(image_dir / f"{name}.png", rgb)
+        images[name] = rgb
+    h, w = images[SUBSET[0]].shape[:2]
+    feats = extract_folder(image_dir, [f"{n}.png" for n in SUBSET], max_features=4096)
+    matches = match_all({n: f[1] for n, f in feats.items()}, select_pairs(SUBSET), 0.65)
+    return {"dataset": ds, "root": root, "image_dir": image_dir, "size": (w, h),
+            "keypoints": {n: f[0] for n, f in feats.items()}, "matches": matches,
+            "images": [{"name": n, "width": w, "height": h} for n in SUBSET]}
+
+
+def test_subset_registers_with_fixed_calibration(herzjesu, tmp_path):
+    w, h = herzjesu["size"]
+    intr = herzjesu["dataset"].intrinsics.scaled(w, h)
+    table = verify_matches(tmp_path / "database.db", herzjesu["images"], herzjesu["keypoints"],
+                           herzjesu["matches"], intr)
+    assert len(table["image1"]) == 10 and min(table["inliers"]) > 0
+    assert sum(table["inliers"]) > 0.9 * sum(table["matches"])
+    rec = reconstruct(tmp_path / "database.db", herzjesu["image_dir"], tmp_path / "sparse")
+    assert rec.num_reg_images() == len(SUBSET)
+    assert (tmp_path / "sparse" / "images.bin").is_file()
+    # camera.txt held fixed
+    camera = next(iter(rec.cameras.values()))
+    np.testing.assert_allclose(camera.params, intr.params, rtol=1e-9)
+    err = pose_errors(CameraSet.from_reconstruction(rec), herzjesu["dataset"].gt_cameras())
+    assert err["registered"] == len(SUBSET) and err["num_truth"] == 8
+    assert err["rotation_error_deg_median"] < 0.3, err
+    assert err["position_error_median"] < 0.02, err
+
+    tables = reconstruction_tables(rec, all_names=SUBSET + ["9999"])
+    images = tables["images"]
+    assert images["name"] == SUBSET + ["9999"]
+    assert images["registered"].tolist() == [True] * 5 + [False]
+    assert images["cam_from_world"].shape == (6, 12) and np.isnan(images["cam_from_world"][5]).all()
+    points = tables["points"]
+    assert len(points["point3D_id"]) == rec.num_points3D() > 500
+    assert points["track_length"].min() >= 2 and points["rgb"].dtype == np.uint8
+    assert len(tables["tracks"]["point3D_id"]) == points["track_length"].sum()
+    # track rows point at the keypoints that were written
+    kp = herzjesu["keypoints"][tables["tracks"]["image"][0]]
+    np.testing.assert_allclose([tables["tracks"]["x"][0], tables["tracks"]["y"][0]],
+                               kp[tables["tracks"]["point2D_idx"][0], :2], atol=1e-3)
+    for name, columns in tables.items():
+        write_table(tmp_path / f"{name}.parquet", columns)
+    assert read_table(tmp_path / "points.parquet").num_rows == rec.num_points3D()
+    n = write_sparse_ply(rec, tmp_path / "sparse.ply")
+    ply = read_ply(tmp_path / "sparse.ply")
+    assert n == len(ply["x"]) == rec.num_points3D() and "red" in ply
+
+
+def test_subset_registers_without_calibration(herzjesu, tmp_path):
+    verify_matches(tmp_path / "database.db", herzjesu["images"], herzjesu["keypoints"],
+                   herzjesu["matches"], None)
+    rec = reconstruct(tmp_path / "database.db", herzjesu["image_dir"], tmp_path / "sparse")
+    assert rec.num_reg_images() == len(SUBSET)
+    camera = next(iter(rec.cameras.values()))
+    assert camera.model.name == "SIMPLE_RADIAL"
+    err = pose_errors(CameraSet.from_reconstruction(rec), herzjesu["dataset"].gt_cameras())
+    assert err["rotation_error_deg_median"] < 1.5 and err["position_error_median"] < 0.05, err
+
+
+def test_noise_images_raise_a_clear_error(tmp_path):
+    rng = np.random.default_rng(0)
+    images, keypoints, descriptors = [], {}, {}
+    loaded = {}
+    for name in ("noise_a", "noise_b", "noise_c"):
+        rgb = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+        write_png(tmp_path / "images" / f"{name}.png", rgb)
+        loaded[name] = rgb
+        images.append({"name": name, "width": 320, "height": 240})
+    feats = extract_many(loaded.__getitem__, list(loaded), max_features=1000)
+    matches = match_all({n: f[1] for n, f in feats.items()}, select_pairs(list(loaded)))
+    verify_matches(tmp_path / "database.db", images, {n: f[0] for n, f in feats.items()}, matches)
+    with pytest.raises(InputError) as info:
+        reconstruct(tmp_path / "database.db", tmp_path / "images", tmp_path / "sparse")
+    message = str(info.value)
+    assert "registered 0 of 3" in message
+    assert all(n in message for n in loaded) and "overlap" in message
+
+
+def _random_cameras(n, seed=0):
+    rng = np.random.default_rng(seed)
+    poses = []
+    for _ in range(n):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        w, x, y, z = q
+        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        C = rng.uniform(-5, 5, 3)
+        poses.append(np.hstack([R, (-R @ C)[:, None]]))
+    poses = np.array(poses)
+    K = np.tile(np.eye(3), (n, 1, 1))
+    return CameraSet([f"{i:04d}" for i in range(n)], K, np.zeros((n, 5)), poses,
+                     np.full(n, 640), np.full(n, 480))
+
+
+def _transformed(truth: CameraSet, s, R, t) -> CameraSet:
+    """Cameras in a world frame w_e with x_truth = s R x_e + t: same images, other coordinates."""
+    Re = truth.R @ R                                   # R_e = R_t R
+    Ce = ((truth.centers - t) @ R) / s                 # C_e = R^T (C_t - t) / s
+    te = -np.einsum("nij,nj->ni", Re, Ce)
+    return CameraSet([f"{n}.png" for n in truth.names], truth.K, truth.dist,
+                     np.concatenate([Re, te[:, :, None]], axis=2), truth.widths, truth.heights)
+
+
+def _rot(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_pose_errors_exact_on_similarity():
+    truth = _random_cameras(8)
+    R = _rot([1, 2, 3], 0.7)
+    est = _transformed(truth, 0.37, R, np.array([3.0, -2.0, 10.0]))
+    err = pose_errors(est, truth)
+    assert err["registered"] == 8 and err["aligned_inliers"] == 8 and err["missing"] == []
+    assert err["rotation_error_deg_max"] < 1e-6 and err["position_error_max"] < 1e-9
+    assert abs(err["scale"] - 0.37) < 1e-9  # x_truth = s R x_est + t
+    # umeyama recovers the similarity itself
+    s, R2, t2 = umeyama(est.centers, truth.centers)
+    np.testing.assert_allclose(s * est.centers @ R2.T + t2, truth.centers, atol=1e-9)
+
+
+def test_pose_errors_robust_to_an_outlier_and_missing_images():
+    truth = _random_cameras(8, seed=1)
+    est = _transformed(truth, 2.0, _rot([0, 0, 1], 1.0), np.zeros(3))
+    poses = est.cam_from_world.copy()
+    poses[3, :, 3] += [30.0, 0, 0]                    # one camera far off
+    poses[5, :, :3] = _rot([1, 0, 0], np.radians(10)) @ poses[5, :, :3]   # rotated by 10 deg (so moved)
+    est = CameraSet(est.names, est.K, est.dist, poses, est.widths, est.heights).subset([0, 1, 2, 3, 4, 5, 6])
+    err = pose_errors(est, truth)
+    assert err["registered"] == 7 and err["missing"] == ["0007"] and err["aligned_inliers"] == 5
+    per = err["per_image"]
+    assert per["0003"]["position_error"] > 5
+    assert abs(per["0005"]["rotation_error_deg"] - 10) < 1e-6 and per["0005"]["position_error"] > 0.1
+    others = [per[n] for n in ("0000", "0001", "0002", "0004", "0006")]
+    assert max(p["rotation_error_deg"] for p in others) < 1e-6
+    assert max(p["position_error"] for p in others) < 1e-9
+    assert err["rotation_error_deg_median"] < 1e-6 and abs(err["rotation_error_deg_max"] - 10) < 1e-6
+
+
+def test_pose_errors_few_cameras():
+    truth = _random_cameras(3, seed=2)
+    est = _transformed(truth, 1.5, _rot([0, 1, 0], 0.3), np.ones(3)).subset([0, 1])
+    err = pose_errors(est, truth)
+    assert err["registered"] == 2 and err["rotation_error_deg_max"] < 1e-6
+    assert err["position_error_max"] < 1e-9
+    empty = pose_errors(est.subset(np.array([], int)), truth)
+    assert empty["registered"] == 0 and empty["rotation_error_deg_median"] is None
