@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from data.io import InputError
@@ -131,19 +132,20 @@ class CameraSet:
                          self.cam_from_world[indices], self.widths[indices], self.heights[indices],
                          self.image_ids[indices])
 
+    def projection(self, i: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """What `project_chunk` needs for camera i: (3x4 matrix, dist or None, K); without
+        distortion K is folded into the pose, (u d, v d, d) = K [R | t] X."""
+        K = self.K[i].astype(np.float64)
+        if self.is_distorted(i):
+            return self.cam_from_world[i].astype(np.float64), self.dist[i].astype(np.float64), K
+        return K @ self.cam_from_world[i].astype(np.float64), None, K
+
     def project(self, i: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Project world points into camera i: (uv (N, 2) in COLMAP pixels, depth (N,))."""
-        cam = points @ self.R[i].T + self.t[i]
-        depth = cam[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = cam[:, :2] / depth[:, None]
-        if self.is_distorted(i):
-            xy = distort(xy, self.dist[i])
-        K = self.K[i]
-        uv = np.empty_like(xy)
-        uv[:, 0] = K[0, 0] * xy[:, 0] + K[0, 2]
-        uv[:, 1] = K[1, 1] * xy[:, 1] + K[1, 2]
-        return uv, depth
+        points3 = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            u, v, depth = project_chunk(points3, self.projection(i))
+        return np.stack([u, v], axis=1), depth
 
     @classmethod
     def from_reconstruction(cls, reconstruction, registered_only: bool = True) -> "CameraSet":
@@ -180,12 +182,46 @@ class CameraSet:
         return cameras
 
 
-def distort(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Apply OpenCV's radial-tangential distortion to normalised coordinates (vectorised)."""
-    k1, k2, p1, p2, k3 = dist
-    x, y = xy[:, 0], xy[:, 1]
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([xd, yd], axis=1)
+def project_chunk(points3: np.ndarray, projection) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v, depth) of (N, 1, 3) float64 world points under `CameraSet.projection(i)`.
+
+    `cv2.transform` does the 3x4 product ~10x faster than numpy's matmul here and never starts
+    BLAS threads (they stall on a loaded 2-core machine); OpenCV's (k1, k2, p1, p2, k3)
+    distortion is applied in place on contiguous arrays. This is the hot loop of LabelTransfer.
+    """
+    matrix, dist, K = projection
+    h = cv2.transform(points3, matrix).reshape(-1, 3)
+    depth = h[:, 2]
+    x = h[:, 0] / depth
+    y = h[:, 1] / depth
+    if dist is None:
+        return x, y, depth
+    k1, k2, p1, p2, k3 = (float(c) for c in dist)
+    r2 = x * x
+    r2 += y * y
+    radial = r2 * k3
+    radial += k2
+    radial *= r2
+    radial += k1
+    radial *= r2
+    radial += 1.0
+    u = x * radial
+    v = y * radial
+    if p1 or p2:
+        xy2 = x * y
+        xy2 *= 2.0
+        u += p1 * xy2
+        v += p2 * xy2
+        x *= x
+        x *= 2.0
+        x += r2
+        u += p2 * x  # p2 (r2 + 2 x^2)
+        y *= y
+        y *= 2.0
+        y += r2
+        v += p1 * y  # p1 (r2 + 2 y^2)
+    u *= K[0, 0]
+    u += K[0, 2]
+    v *= K[1, 1]
+    v += K[1, 2]
+    return u, v, depth

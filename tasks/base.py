@@ -90,6 +90,7 @@ class Stage(luigi.Task):
         for stale in target.parent.glob(f"{target.name}-luigi-tmp-*"):
             shutil.rmtree(stale, ignore_errors=True)  # left by a killed run
         started = time.perf_counter()
+        quiet_colmap()
         log.info("%s: %s -> %s", self.stage, self.dataset_root().name, target)
         with self.output().temporary_path() as tmp:
             out_dir = Path(tmp)
@@ -132,6 +133,13 @@ def entry_task(cls):
 
 def output_parameter() -> luigi.Parameter:
     return shared_parameter(luigi.Parameter, "output", "output", description="output folder")
+
+
+def quiet_colmap() -> None:
+    """COLMAP logs every bundle adjustment at INFO; our stages log their own progress, so keep
+    COLMAP to warnings and errors."""
+    import pycolmap
+    pycolmap.logging.minloglevel = pycolmap.logging.WARNING
 
 
 def stage_record(stage_dir: Path) -> dict:

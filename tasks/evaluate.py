@@ -205,15 +205,11 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
 
 
 def transfer_block(xyz: np.ndarray, transfer_dir: Path, kind: str, truth: GroundTruth, to_truth) -> dict:
-    table = read_table(transfer_dir / f"{kind}_labels.parquet")
-    labels = table.column("label").to_numpy()
-    ambiguous = table.column("ambiguous").to_numpy(zero_copy_only=False)
-    n = len(labels)
-    block = {"points": n,
-             "labeled_pct": 100 * float(np.mean(labels != UNLABELED)) if n else None,
-             "ambiguous_pct": 100 * float(np.mean(ambiguous)) if n else None,
-             "accuracy": None}
-    if to_truth is not None and truth.labels is not None and truth.tau and n:
+    """LabelTransfer's own counts for one cloud, and its label accuracy against the labelled
+    ground truth (nearest ground-truth point within tau)."""
+    block = {**stage_record(transfer_dir)["summary"][kind], "accuracy": None}
+    if to_truth is not None and truth.labels is not None and truth.tau and len(xyz):
+        labels = read_table(transfer_dir / f"{kind}_labels.parquet").column("label").to_numpy()
         block["accuracy"] = label_accuracy(to_truth(xyz), labels, truth.xyz, truth.labels, truth.tau)
     return block
 

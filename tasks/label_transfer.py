@@ -13,8 +13,8 @@ per-camera Python loop: the reference for the tests and the benchmark's baseline
 Semantics shared by all three (the tests pin them):
 - Pixels follow COLMAP's convention (`data.cameras`): the projection (u, v) falls in pixel
   (row, col) = (floor(v), floor(u)); a view needs depth > 0 and 0 <= u < width, 0 <= v < height.
-  The camera model is `CameraSet.project`'s (distortion applied when dist != 0); `project` here
-  computes the same thing faster, and the loop reference calls `CameraSet.project` itself.
+  Projection is `data.cameras.project_chunk` (what `CameraSet.project` runs), chunk by chunk;
+  the loop reference calls `CameraSet.project` point by point.
 - Z-buffer: each in-image point covers the (2r+1) x (2r+1) square of pixels around its own pixel
   (r = `splat_radius`, clipped to the image); a pixel's z-buffer depth is the least depth of the
   points covering it. A point is visible in a view when depth <= zbuffer(own pixel) *
@@ -31,8 +31,8 @@ Semantics shared by all three (the tests pin them):
 
 How `transfer_labels` is fast (measured on this 2-core machine; bench/bench_label_transfer.py):
 - camera by camera, points in chunks of `chunk_size` (cache-sized): `cv2.transform` for the 3x4
-  product (`CameraSet.project`'s numpy matmul is several times slower, and its OpenBLAS threads
-  stall on a loaded machine), then the in-image test and flat pixel indices;
+  product (numpy's matmul is several times slower, and its OpenBLAS threads stall on a loaded
+  machine), then the in-image test and flat pixel indices;
 - the nearest-depth image is `np.minimum.at` on flat indices (numpy >= 1.25 has a fast path for
   it: ~1-4 ms per million points, no faster alternative found: sorting costs 30-60 ms);
 - the square splat of radius r is exactly a min-filter of that image: one `cv2.erode`, whatever r;
@@ -53,7 +53,7 @@ import numpy as np
 import pyarrow as pa
 from luigi.util import inherits
 
-from data.cameras import CameraSet
+from data.cameras import CameraSet, project_chunk
 from data.classes import NUM_CLASSES, UNLABELED
 from data.io import write_table
 from data.ply import ply_rgb, ply_xyz, read_ply, write_ply
@@ -244,79 +244,17 @@ def transfer_labels(points, cameras: CameraSet, label_maps, confidences=None,
     return _tally(sums, votes)
 
 
-def project(cameras: CameraSet, i: int, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Project world points into camera i: (u, v, depth), float64, COLMAP pixels.
-
-    The model of `CameraSet.project` (pose, OpenCV radial-tangential distortion, K), equal to it
-    to rounding (a test holds them together), only faster: `cv2.transform` does the 3x4 product
-    ~10x faster than numpy's matmul here and never starts BLAS threads (OpenBLAS's threads stall
-    badly on a loaded 2-core machine), and the distortion runs on contiguous arrays in place.
-    """
-    points3 = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        return _project_chunk(points3, _projection(cameras, i))
-
-
-def _projection(cameras: CameraSet, i: int):
-    """What `_project_chunk` needs for camera i: (3x4 matrix, dist or None, K)."""
-    K = cameras.K[i].astype(np.float64)
-    if cameras.is_distorted(i):
-        return cameras.cam_from_world[i].astype(np.float64), cameras.dist[i].astype(np.float64), K
-    # No distortion: fold K into the pose, (u d, v d, d) = K [R | t] X.
-    return K @ cameras.cam_from_world[i].astype(np.float64), None, K
-
-
-def _project_chunk(points3, projection):
-    matrix, dist, K = projection
-    h = cv2.transform(points3, matrix).reshape(-1, 3)
-    depth = h[:, 2]
-    x = h[:, 0] / depth
-    y = h[:, 1] / depth
-    if dist is None:
-        return x, y, depth
-    # OpenCV's (k1, k2, p1, p2, k3) model, as data.cameras.distort computes it.
-    k1, k2, p1, p2, k3 = (float(c) for c in dist)
-    r2 = x * x
-    r2 += y * y
-    radial = r2 * k3
-    radial += k2
-    radial *= r2
-    radial += k1
-    radial *= r2
-    radial += 1.0
-    u = x * radial
-    v = y * radial
-    if p1 or p2:
-        xy2 = x * y
-        xy2 *= 2.0
-        u += p1 * xy2
-        v += p2 * xy2
-        x *= x
-        x *= 2.0
-        x += r2
-        u += p2 * x  # p2 (r2 + 2 x^2)
-        y *= y
-        y *= 2.0
-        y += r2
-        v += p1 * y  # p1 (r2 + 2 y^2)
-    u *= K[0, 0]
-    u += K[0, 2]
-    v *= K[1, 1]
-    v += K[1, 2]
-    return u, v, depth
-
-
 def _project_and_zbuffer(points3, cameras: CameraSet, i: int, chunk: int, ids, pixels, depths):
     """Project all points into camera i chunk by chunk; record the in-image points' ids, flat
     pixel indices and depths in ids/pixels/depths; return their count and the per-pixel nearest
     depth, float32 (inf where nothing lands)."""
     h, w = int(cameras.heights[i]), int(cameras.widths[i])
-    projection = _projection(cameras, i)
+    projection = cameras.projection(i)
     zbuf = np.full(h * w, np.inf, np.float32)  # float32: half the cache traffic, ~12 % faster
     count = 0
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for start in range(0, len(points3), chunk):
-            u, v, depth = _project_chunk(points3[start:start + chunk], projection)
+            u, v, depth = project_chunk(points3[start:start + chunk], projection)
             inside = depth > 0  # NaN and inf fail every test below
             inside &= u >= 0
             inside &= u < w

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from data.cameras import CameraSet
-from tasks.label_transfer import (TransferParams, project, transfer_from_tracks, transfer_labels,
+from tasks.label_transfer import (TransferParams, transfer_from_tracks, transfer_labels,
                                   transfer_labels_loop)
 
 W, H = 8, 6
@@ -200,20 +200,6 @@ def test_cameras_of_different_sizes_and_float32_points():
     assert result.votes.max() >= 2
 
 
-def test_projection_matches_camera_set_project():
-    rng = np.random.default_rng(7)
-    points, cameras, _, _ = random_scene(rng, n_points=2000)
-    points = np.vstack([points, [[0.0, 0, 0]]])
-    for i in range(len(cameras)):
-        u, v, depth = project(cameras, i, points)
-        uv_ref, depth_ref = cameras.project(i, points)
-        front = depth_ref > 0.05
-        np.testing.assert_allclose(depth, depth_ref, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(u[front], uv_ref[front, 0], rtol=1e-11, atol=1e-9)
-        np.testing.assert_allclose(v[front], uv_ref[front, 1], rtol=1e-11, atol=1e-9)
-    assert cameras.is_distorted(1) and cameras.is_distorted(2) and not cameras.is_distorted(0)
-
-
 def test_transfer_from_tracks_on_hand_made_tracks():
     maps = [const_map(1), const_map(2), np.zeros((H, W), np.uint8)]
     maps[2][:, 4:] = 3  # camera 2: columns 4.. are class 3, the rest unlabeled
@@ -244,10 +230,10 @@ def test_transfer_from_tracks_on_hand_made_tracks():
     dense = transfer_labels(points, cams, maps, conf, TransferParams(splat_radius=0))
     pi, ci, uvs = [], [], []
     for c in range(3):
-        u, v, _ = project(cams, c, points)
+        uv, _ = cams.project(c, points)
         pi += [0, 1, 2]
         ci += [c] * 3
-        uvs += list(zip(u, v))
+        uvs += list(map(tuple, uv))
     sparse = transfer_from_tracks(3, pi, ci, np.array(uvs), maps, conf)
     for field in ("labels", "votes", "agreement", "ambiguous"):
         np.testing.assert_array_equal(getattr(dense, field), getattr(sparse, field))
