@@ -95,3 +95,26 @@ def test_dataset_errors_name_the_file(tmp_path):
     (tmp_path / "gt" / "sparse" / "cameras.txt").write_text("garbage\n")
     with pytest.raises(InputError, match="cannot read the COLMAP model"):
         dataset.gt_cameras()
+
+
+def _jpeg_with_orientation(image: np.ndarray, orientation: int) -> bytes:
+    """A JPEG whose EXIF says how to turn it for display (6: rotate 90 degrees clockwise)."""
+    import struct
+    import cv2
+    ok, buffer = cv2.imencode(".jpg", image)
+    tiff = (b"II*\x00" + struct.pack("<I", 8) + struct.pack("<H", 1)
+            + struct.pack("<HHII", 0x0112, 3, 1, orientation) + struct.pack("<I", 0))
+    payload = b"Exif\x00\x00" + tiff
+    jpeg = buffer.tobytes()
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + jpeg[2:]
+
+
+def test_read_image_honours_exif_orientation_and_downscales(tmp_path):
+    image = np.zeros((200, 400, 3), np.uint8)
+    image[:, :100] = 255  # a white band on the left, which goes to the top once turned
+    (tmp_path / "images").mkdir()
+    (tmp_path / "images" / "turned.JPG").write_bytes(_jpeg_with_orientation(image, 6))
+    rgb, original = Dataset(tmp_path).read_image("turned", max_image_size=100)
+    assert original == (200, 400)  # displayed size: portrait
+    assert rgb.shape == (100, 50, 3)
+    assert rgb[:20].mean() > 200 and rgb[-20:].mean() < 50

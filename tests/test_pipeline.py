@@ -114,3 +114,16 @@ def test_batch_reports_failed_dataset_and_runs_the_others(tmp_path, first_run):
     assert rows["empty"]["status"] == "failed" and "holds no images" in rows["empty"]["error"]
     assert (batch_output / "summary.parquet").is_file()
     json.dumps(summary)
+
+
+def test_evaluate_segmentation_entry_scores_a_segmenter(first_run):
+    from workflow import EvaluateSegmentation
+    output, _ = first_run
+    dataset = next((output / "builtin").glob("*/synthetic"))
+    task = EvaluateSegmentation(dataset=str(dataset), output=str(output), max_image_size=480)
+    assert run(task) and task.complete()
+    report = read_json(output / "synthetic" / "segmentation_report.json")
+    assert report["segmentation"]["accuracy"] == pytest.approx(1.0)
+    assert set(report["segmentation"]["per_class"]) >= {"building", "window", "door", "sky"}
+    for artefact in report["artefacts"].values():
+        assert (output / "synthetic" / artefact).exists()
