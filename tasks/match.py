@@ -24,7 +24,7 @@ from luigi.util import inherits
 
 from data.cameras import Intrinsics
 from data.io import InputError, write_table
-from tasks.base import Stage, shared_parameter
+from tasks.base import Stage, log, shared_parameter
 from tasks.features import Features, read_features
 from tasks.ingest import Ingest, IngestedImages
 from tasks.segment import Segment, SegmentedImages
@@ -187,18 +187,23 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: flo
 
 def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, str]],
               ratio_threshold: float = 0.65, labels: Mapping[str, np.ndarray] | None = None,
-              metric: str | None = None, cross_check: bool = True) -> dict[tuple[str, str], np.ndarray]:
+              metric: str | None = None, cross_check: bool = True, progress=None) -> dict[tuple[str, str], np.ndarray]:
     """`match_descriptors` over `pairs`, constrained when `labels` ({name: (N,) labels}) is given.
 
     Pairs run one after another: the L2 path is BLAS-bound and already uses every core.
+    `progress(done, total, message)` is called every tenth of the pairs.
     """
     out = {}
-    for a, b in pairs:
+    pairs = list(pairs)
+    every = max(1, len(pairs) // 10)
+    for k, (a, b) in enumerate(pairs):
         la = lb = None
         if labels is not None:
             la, lb = labels[a], labels[b]
         out[(a, b)] = match_descriptors(descriptors[a], descriptors[b], ratio_threshold, la, lb,
                                         metric=metric, cross_check=cross_check)
+        if progress and ((k + 1) % every == 0 or k + 1 == len(pairs)):
+            progress(k + 1, len(pairs), f"{a}-{b}: {len(out[(a, b)])} matches")
     return out
 
 
@@ -448,10 +453,10 @@ class ConstrainedMatch(Stage):
         image_rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1],
                        "file": images.path(n).name} for n in names]
         verified = {}
-        for step, kind in enumerate(MATCH_KINDS):
-            self.progress(step, len(MATCH_KINDS), f"{kind} matching of {len(pairs)} pairs")
+        for kind in MATCH_KINDS:
+            log.info("match: %s matching of %d pairs", kind, len(pairs))
             matches = match_all(descriptors, pairs, self.ratio_threshold,
-                                labels if kind == "constrained" else None)
+                                labels if kind == "constrained" else None, progress=self.progress)
             write_table(out_dir / f"matches_{kind}.parquet", matches_table(matches), MATCHES_SCHEMA)
             verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints, matches,
                                             images.intrinsics)
