@@ -73,7 +73,7 @@ def _render(cameras, planes):
     images, labels, depths = [], [], []
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     for k in range(len(cameras)):
-        K, R, t = cameras.K[k], cameras.R[k], cameras.t[k]
+        K, R = cameras.K[k], cameras.R[k]
         C = cameras.centers[k]
         rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
         rays_w = rays_c @ R                     # R^T ray

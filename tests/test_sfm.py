@@ -85,7 +85,7 @@ def test_subset_registers_without_calibration(herzjesu, tmp_path):
 
 def test_noise_images_raise_a_clear_error(tmp_path):
     rng = np.random.default_rng(0)
-    images, keypoints, descriptors = [], {}, {}
+    images = []
     loaded = {}
     for name in ("noise_a", "noise_b", "noise_c"):
         rgb = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)

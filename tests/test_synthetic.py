@@ -133,7 +133,7 @@ def test_gt_points_agree_with_label_maps(scene):
         assert np.median(diff) < 12
     assert np.array_equal(seen, ply["views"])            # `views` counts the views that see a point
     # Labels and depth of the renders agree with a recomputed z-buffer (centre rays of view 0).
-    K, R, t = cams.K[0], cams.R[0], cams.t[0]
+    K, R = cams.K[0], cams.R[0]
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3) @ R
     rays = np.hstack([np.broadcast_to(cams.centers[0], dirs.shape), dirs]).astype(np.float32)
