@@ -43,14 +43,16 @@ def nearest_distances(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndar
     return np.sqrt(sq_dist.numpy()[:, 0].astype(np.float64)), indices.numpy()[:, 0].astype(np.int64)
 
 
-def cloud_scores(points: np.ndarray, truth: np.ndarray, tau: float) -> dict:
+def cloud_scores(points: np.ndarray, truth: np.ndarray, tau: float, scored: np.ndarray | None = None) -> dict:
     """Accuracy (share of points within tau of the truth), completeness (share of the truth within
-    tau of the points) and their harmonic mean, the F-score of the Tanks-and-Temples protocol."""
+    tau of the points) and their harmonic mean, the F-score of the Tanks-and-Temples protocol.
+    `scored` (bool per point) limits accuracy to the evaluation volume; completeness uses all."""
     if len(points) == 0:
         return {"accuracy": 0.0, "completeness": 0.0, "fscore": 0.0, "tau": tau}
-    to_truth, _ = nearest_distances(points, truth)
+    scored_points = points if scored is None else points[scored]
+    to_truth, _ = nearest_distances(scored_points, truth)
     to_points, _ = nearest_distances(truth, points)
-    accuracy = float(np.mean(to_truth <= tau))
+    accuracy = float(np.mean(to_truth <= tau)) if len(scored_points) else 0.0
     completeness = float(np.mean(to_points <= tau))
     fscore = 2 * accuracy * completeness / (accuracy + completeness) if accuracy + completeness else 0.0
     return {"accuracy": accuracy, "completeness": completeness, "fscore": fscore, "tau": tau}
@@ -74,13 +76,6 @@ def inside_box(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> n
     """Which points lie in the scene's box grown by margin."""
     lo, hi = np.asarray(bbox_min) - margin, np.asarray(bbox_max) + margin
     return np.all((points >= lo) & (points <= hi), axis=1)
-
-
-def outside_box_fraction(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> float:
-    """Share of points outside the scene's box (grown by margin)."""
-    if len(points) == 0:
-        return 0.0
-    return float(np.mean(~inside_box(points, bbox_min, bbox_max, margin)))
 
 
 def label_overlay(image: np.ndarray, labels: np.ndarray, alpha: float = 0.5) -> np.ndarray:
@@ -189,18 +184,13 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
     if to_truth is None or truth.xyz is None or not truth.tau:
         return block
     aligned = to_truth(dense_xyz)
-    scored = aligned
+    inside = None
     if "bbox_min" in truth.scene:
         inside = inside_box(aligned, truth.scene["bbox_min"], truth.scene["bbox_max"], truth.tau)
         above_ground = aligned[:, 2] > truth.scene.get("ground_z", 0.0) + truth.tau
         block["outside_scene_box_pct"] = 100 * float(np.mean(~inside)) if len(aligned) else 0.0
         block["sky_points_pct"] = 100 * float(np.mean(~inside & above_ground)) if len(aligned) else 0.0
-        scored = aligned[inside]
-    scores = cloud_scores(scored, truth.xyz, truth.tau)
-    scores["completeness"] = cloud_scores(aligned, truth.xyz, truth.tau)["completeness"]
-    accuracy, completeness = scores["accuracy"], scores["completeness"]
-    scores["fscore"] = 2 * accuracy * completeness / (accuracy + completeness) if accuracy + completeness else 0.0
-    block.update(scores)
+    block.update(cloud_scores(aligned, truth.xyz, truth.tau, scored=inside))
     return block
 
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from data.cameras import CameraSet
-from tasks.evaluate import cloud_scores, label_accuracy, label_overlay, outside_box_fraction, render_points
+from tasks.evaluate import cloud_scores, inside_box, label_accuracy, label_overlay, render_points
 
 
 def test_cloud_scores_exact():
@@ -14,6 +14,8 @@ def test_cloud_scores_exact():
     assert scores["completeness"] == pytest.approx(2 / 4)
     assert scores["fscore"] == pytest.approx(2 * (2 / 3) * 0.5 / (2 / 3 + 0.5))
     assert cloud_scores(np.zeros((0, 3)), truth, 0.1)["fscore"] == 0.0
+    cropped = cloud_scores(points, truth, tau=0.1, scored=np.array([True, True, False]))
+    assert cropped["accuracy"] == 1.0 and cropped["completeness"] == pytest.approx(0.5)
 
 
 def test_label_accuracy_ignores_unlabelled_and_far_points():
@@ -25,9 +27,10 @@ def test_label_accuracy_ignores_unlabelled_and_far_points():
     assert label_accuracy(points, np.zeros(4, np.uint8), truth, truth_labels, tau=0.1) is None
 
 
-def test_outside_box_fraction():
+def test_inside_box():
     points = np.array([[0.0, 0, 0], [0.5, 0.5, 0.5], [2, 0, 0], [0, 0, 100]])
-    assert outside_box_fraction(points, [0, 0, 0], [1, 1, 1]) == 0.5
+    assert inside_box(points, [0, 0, 0], [1, 1, 1]).tolist() == [True, True, False, False]
+    assert inside_box(points, [0, 0, 0], [1, 1, 1], margin=1.0).tolist() == [True, True, True, False]
 
 
 def test_render_points_nearest_point_wins():

@@ -387,7 +387,7 @@ def test_synthetic_scene_small(tmp_path_factory):
     from data.dataset import Dataset
     from data.io import read_json
     from data.ply import ply_xyz, read_ply
-    from tasks.evaluate import cloud_scores, outside_box_fraction
+    from tasks.evaluate import cloud_scores, inside_box
     root = tmp_path_factory.mktemp("synthetic_mvs")
     synthetic.generate_scene(root, synthetic.SceneConfig(n_views=6, width=320, height=240))
     ds = Dataset(root)
@@ -404,5 +404,5 @@ def test_synthetic_scene_small(tmp_path_factory):
     assert scores["fscore"] > 0.5, scores
     above = cloud.xyz[:, 2] > scene_info["bbox_max"][2]                 # sky lies above the box
     assert above.mean() < 0.005
-    assert outside_box_fraction(cloud.xyz, scene_info["bbox_min"], scene_info["bbox_max"]) < 0.02
+    assert np.mean(~inside_box(cloud.xyz, scene_info["bbox_min"], scene_info["bbox_max"])) < 0.02
     assert cloud.stats["removed_by_mask"] > 0
