@@ -223,11 +223,11 @@ class EvaluateSegmentation(luigi.Task):
         if confusion is None:
             raise InputError(f"dataset {dataset.root} needs a label map in {dataset.labels_dir} for every "
                              "image to score a segmenter")
-        out_dir = self.report_path().parent
-        write_confusion(confusion, out_dir, title=f"{self.segmenter} on {dataset.name}")
+        scores_dir = f"scores-{segment_dir.name}"  # one per segmenter: the report is the latest run's
+        write_confusion(confusion, self.report_path().parent / scores_dir, title=f"{self.segmenter} on {dataset.name}")
         write_json(self.report_path(), {"dataset": dataset.name, "segmenter": self.segmenter,
                                         "segment": segment_dir.name, "images": len(images.names),
                                         "segmentation": segmentation_report(confusion),
-                                        "artefacts": {"confusion_png": "confusion.png",
-                                                      "confusion_table": "confusion.parquet",
+                                        "artefacts": {"confusion_png": f"{scores_dir}/confusion.png",
+                                                      "confusion_table": f"{scores_dir}/confusion.parquet",
                                                       "labels_dir": f"{segment_dir.name}/labels"}})
