@@ -203,27 +203,8 @@ def transfer_labels(points, cameras: CameraSet, label_maps, confidences=None,
     if n == 0 or len(cameras) == 0:
         return _tally(sums, votes)
     flat_sums = sums.reshape(-1)
-    points3 = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)  # cv2's layout
     index_type = np.int32 if n * n_bins < 2**31 else np.int64
-    # The in-image points of the camera at hand: id, flat pixel index, depth.
-    ids = np.empty(n, index_type)
-    pixels = np.empty(n, np.int64 if int(np.max(cameras.widths * cameras.heights)) >= 2**31
-                      else np.int32)
-    depths = np.empty(n, np.float32)
-    kernel = np.ones((2 * params.splat_radius + 1,) * 2, np.uint8) if params.splat_radius else None
-    scale = np.float32(1.0 + params.depth_tolerance)
-    for i in range(len(cameras)):
-        h, w = int(cameras.heights[i]), int(cameras.widths[i])
-        count, zbuf = _project_and_zbuffer(points3, cameras, i, params.chunk_size, ids, pixels, depths)
-        if count == 0:
-            continue
-        if kernel is not None:  # the square splat is a min-filter of the nearest-depth image
-            zbuf = cv2.erode(zbuf.reshape(h, w), kernel, borderType=cv2.BORDER_CONSTANT,
-                             borderValue=np.inf).reshape(-1)
-        zbuf *= scale  # float32, the same product the loop forms: zbuffer * (1 + tolerance)
-        # (take and flatnonzero + take: several times faster than [] and boolean masks here)
-        visible = np.flatnonzero(depths[:count] <= zbuf.take(pixels[:count]))
-        point_id, pixel = ids.take(visible), pixels.take(visible)
+    for i, point_id, pixel in visible_points(points, cameras, params, index_type):
         label = maps[i].reshape(-1).take(pixel)
         # Every visible point adds its weight to its label's row of the table; label 0 goes to
         # row 0, which the tally ignores, and weight 0 adds nothing: cheaper than filtering.
@@ -242,6 +223,33 @@ def transfer_labels(points, cameras: CameraSet, label_maps, confidences=None,
         gathered += weight
         flat_sums.put(flat, gathered)
     return _tally(sums, votes)
+
+
+def visible_points(points, cameras: CameraSet, params: TransferParams = TransferParams(), index_type=np.int64):
+    """For each camera i in turn, (i, point ids, flat pixel indices row * width + col) of the
+    points it sees: in front, inside the image, and no farther than the z-buffer (nearest depth
+    splatted over the (2r+1)^2 square) times (1 + depth_tolerance)."""
+    n = len(points)
+    points3 = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)  # cv2's layout
+    # The in-image points of the camera at hand: id, flat pixel index, depth.
+    ids = np.empty(n, index_type)
+    pixels = np.empty(n, np.int64 if int(np.max(cameras.widths * cameras.heights, initial=0)) >= 2**31
+                      else np.int32)
+    depths = np.empty(n, np.float32)
+    kernel = np.ones((2 * params.splat_radius + 1,) * 2, np.uint8) if params.splat_radius else None
+    scale = np.float32(1.0 + params.depth_tolerance)
+    for i in range(len(cameras)):
+        h, w = int(cameras.heights[i]), int(cameras.widths[i])
+        count, zbuf = _project_and_zbuffer(points3, cameras, i, params.chunk_size, ids, pixels, depths)
+        if count == 0:
+            continue
+        if kernel is not None:  # the square splat is a min-filter of the nearest-depth image
+            zbuf = cv2.erode(zbuf.reshape(h, w), kernel, borderType=cv2.BORDER_CONSTANT,
+                             borderValue=np.inf).reshape(-1)
+        zbuf *= scale  # float32, the same product the loop forms: zbuffer * (1 + tolerance)
+        # (take and flatnonzero + take: several times faster than [] and boolean masks here)
+        visible = np.flatnonzero(depths[:count] <= zbuf.take(pixels[:count]))
+        yield i, ids.take(visible), pixels.take(visible)
 
 
 def _project_and_zbuffer(points3, cameras: CameraSet, i: int, chunk: int, ids, pixels, depths):

@@ -3,6 +3,7 @@
 Every stage task is importable from here, so `luigi --module workflow SfM ...` runs one stage.
 """
 from tasks.builtin_scene import BuiltinScene
+from tasks.compare import CompareSemantics, Comparison
 from tasks.evaluate import Evaluate
 from tasks.evaluate_segmentation import EvaluateSegmentation
 from tasks.features import Features
@@ -15,6 +16,6 @@ from tasks.segment import Segment
 from tasks.sfm import SfM
 from workflow.pipeline import BatchPipeline, DatasetRun, FullPipeline
 
-__all__ = ["BatchPipeline", "BuiltinScene", "ConstrainedMatch", "DatasetRun", "Evaluate",
-           "EvaluateSegmentation", "Features", "FullPipeline", "Ingest", "LabelTransfer", "MVS",
+__all__ = ["BatchPipeline", "BuiltinScene", "CompareSemantics", "Comparison", "ConstrainedMatch", "DatasetRun",
+           "Evaluate", "EvaluateSegmentation", "Features", "FullPipeline", "Ingest", "LabelTransfer", "MVS",
            "Mask", "Segment", "SfM"]

@@ -1,0 +1,246 @@
+"""Sparse reconstruction: our stages against plain pycolmap on the same images, in one run.
+
+Plain pycolmap: `extract_features`, `match_exhaustive`, `incremental_mapping`, COLMAP's defaults
+(with `camera.txt`: one shared camera with those parameters, held fixed in bundle adjustment).
+Ours: Ingest, Segment, Features, ConstrainedMatch, SfM through `luigi.build` into a temporary
+output. Both work on the images that our Ingest wrote (downscaled to --max-image-size), so the
+comparison is on identical pixels. Prints wall time per step, the ratio ours / plain on the
+sparse steps (Features + ConstrainedMatch + SfM against extract + match + map; Ingest and Segment
+are shown apart, the plain run needs neither), and pose errors against gt/sparse for both.
+
+    .venv/bin/python bench/bench_sparse.py                                  # herzjesu-p8, camera.txt
+    .venv/bin/python bench/bench_sparse.py --dataset ../shared/datasets/fountain-p11
+    .venv/bin/python bench/bench_sparse.py --no-calibration                 # camera.txt ignored
+
+Our ConstrainedMatch matches and verifies twice (label-constrained and unconstrained, for the
+comparison; `--baseline` only changes which database SfM maps). So the bench also times the
+matching core on the constrained pass alone (`match_all` with labels + `verify_matches`, on the
+features and labels our stages wrote; `--no-cores` skips it) and prints the sparse total with it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.chdir(ROOT)  # luigi.cfg and models/ are found from the repository root
+
+
+def link_dataset(source: Path, dest: Path, calibration: bool) -> Path:
+    """A dataset folder of links to source's images/, labels/ and gt/; camera.txt only if asked."""
+    dest.mkdir(parents=True)
+    for name in ("images", "labels", "gt"):
+        if (source / name).exists():
+            (dest / name).symlink_to((source / name).resolve())
+    if calibration and (source / "camera.txt").is_file():
+        shutil.copyfile(source / "camera.txt", dest / "camera.txt")
+    return dest
+
+
+def run_ours(dataset: Path, output: Path, args) -> dict:
+    import luigi
+
+    from tasks.base import stage_record
+    from tasks.sfm import SfM, SparseModel
+    task = SfM(dataset=str(dataset), output_root=str(output), max_image_size=args.max_image_size,
+               segmenter=args.segmenter, feature_type=args.feature_type, semantic=not args.baseline)
+    started = time.perf_counter()
+    ok = luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+    wall = time.perf_counter() - started
+    if not ok:
+        raise SystemExit(f"our pipeline failed on {dataset}: see {output}")
+    requires = task.requires()
+    dirs = {"sfm": Path(task.output().path), "match": Path(requires["match"].output().path),
+            "ingest": Path(requires["ingest"].output().path)}
+    match_requires = requires["match"].requires()
+    dirs["features"] = Path(match_requires["features"].output().path)
+    dirs["segment"] = Path(match_requires["segment"].output().path)
+    seconds = {key: stage_record(path)["seconds"] for key, path in dirs.items()}
+    return {"seconds": seconds, "wall": wall, "dirs": dirs, "cameras": SparseModel(dirs["sfm"]).cameras,
+            "matching": stage_record(dirs["match"])["summary"]}
+
+
+def time_constrained_only(dirs: dict, work: Path) -> float:
+    """Seconds our matching core needs for the label-constrained matches alone (match_all with
+    labels, then verify_matches), on the features and labels that our stages wrote: what
+    ConstrainedMatch would cost without its second, unconstrained pass for the comparison."""
+    from tasks.features import read_features
+    from tasks.ingest import IngestedImages
+    from tasks.match import keypoint_labels, match_all, select_pairs, verify_matches
+    from tasks.segment import SegmentedImages
+    images = IngestedImages(dirs["ingest"])
+    segmentation = SegmentedImages(dirs["segment"])
+    params = json.loads((dirs["match"] / "stage.json").read_text())["params"]
+    names = images.names
+    started = time.perf_counter()
+    features = {n: read_features(dirs["features"], n) for n in names}
+    labels = {n: keypoint_labels(features[n][0], segmentation.labels(n)) for n in names}
+    pairs = select_pairs(names, params.get("pairing", "auto"), int(params.get("pairing_window", 10)))
+    matches = match_all({n: f[1] for n, f in features.items()}, pairs, float(params.get("ratio_threshold", 0.65)), labels)
+    rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1], "file": images.path(n).name}
+            for n in names]
+    verify_matches(work / "constrained_only.db", rows, {n: f[0] for n, f in features.items()}, matches,
+                   images.intrinsics)
+    return time.perf_counter() - started
+
+
+def run_plain(image_dir: Path, work: Path, intrinsics, num_images: int) -> dict:
+    import pycolmap
+
+    from data.cameras import CameraSet
+    from tasks.sfm import _stem
+    database = work / "database.db"
+    reader = pycolmap.ImageReaderOptions()
+    camera_mode = pycolmap.CameraMode.AUTO
+    if intrinsics is not None:
+        reader.camera_model = intrinsics.model
+        reader.camera_params = ",".join(f"{p:.10g}" for p in intrinsics.params)
+        camera_mode = pycolmap.CameraMode.SINGLE
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.use_gpu = False
+    seconds = {}
+    t = time.perf_counter()
+    pycolmap.extract_features(str(database), str(image_dir), camera_mode=camera_mode, reader_options=reader,
+                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    seconds["extract"] = time.perf_counter() - t
+    t = time.perf_counter()
+    pycolmap.match_exhaustive(str(database), device=pycolmap.Device.cpu)
+    seconds["match"] = time.perf_counter() - t
+    options = pycolmap.IncrementalPipelineOptions()
+    if intrinsics is not None:  # a known calibration is held fixed
+        options.ba_refine_focal_length = False
+        options.ba_refine_principal_point = False
+        options.ba_refine_extra_params = False
+    t = time.perf_counter()
+    (work / "sparse").mkdir()
+    models = pycolmap.incremental_mapping(str(database), str(image_dir), str(work / "sparse"), options)
+    seconds["map"] = time.perf_counter() - t
+    best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D())) if models else None
+    cameras = None
+    if best is not None:
+        cameras = CameraSet.from_reconstruction(best)
+        cameras.names = [_stem(n) for n in cameras.names]
+    return {"seconds": seconds, "cameras": cameras, "images": num_images,
+            "reprojection": best.compute_mean_reprojection_error() if best else None,
+            "points3d": best.num_points3D() if best else 0}
+
+
+def errors(cameras, truth) -> dict:
+    from tasks.sfm import pose_errors
+    if cameras is None:
+        return {"registered": 0}
+    if truth is None:
+        return {"registered": len(cameras)}
+    result = pose_errors(cameras, truth)
+    result.pop("transform", None)
+    result.pop("per_image", None)
+    result["registered"] = len(cameras)
+    return result
+
+
+def fmt(value, spec):
+    return "n/a" if value is None else format(value, spec)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset", default=str(ROOT / ".." / "shared" / "datasets" / "herzjesu-p8"))
+    parser.add_argument("--max-image-size", type=int, default=1600)
+    parser.add_argument("--no-calibration", action="store_true", help="ignore the dataset's camera.txt (both runs)")
+    parser.add_argument("--segmenter", default="deeplabv3-ade20k",
+                        help="our Segment stage's model (ConstrainedMatch needs labels); 'gt' takes labels/")
+    parser.add_argument("--feature-type", default="sift", choices=["sift", "orb"])
+    parser.add_argument("--baseline", action="store_true", help="map our unconstrained matches (--semantic false)")
+    parser.add_argument("--no-cores", action="store_true",
+                        help="skip timing the constrained-only matching core (ConstrainedMatch also matches unconstrained)")
+    parser.add_argument("--keep", default="", help="keep the work folder here instead of a temporary one")
+    parser.add_argument("--json", default="", help="also write the figures to this JSON file")
+    args = parser.parse_args(argv)
+
+    from data.dataset import Dataset
+    from tasks.ingest import IngestedImages
+    source = Path(args.dataset).expanduser().resolve()
+    if not (source / "images").is_dir():
+        raise SystemExit(f"{source} has no images/ folder: pass --dataset PATH")
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_sparse_"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        calibration = not args.no_calibration and (source / "camera.txt").is_file()
+        dataset = link_dataset(source, work / "data" / source.name, calibration)
+        truth = Dataset(dataset).gt_cameras()
+
+        ours = run_ours(dataset, work / "ours", args)
+        images = IngestedImages(ours["dirs"]["ingest"])
+        intrinsics = None
+        if calibration:
+            w, h = images.size(images.names[0])
+            intrinsics = images.intrinsics.scaled(w, h)
+        (work / "plain").mkdir()
+        plain = run_plain(images.dir / "images", work / "plain", intrinsics, len(images.names))
+        constrained_only = None if args.no_cores else time_constrained_only(ours["dirs"], work)
+
+        o, p = ours["seconds"], plain["seconds"]
+        ours_sparse = o["features"] + o["match"] + o["sfm"]
+        plain_total = p["extract"] + p["match"] + p["map"]
+        e_ours, e_plain = errors(ours["cameras"], truth), errors(plain["cameras"], truth)
+        n = len(images.names)
+        print()
+        print(f"# bench_sparse: {source.name}, {n} images at {args.max_image_size} px, "
+              f"{'camera.txt held fixed' if calibration else 'no calibration'}, ours: {args.feature_type}, "
+              f"{'baseline (unconstrained)' if args.baseline else 'semantic (label-constrained)'} matches, "
+              f"segmenter {args.segmenter}")
+        print()
+        print("| step | ours (s) | plain pycolmap (s) | ours / plain |")
+        print("|---|---|---|---|")
+        print(f"| features / extract | {o['features']:.1f} | {p['extract']:.1f} | {o['features'] / p['extract']:.2f} |")
+        print(f"| matching + verification | {o['match']:.1f} | {p['match']:.1f} | {o['match'] / p['match']:.2f} |")
+        print(f"| mapping | {o['sfm']:.1f} | {p['map']:.1f} | {o['sfm'] / p['map']:.2f} |")
+        print(f"| **sparse total** | **{ours_sparse:.1f}** | **{plain_total:.1f}** | **{ours_sparse / plain_total:.2f}** |")
+        if constrained_only is not None:
+            lean = o["features"] + constrained_only + o["sfm"]
+            print(f"| (ours, cores) matching, constrained pass only | {constrained_only:.1f} | {p['match']:.1f} | "
+                  f"{constrained_only / p['match']:.2f} |")
+            print(f"| (ours) sparse total with the constrained pass only | {lean:.1f} | {plain_total:.1f} | "
+                  f"{lean / plain_total:.2f} |")
+        print(f"| (ours only) ingest | {o['ingest']:.1f} | - | - |")
+        print(f"| (ours only) segment | {o['segment']:.1f} | - | - |")
+        print(f"| (ours) luigi.build wall, all of it | {ours['wall']:.1f} | {plain_total:.1f} | {ours['wall'] / plain_total:.2f} |")
+        print()
+        print("| accuracy vs gt/sparse | ours | plain pycolmap |")
+        print("|---|---|---|")
+        print(f"| registered | {e_ours['registered']}/{n} | {e_plain['registered']}/{n} |")
+        for key, label, spec, scale in (("rotation_error_deg_median", "rotation error median (deg)", ".4f", 1),
+                                        ("rotation_error_deg_max", "rotation error max (deg)", ".4f", 1),
+                                        ("position_error_median", "position error median (mm)", ".2f", 1000),
+                                        ("position_error_max", "position error max (mm)", ".2f", 1000)):
+            a, b = e_ours.get(key), e_plain.get(key)
+            print(f"| {label} | {fmt(a * scale if a is not None else None, spec)} | "
+                  f"{fmt(b * scale if b is not None else None, spec)} |")
+        m = ours["matching"]
+        print()
+        print(f"ours: good matches unconstrained {m['good_matches_unconstrained']}, constrained "
+              f"{m['good_matches_constrained']} ({fmt(m.get('good_matches_change_pct'), '+.1f')} %), inlier ratio "
+              f"{fmt(m['inlier_ratio_unconstrained'], '.3f')} -> {fmt(m['inlier_ratio_constrained'], '.3f')}")
+        print(f"plain: {plain['points3d']} points, mean reprojection error {fmt(plain['reprojection'], '.3f')} px")
+        print(f"ratio ours/plain (sparse steps) = {ours_sparse / plain_total:.2f} (target <= 1.5)")
+        if args.json:
+            Path(args.json).write_text(json.dumps({
+                "dataset": source.name, "calibration": calibration, "images": n,
+                "ours_seconds": o, "plain_seconds": p, "ours_sparse_s": ours_sparse, "plain_s": plain_total,
+                "ratio": ours_sparse / plain_total, "constrained_only_match_s": constrained_only, "ours_errors": e_ours, "plain_errors": e_plain,
+                "matching": m}, indent=2, default=str))
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
