@@ -488,7 +488,8 @@ def segment_images(images: IngestedImages, dataset: Dataset, segmenter: str, out
     if segmenter == GT_SEGMENTER:
         if not dataset.has_labels:
             raise InputError(f"--segmenter gt needs ground-truth label maps in {dataset.labels_dir}; "
-                             "that folder does not exist: pass a model as --segmenter instead")
+                             "that folder does not exist: pass a model instead, e.g. --segmenter facade-deeplab "
+                             "(shipped in models/)")
         model = None
     else:
         model = OnnxSegmenter(ModelConfig.load(segmenter))

@@ -41,7 +41,7 @@ def stage_dirs(run_dir: Path) -> dict[str, list[str]]:
 def first_run(tmp_path_factory, small_scene_config):
     from workflow import FullPipeline
     output = tmp_path_factory.mktemp("output")
-    task = FullPipeline(output=str(output), max_image_size=480)
+    task = FullPipeline(output=str(output), max_image_size=480, segmenter="gt")
     assert run(task), "FullPipeline failed on the built-in scene"
     return output, task
 
@@ -76,9 +76,9 @@ def test_rerun_is_cached_and_changed_mask_reruns_only_downstream(first_run):
     run_dir = output / "synthetic"
     before = stage_dirs(run_dir)
     assert all(len(v) == 1 for v in before.values())
-    assert FullPipeline(output=str(output), max_image_size=480).complete()
+    assert FullPipeline(output=str(output), max_image_size=480, segmenter="gt").complete()
 
-    assert run(FullPipeline(output=str(output), max_image_size=480, mask_classes=["sky", "obstacle"]))
+    assert run(FullPipeline(output=str(output), max_image_size=480, segmenter="gt", mask_classes=["sky", "obstacle"]))
     after = stage_dirs(run_dir)
     for stage in STAGES:
         expected = 2 if stage in ("mask", "mvs", "transfer", "evaluate") else 1
@@ -120,7 +120,7 @@ def test_evaluate_segmentation_entry_scores_a_segmenter(first_run):
     from workflow import EvaluateSegmentation
     output, _ = first_run
     dataset = next((output / "builtin").glob("*/synthetic"))
-    task = EvaluateSegmentation(dataset=str(dataset), output=str(output), max_image_size=480)
+    task = EvaluateSegmentation(dataset=str(dataset), output=str(output), max_image_size=480, segmenter="gt")
     assert run(task) and task.complete()
     report = read_json(output / "synthetic" / "segmentation_report.json")
     assert report["segmentation"]["accuracy"] == pytest.approx(1.0)

@@ -1,0 +1,433 @@
+"""Train the project's own facade segmenter (`models/facade-deeplab`) from scratch on the CPU, and
+export it to ONNX.
+
+    python -m tasks.train_segmenter train --out runs/facade [--minutes 40] [--resume]
+    python -m tasks.train_segmenter export --checkpoint runs/facade/best.pt --out models/facade-deeplab.onnx
+
+The network is a compact DeepLab-v3+-style model: a ResNet-like encoder of basic residual blocks
+(output stride 16, the last stage atrous with dilation 2), an ASPP head (1x1, three atrous 3x3
+and image pooling) and a v3+ decoder that merges a stride-4 skip. Its input is NCHW float32 RGB
+normalised as (rgb / 255 - mean) / std (MEAN, STD below); its output is NCHW logits of our 8
+classes (data.classes; class 0 "unlabeled" is never a training target), at the input's size.
+
+Data: LabelMeFacade (`../shared/segmentation/labelmefacade`, colour codes mapped by
+data.labelmefacade) and renders of the built-in synthetic scene with seeds other than 0
+(`--synthetic DIR ...`, dataset folders written by `python -m data.synthetic`).
+Split (fixed): validation = VAL_COUNT images of train.txt chosen with the seed; training = the
+rest of train.txt plus the test.txt images for which `data.labelmefacade.heldout` is false;
+the held-out test.txt images are never read here.
+
+torch is imported only in this module (a training extra: `pip install .[train]`); the pipeline
+runs the exported ONNX model with onnxruntime.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from data.classes import CLASS_NAMES, NUM_CLASSES, SCORED_CLASSES, UNLABELED
+from data.io import read_label_map, read_rgb
+from data import labelmefacade as lmf
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_LMF = REPO_ROOT.parent / "shared" / "segmentation" / "labelmefacade"
+MEAN = (0.485, 0.456, 0.406)
+STD = (0.229, 0.224, 0.225)
+WORK_SIDE = 512       # images are kept (and inferred) with their longest side at this size
+VAL_COUNT = 20        # validation images taken from train.txt
+SIZE_DIVISOR = 16
+
+
+# ---------------------------------------------------------------------------------------------
+# Data (numpy only)
+# ---------------------------------------------------------------------------------------------
+def _fit_long_side(image: np.ndarray, labels: np.ndarray, side: int = WORK_SIDE):
+    h, w = labels.shape
+    s = side / max(h, w)
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    image = cv2.resize(image, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+    labels = cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST)
+    return image, labels
+
+
+def split_labelmefacade(src: Path, seed: int = 0) -> tuple[list[str], list[str]]:
+    """(train stems, validation stems); the held-out part of test.txt is in neither."""
+    train_list = lmf.read_split(src, "train.txt")
+    test_list = lmf.read_split(src, "test.txt")
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(train_list))
+    val = sorted(train_list[i] for i in order[:VAL_COUNT])
+    train = sorted(train_list[i] for i in order[VAL_COUNT:]) + sorted(s for s in test_list if not lmf.heldout(s))
+    return train, val
+
+
+def load_labelmefacade(src: Path, stems: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
+    out = []
+    for stem in stems:
+        rgb = read_rgb(lmf._image_path(src, stem))
+        ids = lmf.read_labels(Path(src) / "labels" / f"{stem}.png")
+        out.append(_fit_long_side(rgb, ids))
+    return out
+
+
+def load_dataset_folder(folder: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A contract dataset folder (images/, labels/ with class ids), e.g. a synthetic render."""
+    folder = Path(folder)
+    out = []
+    for image in sorted((folder / "images").iterdir()):
+        label = folder / "labels" / f"{image.stem}.png"
+        if label.is_file():
+            out.append(_fit_long_side(read_rgb(image), read_label_map(label)))
+    if not out:
+        raise SystemExit(f"no images with labels in {folder}")
+    return out
+
+
+def augment(image: np.ndarray, labels: np.ndarray, crop: int, rng: np.random.Generator):
+    """Random scale (0.5-1.5 of the working size), crop (padded with void), flip, colour jitter."""
+    s = float(np.exp(rng.uniform(np.log(0.5), np.log(1.5))))
+    h, w = labels.shape
+    size = (max(8, round(w * s)), max(8, round(h * s)))
+    image = cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
+    labels = cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST)
+    h, w = labels.shape
+    ph, pw = max(0, crop - h), max(0, crop - w)
+    if ph or pw:
+        mean_rgb = tuple(int(255 * m) for m in MEAN)
+        image = cv2.copyMakeBorder(image, 0, ph, 0, pw, cv2.BORDER_CONSTANT, value=mean_rgb)
+        labels = cv2.copyMakeBorder(labels, 0, ph, 0, pw, cv2.BORDER_CONSTANT, value=UNLABELED)
+        h, w = labels.shape
+    y, x = int(rng.integers(0, h - crop + 1)), int(rng.integers(0, w - crop + 1))
+    image, labels = image[y:y + crop, x:x + crop], labels[y:y + crop, x:x + crop]
+    if rng.random() < 0.5:
+        image, labels = image[:, ::-1], labels[:, ::-1]
+    img = image.astype(np.float32) / 255.0
+    img = img * rng.uniform(0.7, 1.3) + rng.uniform(-0.1, 0.1)              # brightness, offset
+    grey = img.mean(axis=2, keepdims=True)
+    img = grey + (img - grey) * rng.uniform(0.6, 1.4)                         # saturation
+    img = img * rng.uniform(0.9, 1.1, size=3).astype(np.float32)              # colour balance
+    img = np.clip(img, 0.0, 1.0)
+    img = (img - np.asarray(MEAN, np.float32)) / np.asarray(STD, np.float32)
+    return np.ascontiguousarray(img.transpose(2, 0, 1)), np.ascontiguousarray(labels)
+
+
+def normalise(rgb: np.ndarray) -> np.ndarray:
+    """(3, h, w) float32 model input from an RGB uint8 image."""
+    img = (rgb.astype(np.float32) / 255.0 - np.asarray(MEAN, np.float32)) / np.asarray(STD, np.float32)
+    return np.ascontiguousarray(img.transpose(2, 0, 1))
+
+
+def pad_to(x: np.ndarray, divisor: int = SIZE_DIVISOR) -> np.ndarray:
+    c, h, w = x.shape
+    H, W = -(-h // divisor) * divisor, -(-w // divisor) * divisor
+    out = np.zeros((c, H, W), np.float32)
+    out[:, :h, :w] = x
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The network
+# ---------------------------------------------------------------------------------------------
+def build_model(num_classes: int = NUM_CLASSES, width: tuple[int, ...] = (32, 48, 96, 160, 192)):
+    """The compact DeepLab-v3+-style network (torch.nn.Module)."""
+    import torch
+    from torch import nn
+    import torch.nn.functional as F
+
+    def conv_bn(cin, cout, k=3, stride=1, dilation=1):
+        pad = dilation * (k // 2)
+        return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False),
+                             nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+    class BasicBlock(nn.Module):
+        def __init__(self, cin, cout, stride=1, dilation=1):
+            super().__init__()
+            self.conv1 = nn.Conv2d(cin, cout, 3, stride, dilation, dilation=dilation, bias=False)
+            self.bn1 = nn.BatchNorm2d(cout)
+            self.conv2 = nn.Conv2d(cout, cout, 3, 1, dilation, dilation=dilation, bias=False)
+            self.bn2 = nn.BatchNorm2d(cout)
+            self.short = None
+            if stride != 1 or cin != cout:
+                self.short = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+        def forward(self, x):
+            y = F.relu(self.bn1(self.conv1(x)), inplace=True)
+            y = self.bn2(self.conv2(y))
+            return F.relu(y + (x if self.short is None else self.short(x)), inplace=True)
+
+    class ASPP(nn.Module):
+        def __init__(self, cin, cout, rates=(2, 4, 6)):
+            super().__init__()
+            self.branches = nn.ModuleList([conv_bn(cin, cout, 1)] + [conv_bn(cin, cout, 3, dilation=r) for r in rates])
+            self.pool = nn.Sequential(nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+            self.project = nn.Sequential(conv_bn(cout * (len(rates) + 2), cout, 1), nn.Dropout(0.1))
+
+        def forward(self, x):
+            feats = [b(x) for b in self.branches]
+            pooled = self.pool(x.mean(dim=(2, 3), keepdim=True))
+            feats.append(pooled.expand(-1, -1, x.shape[2], x.shape[3]))
+            return self.project(torch.cat(feats, dim=1))
+
+    class FacadeDeepLab(nn.Module):
+        def __init__(self):
+            super().__init__()
+            c0, c1, c2, c3, c4 = width
+            self.stem = nn.Sequential(conv_bn(3, c0, 3, 2), conv_bn(c0, c0))            # /2
+            self.layer1 = nn.Sequential(BasicBlock(c0, c1, 2), BasicBlock(c1, c1))       # /4
+            self.layer2 = nn.Sequential(BasicBlock(c1, c2, 2), BasicBlock(c2, c2))       # /8
+            self.layer3 = nn.Sequential(BasicBlock(c2, c3, 2), BasicBlock(c3, c3))       # /16
+            self.layer4 = nn.Sequential(BasicBlock(c3, c4, 1, 2), BasicBlock(c4, c4, 1, 2))  # /16 atrous
+            self.aspp = ASPP(c4, 128)
+            self.skip = conv_bn(c1, 32, 1)
+            self.decoder = nn.Sequential(conv_bn(128 + 32, 96), conv_bn(96, 96))
+            self.classifier = nn.Conv2d(96, num_classes, 1)
+
+        def forward(self, x):
+            size = x.shape[2:]
+            s4 = self.layer1(self.stem(x))
+            y = self.aspp(self.layer4(self.layer3(self.layer2(s4))))
+            y = F.interpolate(y, size=s4.shape[2:], mode="bilinear", align_corners=False)
+            y = self.decoder(torch.cat([y, self.skip(s4)], dim=1))
+            y = self.classifier(y)
+            return F.interpolate(y, size=size, mode="bilinear", align_corners=False)
+
+    return FacadeDeepLab()
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation helpers
+# ---------------------------------------------------------------------------------------------
+def predict_numpy(model, rgb: np.ndarray) -> np.ndarray:
+    """(h, w) uint8 labels of our classes for an image already at the working size (torch)."""
+    import torch
+    x = pad_to(normalise(rgb))
+    with torch.no_grad():
+        logits = model(torch.from_numpy(x)[None].contiguous(memory_format=torch.channels_last)).float()
+    return logits[0, :, :rgb.shape[0], :rgb.shape[1]].argmax(0).numpy().astype(np.uint8)
+
+
+def evaluate(model, samples) -> dict:
+    from tasks.evaluate_segmentation import confusion_matrix, segmentation_scores
+    model.eval()
+    confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    for rgb, labels in samples:
+        confusion += confusion_matrix(predict_numpy(model, rgb), labels)
+    model.train()
+    return segmentation_scores(confusion)
+
+
+def class_weights(samples, power: float = 0.5, clip: float = 5.0) -> np.ndarray:
+    """Per-class loss weights ~ frequency^-power over the scored classes (mean 1, clipped)."""
+    counts = np.zeros(NUM_CLASSES, np.float64)
+    for _, labels in samples:
+        counts += np.bincount(labels.ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES]
+    freq = counts[1:] / counts[1:].sum()
+    w = np.where(freq > 0, np.maximum(freq, 1e-4) ** -power, 0.0)
+    w = w / w[w > 0].mean()
+    w = np.minimum(w, clip)
+    return np.concatenate([[0.0], w]).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------
+def train(args) -> int:
+    import torch
+    import torch.nn.functional as F
+
+    torch.manual_seed(args.seed)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = open(out / "train.log", "a", buffering=1)
+
+    def say(msg):
+        line = f"{time.strftime('%H:%M:%S')} {msg}"
+        print(line, flush=True)
+        log.write(line + "\n")
+
+    t0 = time.perf_counter()
+    train_stems, val_stems = split_labelmefacade(args.data, args.seed)
+    (out / "split.json").write_text(json.dumps({"train": train_stems, "validation": val_stems}, indent=1))
+    facade = load_labelmefacade(args.data, train_stems)
+    val = load_labelmefacade(args.data, val_stems)
+    synthetic = [s for folder in args.synthetic for s in load_dataset_folder(folder)]
+    say(f"data: {len(facade)} LabelMeFacade train, {len(val)} validation, {len(synthetic)} synthetic "
+        f"({time.perf_counter() - t0:.0f} s to load)")
+    weights = class_weights(facade + synthetic, power=args.weight_power)
+    say("class weights: " + ", ".join(f"{CLASS_NAMES[c]} {weights[c]:.2f}" for c in SCORED_CLASSES))
+
+    model = build_model().to(memory_format=torch.channels_last)
+    n_params = sum(p.numel() for p in model.parameters())
+    say(f"model: {n_params / 1e6:.2f} M parameters")
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    state = {"step": 0, "elapsed": 0.0, "best_f1": -1.0, "history": []}
+    last = out / "last.pt"
+    if args.resume and last.is_file():
+        ck = torch.load(last, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        state = ck["state"]
+        say(f"resumed from {last} at step {state['step']} ({state['elapsed'] / 60:.1f} min trained)")
+    rng = np.random.default_rng([args.seed, state["step"]])
+    weight_t = torch.from_numpy(weights)
+    budget = args.minutes * 60.0
+
+    def save(path, scores=None):
+        tmp = path.with_suffix(".tmp")
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "state": state,
+                    "scores": scores, "args": {k: str(v) for k, v in vars(args).items()}}, tmp)
+        os.replace(tmp, path)
+
+    def lr_at(progress):
+        warm = 0.03
+        if progress < warm:
+            return args.lr * (0.1 + 0.9 * progress / warm)
+        return args.lr * max(0.0, 1.0 - (progress - warm) / (1 - warm)) ** 0.9 + 1e-5
+
+    model.train()
+    tick, losses, last_val = time.perf_counter(), [], time.perf_counter()
+    while True:
+        progress = max(state["elapsed"] / budget, state["step"] / args.max_steps if args.max_steps else 0.0)
+        if progress >= 1.0:
+            break
+        for g in opt.param_groups:
+            g["lr"] = lr_at(progress)
+        xs, ys = [], []
+        for _ in range(args.batch):
+            pool = synthetic if synthetic and rng.random() < args.synthetic_share else facade
+            im, lb = pool[int(rng.integers(len(pool)))]
+            x, y = augment(im, lb, args.crop, rng)
+            xs.append(x)
+            ys.append(y)
+        x = torch.from_numpy(np.stack(xs)).contiguous(memory_format=torch.channels_last)
+        y = torch.from_numpy(np.stack(ys).astype(np.int64))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            logits = model(x)
+        loss = F.cross_entropy(logits.float(), y, weight=weight_t, ignore_index=UNLABELED)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        now = time.perf_counter()
+        state["elapsed"] += now - tick
+        tick = now
+        state["step"] += 1
+        losses.append(loss.item())
+        if state["step"] % args.log_every == 0:
+            say(f"step {state['step']} loss {np.mean(losses[-args.log_every:]):.4f} lr {lr_at(progress):.2e} "
+                f"{state['elapsed'] / 60:.1f}/{args.minutes:.0f} min")
+        if now - last_val >= args.val_minutes * 60 or progress >= 1.0:
+            scores = evaluate(model, val)
+            pc = scores["per_class"]
+            state["history"].append({"step": state["step"], "minutes": state["elapsed"] / 60,
+                                     "loss": float(np.mean(losses[-50:])), "accuracy": scores["accuracy"],
+                                     "f1": scores["f1"], "window_f1": pc["window"]["f1"]})
+            say(f"validation step {state['step']}: pixel accuracy {scores['accuracy']:.4f} macro F1 "
+                f"{scores['f1']:.4f} | " + " ".join(f"{n} {v['f1']:.2f}" for n, v in pc.items() if v["f1"] is not None))
+            if scores["f1"] > state["best_f1"]:
+                state["best_f1"] = scores["f1"]
+                save(out / "best.pt", scores)
+                say(f"new best macro F1 {scores['f1']:.4f}: {out / 'best.pt'}")
+            save(last, scores)
+            last_val = tick = time.perf_counter()  # validation time is not training time
+    scores = evaluate(model, val)
+    if scores["f1"] > state["best_f1"]:
+        state["best_f1"] = scores["f1"]
+        save(out / "best.pt", scores)
+    save(last, scores)
+    say(f"done: {state['step']} steps, {state['elapsed'] / 60:.1f} min training, final validation "
+        f"accuracy {scores['accuracy']:.4f} macro F1 {scores['f1']:.4f}, best F1 {state['best_f1']:.4f}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Export
+# ---------------------------------------------------------------------------------------------
+def load_checkpoint(path: Path):
+    import torch
+    model = build_model()
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, ck
+
+
+def export(args) -> int:
+    import torch
+    import onnxruntime as ort
+
+    model, ck = load_checkpoint(args.checkpoint)
+    model = model.float().eval()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dummy = torch.zeros(1, 3, 512, 512)
+    torch.onnx.export(model, (dummy,), str(out), input_names=["image"], output_names=["logits"],
+                      opset_version=args.opset, dynamo=False,
+                      dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},
+                                    "logits": {0: "batch", 2: "height", 3: "width"}})
+    size_mb = out.stat().st_size / 1e6
+    print(f"wrote {out} ({size_mb:.1f} MB, opset {args.opset}) from {args.checkpoint} "
+          f"(step {ck['state']['step']}, validation F1 {ck['state']['best_f1']:.4f})")
+    # Check against torch on real images (working size, padded to the size divisor).
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    src = Path(args.data)
+    _, val_stems = split_labelmefacade(src, 0)
+    stems = (val_stems + lmf.read_split(src, "train.txt"))[:args.check_images]
+    agree = total = 0
+    for stem in stems:
+        rgb = read_rgb(lmf._image_path(src, stem))
+        rgb, _ = _fit_long_side(rgb, np.zeros(rgb.shape[:2], np.uint8))
+        x = pad_to(normalise(rgb))[None]
+        with torch.no_grad():
+            ref = model(torch.from_numpy(x)).numpy()
+        got = session.run(["logits"], {"image": x})[0]
+        agree += int((ref.argmax(1) == got.argmax(1)).sum())
+        total += ref.shape[2] * ref.shape[3]
+    share = agree / total
+    print(f"ONNX vs torch argmax agreement on {len(stems)} real images: {share * 100:.4f} % of {total} pixels")
+    return 0 if share >= 0.999 else 1
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tasks.train_segmenter",
+                                     description="Train the facade DeepLab segmenter on the CPU; export it to ONNX.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train (or --resume) a model; checkpoints last.pt and best.pt in --out")
+    t.add_argument("--data", type=Path, default=DEFAULT_LMF, help="LabelMeFacade folder (default ../shared/...)")
+    t.add_argument("--synthetic", type=Path, nargs="*", default=[],
+                   help="synthetic dataset folders (python -m data.synthetic DIR --seed N, N != 0)")
+    t.add_argument("--out", type=Path, required=True, help="run folder (train.log, split.json, *.pt)")
+    t.add_argument("--minutes", type=float, default=40.0, help="training-time budget (LR schedule ends there)")
+    t.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: time only)")
+    t.add_argument("--batch", type=int, default=8)
+    t.add_argument("--crop", type=int, default=320)
+    t.add_argument("--lr", type=float, default=2e-3)
+    t.add_argument("--weight-decay", type=float, default=1e-4)
+    t.add_argument("--weight-power", type=float, default=0.5, help="class weight = frequency^-power")
+    t.add_argument("--synthetic-share", type=float, default=0.12, help="share of samples from synthetic")
+    t.add_argument("--val-minutes", type=float, default=4.0, help="validate and checkpoint this often")
+    t.add_argument("--log-every", type=int, default=20)
+    t.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--no-bf16", dest="bf16", action="store_false", help="train in fp32")
+    t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    e = sub.add_parser("export", help="export a checkpoint to ONNX and check it against torch")
+    e.add_argument("--checkpoint", type=Path, required=True)
+    e.add_argument("--out", type=Path, default=REPO_ROOT / "models" / "facade-deeplab.onnx")
+    e.add_argument("--opset", type=int, default=17)
+    e.add_argument("--data", type=Path, default=DEFAULT_LMF, help="real images for the check")
+    e.add_argument("--check-images", type=int, default=20)
+    args = parser.parse_args(argv)
+    return train(args) if args.command == "train" else export(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

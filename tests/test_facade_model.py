@@ -1,0 +1,109 @@
+"""The LabelMeFacade converter, the training network (only where torch is installed) and the shipped
+`facade-deeplab` ONNX model (runs with onnxruntime only)."""
+from __future__ import annotations
+
+import importlib.util
+
+import cv2
+import numpy as np
+import pytest
+
+from data import labelmefacade as lmf
+from data.classes import CLASS_ID, NUM_CLASSES, UNLABELED
+from data.io import read_label_map
+from tasks.segment import MODELS_DIR, ModelConfig, OnnxSegmenter
+
+HAVE_TORCH = importlib.util.find_spec("torch") is not None
+
+
+def _write_rgb_png(path, rgb):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]))
+
+
+@pytest.fixture()
+def tiny_labelmefacade(tmp_path):
+    """Two 4x6 photos with colour-coded labels (one row per upstream class, plus an odd colour)."""
+    src = tmp_path / "lmf"
+    colours = [(0, 0, 0), (128, 0, 0), (128, 0, 128), (128, 128, 0), (128, 128, 128), (128, 64, 0),
+               (0, 128, 128), (0, 128, 0), (0, 0, 128), (12, 34, 56)]
+    label = np.zeros((len(colours), 6, 3), np.uint8)
+    for i, c in enumerate(colours):
+        label[i] = c
+    for stem in ("a", "b"):
+        _write_rgb_png(src / "labels" / f"{stem}.png", label)
+        photo = np.full((len(colours), 6, 3), 100, np.uint8)
+        (src / "images").mkdir(parents=True, exist_ok=True)
+        assert cv2.imwrite(str(src / "images" / f"{stem}.jpg"), photo)
+    (src / "train.txt").write_text("images/a.jpg\n")
+    (src / "test.txt").write_text("images/b.jpg\n")
+    expected = np.array([UNLABELED, CLASS_ID["building"], CLASS_ID["obstacle"], CLASS_ID["door"],
+                         CLASS_ID["ground"], CLASS_ID["ground"], CLASS_ID["sky"], CLASS_ID["vegetation"],
+                         CLASS_ID["window"], UNLABELED], np.uint8)
+    return src, np.repeat(expected[:, None], 6, axis=1)
+
+
+def test_colour_to_ids_maps_every_upstream_colour(tiny_labelmefacade):
+    src, expected = tiny_labelmefacade
+    np.testing.assert_array_equal(lmf.read_labels(src / "labels" / "a.png"), expected)
+
+
+def test_converter_writes_a_dataset_folder(tiny_labelmefacade, tmp_path):
+    src, expected = tiny_labelmefacade
+    out = tmp_path / "out"
+    assert lmf.main([str(src), str(out), "--split", "test.txt"]) == 0
+    assert sorted(p.name for p in (out / "images").iterdir()) == ["b.jpg"]
+    labels = read_label_map(out / "labels" / "b.png")
+    np.testing.assert_array_equal(labels, expected)
+    assert (out / "images" / "b.jpg").read_bytes() == (src / "images" / "b.jpg").read_bytes()
+    # without a split: every image
+    assert sorted(lmf.convert(src, tmp_path / "all")) == ["a", "b"]
+
+
+def test_converter_reports_a_missing_split(tiny_labelmefacade, tmp_path):
+    src, _ = tiny_labelmefacade
+    assert lmf.main([str(src), str(tmp_path / "x"), "--split", "nope.txt"]) == 2
+
+
+def test_heldout_split_is_fixed():
+    assert lmf.heldout("static_street_outdoor_palma_mallorca_spain__IMG_0798") in (True, False)
+    stems = [f"img{i}" for i in range(2000)]
+    share = np.mean([lmf.heldout(s) for s in stems])
+    assert 0.17 < share < 0.27
+    assert [lmf.heldout(s) for s in stems] == [lmf.heldout(s) for s in stems]
+
+
+def test_heldout_part_of_labelmefacade_is_not_trained_on(shared_dir):
+    from tasks.train_segmenter import split_labelmefacade  # numpy-only at import time
+    src = shared_dir / "segmentation" / "labelmefacade"
+    train, val = split_labelmefacade(src)
+    held = {s for s in lmf.read_split(src, "test.txt") if lmf.heldout(s)}
+    assert len(held) > 100
+    assert not held & set(train) and not held & set(val) and not set(train) & set(val)
+
+
+@pytest.mark.skipif(not HAVE_TORCH, reason="torch is a training extra (pip install .[train])")
+def test_network_forward_shape():
+    import torch
+    from tasks.train_segmenter import build_model
+    model = build_model().eval()
+    n_params = sum(p.numel() for p in model.parameters())
+    assert 2e6 < n_params < 4.5e6
+    with torch.no_grad():
+        out = model(torch.zeros(2, 3, 96, 128))
+    assert tuple(out.shape) == (2, NUM_CLASSES, 96, 128)
+
+
+def test_shipped_model_predicts_labels():
+    if not (MODELS_DIR / "facade-deeplab.onnx").is_file():
+        pytest.skip("models/facade-deeplab.onnx is not exported yet")
+    config = ModelConfig.load("facade-deeplab")
+    assert config.num_classes == NUM_CLASSES
+    segmenter = OnnxSegmenter(config, threads=1)
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (120, 200, 3), dtype=np.uint8)
+    image[:40] = (135, 180, 230)  # a sky-coloured band
+    labels, confidence = segmenter.predict(image)
+    assert labels.shape == (120, 200) and labels.dtype == np.uint8
+    assert confidence.shape == (120, 200) and 0.0 <= confidence.min() <= confidence.max() <= 1.0
+    assert labels.max() < NUM_CLASSES
