@@ -1,8 +1,10 @@
 """Fixtures shared by every test module."""
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
+import luigi
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -21,3 +23,24 @@ def shared_dir() -> Path:
     if not path.is_dir():
         pytest.skip(f"{path} is absent (shared data sits beside the project in development and CI)")
     return path
+
+
+@contextlib.contextmanager
+def _builtin_scene_size(views: int, width: int, height: int):
+    config = luigi.configuration.get_config()
+    saved = {key: config.get("BuiltinScene", key, None) for key in ("views", "width", "height")}
+    for key, value in (("views", views), ("width", width), ("height", height)):
+        config.set("BuiltinScene", key, str(value))
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is not None:
+                config.set("BuiltinScene", key, value)
+
+
+@pytest.fixture(scope="session")
+def builtin_scene_size():
+    """A context manager that renders the built-in scene at a test size while it is open, set the
+    way luigi.cfg would set it: `with builtin_scene_size(views, width, height): ...`."""
+    return _builtin_scene_size

@@ -71,16 +71,9 @@ def test_near_sky_border_counts_a_point_once_over_views():
 
 
 @pytest.fixture(scope="module")
-def tiny_scene_config():
-    """The built-in scene at a tiny size, set the way luigi.cfg would set it."""
-    config = luigi.configuration.get_config()
-    saved = {key: config.get("BuiltinScene", key, None) for key in ("views", "width", "height")}
-    for key, value in (("views", "6"), ("width", "320"), ("height", "240")):
-        config.set("BuiltinScene", key, value)
-    yield
-    for key, value in saved.items():
-        if value is not None:
-            config.set("BuiltinScene", key, value)
+def tiny_scene_config(builtin_scene_size):
+    with builtin_scene_size(6, 320, 240):
+        yield
 
 
 def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_path, tiny_scene_config):

@@ -17,16 +17,9 @@ STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "trans
 
 
 @pytest.fixture(scope="module")
-def small_scene_config():
-    """The built-in scene at a test size, set the way luigi.cfg would set it."""
-    config = luigi.configuration.get_config()
-    saved = {key: config.get("BuiltinScene", key, None) for key in ("views", "width", "height")}
-    for key, value in (("views", "8"), ("width", "480"), ("height", "360")):
-        config.set("BuiltinScene", key, value)
-    yield
-    for key, value in saved.items():
-        if value is not None:
-            config.set("BuiltinScene", key, value)
+def small_scene_config(builtin_scene_size):
+    with builtin_scene_size(8, 480, 360):
+        yield
 
 
 def run(task) -> bool:
