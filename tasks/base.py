@@ -19,7 +19,7 @@ from pathlib import Path
 import luigi
 
 from data.dataset import Dataset
-from data.io import write_json
+from data.io import read_json, write_json
 
 log = logging.getLogger("semantic_photogrammetry")
 
@@ -135,6 +135,37 @@ def output_parameter() -> luigi.Parameter:
     return shared_parameter(luigi.Parameter, "output", "output", description="output folder")
 
 
+class PublishingEntry(luigi.Task):
+    """An entry task around one stage: it publishes an index file (`index_name`) of that stage's
+    results at OUTPUT/<dataset name>/, and is complete when the index there carries the stage's
+    current config id. Subclasses set `stage_class` and `index_name`, decorate themselves with
+    `entry_task` and `inherits(stage_class)`, and implement `publish(stage_dir, destination)`."""
+
+    stage_class: type = Stage
+    index_name: str = ""
+
+    output = output_parameter()
+
+    def stage_task(self) -> Stage:
+        return self.clone(self.stage_class, output_root=self.output)
+
+    def requires(self):
+        return self.stage_task()
+
+    def index_path(self) -> Path:
+        return self.stage_task().run_dir() / self.index_name
+
+    def complete(self) -> bool:
+        path = self.index_path()
+        return path.is_file() and read_json(path).get("config_id") == self.stage_task().config_id()
+
+    def run(self):
+        self.publish(Path(self.stage_task().output().path), self.index_path())
+
+    def publish(self, stage_dir: Path, destination: Path) -> None:
+        raise NotImplementedError
+
+
 def quiet_colmap() -> None:
     """COLMAP logs every bundle adjustment at INFO; our stages log their own progress, so keep
     COLMAP to warnings and errors."""
@@ -144,4 +175,4 @@ def quiet_colmap() -> None:
 
 def stage_record(stage_dir: Path) -> dict:
     """The stage.json that Stage.run wrote: parameters, seconds and summary."""
-    return json.loads((Path(stage_dir) / "stage.json").read_text())
+    return read_json(Path(stage_dir) / "stage.json")

@@ -35,7 +35,7 @@ from data.cameras import CameraSet
 from data.classes import CLASS_ID
 from data.io import read_json, read_table, write_json, write_png, write_table
 from data.ply import ply_rgb, ply_xyz, read_ply
-from tasks.base import Stage, entry_task, output_parameter, stage_record
+from tasks.base import PublishingEntry, Stage, entry_task, stage_record
 from tasks.evaluate import (
     Evaluate,
     GroundTruth,
@@ -387,25 +387,12 @@ def publish_comparison(comparison_dir: Path, destination: Path) -> None:
 
 @entry_task
 @inherits(Comparison)
-class CompareSemantics(luigi.Task):
+class CompareSemantics(PublishingEntry):
     """Semantic run and no-semantics baseline (per feature type), compared; publishes
     OUTPUT/<dataset name>/comparison.json beside report.json."""
 
-    output = output_parameter()
+    stage_class = Comparison
+    index_name = "comparison.json"
 
-    def comparison_task(self) -> Comparison:
-        return self.clone(Comparison, output_root=self.output)
-
-    def requires(self):
-        return self.comparison_task()
-
-    def index_path(self) -> Path:
-        return self.comparison_task().run_dir() / "comparison.json"
-
-    def complete(self) -> bool:
-        path = self.index_path()
-        return path.is_file() and read_json(path).get("config_id") == self.comparison_task().config_id()
-
-    def run(self):
-        task = self.comparison_task()
-        publish_comparison(Path(task.output().path), self.index_path())
+    def publish(self, stage_dir: Path, destination: Path) -> None:
+        publish_comparison(stage_dir, destination)

@@ -8,14 +8,13 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import cv2
-import luigi
 import numpy as np
 from luigi.util import inherits
 
 from data.classes import CLASS_NAMES, NUM_CLASSES, SCORED_CLASSES, UNLABELED
 from data.dataset import Dataset
-from data.io import InputError, read_json, write_json, write_png, write_table
-from tasks.base import entry_task, output_parameter
+from data.io import InputError, write_json, write_png, write_table
+from tasks.base import PublishingEntry, entry_task
 from tasks.ingest import IngestedImages
 from tasks.segment import Segment, SegmentedImages
 
@@ -195,39 +194,26 @@ def write_confusion(confusion: np.ndarray, out_dir: Path, title: str = "") -> No
 
 @entry_task
 @inherits(Segment)
-class EvaluateSegmentation(luigi.Task):
+class EvaluateSegmentation(PublishingEntry):
     """Score a segmenter on a dataset with labels/: OUTPUT/<dataset>/segmentation_report.json,
     with the confusion matrix beside it (Parquet and PNG)."""
 
-    output = output_parameter()
+    stage_class = Segment
+    index_name = "segmentation_report.json"
 
-    def segment_task(self) -> Segment:
-        return self.clone(Segment, output_root=self.output)
-
-    def requires(self):
-        return self.segment_task()
-
-    def report_path(self) -> Path:
-        return self.segment_task().run_dir() / "segmentation_report.json"
-
-    def complete(self) -> bool:
-        path = self.report_path()
-        return path.is_file() and read_json(path).get("segment") == Path(self.segment_task().output().path).name
-
-    def run(self):
-        segment = self.segment_task()
+    def publish(self, segment_dir: Path, destination: Path) -> None:
+        segment = self.stage_task()
         dataset = segment.dataset_reader()
-        segment_dir = Path(segment.output().path)
         images = IngestedImages(Path(segment.requires()["ingest"].output().path))
         confusion = score_against_labels(dataset, images, SegmentedImages(segment_dir))
         if confusion is None:
             raise InputError(f"dataset {dataset.root} needs a label map in {dataset.labels_dir} for every "
                              "image to score a segmenter")
         scores_dir = f"scores-{segment_dir.name}"  # one per segmenter: the report is the latest run's
-        write_confusion(confusion, self.report_path().parent / scores_dir, title=f"{self.segmenter} on {dataset.name}")
-        write_json(self.report_path(), {"dataset": dataset.name, "segmenter": self.segmenter,
-                                        "segment": segment_dir.name, "images": len(images.names),
-                                        "segmentation": segmentation_report(confusion),
-                                        "artefacts": {"confusion_png": f"{scores_dir}/confusion.png",
-                                                      "confusion_table": f"{scores_dir}/confusion.parquet",
-                                                      "labels_dir": f"{segment_dir.name}/labels"}})
+        write_confusion(confusion, destination.parent / scores_dir, title=f"{self.segmenter} on {dataset.name}")
+        write_json(destination, {"dataset": dataset.name, "segmenter": self.segmenter,
+                                 "config_id": segment.config_id(), "segment": segment_dir.name,
+                                 "images": len(images.names), "segmentation": segmentation_report(confusion),
+                                 "artefacts": {"confusion_png": f"{scores_dir}/confusion.png",
+                                               "confusion_table": f"{scores_dir}/confusion.parquet",
+                                               "labels_dir": f"{segment_dir.name}/labels"}})

@@ -14,7 +14,7 @@ import pyarrow as pa
 
 from data.dataset import IMAGE_EXTENSIONS
 from data.io import read_json, write_json, write_table
-from tasks.base import entry_task, output_parameter
+from tasks.base import PublishingEntry, entry_task, output_parameter
 from tasks.evaluate import Evaluate, publish_report
 
 log = logging.getLogger("semantic_photogrammetry")
@@ -25,27 +25,14 @@ SUMMARY_SCHEMA = pa.schema([("name", pa.string()), ("status", pa.string()),
 
 @entry_task
 @luigi.util.inherits(Evaluate)
-class FullPipeline(luigi.Task):
+class FullPipeline(PublishingEntry):
     """Every stage for one dataset; publishes OUTPUT/<dataset name>/report.json."""
 
-    output = output_parameter()
+    stage_class = Evaluate
+    index_name = "report.json"
 
-    def evaluate_task(self) -> Evaluate:
-        return self.clone(Evaluate, output_root=self.output)
-
-    def requires(self):
-        return self.evaluate_task()
-
-    def report_path(self) -> Path:
-        return self.evaluate_task().run_dir() / "report.json"
-
-    def complete(self) -> bool:
-        path = self.report_path()
-        return path.is_file() and read_json(path).get("config_id") == self.evaluate_task().config_id()
-
-    def run(self):
-        evaluate = self.evaluate_task()
-        publish_report(Path(evaluate.output().path), self.report_path())
+    def publish(self, stage_dir: Path, destination: Path) -> None:
+        publish_report(stage_dir, destination)
 
 
 class DatasetRun(luigi.Task):
@@ -62,7 +49,7 @@ class DatasetRun(luigi.Task):
         return FullPipeline(dataset=self.dataset, output=self.output_root)
 
     def output(self) -> luigi.LocalTarget:
-        return luigi.LocalTarget(str(self.pipeline_task().report_path().with_name("status.json")))
+        return luigi.LocalTarget(str(self.pipeline_task().index_path().with_name("status.json")))
 
     def complete(self) -> bool:
         if self.pipeline_task().complete():
@@ -84,7 +71,7 @@ class DatasetRun(luigi.Task):
 
 
 def _failure_message(task: FullPipeline) -> str | None:
-    path = task.report_path().with_name("failure.json")
+    path = task.index_path().with_name("failure.json")
     return read_json(path)["error"] if path.is_file() else None
 
 
@@ -127,7 +114,7 @@ class BatchPipeline(luigi.Task):
             pipeline = run.pipeline_task()
             name = Path(run.dataset).name
             if pipeline.complete():
-                report = str(pipeline.report_path().relative_to(Path(self.output)))
+                report = str(pipeline.index_path().relative_to(Path(self.output)))
                 rows.append({"name": name, "status": "ok", "error": None, "report": report})
             else:
                 status = read_json(run.output().path) if Path(run.output().path).is_file() else {}
