@@ -12,10 +12,9 @@ are shown apart, the plain run needs neither), and pose errors against gt/sparse
     .venv/bin/python bench/bench_sparse.py --dataset ../shared/datasets/fountain-p11
     .venv/bin/python bench/bench_sparse.py --no-calibration                 # camera.txt ignored
 
-Our ConstrainedMatch matches and verifies twice (label-constrained and unconstrained, for the
-comparison; `--baseline` only changes which database SfM maps). So the bench also times the
-matching core on the constrained pass alone (`match_all` with labels + `verify_matches`, on the
-features and labels our stages wrote; `--no-cores` skips it) and prints the sparse total with it.
+Our ConstrainedMatch computes both match sets (label-constrained and unconstrained) from one exact
+distance matrix per pair and verifies both (the report compares them); `--baseline` only changes
+which database SfM maps.
 """
 from __future__ import annotations
 
@@ -50,7 +49,8 @@ def run_ours(dataset: Path, output: Path, args) -> dict:
     from tasks.base import stage_record
     from tasks.sfm import SfM, SparseModel
     task = SfM(dataset=str(dataset), output_root=str(output), max_image_size=args.max_image_size,
-               segmenter=args.segmenter, feature_type=args.feature_type, semantic=not args.baseline)
+               segmenter=args.segmenter, feature_type=args.feature_type, semantic=not args.baseline,
+               ratio_scope=args.ratio_scope)
     started = time.perf_counter()
     ok = luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     wall = time.perf_counter() - started
@@ -65,30 +65,6 @@ def run_ours(dataset: Path, output: Path, args) -> dict:
     seconds = {key: stage_record(path)["seconds"] for key, path in dirs.items()}
     return {"seconds": seconds, "wall": wall, "dirs": dirs, "cameras": SparseModel(dirs["sfm"]).cameras,
             "matching": stage_record(dirs["match"])["summary"]}
-
-
-def time_constrained_only(dirs: dict, work: Path) -> float:
-    """Seconds our matching core needs for the label-constrained matches alone (match_all with
-    labels, then verify_matches), on the features and labels that our stages wrote: what
-    ConstrainedMatch would cost without its second, unconstrained pass for the comparison."""
-    from tasks.features import read_features
-    from tasks.ingest import IngestedImages
-    from tasks.match import keypoint_labels, match_all, select_pairs, verify_matches
-    from tasks.segment import SegmentedImages
-    images = IngestedImages(dirs["ingest"])
-    segmentation = SegmentedImages(dirs["segment"])
-    params = json.loads((dirs["match"] / "stage.json").read_text())["params"]
-    names = images.names
-    started = time.perf_counter()
-    features = {n: read_features(dirs["features"], n) for n in names}
-    labels = {n: keypoint_labels(features[n][0], segmentation.labels(n)) for n in names}
-    pairs = select_pairs(names, params.get("pairing", "auto"), int(params.get("pairing_window", 10)))
-    matches = match_all({n: f[1] for n, f in features.items()}, pairs, float(params.get("ratio_threshold", 0.65)), labels)
-    rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1], "file": images.path(n).name}
-            for n in names]
-    verify_matches(work / "constrained_only.db", rows, {n: f[0] for n, f in features.items()}, matches,
-                   images.intrinsics)
-    return time.perf_counter() - started
 
 
 def run_plain(image_dir: Path, work: Path, intrinsics, num_images: int) -> dict:
@@ -158,8 +134,7 @@ def main(argv=None) -> int:
                         help="our Segment stage's model (ConstrainedMatch needs labels); 'gt' takes labels/")
     parser.add_argument("--feature-type", default="sift", choices=["sift", "orb"])
     parser.add_argument("--baseline", action="store_true", help="map our unconstrained matches (--semantic false)")
-    parser.add_argument("--no-cores", action="store_true",
-                        help="skip timing the constrained-only matching core (ConstrainedMatch also matches unconstrained)")
+    parser.add_argument("--ratio-scope", default="all", choices=["all", "label"], help="ConstrainedMatch's ratio_scope")
     parser.add_argument("--keep", default="", help="keep the work folder here instead of a temporary one")
     parser.add_argument("--json", default="", help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
@@ -184,7 +159,6 @@ def main(argv=None) -> int:
             intrinsics = images.intrinsics.scaled(w, h)
         (work / "plain").mkdir()
         plain = run_plain(images.dir / "images", work / "plain", intrinsics, len(images.names))
-        constrained_only = None if args.no_cores else time_constrained_only(ours["dirs"], work)
 
         o, p = ours["seconds"], plain["seconds"]
         ours_sparse = o["features"] + o["match"] + o["sfm"]
@@ -192,10 +166,11 @@ def main(argv=None) -> int:
         e_ours, e_plain = errors(ours["cameras"], truth), errors(plain["cameras"], truth)
         n = len(images.names)
         print()
+        kind = ("baseline (unconstrained)" if args.baseline
+                else f"semantic (label-constrained, ratio scope {args.ratio_scope})")
         print(f"# bench_sparse: {source.name}, {n} images at {args.max_image_size} px, "
               f"{'camera.txt held fixed' if calibration else 'no calibration'}, ours: {args.feature_type}, "
-              f"{'baseline (unconstrained)' if args.baseline else 'semantic (label-constrained)'} matches, "
-              f"segmenter {args.segmenter}")
+              f"{kind} matches, segmenter {args.segmenter}")
         print()
         print("| step | ours (s) | plain pycolmap (s) | ours / plain |")
         print("|---|---|---|---|")
@@ -203,12 +178,6 @@ def main(argv=None) -> int:
         print(f"| matching + verification | {o['match']:.1f} | {p['match']:.1f} | {o['match'] / p['match']:.2f} |")
         print(f"| mapping | {o['sfm']:.1f} | {p['map']:.1f} | {o['sfm'] / p['map']:.2f} |")
         print(f"| **sparse total** | **{ours_sparse:.1f}** | **{plain_total:.1f}** | **{ours_sparse / plain_total:.2f}** |")
-        if constrained_only is not None:
-            lean = o["features"] + constrained_only + o["sfm"]
-            print(f"| (ours, cores) matching, constrained pass only | {constrained_only:.1f} | {p['match']:.1f} | "
-                  f"{constrained_only / p['match']:.2f} |")
-            print(f"| (ours) sparse total with the constrained pass only | {lean:.1f} | {plain_total:.1f} | "
-                  f"{lean / plain_total:.2f} |")
         print(f"| (ours only) ingest | {o['ingest']:.1f} | - | - |")
         print(f"| (ours only) segment | {o['segment']:.1f} | - | - |")
         print(f"| (ours) luigi.build wall, all of it | {ours['wall']:.1f} | {plain_total:.1f} | {ours['wall'] / plain_total:.2f} |")
@@ -234,7 +203,7 @@ def main(argv=None) -> int:
             Path(args.json).write_text(json.dumps({
                 "dataset": source.name, "calibration": calibration, "images": n,
                 "ours_seconds": o, "plain_seconds": p, "ours_sparse_s": ours_sparse, "plain_s": plain_total,
-                "ratio": ours_sparse / plain_total, "constrained_only_match_s": constrained_only, "ours_errors": e_ours, "plain_errors": e_plain,
+                "ratio": ours_sparse / plain_total, "ours_errors": e_ours, "plain_errors": e_plain,
                 "matching": m}, indent=2, default=str))
     finally:
         if not args.keep:

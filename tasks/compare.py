@@ -304,7 +304,7 @@ RUN_INDEPENDENT = ("semantic", "feature_type")   # Comparison sets both itself
 class Comparison(Stage):
     """Semantic run vs baseline, per feature type: tables, markdown and pictures in one folder."""
     stage = "comparison"
-    feature_types = luigi.ListParameter(default=["sift"], description='feature types to compare, e.g. ["sift", "orb"]')
+    feature_types = luigi.ListParameter(default=["sift", "orb"], description='feature types to compare, e.g. ["sift"]')
     sky_border_px = luigi.FloatParameter(default=3.0, description="near a sky border: within this many pixels")
 
     def evaluate_task(self, feature_type: str, semantic: bool) -> Evaluate:

@@ -5,9 +5,10 @@ top-left pixel's centre is at (0.5, 0.5)), ready for `pycolmap.Database.write_ke
 
 - "sift": COLMAP's own CPU SIFT (`pycolmap.FeatureExtractor`, VLFeat-based, L1-root normalised
   descriptors stored as uint8), the same features `pycolmap.extract_features` would compute.
-  COLMAP's `max_num_features` limits detections *before* a detection is given up to two
-  orientations, so it returns more rows than asked; we keep the `max_features` of largest scale
-  (COLMAP itself drops the finest scales first), which keeps brute-force matching time bounded.
+  `max_features` is COLMAP's `max_num_features`: it limits detections (COLMAP drops the finest
+  scales first) *before* a detection is given up to two orientations, so an image has up to
+  twice as many rows. All are kept, as COLMAP keeps them: the finest scales locate best, and
+  dropping them cost pose accuracy (Herz-Jesu: 0.138 deg against 0.120 deg with all rows).
 - "orb": OpenCV's ORB (as in the semantic photogrammetry paper), 32-byte binary descriptors,
   coordinates shifted by +0.5 from OpenCV's integer pixel centres; scale is OpenCV's keypoint
   `size` / 2 (radius of the described patch), orientation in radians.
@@ -66,21 +67,12 @@ def _as_uint8_image(rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
-def _keep_largest_scales(keypoints: np.ndarray, descriptors: np.ndarray, max_features: int):
-    if max_features <= 0 or len(keypoints) <= max_features:
-        return keypoints, descriptors
-    # stable: among equal scales (a detection's two orientations) the earlier row wins
-    order = np.argsort(-keypoints[:, 2], kind="stable")[:max_features]
-    order.sort()
-    return keypoints[order], descriptors[order]
-
-
 def extract_features(rgb: np.ndarray, method: str = "sift",
                      max_features: int = 8192) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints (N, 4) float32 [x, y, scale, orientation] and descriptors (N, D) uint8.
 
     `rgb` is an (H, W, 3) RGB or (H, W) grey uint8 image. SIFT: D = 128 (COLMAP CPU SIFT);
-    ORB: D = 32 (cv2.ORB_create). At most `max_features` rows (<= 0: no limit for SIFT beyond
+    ORB: D = 32 (cv2.ORB_create). At most `max_features` detections (<= 0: no limit for SIFT beyond
     COLMAP's default detection budget).
     """
     method = method.lower()
@@ -97,7 +89,7 @@ def extract_features(rgb: np.ndarray, method: str = "sift",
         desc = np.asarray(descriptors.todict()["data"], dtype=np.uint8)
         if len(kp) == 0:
             return np.zeros((0, 4), np.float32), np.zeros((0, SIFT_DIM), np.uint8)
-        return _keep_largest_scales(kp, desc, max_features)
+        return kp, desc
     if method == "orb":
         grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         orb = cv2.ORB_create(nfeatures=max(int(max_features), 1) if max_features > 0 else 100000)
@@ -186,7 +178,7 @@ def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_fe
                     continue
                 kp = affine_to_keypoints(db.read_keypoints(image.image_id))
                 desc = np.asarray(db.read_descriptors(image.image_id).todict()["data"], np.uint8)
-                out[stem] = _keep_largest_scales(kp, desc, max_features)
+                out[stem] = (kp, desc)
     return out
 
 

@@ -1,10 +1,10 @@
 """ConstrainedMatch: tie points matched only between features under the same label (pure core).
 
 - `keypoint_labels`: the class under each keypoint.
-- `match_descriptors`: brute-force nearest neighbours with Lowe's ratio test (and, by default,
-  COLMAP's mutual cross-check), optionally constrained: a keypoint is compared only with the
-  keypoints of the other image that carry the same label, and the ratio test is taken among those.
-  Label 0 (unlabeled) only matches label 0.
+- `match_pair`: brute-force nearest neighbours with Lowe's ratio test (and, by default, COLMAP's
+  mutual cross-check), unconstrained and label-constrained from one exact distance matrix: a
+  constrained keypoint is compared only with the keypoints of the other image that carry the same
+  label, and the ratio test is taken among those. Label 0 (unlabeled) only matches label 0.
 - `select_pairs`: which image pairs to match.
 - `verify_matches`: writes a COLMAP database (cameras, rigs, frames, images, keypoints, matches)
   and runs COLMAP's geometric verification on the CPU, leaving two-view geometries ready for
@@ -16,7 +16,6 @@ import itertools
 from pathlib import Path
 from typing import Iterable, Mapping
 
-import cv2
 import luigi
 import numpy as np
 import pyarrow as pa
@@ -26,13 +25,16 @@ from data.cameras import Intrinsics
 from data.io import InputError, write_table
 from tasks.base import Stage, log, shared_parameter
 from tasks.features import Features, read_features
+from tasks.gemm import RowDistances
 from tasks.ingest import Ingest, IngestedImages
 from tasks.segment import Segment, SegmentedImages
 
-# Elements of the score block computed at once (float32: 64 MB).
-_BLOCK_ELEMENTS = 16 * 1024 * 1024
+# Elements of the distance block computed at once (float32: 4 MB, stays in cache).
+_BLOCK_ELEMENTS = 1024 * 1024
 # COLMAP's default focal length guess when nothing is known: 1.2 x the longest side.
 DEFAULT_FOCAL_FACTOR = 1.2
+MATCH_KINDS = ("constrained", "unconstrained")
+RATIO_SCOPES = ("all", "label")
 
 
 # ----------------------------------------------------------------------------- labels
@@ -59,104 +61,122 @@ def descriptor_metric(desc: np.ndarray) -> str:
     return "l2"
 
 
-def _nn_l2(a: np.ndarray, b: np.ndarray, cross_check: bool):
-    """Nearest / second-nearest L2 distances of rows of a among rows of b, blockwise with BLAS.
+def _exact(a: np.ndarray, metric: str) -> bool:
+    """Whether `_distance_blocks` computes exact distances (integers) for these descriptors."""
+    return metric == "hamming" or np.asarray(a).dtype == np.uint8
 
-    One GEMM per block gives -|a_i - b_j|^2 / 2 directly: a is extended by (-|a|^2/2, 1) and b by
-    (1, -|b|^2/2). Returns (j1 (Na,) best index in b, d1, d2 (Na,) distances, mutual (Na,) bool:
-    a_i is also the nearest row of a to b_j1; ties may pass twice and are resolved by the caller).
+
+def _distance_blocks(a: np.ndarray, b: np.ndarray, metric: str):
+    """Row blocks (first row, Y, offset) of the squared distances between the rows of a and of b:
+    distance = Y + offset[:, None] (`tasks.gemm.RowDistances`), so a row's neighbours are its
+    minima in Y.
+
+    Exact for uint8 descriptors, float32 otherwise; for "hamming" the bits are unpacked, so that
+    the squared L2 distance of the bit vectors is the Hamming distance. The caller may write into
+    Y (it is fresh per block).
     """
-    a = np.asarray(a, dtype=np.float32)
-    b = np.asarray(b, dtype=np.float32)
-    na, nb = len(a), len(b)
-    ext_a = np.empty((na, a.shape[1] + 2), np.float32)
-    ext_a[:, :-2] = a
-    ext_a[:, -2] = -0.5 * np.einsum("ij,ij->i", a, a)
-    ext_a[:, -1] = 1.0
-    ext_bt = np.empty((b.shape[1] + 2, nb), np.float32)
-    ext_bt[:-2] = b.T
-    ext_bt[-2] = 1.0
-    ext_bt[-1] = -0.5 * np.einsum("ij,ij->i", b, b)
-    j1 = np.empty(na, np.int64)
-    s1 = np.empty(na, np.float32)
-    s2 = np.full(na, -np.inf, np.float32)
-    col_best = np.full(nb, -np.inf, np.float32)
-    step = max(1, _BLOCK_ELEMENTS // max(nb, 1))
-    for s in range(0, na, step):
-        e = min(na, s + step)
-        score = ext_a[s:e] @ ext_bt            # -d^2 / 2
-        rows = np.arange(e - s)
-        j = score.argmax(axis=1)
-        j1[s:e] = j
-        s1[s:e] = score[rows, j]
+    if metric == "hamming":
+        a, b = np.unpackbits(np.asarray(a, np.uint8), axis=1), np.unpackbits(np.asarray(b, np.uint8), axis=1)
+    step = max(1, _BLOCK_ELEMENTS // max(len(b), 1))
+    if a.dtype == np.uint8 and b.dtype == np.uint8:
+        distances = RowDistances(b)
+        for s in range(0, len(a), step):
+            yield (s, *distances(a[s:s + step]))
+        return
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    bt = np.ascontiguousarray(b.T)
+    sq_a, sq_b = np.einsum("ij,ij->i", a, a), np.einsum("ij,ij->i", b, b)
+    for s in range(0, len(a), step):
+        block = a[s:s + step] @ bt
+        block *= -2
+        block += sq_b
+        yield s, block, sq_a[s:s + step].astype(np.float64)
+
+
+class _NearestTwo:
+    """Running nearest and second-nearest neighbour of every row over sub-blocks of the distance
+    matrix, and (from the reverse pass) each column's nearest distance."""
+
+    def __init__(self, n_rows: int, n_cols: int):
+        self.j1 = np.full(n_rows, -1, np.int64)
+        self.d1 = np.full(n_rows, np.inf)
+        self.d2 = np.full(n_rows, np.inf)
+        self.col_best = np.full(n_cols, np.inf)
+
+    def update(self, y: np.ndarray, offset: np.ndarray, row0: int, col0: int):
+        """Rows row0.. of the distances y + offset[:, None] to columns col0..; y is restored."""
+        n, w = y.shape
+        if n == 0 or w == 0:
+            return
+        rows = np.arange(n)
+        j = y.argmin(axis=1)
+        best = y[rows, j]
+        self.j1[row0:row0 + n] = j + col0
+        self.d1[row0:row0 + n] = best + offset
+        if w > 1:
+            y[rows, j] = np.inf
+            self.d2[row0:row0 + n] = y.min(axis=1) + offset
+            y[rows, j] = best
+
+    def update_columns(self, y: np.ndarray, offset: np.ndarray, cols: np.ndarray):
+        """Columns `cols` (rows of the reverse pass): their nearest distance."""
+        if y.size:
+            self.col_best[cols] = y.min(axis=1) + offset
+
+    def update_column_minima(self, distances: np.ndarray, col0: int):
+        """Columns col0.. from a block of rows of the forward pass (inexact float distances: the
+        reverse pass could round differently)."""
+        if distances.size:
+            cols = self.col_best[col0:col0 + distances.shape[1]]
+            np.minimum(cols, distances.min(axis=0), out=cols)
+
+    def ratio_passing(self, ratio_threshold: float, squared: bool) -> np.ndarray:
+        """Rows that pass the ratio test (on distances: `squared` D compares with the ratio squared)."""
+        ratio = ratio_threshold ** 2 if squared else ratio_threshold
+        return np.flatnonzero((self.j1 >= 0) & (self.d1 < ratio * self.d2))
+
+    def passing(self, ratio_threshold: float, cross_check: bool, squared: bool):
+        """Rows that pass the ratio test and the cross-check: (rows, their columns, distances)."""
+        rows = self.ratio_passing(ratio_threshold, squared)
         if cross_check:
-            np.maximum(col_best, score.max(axis=0), out=col_best)
-        if nb > 1:
-            score[rows, j] = -np.inf
-            s2[s:e] = score.max(axis=1)
-    mutual = s1 >= col_best[j1] if cross_check else np.ones(na, bool)
-    d1 = np.sqrt(np.maximum(-2.0 * s1, 0.0))
-    d2 = np.full(na, np.inf, np.float32)
-    finite = np.isfinite(s2)
-    d2[finite] = np.sqrt(np.maximum(-2.0 * s2[finite], 0.0))
-    return j1, d1, d2, mutual
+            rows = rows[self.d1[rows] <= self.col_best[self.j1[rows]]]
+        return rows, self.j1[rows], self.d1[rows]
 
 
-def _nn_hamming(a: np.ndarray, b: np.ndarray, cross_check: bool):
-    a = np.ascontiguousarray(a, dtype=np.uint8)
-    b = np.ascontiguousarray(b, dtype=np.uint8)
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-    na, nb = len(a), len(b)
-    j1 = np.empty(na, np.int64)
-    d1 = np.empty(na, np.float32)
-    d2 = np.full(na, np.inf, np.float32)
-    for row, knn in enumerate(matcher.knnMatch(a, b, k=2)):
-        j1[row] = knn[0].trainIdx
-        d1[row] = knn[0].distance
-        if len(knn) > 1:
-            d2[row] = knn[1].distance
-    mutual = np.ones(na, bool)
-    if cross_check:
-        col_i = np.full(nb, -1, np.int64)
-        for m in matcher.match(b, a):
-            col_i[m.queryIdx] = m.trainIdx
-        mutual = col_i[j1] == np.arange(na)
-    return j1, d1, d2, mutual
-
-
-def _match_group(a, b, ratio_threshold, metric, cross_check):
-    """Matches (M, 2) between two descriptor sets and their distances (M,)."""
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
-    nn = _nn_hamming if metric == "hamming" else _nn_l2
-    j1, d1, d2, mutual = nn(a, b, cross_check)
-    # ratio test; a lone candidate (no second neighbour) passes it
-    keep = (d1 < ratio_threshold * d2) & mutual
-    idx1 = np.flatnonzero(keep)
-    idx2, dist = j1[idx1], d1[idx1]
+def _unique_second(idx1: np.ndarray, idx2: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Matches (M, 2) sorted by idx1, each keypoint of image 2 used once: the closest wins (the
+    smallest idx1 on ties)."""
+    order = np.argsort(idx1, kind="stable")
+    idx1, idx2, dist = idx1[order], idx2[order], dist[order]
     if len(idx2):
-        # one match per keypoint of the second image: keep the closest (the first on ties)
         order = np.lexsort((dist, idx2))
         first = np.ones(len(order), bool)
         first[1:] = idx2[order][1:] != idx2[order][:-1]
         sel = np.sort(order[first])
-        idx1, idx2, dist = idx1[sel], idx2[sel], dist[sel]
-    return np.stack([idx1, idx2], axis=1), dist
+        idx1, idx2 = idx1[sel], idx2[sel]
+    return np.stack([idx1, idx2], axis=1).astype(np.int32)
 
 
-def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.65,
-                      labels1: np.ndarray | None = None, labels2: np.ndarray | None = None,
-                      metric: str | None = None, cross_check: bool = True) -> np.ndarray:
-    """Brute-force matches (M, 2) int32 [index in desc1, index in desc2], sorted by the first column.
+def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.65,
+               labels1: np.ndarray | None = None, labels2: np.ndarray | None = None,
+               metric: str | None = None, cross_check: bool = True,
+               ratio_scope: str = "all") -> dict[str, np.ndarray]:
+    """Brute-force matches of one image pair: {"unconstrained": (M, 2) int32} and, with labels,
+    {"constrained": ...}; rows [index in desc1, index in desc2], sorted by the first column.
 
     Lowe's ratio test: keep the nearest neighbour when its distance is strictly below
-    `ratio_threshold` x the second nearest's. `metric`: "l2" (SIFT, computed in float32) or
-    "hamming" (ORB); by default chosen from the descriptors (`descriptor_metric`). `cross_check`
-    (COLMAP's default) also requires the match to be the nearest neighbour in the other direction;
-    without it, each keypoint of image 2 keeps only its closest match.
-    With `labels1` and `labels2` the search is constrained: a keypoint is compared only with the
-    keypoints of the same label in the other image, the ratio test and cross-check are taken among
-    those, and label 0 (unlabeled) only matches label 0.
+    `ratio_threshold` x the second nearest's. `metric`: "l2" (SIFT, exact) or "hamming" (ORB); by
+    default chosen from the descriptors (`descriptor_metric`). `cross_check` (COLMAP's default)
+    also requires the match to be the nearest neighbour in the other direction; in any case each
+    keypoint of image 2 keeps only its closest match.
+    Constrained: a keypoint matches only a keypoint of the same label in the other image; label 0
+    (unlabeled) only matches label 0. `ratio_scope` says where its ratio test and cross-check
+    look: "all" (default): among every keypoint, as unconstrained, so the constraint only removes
+    matches across labels and never admits one that the ratio test calls ambiguous; "label": among
+    the same-label keypoints only, which finds more matches (ambiguities across labels are ignored)
+    but less reliable ones. Both sets come from one pass over the distance matrix (and, for the
+    cross-check, one over the columns that some row would match): with the keypoints sorted by
+    label, the same-label candidates of a row are one contiguous slice of its distances.
     """
     desc1, desc2 = np.asarray(desc1), np.asarray(desc2)
     if desc1.ndim != 2 or desc2.ndim != 2 or (len(desc1) and len(desc2) and desc1.shape[1] != desc2.shape[1]):
@@ -166,44 +186,96 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: flo
         raise ValueError(f"unknown metric {metric!r}; use 'l2' or 'hamming'")
     if (labels1 is None) != (labels2 is None):
         raise ValueError("give labels for both images or for neither")
-    if labels1 is None:
-        matches, _ = _match_group(desc1, desc2, ratio_threshold, metric, cross_check)
-        return matches.astype(np.int32)
-    labels1, labels2 = np.asarray(labels1).ravel(), np.asarray(labels2).ravel()
-    if len(labels1) != len(desc1) or len(labels2) != len(desc2):
-        raise ValueError(f"{len(labels1)} and {len(labels2)} labels for {len(desc1)} and {len(desc2)} descriptors")
-    parts = []
-    for label in np.intersect1d(labels1, labels2):
-        idx1 = np.flatnonzero(labels1 == label)
-        idx2 = np.flatnonzero(labels2 == label)
-        local, _ = _match_group(desc1[idx1], desc2[idx2], ratio_threshold, metric, cross_check)
-        if len(local):
-            parts.append(np.stack([idx1[local[:, 0]], idx2[local[:, 1]]], axis=1))
-    if not parts:
-        return np.zeros((0, 2), np.int32)
-    matches = np.concatenate(parts)
-    return matches[np.argsort(matches[:, 0], kind="stable")].astype(np.int32)
+    if ratio_scope not in RATIO_SCOPES:
+        raise ValueError(f"unknown ratio scope {ratio_scope!r}; use one of {', '.join(RATIO_SCOPES)}")
+    kinds = ["unconstrained"]
+    n1, n2 = len(desc1), len(desc2)
+    perm1, perm2 = np.arange(n1), np.arange(n2)
+    groups = []
+    if labels1 is not None:
+        kinds.append("constrained")
+        labels1, labels2 = np.asarray(labels1).ravel(), np.asarray(labels2).ravel()
+        if len(labels1) != n1 or len(labels2) != n2:
+            raise ValueError(f"{len(labels1)} and {len(labels2)} labels for {n1} and {n2} descriptors")
+    if labels1 is not None and ratio_scope == "label":
+        perm1, perm2 = np.argsort(labels1, kind="stable"), np.argsort(labels2, kind="stable")
+        sorted1, sorted2 = labels1[perm1], labels2[perm2]
+        for label in np.intersect1d(sorted1, sorted2):
+            groups.append((*np.searchsorted(sorted1, [label, label + 1]),
+                           *np.searchsorted(sorted2, [label, label + 1])))
+        desc1, desc2 = desc1[perm1], desc2[perm2]
+    empty = np.zeros((0, 2), np.int32)
+    if n1 == 0 or n2 == 0:
+        return {kind: empty for kind in kinds}
+    searched = kinds if ratio_scope == "label" else ["unconstrained"]
+    nearest = {kind: _NearestTwo(n1, n2) for kind in searched}
+    exact = _exact(desc1, metric)
+    for s, y, offset in _distance_blocks(desc1, desc2, metric):
+        e = s + len(y)
+        distances = y + offset[:, None] if cross_check and not exact else None
+        for r0, r1, c0, c1 in groups:
+            lo, hi = max(r0, s), min(r1, e)
+            if lo < hi:
+                nearest["constrained"].update(y[lo - s:hi - s, c0:c1], offset[lo - s:hi - s], lo, c0)
+                if distances is not None:
+                    nearest["constrained"].update_column_minima(distances[lo - s:hi - s, c0:c1], c0)
+        nearest["unconstrained"].update(y, offset, s, 0)
+        if distances is not None:
+            nearest["unconstrained"].update_column_minima(distances, 0)
+    if cross_check and exact:
+        # the reverse pass, for the columns that a row would match only: their nearest distance
+        squared = metric == "l2"
+        cols = np.unique(np.concatenate([n.j1[n.ratio_passing(ratio_threshold, squared)] for n in nearest.values()]))
+        for s, y, offset in _distance_blocks(desc2[cols], desc1, metric) if len(cols) else ():
+            block_cols = cols[s:s + len(y)]
+            for r0, r1, c0, c1 in groups:
+                lo, hi = np.searchsorted(block_cols, [c0, c1])
+                if lo < hi:
+                    nearest["constrained"].update_columns(y[lo:hi, r0:r1], offset[lo:hi], block_cols[lo:hi])
+            nearest["unconstrained"].update_columns(y, offset, block_cols)
+    out = {}
+    for kind in kinds:
+        rows, cols, dist = nearest[kind if kind in nearest else "unconstrained"].passing(
+            ratio_threshold, cross_check, squared=metric == "l2")
+        if kind not in nearest:  # constrained, ratio scope "all": the same-label ones
+            same = labels1[rows] == labels2[cols]
+            rows, cols, dist = rows[same], cols[same], dist[same]
+        out[kind] = _unique_second(perm1[rows], perm2[cols], dist)
+    return out
+
+
+def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.65,
+                      labels1: np.ndarray | None = None, labels2: np.ndarray | None = None,
+                      metric: str | None = None, cross_check: bool = True,
+                      ratio_scope: str = "all") -> np.ndarray:
+    """One match set of `match_pair`: constrained when labels are given, else unconstrained."""
+    out = match_pair(desc1, desc2, ratio_threshold, labels1, labels2, metric, cross_check, ratio_scope)
+    return out["constrained" if labels1 is not None else "unconstrained"]
 
 
 def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, str]],
               ratio_threshold: float = 0.65, labels: Mapping[str, np.ndarray] | None = None,
-              metric: str | None = None, cross_check: bool = True, progress=None) -> dict[tuple[str, str], np.ndarray]:
-    """`match_descriptors` over `pairs`, constrained when `labels` ({name: (N,) labels}) is given.
+              metric: str | None = None, cross_check: bool = True, ratio_scope: str = "all",
+              progress=None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
+    """`match_pair` over `pairs`: {kind: {(a, b): matches}}, "constrained" only with `labels`
+    ({name: (N,) labels}).
 
-    Pairs run one after another: the L2 path is BLAS-bound and already uses every core.
+    Pairs run one after another: the GEMM already uses every core.
     `progress(done, total, message)` is called every tenth of the pairs.
     """
-    out = {}
+    kinds = MATCH_KINDS if labels is not None else ("unconstrained",)
+    out = {kind: {} for kind in kinds}
     pairs = list(pairs)
     every = max(1, len(pairs) // 10)
     for k, (a, b) in enumerate(pairs):
         la = lb = None
         if labels is not None:
             la, lb = labels[a], labels[b]
-        out[(a, b)] = match_descriptors(descriptors[a], descriptors[b], ratio_threshold, la, lb,
-                                        metric=metric, cross_check=cross_check)
+        for kind, matches in match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb,
+                                        metric=metric, cross_check=cross_check, ratio_scope=ratio_scope).items():
+            out[kind][(a, b)] = matches
         if progress and ((k + 1) % every == 0 or k + 1 == len(pairs)):
-            progress(k + 1, len(pairs), f"{a}-{b}: {len(out[(a, b)])} matches")
+            progress(k + 1, len(pairs), f"{a}-{b}: " + ", ".join(f"{len(out[kind][(a, b)])} {kind}" for kind in kinds))
     return out
 
 
@@ -382,7 +454,6 @@ def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np
 
 
 # ----------------------------------------------------------------------------- the Luigi task
-MATCH_KINDS = ("constrained", "unconstrained")
 MATCHES_SCHEMA = pa.schema([("image1", pa.string()), ("image2", pa.string()),
                             ("idx1", pa.int32()), ("idx2", pa.int32())])
 
@@ -437,6 +508,9 @@ class ConstrainedMatch(Stage):
     pairing = shared_parameter(luigi.ChoiceParameter, "pairing", "auto", choices=["exhaustive", "sequential", "auto"],
                                description="image pairs: all, a sliding window, or all up to 50 images")
     pairing_window = luigi.IntParameter(default=10, description="neighbours per image for sequential pairing")
+    ratio_scope = luigi.ChoiceParameter(default="all", choices=RATIO_SCOPES,
+                                        description="constrained matching's ratio test among all keypoints (the "
+                                                    "label only removes matches) or among same-label ones")
 
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment)}
@@ -452,13 +526,13 @@ class ConstrainedMatch(Stage):
         pairs = select_pairs(names, self.pairing, self.pairing_window)
         image_rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1],
                        "file": images.path(n).name} for n in names]
+        log.info("match: constrained and unconstrained matching of %d pairs", len(pairs))
+        matches = match_all(descriptors, pairs, self.ratio_threshold, labels, ratio_scope=self.ratio_scope,
+                            progress=self.progress)
         verified = {}
         for kind in MATCH_KINDS:
-            log.info("match: %s matching of %d pairs", kind, len(pairs))
-            matches = match_all(descriptors, pairs, self.ratio_threshold,
-                                labels if kind == "constrained" else None, progress=self.progress)
-            write_table(out_dir / f"matches_{kind}.parquet", matches_table(matches), MATCHES_SCHEMA)
-            verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints, matches,
+            write_table(out_dir / f"matches_{kind}.parquet", matches_table(matches[kind]), MATCHES_SCHEMA)
+            verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints, matches[kind],
                                             images.intrinsics)
         rows = pair_table(verified)
         write_table(out_dir / "pairs.parquet", rows)

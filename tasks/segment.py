@@ -475,6 +475,7 @@ def _resize_channels(array: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
 # --- the Luigi task -------------------------------------------------------------------------
 
 GT_SEGMENTER = "gt"
+DEFAULT_SEGMENTER = "facade-deeplab"  # the project's own shipped model (models/MODEL_CARD.md)
 SEGMENT_SCHEMA = pa.schema([
     ("name", pa.string()), ("seconds", pa.float32()), ("mean_confidence", pa.float32()),
     ("class_fractions", pa.list_(pa.float32(), NUM_CLASSES)),
@@ -539,9 +540,9 @@ def segmenter_fingerprint(segmenter: str) -> str:
 @inherits(Ingest)
 class Segment(Stage):
     stage = "segment"
-    segmenter = shared_parameter(luigi.Parameter, "segmenter", GT_SEGMENTER,
-                                 description="gt: the dataset's labels/; else a model name "
-                                 "(models/<name>.json) or the path of a model config")
+    segmenter = shared_parameter(luigi.Parameter, "segmenter", DEFAULT_SEGMENTER,
+                                 description="a model name (models/<name>.json), the path of a model "
+                                 "config, or gt: the dataset's labels/")
 
     def requires(self):
         return {"ingest": self.clone(Ingest)}

@@ -78,7 +78,7 @@ def tiny_scene_config(builtin_scene_size):
 
 def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_path, tiny_scene_config):
     from workflow import CompareSemantics
-    task = CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt")
+    task = CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt", feature_types=["sift"])
     assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     assert task.complete()
     run_dir = tmp_path / "synthetic"
@@ -100,4 +100,4 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
         assert len(list(run_dir.glob(f"{stage}-*"))) == 1, stage
     for stage in ("mask", "sfm", "mvs", "transfer", "evaluate"):
         assert len(list(run_dir.glob(f"{stage}-*"))) == 2, stage
-    assert CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt").complete()
+    assert CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt", feature_types=["sift"]).complete()

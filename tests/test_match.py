@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from data.cameras import Intrinsics
-from tasks.match import (descriptor_metric, keypoint_labels, match_all, match_descriptors,
+from tasks.match import (descriptor_metric, keypoint_labels, match_all, match_descriptors, match_pair,
                          select_pairs, verify_matches, write_database)
 
 
@@ -52,16 +52,22 @@ def test_constraint_never_crosses_labels():
     labels1 = np.array([2, 1, 0])
     # unconstrained: plain nearest neighbours
     np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65), [[0, 0], [1, 1], [2, 2]])
-    # constrained: each row has one candidate of its label; the matches swap to the labelled ones
-    constrained = match_descriptors(desc1, desc2, 0.65, labels1, labels2)
+    # ratio scope "label": each row has one candidate of its label; the matches swap to those
+    constrained = match_descriptors(desc1, desc2, 0.65, labels1, labels2, ratio_scope="label")
     np.testing.assert_array_equal(constrained, [[0, 1], [1, 0], [2, 2]])
+    # ratio scope "all" (default): the unconstrained matches whose labels agree
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65, labels1, labels2), [[2, 2]])
     # label 0 (unlabeled) only matches label 0
     np.testing.assert_array_equal(
-        match_descriptors(desc1, desc2, 0.65, np.array([2, 1, 1]), labels2), [[0, 1], [1, 0]])
+        match_descriptors(desc1, desc2, 0.65, np.array([2, 1, 1]), labels2, ratio_scope="label"), [[0, 1], [1, 0]])
+    assert len(match_descriptors(desc1, desc2, 0.65, np.array([1, 2, 1]), labels2)) == 2
     # a label that the other image lacks matches nothing
-    assert len(match_descriptors(desc1, desc2, 0.65, np.array([5, 5, 5]), labels2)) == 0
+    for scope in ("all", "label"):
+        assert len(match_descriptors(desc1, desc2, 0.65, np.array([5, 5, 5]), labels2, ratio_scope=scope)) == 0
     with pytest.raises(ValueError, match="both images"):
         match_descriptors(desc1, desc2, 0.65, labels1, None)
+    with pytest.raises(ValueError, match="ratio scope"):
+        match_descriptors(desc1, desc2, 0.65, labels1, labels2, ratio_scope="class")
 
 
 def test_constraint_on_random_descriptors():
@@ -73,17 +79,71 @@ def test_constraint_on_random_descriptors():
     labels1 = labels2[perm].copy()
     labels1[:50] = (labels1[:50] + 1) % 4  # 50 keypoints whose label disagrees with their twin
     plain = match_descriptors(desc1, desc2)
-    constrained = match_descriptors(desc1, desc2, labels1=labels1, labels2=labels2)
+    constrained = match_descriptors(desc1, desc2, labels1=labels1, labels2=labels2, ratio_scope="label")
     assert len(plain) == 400 and np.array_equal(plain[:, 1], perm)
+    # ratio scope "all": the 350 twins whose labels agree
+    agreeing = match_descriptors(desc1, desc2, labels1=labels1, labels2=labels2)
+    np.testing.assert_array_equal(agreeing, plain[50:])
     assert np.all(labels1[constrained[:, 0]] == labels2[constrained[:, 1]])
     correct = constrained[:, 1] == perm[constrained[:, 0]]
     assert correct.sum() == 350 and not np.isin(np.arange(50), constrained[correct, 0]).any()
     # one label everywhere: the constraint changes nothing
     ones = np.ones(400, np.uint8)
-    np.testing.assert_array_equal(match_descriptors(desc1, desc2, labels1=ones, labels2=ones), plain)
+    for scope in ("all", "label"):
+        same = match_descriptors(desc1, desc2, labels1=ones, labels2=ones, ratio_scope=scope)
+        np.testing.assert_array_equal(same, plain)
     # match_all over pairs
-    out = match_all({"a": desc1, "b": desc2}, [("a", "b")], labels={"a": labels1, "b": labels2})
-    np.testing.assert_array_equal(out[("a", "b")], constrained)
+    out = match_all({"a": desc1, "b": desc2}, [("a", "b")], labels={"a": labels1, "b": labels2}, ratio_scope="label")
+    np.testing.assert_array_equal(out["constrained"][("a", "b")], constrained)
+    np.testing.assert_array_equal(out["unconstrained"][("a", "b")], plain)
+    assert list(match_all({"a": desc1, "b": desc2}, [("a", "b")])) == ["unconstrained"]
+
+
+def _reference_matches(desc1, desc2, ratio, labels1=None, labels2=None, cross_check=True):
+    """The definition, one keypoint at a time, in exact int64 arithmetic (squared L2)."""
+    d = ((desc1[:, None, :].astype(np.int64) - desc2[None, :, :].astype(np.int64)) ** 2).sum(2)
+    if labels1 is not None:
+        d = np.where(labels1[:, None] == labels2[None, :], d, np.iinfo(np.int64).max)
+    big = np.iinfo(np.int64).max
+    candidates = []
+    for i in range(len(desc1)):
+        order = np.argsort(d[i], kind="stable")
+        j = order[0]
+        if d[i, j] == big:
+            continue
+        second = d[i, order[1]] if len(order) > 1 and d[i, order[1]] != big else None
+        if second is not None and not np.sqrt(d[i, j]) < ratio * np.sqrt(second):
+            continue
+        if cross_check and d[i, j] > d[:, j].min():
+            continue
+        candidates.append((i, j, d[i, j]))
+    best = {}
+    for i, j, dist in candidates:  # each keypoint of image 2 once: the closest, the first on ties
+        if j not in best or dist < best[j][1]:
+            best[j] = (i, dist)
+    return np.array(sorted((i, j) for j, (i, _) in best.items()), np.int64).reshape(-1, 2)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_match_pair_equals_the_definition(dtype):
+    rng = np.random.default_rng(1)
+    desc2 = rng.integers(0, 40, (300, 128))
+    desc1 = np.vstack([np.clip(desc2[:200] + rng.integers(-12, 13, (200, 128)), 0, 255),
+                       rng.integers(0, 40, (60, 128))])  # 60 keypoints with no twin
+    desc1, desc2 = desc1.astype(dtype), desc2.astype(dtype)
+    labels2 = rng.integers(0, 5, 300).astype(np.uint8)
+    labels1 = np.concatenate([labels2[:200], rng.integers(0, 5, 60)]).astype(np.uint8)
+    labels1[:30] = (labels1[:30] + 1) % 5
+    both = match_pair(desc1, desc2, 0.8, labels1, labels2, ratio_scope="label")
+    assert set(both) == {"constrained", "unconstrained"}
+    np.testing.assert_array_equal(both["unconstrained"], _reference_matches(desc1, desc2, 0.8))
+    np.testing.assert_array_equal(both["constrained"], _reference_matches(desc1, desc2, 0.8, labels1, labels2))
+    unconstrained = both["unconstrained"]
+    agreeing = unconstrained[labels1[unconstrained[:, 0]] == labels2[unconstrained[:, 1]]]
+    np.testing.assert_array_equal(match_pair(desc1, desc2, 0.8, labels1, labels2)["constrained"], agreeing)
+    loose = match_pair(desc1, desc2, 0.95, cross_check=False)
+    np.testing.assert_array_equal(loose["unconstrained"], _reference_matches(desc1, desc2, 0.95, cross_check=False))
+    assert 150 < len(both["unconstrained"]) <= 260 and len(both["constrained"]) < len(both["unconstrained"])
 
 
 def test_hamming_for_binary_descriptors():

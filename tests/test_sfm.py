@@ -27,7 +27,7 @@ def herzjesu(shared_dir, tmp_path_factory):
         images[name] = rgb
     h, w = images[SUBSET[0]].shape[:2]
     feats = extract_folder(image_dir, [f"{n}.png" for n in SUBSET], max_features=4096)
-    matches = match_all({n: f[1] for n, f in feats.items()}, select_pairs(SUBSET), 0.65)
+    matches = match_all({n: f[1] for n, f in feats.items()}, select_pairs(SUBSET), 0.65)["unconstrained"]
     return {"dataset": ds, "root": root, "image_dir": image_dir, "size": (w, h),
             "keypoints": {n: f[0] for n, f in feats.items()}, "matches": matches,
             "images": [{"name": n, "width": w, "height": h} for n in SUBSET]}
@@ -93,7 +93,7 @@ def test_noise_images_raise_a_clear_error(tmp_path):
         loaded[name] = rgb
         images.append({"name": name, "width": 320, "height": 240})
     feats = extract_many(loaded.__getitem__, list(loaded), max_features=1000)
-    matches = match_all({n: f[1] for n, f in feats.items()}, select_pairs(list(loaded)))
+    matches = match_all({n: f[1] for n, f in feats.items()}, select_pairs(list(loaded)))["unconstrained"]
     verify_matches(tmp_path / "database.db", images, {n: f[0] for n, f in feats.items()}, matches)
     with pytest.raises(InputError) as info:
         reconstruct(tmp_path / "database.db", tmp_path / "images", tmp_path / "sparse")

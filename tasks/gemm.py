@@ -1,0 +1,125 @@
+"""Exact squared distances between uint8 descriptors with onnxruntime's integer GEMM.
+
+Brute-force SIFT matching is one big GEMM per image pair. onnxruntime's `MatMulIntegerToFloat`
+(uint8 x int8, int32 sums, then scale and bias in the GEMM's own epilogue) runs on AVX-512 VNNI /
+AVX-VNNI where the CPU has them, several times faster than a float32 BLAS GEMM plus the passes
+that turn dot products into distances, and it is exact: every value is an integer below 2**24.
+The int8 side is b - 128 (shift undone below); the output is the part of the squared distance
+that varies along a row,
+
+    Y[i, j] = |b_j|^2 - 2 a_i.(b_j - 128),    |a_i - b_j|^2 = Y[i, j] + |a_i|^2 - 256 sum(a_i),
+
+so nearest neighbours are row minima of Y, and a row's distances are Y plus one number per row.
+
+CPUs without VNNI compute uint8 x int8 products through saturating 16-bit sums, which is not
+exact; a self-test with the worst case finds that out once per process, and `RowDistances` then
+computes the same Y with a float64 GEMM.
+
+The one-node ONNX graph is written here (protobuf by hand) because the `onnx` package is only a
+training extra.
+"""
+from __future__ import annotations
+
+import functools
+import os
+
+import numpy as np
+
+# onnx TensorProto element types
+_FLOAT, _UINT8, _INT8 = 1, 2, 3
+_EXACT = 2 ** 24  # float32 holds every integer below this
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, value = value & 0x7F, value >> 7
+        out.append(byte | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def _field(number: int, payload) -> bytes:
+    """A protobuf field: an int (varint) or bytes/str (length-delimited)."""
+    if isinstance(payload, int):
+        return _varint(number << 3) + _varint(payload)
+    if isinstance(payload, str):
+        payload = payload.encode()
+    return _varint(number << 3 | 2) + _varint(len(payload)) + payload
+
+
+def _tensor_info(name: str, elem_type: int, dims: tuple) -> bytes:
+    shape = b"".join(_field(1, _field(2, d) if isinstance(d, str) else _field(1, d)) for d in dims)
+    tensor_type = _field(1, elem_type) + _field(2, shape)
+    return _field(1, name) + _field(2, _field(1, tensor_type))
+
+
+def row_distance_model(k: int) -> bytes:
+    """Serialized ONNX model: Y[n, m] float32 = MatMulIntegerToFloat(A[n, k] uint8, B[k, m] int8)
+    x a_scale x b_scale + bias[m] (com.microsoft domain, onnxruntime's CPU kernels)."""
+    inputs = ("A", "B", "a_scale", "b_scale", "", "", "bias")
+    node = b"".join(_field(1, name) for name in inputs) + _field(2, "Y") + _field(4, "MatMulIntegerToFloat") \
+        + _field(7, "com.microsoft")
+    graph = (_field(1, node) + _field(2, "row_distances")
+             + _field(11, _tensor_info("A", _UINT8, ("n", k)))
+             + _field(11, _tensor_info("B", _INT8, (k, "m")))
+             + _field(11, _tensor_info("a_scale", _FLOAT, ()))
+             + _field(11, _tensor_info("b_scale", _FLOAT, ()))
+             + _field(11, _tensor_info("bias", _FLOAT, ("m",)))
+             + _field(12, _tensor_info("Y", _FLOAT, ("n", "m"))))
+    opsets = _field(8, _field(2, 17)) + _field(8, _field(1, "com.microsoft") + _field(2, 1))
+    return _field(1, 8) + opsets + _field(7, graph)
+
+
+@functools.lru_cache(maxsize=4)
+def _session(k: int):
+    """The onnxruntime session for k-byte descriptors, or None where its integer GEMM is not
+    exact on this CPU (checked once with the worst case for saturating 16-bit sums)."""
+    import onnxruntime as ort
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = os.cpu_count() or 1
+    options.log_severity_level = 3
+    session = ort.InferenceSession(row_distance_model(k), options, providers=["CPUExecutionProvider"])
+    a = np.full((2, k), 255, np.uint8)
+    b = np.zeros((2, k), np.uint8)  # b - 128 = -128 everywhere
+    y, offset = RowDistances(b, session=session)(a)
+    return session if np.array_equal(y + offset[:, None], np.full((2, 2), k * 255 * 255)) else None
+
+
+_SCALE = {"a_scale": np.array(-2.0, np.float32), "b_scale": np.array(1.0, np.float32)}
+
+
+class RowDistances:
+    """Squared L2 distances from blocks of rows a to all rows of b (uint8 (m, k)), as
+    (Y (n, m) float32, offset (n,) float64) with distance = Y + offset[:, None], exact.
+
+    onnxruntime's integer GEMM where it is exact on this CPU, else a float64 GEMM.
+    """
+
+    def __init__(self, b: np.ndarray, session=False):
+        b = np.asarray(b, np.uint8)
+        if b.ndim != 2 or b.shape[1] == 0:
+            raise ValueError(f"descriptors must be (m, k) with k > 0, got {b.shape}")
+        self.k = b.shape[1]
+        self.sq_b = np.einsum("ij,ij->i", b, b, dtype=np.int64)
+        self.max_sq_b = int(self.sq_b.max(initial=0))
+        self.session = _session(self.k) if session is False else session
+        self.b = b
+        if self.session is not None:
+            self.b_shifted = np.ascontiguousarray((b.T.astype(np.int16) - 128).astype(np.int8))
+            self.bias = self.sq_b.astype(np.float32)
+
+    @property
+    def backend(self) -> str:
+        return "onnxruntime-int8" if self.session is not None else "float64"
+
+    def __call__(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = np.ascontiguousarray(a, np.uint8)
+        sum_a = a.sum(axis=1, dtype=np.int64)
+        sq_a = np.einsum("ij,ij->i", a, a, dtype=np.int64)
+        # |Y| <= 256 sum(a) + |b|^2 must stay exact in float32
+        if self.session is not None and 256 * int(sum_a.max(initial=0)) + self.max_sq_b < _EXACT:
+            y = self.session.run(None, {"A": a, "B": self.b_shifted, "bias": self.bias, **_SCALE})[0]
+            return y, (sq_a - 256 * sum_a).astype(np.float64)
+        y = self.sq_b[None, :] - 2.0 * (a.astype(np.float64) @ self.b.T.astype(np.float64))
+        return y, sq_a.astype(np.float64)
