@@ -2,8 +2,9 @@
 
 Brute-force SIFT matching is one big GEMM per image pair. onnxruntime's `MatMulIntegerToFloat`
 (uint8 x int8, int32 sums, then scale and bias in the GEMM's own epilogue) runs on AVX-512 VNNI /
-AVX-VNNI where the CPU has them, several times faster than a float32 BLAS GEMM plus the passes
-that turn dot products into distances, and it is exact: every value is an integer below 2**24.
+AVX-VNNI where the CPU has them, more than twice as fast as numpy's float32 GEMM here (one
+Herz-Jesu pair: 0.66 s against 1.58 s), needs no extra pass to turn dot products into distances,
+and is exact: every value is an integer below 2**24.
 The int8 side is b - 128 (shift undone below); the output is the part of the squared distance
 that varies along a row,
 
@@ -15,8 +16,8 @@ CPUs without VNNI compute uint8 x int8 products through saturating 16-bit sums, 
 exact; a self-test with the worst case finds that out once per process, and `RowDistances` then
 computes the same Y with a float64 GEMM.
 
-The one-node ONNX graph is written here (protobuf by hand) because the `onnx` package is only a
-training extra.
+The one-node ONNX graph is written by `data.onnx_proto` (the `onnx` package is only a training
+extra).
 """
 from __future__ import annotations
 
@@ -25,50 +26,23 @@ import os
 
 import numpy as np
 
-# onnx TensorProto element types
-_FLOAT, _UINT8, _INT8 = 1, 2, 3
+from data import onnx_proto
+
 _EXACT = 2 ** 24  # float32 holds every integer below this
-
-
-def _varint(value: int) -> bytes:
-    out = bytearray()
-    while True:
-        byte, value = value & 0x7F, value >> 7
-        out.append(byte | (0x80 if value else 0))
-        if not value:
-            return bytes(out)
-
-
-def _field(number: int, payload) -> bytes:
-    """A protobuf field: an int (varint) or bytes/str (length-delimited)."""
-    if isinstance(payload, int):
-        return _varint(number << 3) + _varint(payload)
-    if isinstance(payload, str):
-        payload = payload.encode()
-    return _varint(number << 3 | 2) + _varint(len(payload)) + payload
-
-
-def _tensor_info(name: str, elem_type: int, dims: tuple) -> bytes:
-    shape = b"".join(_field(1, _field(2, d) if isinstance(d, str) else _field(1, d)) for d in dims)
-    tensor_type = _field(1, elem_type) + _field(2, shape)
-    return _field(1, name) + _field(2, _field(1, tensor_type))
 
 
 def row_distance_model(k: int) -> bytes:
     """Serialized ONNX model: Y[n, m] float32 = MatMulIntegerToFloat(A[n, k] uint8, B[k, m] int8)
     x a_scale x b_scale + bias[m] (com.microsoft domain, onnxruntime's CPU kernels)."""
-    inputs = ("A", "B", "a_scale", "b_scale", "", "", "bias")
-    node = b"".join(_field(1, name) for name in inputs) + _field(2, "Y") + _field(4, "MatMulIntegerToFloat") \
-        + _field(7, "com.microsoft")
-    graph = (_field(1, node) + _field(2, "row_distances")
-             + _field(11, _tensor_info("A", _UINT8, ("n", k)))
-             + _field(11, _tensor_info("B", _INT8, (k, "m")))
-             + _field(11, _tensor_info("a_scale", _FLOAT, ()))
-             + _field(11, _tensor_info("b_scale", _FLOAT, ()))
-             + _field(11, _tensor_info("bias", _FLOAT, ("m",)))
-             + _field(12, _tensor_info("Y", _FLOAT, ("n", "m"))))
-    opsets = _field(8, _field(2, 17)) + _field(8, _field(1, "com.microsoft") + _field(2, 1))
-    return _field(1, 8) + opsets + _field(7, graph)
+    kernel = onnx_proto.node("MatMulIntegerToFloat", ["A", "B", "a_scale", "b_scale", "", "", "bias"], ["Y"],
+                             domain="com.microsoft")
+    inputs = [onnx_proto.value_info("A", onnx_proto.UINT8, ("n", k)),
+              onnx_proto.value_info("B", onnx_proto.INT8, (k, "m")),
+              onnx_proto.value_info("a_scale", onnx_proto.FLOAT, ()),
+              onnx_proto.value_info("b_scale", onnx_proto.FLOAT, ()),
+              onnx_proto.value_info("bias", onnx_proto.FLOAT, ("m",))]
+    output = onnx_proto.value_info("Y", onnx_proto.FLOAT, ("n", "m"))
+    return onnx_proto.model("row_distances", [kernel], inputs, [output], opsets=(("", 17), ("com.microsoft", 1)))
 
 
 @functools.lru_cache(maxsize=4)

@@ -12,48 +12,12 @@ import cv2
 import numpy as np
 import pytest
 
+from data import onnx_proto
 from data.classes import CLASS_ID
 from data.dataset import resize_image, resize_labels, scaled_size
 from data.io import InputError, read_rgb
 from tasks.evaluate_segmentation import confusion_matrix, segmentation_scores
 from tasks.segment import MODELS_DIR, ModelConfig, OnnxSegmenter
-
-# ---------------------------------------------------------------------------------------------
-# A minimal ONNX writer (protobuf wire format: varints and length-delimited fields).
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        low, n = n & 0x7F, n >> 7
-        out.append(low | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
-
-
-def _field(number: int, value) -> bytes:
-    if isinstance(value, int):
-        return _varint(number << 3) + _varint(value)
-    if isinstance(value, str):
-        value = value.encode()
-    return _varint(number << 3 | 2) + _varint(len(value)) + value
-
-
-def _tensor(name: str, array) -> bytes:  # TensorProto: dims, data_type FLOAT, name, raw_data
-    a = np.ascontiguousarray(array, np.float32)
-    return b"".join(_field(1, d) for d in a.shape) + _field(2, 1) + _field(8, name) + _field(9, a.tobytes())
-
-
-def _value_info(name: str, shape) -> bytes:  # ValueInfoProto with a float tensor type
-    dims = b"".join(_field(1, _field(1, d) if isinstance(d, int) else _field(2, d)) for d in shape)
-    return _field(1, name) + _field(2, _field(1, _field(1, 1) + _field(2, dims)))
-
-
-def _node(op: str, inputs, outputs, perm=None) -> bytes:
-    body = b"".join(_field(1, i) for i in inputs) + b"".join(_field(2, o) for o in outputs) + _field(4, op)
-    if perm is not None:  # AttributeProto "perm", type INTS
-        body += _field(5, _field(1, "perm") + _field(20, 7) + b"".join(_field(8, p) for p in perm))
-    return body
 
 
 def tiny_onnx(path: Path, weights, bias, in_shape, out_shape, input_name="image", output_name="logits",
@@ -61,16 +25,17 @@ def tiny_onnx(path: Path, weights, bias, in_shape, out_shape, input_name="image"
     """Per-pixel linear classifier: logits = x @ weights + bias, in NHWC or NCHW."""
     nodes, x = [], input_name
     if nchw:
-        nodes.append(_node("Transpose", [x], ["x_nhwc"], perm=[0, 2, 3, 1]))
+        nodes.append(onnx_proto.node("Transpose", [x], ["x_nhwc"],
+                                     attributes=[onnx_proto.ints_attribute("perm", [0, 2, 3, 1])]))
         x = "x_nhwc"
-    nodes.append(_node("MatMul", [x, "W"], ["mm"]))
-    nodes.append(_node("Add", ["mm", "B"], ["y_nhwc" if nchw else output_name]))
+    nodes.append(onnx_proto.node("MatMul", [x, "W"], ["mm"]))
+    nodes.append(onnx_proto.node("Add", ["mm", "B"], ["y_nhwc" if nchw else output_name]))
     if nchw:
-        nodes.append(_node("Transpose", ["y_nhwc"], [output_name], perm=[0, 3, 1, 2]))
-    graph = (b"".join(_field(1, n) for n in nodes) + _field(2, "tiny")
-             + _field(5, _tensor("W", weights)) + _field(5, _tensor("B", bias))
-             + _field(11, _value_info(input_name, in_shape)) + _field(12, _value_info(output_name, out_shape)))
-    model = _field(1, 8) + _field(2, "tests") + _field(7, graph) + _field(8, _field(1, "") + _field(2, 17))
+        nodes.append(onnx_proto.node("Transpose", ["y_nhwc"], [output_name],
+                                     attributes=[onnx_proto.ints_attribute("perm", [0, 3, 1, 2])]))
+    model = onnx_proto.model("tiny", nodes, [onnx_proto.value_info(input_name, onnx_proto.FLOAT, in_shape)],
+                             [onnx_proto.value_info(output_name, onnx_proto.FLOAT, out_shape)],
+                             initializers=[onnx_proto.float_tensor("W", weights), onnx_proto.float_tensor("B", bias)])
     path.write_bytes(model)
     return path
 
