@@ -4,6 +4,9 @@ export it to ONNX.
     python -m tasks.train_segmenter train --out runs/facade [--minutes 40] [--resume]
     python -m tasks.train_segmenter export --checkpoint runs/facade/best.pt --out models/facade-deeplab.onnx
 
+Export first fits one logit offset per class on the validation images (`class_offsets`, macro F1;
+`--no-calibrate` skips it) and folds them into the classifier's bias.
+
 The network is a compact DeepLab-v3+-style model: a ResNet-like encoder of basic residual blocks
 (output stride 16, the last stage atrous with dilation 2), an ASPP head (1x1, three atrous 3x3
 and image pooling) and a v3+ decoder that merges a stride-4 skip. Its input is NCHW float32 RGB
@@ -204,13 +207,18 @@ def build_model(num_classes: int = NUM_CLASSES, width: tuple[int, ...] = (32, 48
 # ---------------------------------------------------------------------------------------------
 # Evaluation helpers
 # ---------------------------------------------------------------------------------------------
-def predict_numpy(model, rgb: np.ndarray) -> np.ndarray:
-    """(h, w) uint8 labels of our classes for an image already at the working size (torch)."""
+def predict_logits(model, rgb: np.ndarray) -> np.ndarray:
+    """(classes, h, w) float32 logits for an image already at the working size (torch)."""
     import torch
     x = pad_to(normalise(rgb))
     with torch.no_grad():
         logits = model(torch.from_numpy(x)[None].contiguous(memory_format=torch.channels_last)).float()
-    return logits[0, :, :rgb.shape[0], :rgb.shape[1]].argmax(0).numpy().astype(np.uint8)
+    return logits[0, :, :rgb.shape[0], :rgb.shape[1]].numpy()
+
+
+def predict_numpy(model, rgb: np.ndarray) -> np.ndarray:
+    """(h, w) uint8 labels of our classes for an image already at the working size (torch)."""
+    return predict_logits(model, rgb).argmax(0).astype(np.uint8)
 
 
 def evaluate(model, samples) -> dict:
@@ -221,6 +229,35 @@ def evaluate(model, samples) -> dict:
         confusion += confusion_matrix(predict_numpy(model, rgb), labels)
     model.train()
     return segmentation_scores(confusion)
+
+
+def class_offsets(logits: list[np.ndarray], labels: list[np.ndarray], grid=np.arange(-1.5, 1.51, 0.25),
+                  rounds: int = 2) -> tuple[np.ndarray, dict]:
+    """Per-class logit offsets that maximise macro F1 on (logits, labels), by coordinate descent
+    over `grid`; returns (offsets (classes,), scores with them).
+
+    The class-weighted loss shifts the classifier's priors towards rare classes (recall above
+    precision); an offset per class, folded into the classifier's bias, takes that shift back.
+    """
+    from tasks.evaluate_segmentation import confusion_matrix, segmentation_scores
+
+    def scores(offsets):
+        confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+        for lg, lb in zip(logits, labels):
+            confusion += confusion_matrix((lg + offsets[:, None, None]).argmax(0).astype(np.uint8), lb)
+        return segmentation_scores(confusion)
+
+    offsets = np.zeros(NUM_CLASSES, np.float32)
+    best = scores(offsets)["f1"]
+    for _ in range(rounds):
+        for c in SCORED_CLASSES:
+            for value in grid:
+                trial = offsets.copy()
+                trial[c] = value
+                f1 = scores(trial)["f1"]
+                if f1 > best + 1e-4:
+                    best, offsets = f1, trial
+    return offsets, scores(offsets)
 
 
 def class_weights(samples, power: float = 0.5, clip: float = 5.0) -> np.ndarray:
@@ -366,6 +403,19 @@ def export(args) -> int:
 
     model, ck = load_checkpoint(args.checkpoint)
     model = model.float().eval()
+    src = Path(args.data)
+    _, val_stems = split_labelmefacade(src, 0)
+    if args.calibrate:
+        val = load_labelmefacade(src, val_stems)
+        logits = [predict_logits(model, rgb) for rgb, _ in val]
+        before = class_offsets(logits, [lb for _, lb in val], grid=[0.0], rounds=1)[1]
+        offsets, after = class_offsets(logits, [lb for _, lb in val])
+        with torch.no_grad():
+            model.classifier.bias += torch.from_numpy(offsets)
+        print("class offsets (validation macro F1): " + ", ".join(
+            f"{CLASS_NAMES[c]} {offsets[c]:+.2f}" for c in SCORED_CLASSES)
+            + f"; validation accuracy {before['accuracy']:.4f} -> {after['accuracy']:.4f}, "
+              f"macro F1 {before['f1']:.4f} -> {after['f1']:.4f}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     dummy = torch.zeros(1, 3, 512, 512)
@@ -378,8 +428,6 @@ def export(args) -> int:
           f"(step {ck['state']['step']}, validation F1 {ck['state']['best_f1']:.4f})")
     # Check against torch on real images (working size, padded to the size divisor).
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    src = Path(args.data)
-    _, val_stems = split_labelmefacade(src, 0)
     stems = (val_stems + lmf.read_split(src, "train.txt"))[:args.check_images]
     agree = total = 0
     for stem in stems:
@@ -425,6 +473,8 @@ def main(argv=None) -> int:
     e.add_argument("--opset", type=int, default=17)
     e.add_argument("--data", type=Path, default=DEFAULT_LMF, help="real images for the check")
     e.add_argument("--check-images", type=int, default=20)
+    e.add_argument("--no-calibrate", dest="calibrate", action="store_false",
+                   help="skip the per-class logit offsets fitted on the validation images")
     args = parser.parse_args(argv)
     return train(args) if args.command == "train" else export(args)
 

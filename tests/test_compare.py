@@ -93,6 +93,9 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
     pairs = read_table(run_dir / index["artefacts"]["pairs_table"])
     assert pairs.num_rows == 15 and {"good_unconstrained", "good_constrained", "inlier_ratio_constrained",
                                      "inlier_ratio_unconstrained"} <= set(pairs.column_names)
+    # the default ratio scope "all": the constraint only removes matches
+    good = pairs.select(["good_constrained", "good_unconstrained"]).to_pydict()
+    assert all(c <= u for c, u in zip(good["good_constrained"], good["good_unconstrained"]))
     markdown = (run_dir / index["artefacts"]["markdown"]).read_text()
     assert "near a sky border" in markdown and "sift baseline" in markdown
     # the two runs shared every stage that does not depend on the choice
