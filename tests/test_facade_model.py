@@ -107,3 +107,18 @@ def test_shipped_model_predicts_labels():
     assert labels.shape == (120, 200) and labels.dtype == np.uint8
     assert confidence.shape == (120, 200) and 0.0 <= confidence.min() <= confidence.max() <= 1.0
     assert labels.max() < NUM_CLASSES
+
+
+def test_class_offsets_take_back_a_prior_shift():
+    from tasks.train_segmenter import class_offsets  # numpy-only
+    rng = np.random.default_rng(0)
+    labels = [rng.integers(1, 4, (12, 16)).astype(np.uint8) for _ in range(2)]
+    # right class scores 1.0, but class 2 (window) carries a prior of +1.2: everything is "window"
+    logits = [np.eye(NUM_CLASSES, dtype=np.float32)[lb].transpose(2, 0, 1) for lb in labels]
+    for lg in logits:
+        lg[2] += 1.2
+    offsets, scores = class_offsets(logits, labels)
+    assert scores["accuracy"] == 1.0
+    assert offsets[2] - max(offsets[1], offsets[3]) < -0.2
+    _, before = class_offsets(logits, labels, grid=[0.0], rounds=1)
+    assert before["accuracy"] < 0.5
