@@ -480,7 +480,8 @@ def pair_table(verified: Mapping[str, dict]) -> dict:
 
 
 def matching_summary(pairs: dict) -> dict:
-    """The report's "matching" block: totals over pairs, inlier ratio = inliers / good matches."""
+    """The report's "matching" block: totals over pairs, inlier ratio = inliers / good matches, and
+    the inlier ratios over the pairs whose two sets got the same two-view model."""
     summary = {"pairs": len(pairs["image1"])}
     for kind in MATCH_KINDS:
         good, inliers = int(pairs[f"good_{kind}"].sum()), int(pairs[f"inliers_{kind}"].sum())
@@ -490,6 +491,15 @@ def matching_summary(pairs: dict) -> dict:
     unconstrained = summary["good_matches_unconstrained"]
     summary["good_matches_change_pct"] = (
         100 * (summary["good_matches_constrained"] - unconstrained) / unconstrained if unconstrained else None)
+    # COLMAP keeps the inliers of the two-view model it selects (essential, fundamental or, for a
+    # scene it judges planar, homography); where the two sets of a pair get different models,
+    # their inlier ratios compare models, not matches
+    same = np.asarray(pairs["config_constrained"]) == np.asarray(pairs["config_unconstrained"])
+    summary["pairs_model_changed"] = int((~same).sum())
+    for kind in MATCH_KINDS:
+        good = int(np.asarray(pairs[f"good_{kind}"])[same].sum())
+        inliers = int(np.asarray(pairs[f"inliers_{kind}"])[same].sum())
+        summary[f"inlier_ratio_same_model_{kind}"] = inliers / good if good else None
     return summary
 
 

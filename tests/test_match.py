@@ -234,3 +234,18 @@ def test_write_database_rejects_bad_input(tmp_path):
     images[1] = {"name": "b", "width": 640, "height": 480}
     with pytest.raises(ValueError, match="out of range"):
         write_database(tmp_path / "db.db", images, kps, {("a", "b"): np.array([[0, 300]])})
+
+
+def test_matching_summary_compares_inliers_under_the_same_two_view_model():
+    from tasks.match import matching_summary
+    pairs = {"image1": ["a", "a", "b"], "image2": ["b", "c", "c"],
+             "good_unconstrained": np.array([100, 200, 50]), "inliers_unconstrained": np.array([90, 198, 50]),
+             "config_unconstrained": ["UNCALIBRATED", "UNCALIBRATED", "UNCALIBRATED"],
+             "good_constrained": np.array([90, 190, 40]), "inliers_constrained": np.array([85, 120, 40]),
+             "config_constrained": ["UNCALIBRATED", "PLANAR_OR_PANORAMIC", "UNCALIBRATED"]}
+    summary = matching_summary(pairs)
+    assert summary["pairs"] == 3 and summary["good_matches_change_pct"] == pytest.approx(-100 * 30 / 350)
+    assert summary["inlier_ratio_constrained"] == pytest.approx(245 / 320)
+    assert summary["pairs_model_changed"] == 1
+    assert summary["inlier_ratio_same_model_unconstrained"] == pytest.approx(140 / 150)
+    assert summary["inlier_ratio_same_model_constrained"] == pytest.approx(125 / 130)
