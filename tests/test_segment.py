@@ -266,3 +266,22 @@ def test_shared_model_on_labelmefacade(shared_dir, ade_segmenter):
     per_class = scores["per_class"]
     assert per_class["sky"]["f1"] > 0.8 and per_class["building"]["f1"] > 0.8
     assert scores["accuracy"] > MIN_ACCURACY, scores
+
+
+def test_segment_stage_defaults_to_the_shipped_model_on_photos_without_labels(tmp_path):
+    """A fresh clone segments a user's photos: no labels/ needed, the shipped model by default."""
+    import luigi
+
+    from data.io import read_json, write_png
+    from tasks.segment import DEFAULT_SEGMENTER, Segment, SegmentedImages
+    dataset = tmp_path / "photos"
+    (dataset / "images").mkdir(parents=True)
+    for name in ("a", "b"):
+        write_png(dataset / "images" / f"{name}.png", two_colour_image(48, 64))
+    task = Segment(dataset=str(dataset), output_root=str(tmp_path / "out"))
+    assert task.segmenter == DEFAULT_SEGMENTER == "facade-deeplab"
+    assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+    out = SegmentedImages(task.output().path)
+    labels, confidence = out.labels("a"), out.confidence("a")
+    assert labels.shape == confidence.shape == (48, 64) and labels.max() <= 7
+    assert read_json(f"{task.output().path}/stage.json")["params"]["segmenter"] != "gt"
