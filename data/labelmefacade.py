@@ -91,7 +91,8 @@ def all_stems(src: Path) -> list[str]:
                   if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
 
 
-def _image_path(src: Path, stem: str) -> Path:
+def image_path(src: Path, stem: str) -> Path:
+    """The image file of `stem` under src/images (any of the usual extensions)."""
     for ext in (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG"):
         p = Path(src) / "images" / f"{stem}{ext}"
         if p.is_file():
@@ -117,7 +118,7 @@ def convert(src: Path, out: Path, split: str | Path | None = None, subset: str =
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
     for stem in stems:
-        image = _image_path(src, stem)
+        image = image_path(src, stem)
         label = src / "labels" / f"{stem}.png"
         if not label.is_file():
             raise InputError(f"LabelMeFacade label {label} is missing for image {image}")

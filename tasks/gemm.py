@@ -79,6 +79,7 @@ class RowDistances:
         self.max_sq_b = int(self.sq_b.max(initial=0))
         self.session = _session(self.k) if session is False else session
         self.b = b
+        self._b_float64 = None  # b.T as float64, made on the fallback's first use
         if self.session is not None:
             self.b_shifted = np.ascontiguousarray((b.T.astype(np.int16) - 128).astype(np.int8))
             self.bias = self.sq_b.astype(np.float32)
@@ -95,5 +96,7 @@ class RowDistances:
         if self.session is not None and 256 * int(sum_a.max(initial=0)) + self.max_sq_b < _EXACT:
             y = self.session.run(None, {"A": a, "B": self.b_shifted, "bias": self.bias, **_SCALE})[0]
             return y, (sq_a - 256 * sum_a).astype(np.float64)
-        y = self.sq_b[None, :] - 2.0 * (a.astype(np.float64) @ self.b.T.astype(np.float64))
+        if self._b_float64 is None:
+            self._b_float64 = np.ascontiguousarray(self.b.T, dtype=np.float64)
+        y = self.sq_b[None, :] - 2.0 * (a.astype(np.float64) @ self._b_float64)
         return y, sq_a.astype(np.float64)

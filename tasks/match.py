@@ -61,9 +61,9 @@ def descriptor_metric(desc: np.ndarray) -> str:
     return "l2"
 
 
-def _exact(a: np.ndarray, metric: str) -> bool:
-    """Whether `_distance_blocks` computes exact distances (integers) for these descriptors."""
-    return metric == "hamming" or np.asarray(a).dtype == np.uint8
+def _exact(a: np.ndarray, b: np.ndarray, metric: str) -> bool:
+    """Whether `_distance_blocks` computes exact (integer) distances: bits, or uint8 descriptors."""
+    return metric == "hamming" or (np.asarray(a).dtype == np.uint8 and np.asarray(b).dtype == np.uint8)
 
 
 def _distance_blocks(a: np.ndarray, b: np.ndarray, metric: str):
@@ -75,10 +75,11 @@ def _distance_blocks(a: np.ndarray, b: np.ndarray, metric: str):
     the squared L2 distance of the bit vectors is the Hamming distance. The caller may write into
     Y (it is fresh per block).
     """
+    exact = _exact(a, b, metric)
     if metric == "hamming":
         a, b = np.unpackbits(np.asarray(a, np.uint8), axis=1), np.unpackbits(np.asarray(b, np.uint8), axis=1)
     step = max(1, _BLOCK_ELEMENTS // max(len(b), 1))
-    if a.dtype == np.uint8 and b.dtype == np.uint8:
+    if exact:
         distances = RowDistances(b)
         for s in range(0, len(a), step):
             yield (s, *distances(a[s:s + step]))
@@ -209,7 +210,8 @@ def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.
         return {kind: empty for kind in kinds}
     searched = kinds if ratio_scope == "label" else ["unconstrained"]
     nearest = {kind: _NearestTwo(n1, n2) for kind in searched}
-    exact = _exact(desc1, metric)
+    exact = _exact(desc1, desc2, metric)
+    squared = metric == "l2"
     for s, y, offset in _distance_blocks(desc1, desc2, metric):
         e = s + len(y)
         distances = y + offset[:, None] if cross_check and not exact else None
@@ -224,7 +226,6 @@ def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.
             nearest["unconstrained"].update_column_minima(distances, 0)
     if cross_check and exact:
         # the reverse pass, for the columns that a row would match only: their nearest distance
-        squared = metric == "l2"
         cols = np.unique(np.concatenate([n.j1[n.ratio_passing(ratio_threshold, squared)] for n in nearest.values()]))
         for s, y, offset in _distance_blocks(desc2[cols], desc1, metric) if len(cols) else ():
             block_cols = cols[s:s + len(y)]
@@ -233,15 +234,12 @@ def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.
                 if lo < hi:
                     nearest["constrained"].update_columns(y[lo:hi, r0:r1], offset[lo:hi], block_cols[lo:hi])
             nearest["unconstrained"].update_columns(y, offset, block_cols)
-    out = {}
-    for kind in kinds:
-        rows, cols, dist = nearest[kind if kind in nearest else "unconstrained"].passing(
-            ratio_threshold, cross_check, squared=metric == "l2")
-        if kind not in nearest:  # constrained, ratio scope "all": the same-label ones
-            same = labels1[rows] == labels2[cols]
-            rows, cols, dist = rows[same], cols[same], dist[same]
-        out[kind] = _unique_second(perm1[rows], perm2[cols], dist)
-    return out
+    passing = {kind: n.passing(ratio_threshold, cross_check, squared) for kind, n in nearest.items()}
+    if "constrained" in kinds and "constrained" not in passing:  # ratio scope "all": the same-label ones
+        rows, cols, dist = passing["unconstrained"]
+        same = labels1[rows] == labels2[cols]
+        passing["constrained"] = rows[same], cols[same], dist[same]
+    return {kind: _unique_second(perm1[rows], perm2[cols], dist) for kind, (rows, cols, dist) in passing.items()}
 
 
 def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.65,

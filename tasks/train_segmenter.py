@@ -74,7 +74,7 @@ def split_labelmefacade(src: Path, seed: int = 0) -> tuple[list[str], list[str]]
 def load_labelmefacade(src: Path, stems: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
     out = []
     for stem in stems:
-        rgb = read_rgb(lmf._image_path(src, stem))
+        rgb = read_rgb(lmf.image_path(src, stem))
         ids = lmf.read_labels(Path(src) / "labels" / f"{stem}.png")
         out.append(_fit_long_side(rgb, ids))
     return out
@@ -405,8 +405,8 @@ def export(args) -> int:
     model = model.float().eval()
     src = Path(args.data)
     _, val_stems = split_labelmefacade(src, 0)
+    val = load_labelmefacade(src, val_stems)
     if args.calibrate:
-        val = load_labelmefacade(src, val_stems)
         logits = [predict_logits(model, rgb) for rgb, _ in val]
         before = class_offsets(logits, [lb for _, lb in val], grid=[0.0], rounds=1)[1]
         offsets, after = class_offsets(logits, [lb for _, lb in val])
@@ -428,11 +428,11 @@ def export(args) -> int:
           f"(step {ck['state']['step']}, validation F1 {ck['state']['best_f1']:.4f})")
     # Check against torch on real images (working size, padded to the size divisor).
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    stems = (val_stems + lmf.read_split(src, "train.txt"))[:args.check_images]
+    seen = set(val_stems)
+    more = [s for s in lmf.read_split(src, "train.txt") if s not in seen]
+    check = (val + load_labelmefacade(src, more[:max(0, args.check_images - len(val))]))[:args.check_images]
     agree = total = 0
-    for stem in stems:
-        rgb = read_rgb(lmf._image_path(src, stem))
-        rgb, _ = _fit_long_side(rgb, np.zeros(rgb.shape[:2], np.uint8))
+    for rgb, _ in check:
         x = pad_to(normalise(rgb))[None]
         with torch.no_grad():
             ref = model(torch.from_numpy(x)).numpy()
@@ -440,7 +440,7 @@ def export(args) -> int:
         agree += int((ref.argmax(1) == got.argmax(1)).sum())
         total += ref.shape[2] * ref.shape[3]
     share = agree / total
-    print(f"ONNX vs torch argmax agreement on {len(stems)} real images: {share * 100:.4f} % of {total} pixels")
+    print(f"ONNX vs torch argmax agreement on {len(check)} real images: {share * 100:.4f} % of {total} pixels")
     return 0 if share >= 0.999 else 1
 
 
