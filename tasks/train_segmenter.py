@@ -272,6 +272,20 @@ def class_weights(samples, power: float = 0.5, clip: float = 5.0) -> np.ndarray:
     return np.concatenate([[0.0], w]).astype(np.float32)
 
 
+def soft_dice_loss(logits, labels):
+    """1 - the mean over the scored classes of the batch's soft Dice (a soft F1 of the softmax
+    probabilities), void pixels excluded: a loss that scores a class as the evaluation does, so a
+    rare class such as window weighs as much as building (torch)."""
+    import torch.nn.functional as F
+    valid = (labels != UNLABELED).unsqueeze(1)
+    probs = logits.float().softmax(dim=1) * valid
+    onehot = F.one_hot(labels, NUM_CLASSES).permute(0, 3, 1, 2).float() * valid
+    dims = (0, 2, 3)
+    inter, total = (probs * onehot).sum(dims), probs.sum(dims) + onehot.sum(dims)
+    dice = (2 * inter + 1.0) / (total + 1.0)
+    return 1.0 - dice[list(SCORED_CLASSES)].mean()
+
+
 # ---------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------
@@ -350,6 +364,8 @@ def train(args) -> int:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
             logits = model(x)
         loss = F.cross_entropy(logits.float(), y, weight=weight_t, ignore_index=UNLABELED)
+        if args.dice_weight:
+            loss = loss + args.dice_weight * soft_dice_loss(logits, y)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -455,11 +471,13 @@ def main(argv=None) -> int:
     t.add_argument("--out", type=Path, required=True, help="run folder (train.log, split.json, *.pt)")
     t.add_argument("--minutes", type=float, default=40.0, help="training-time budget (LR schedule ends there)")
     t.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: time only)")
-    t.add_argument("--batch", type=int, default=8)
-    t.add_argument("--crop", type=int, default=320)
+    t.add_argument("--batch", type=int, default=6)
+    t.add_argument("--crop", type=int, default=352)
     t.add_argument("--lr", type=float, default=2e-3)
     t.add_argument("--weight-decay", type=float, default=1e-4)
     t.add_argument("--weight-power", type=float, default=0.5, help="class weight = frequency^-power")
+    t.add_argument("--dice-weight", type=float, default=1.0,
+                   help="weight of the soft Dice loss added to the cross-entropy (0: cross-entropy only)")
     t.add_argument("--synthetic-share", type=float, default=0.12, help="share of samples from synthetic")
     t.add_argument("--val-minutes", type=float, default=4.0, help="validate and checkpoint this often")
     t.add_argument("--log-every", type=int, default=20)

@@ -122,3 +122,24 @@ def test_class_offsets_take_back_a_prior_shift():
     assert offsets[2] - max(offsets[1], offsets[3]) < -0.2
     _, before = class_offsets(logits, labels, grid=[0.0], rounds=1)
     assert before["accuracy"] < 0.5
+
+
+@pytest.mark.skipif(not HAVE_TORCH, reason="torch is a training extra (pip install .[train])")
+def test_soft_dice_loss_scores_as_f1_and_ignores_void():
+    import torch
+    from tasks.train_segmenter import soft_dice_loss
+    labels = torch.tensor([[[1, 1, 2, 2], [3, 4, 5, 6], [7, 7, 0, 0]]])
+    confident = torch.nn.functional.one_hot(labels, NUM_CLASSES).permute(0, 3, 1, 2).float() * 60
+    assert soft_dice_loss(confident, labels).item() < 1e-3
+    # whatever is predicted on void pixels does not count
+    wrong_on_void = confident.clone()
+    wrong_on_void[0, :, 2, 2:] = 0
+    wrong_on_void[0, 2, 2, 2:] = 60
+    assert soft_dice_loss(wrong_on_void, labels).item() < 1e-3
+    # calling both window pixels building: Dice (2 * overlap + 1) / (predicted + true + 1) is
+    # 1/3 for window, 5/7 for building, 1 for the other five classes
+    miss = confident.clone()
+    miss[0, :, 0, 2:] = 0
+    miss[0, 1, 0, 2:] = 60
+    expected = 1 - (5 + 1 / 3 + 5 / 7) / 7
+    assert soft_dice_loss(miss, labels).item() == pytest.approx(expected, abs=1e-3)
