@@ -282,10 +282,11 @@ def markdown(dataset: str, runs: list[dict], matching: dict, k_px: float) -> str
     for ft, m in matching.items():
         same_model = (f"{_cell(m.get('inlier_ratio_same_model_unconstrained'), '{:.3f}')} -> "
                       f"{_cell(m.get('inlier_ratio_same_model_constrained'), '{:.3f}')}")
-        lines.append(f"| {ft} | {m['pairs']} | {m['good_matches_unconstrained']:,} | {m['good_matches_constrained']:,} | "
-                     f"{_cell(m['good_matches_change_pct'], '{:+.1f}')} | {_cell(m['inlier_ratio_unconstrained'], '{:.3f}')} | "
-                     f"{_cell(m['inlier_ratio_constrained'], '{:.3f}')} | {_cell(m.get('pairs_model_changed'), '{}')} | "
-                     f"{same_model} |")
+        lines.append(f"| {ft} | {m['pairs']} | {m['good_matches_unconstrained']:,} | "
+                     f"{m['good_matches_constrained']:,} | {_cell(m['good_matches_change_pct'], '{:+.1f}')} | "
+                     f"{_cell(m['inlier_ratio_unconstrained'], '{:.3f}')} | "
+                     f"{_cell(m['inlier_ratio_constrained'], '{:.3f}')} | "
+                     f"{_cell(m.get('pairs_model_changed'), '{}')} | {same_model} |")
     lines += ["", (f"## Reconstruction (near a sky border: within {k_px:g} px of the sky label boundary "
                   "in a view that sees the point)"), ""]
     header = [f"{r['feature_type']} {'semantic' if r['semantic'] else 'baseline'}" for r in runs]

@@ -1,4 +1,4 @@
-"""Exact squared distances between uint8 descriptors with onnxruntime's integer GEMM.
+"""Squared distances between descriptors; exact for uint8 ones, with onnxruntime's integer GEMM.
 
 Brute-force SIFT matching is one big GEMM per image pair. onnxruntime's `MatMulIntegerToFloat`
 (uint8 x int8, int32 sums, then scale and bias in the GEMM's own epilogue) runs on AVX-512 VNNI /
@@ -64,39 +64,52 @@ _SCALE = {"a_scale": np.array(-2.0, np.float32), "b_scale": np.array(1.0, np.flo
 
 
 class RowDistances:
-    """Squared L2 distances from blocks of rows a to all rows of b (uint8 (m, k)), as
-    (Y (n, m) float32, offset (n,) float64) with distance = Y + offset[:, None], exact.
+    """Squared L2 distances from blocks of rows a to all rows of b ((m, k) descriptors), as
+    (Y (n, m) float32 or float64, offset (n,) float64) with distance = Y + offset[:, None].
 
-    onnxruntime's integer GEMM where it is exact on this CPU, else a float64 GEMM.
+    uint8 descriptors: exact, with onnxruntime's integer GEMM where it is exact on this CPU, else
+    a float64 GEMM. Other descriptors: a float32 GEMM (`exact` is False).
     """
 
     def __init__(self, b: np.ndarray, session=False):
-        b = np.asarray(b, np.uint8)
+        b = np.asarray(b)
         if b.ndim != 2 or b.shape[1] == 0:
             raise ValueError(f"descriptors must be (m, k) with k > 0, got {b.shape}")
         self.k = b.shape[1]
-        self.sq_b = np.einsum("ij,ij->i", b, b, dtype=np.int64)
-        self.max_sq_b = int(self.sq_b.max(initial=0))
-        self.session = _session(self.k) if session is False else session
+        self.exact = b.dtype == np.uint8
+        if not self.exact:
+            b = b.astype(np.float32, copy=False)
+        self._dtype = np.float64 if self.exact else np.float32  # of the GEMM fallback
+        self.sq_b = np.einsum("ij,ij->i", b, b, dtype=np.int64 if self.exact else None)
         self.b = b
-        self._b_float64 = None  # b.T as float64, made on the fallback's first use
+        self._bt = None  # b.T in the fallback's dtype, made on its first use
+        self.session = None
+        if self.exact:
+            self.max_sq_b = int(self.sq_b.max(initial=0))
+            self.session = _session(self.k) if session is False else session
         if self.session is not None:
             self.b_shifted = np.ascontiguousarray((b.T.astype(np.int16) - 128).astype(np.int8))
             self.bias = self.sq_b.astype(np.float32)
 
     @property
     def backend(self) -> str:
-        return "onnxruntime-int8" if self.session is not None else "float64"
+        return "onnxruntime-int8" if self.session is not None else np.dtype(self._dtype).name
 
     def __call__(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        a = np.ascontiguousarray(a, np.uint8)
-        sum_a = a.sum(axis=1, dtype=np.int64)
-        sq_a = np.einsum("ij,ij->i", a, a, dtype=np.int64)
-        # |Y| <= 256 sum(a) + |b|^2 must stay exact in float32
-        if self.session is not None and 256 * int(sum_a.max(initial=0)) + self.max_sq_b < _EXACT:
-            y = self.session.run(None, {"A": a, "B": self.b_shifted, "bias": self.bias, **_SCALE})[0]
-            return y, (sq_a - 256 * sum_a).astype(np.float64)
-        if self._b_float64 is None:
-            self._b_float64 = np.ascontiguousarray(self.b.T, dtype=np.float64)
-        y = self.sq_b[None, :] - 2.0 * (a.astype(np.float64) @ self._b_float64)
+        if self.exact:
+            a = np.ascontiguousarray(a, np.uint8)
+            sum_a = a.sum(axis=1, dtype=np.int64)
+            sq_a = np.einsum("ij,ij->i", a, a, dtype=np.int64)
+            # |Y| <= 256 sum(a) + |b|^2 must stay exact in float32
+            if self.session is not None and 256 * int(sum_a.max(initial=0)) + self.max_sq_b < _EXACT:
+                y = self.session.run(None, {"A": a, "B": self.b_shifted, "bias": self.bias, **_SCALE})[0]
+                return y, (sq_a - 256 * sum_a).astype(np.float64)
+        else:
+            a = np.asarray(a, np.float32)
+            sq_a = np.einsum("ij,ij->i", a, a)
+        if self._bt is None:
+            self._bt = np.ascontiguousarray(self.b.T, dtype=self._dtype)
+        y = a.astype(self._dtype, copy=False) @ self._bt
+        y *= -2
+        y += self.sq_b
         return y, sq_a.astype(np.float64)

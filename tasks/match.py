@@ -75,23 +75,14 @@ def _distance_blocks(a: np.ndarray, b: np.ndarray, metric: str):
     the squared L2 distance of the bit vectors is the Hamming distance. The caller may write into
     Y (it is fresh per block).
     """
-    exact = _exact(a, b, metric)
     if metric == "hamming":
         a, b = np.unpackbits(np.asarray(a, np.uint8), axis=1), np.unpackbits(np.asarray(b, np.uint8), axis=1)
+    elif not _exact(a, b, metric):
+        b = np.asarray(b, np.float32)  # both sides in float32, whatever a's dtype
+    distances = RowDistances(b)
     step = max(1, _BLOCK_ELEMENTS // max(len(b), 1))
-    if exact:
-        distances = RowDistances(b)
-        for s in range(0, len(a), step):
-            yield (s, *distances(a[s:s + step]))
-        return
-    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
-    bt = np.ascontiguousarray(b.T)
-    sq_a, sq_b = np.einsum("ij,ij->i", a, a), np.einsum("ij,ij->i", b, b)
     for s in range(0, len(a), step):
-        block = a[s:s + step] @ bt
-        block *= -2
-        block += sq_b
-        yield s, block, sq_a[s:s + step].astype(np.float64)
+        yield (s, *distances(a[s:s + step]))
 
 
 class _NearestTwo:

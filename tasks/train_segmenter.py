@@ -231,6 +231,15 @@ def evaluate(model, samples) -> dict:
     return segmentation_scores(confusion)
 
 
+def offset_scores(logits: list[np.ndarray], labels: list[np.ndarray], offsets: np.ndarray) -> dict:
+    """Segmentation scores of argmax(logits + offsets per class) against labels."""
+    from tasks.evaluate_segmentation import confusion_matrix, segmentation_scores
+    confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    for lg, lb in zip(logits, labels):
+        confusion += confusion_matrix((lg + offsets[:, None, None]).argmax(0).astype(np.uint8), lb)
+    return segmentation_scores(confusion)
+
+
 def class_offsets(logits: list[np.ndarray], labels: list[np.ndarray], grid=np.arange(-1.5, 1.51, 0.25),
                   rounds: int = 2) -> tuple[np.ndarray, dict]:
     """Per-class logit offsets that maximise macro F1 on (logits, labels), by coordinate descent
@@ -239,25 +248,17 @@ def class_offsets(logits: list[np.ndarray], labels: list[np.ndarray], grid=np.ar
     The class-weighted loss shifts the classifier's priors towards rare classes (recall above
     precision); an offset per class, folded into the classifier's bias, takes that shift back.
     """
-    from tasks.evaluate_segmentation import confusion_matrix, segmentation_scores
-
-    def scores(offsets):
-        confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
-        for lg, lb in zip(logits, labels):
-            confusion += confusion_matrix((lg + offsets[:, None, None]).argmax(0).astype(np.uint8), lb)
-        return segmentation_scores(confusion)
-
     offsets = np.zeros(NUM_CLASSES, np.float32)
-    best = scores(offsets)["f1"]
+    best = offset_scores(logits, labels, offsets)
     for _ in range(rounds):
         for c in SCORED_CLASSES:
             for value in grid:
                 trial = offsets.copy()
                 trial[c] = value
-                f1 = scores(trial)["f1"]
-                if f1 > best + 1e-4:
-                    best, offsets = f1, trial
-    return offsets, scores(offsets)
+                scores = offset_scores(logits, labels, trial)
+                if scores["f1"] > best["f1"] + 1e-4:
+                    best, offsets = scores, trial
+    return offsets, best
 
 
 def class_weights(samples, power: float = 0.5, clip: float = 5.0) -> np.ndarray:
@@ -275,10 +276,10 @@ def class_weights(samples, power: float = 0.5, clip: float = 5.0) -> np.ndarray:
 def soft_dice_loss(logits, labels):
     """1 - the mean over the scored classes of the batch's soft Dice (a soft F1 of the softmax
     probabilities), void pixels excluded: a loss that scores a class as the evaluation does, so a
-    rare class such as window weighs as much as building (torch)."""
+    rare class such as window weighs as much as building (torch, float32 logits)."""
     import torch.nn.functional as F
     valid = (labels != UNLABELED).unsqueeze(1)
-    probs = logits.float().softmax(dim=1) * valid
+    probs = logits.softmax(dim=1) * valid
     onehot = F.one_hot(labels, NUM_CLASSES).permute(0, 3, 1, 2).float() * valid
     dims = (0, 2, 3)
     inter, total = (probs * onehot).sum(dims), probs.sum(dims) + onehot.sum(dims)
@@ -363,7 +364,8 @@ def train(args) -> int:
         y = torch.from_numpy(np.stack(ys).astype(np.int64))
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
             logits = model(x)
-        loss = F.cross_entropy(logits.float(), y, weight=weight_t, ignore_index=UNLABELED)
+        logits = logits.float()
+        loss = F.cross_entropy(logits, y, weight=weight_t, ignore_index=UNLABELED)
         if args.dice_weight:
             loss = loss + args.dice_weight * soft_dice_loss(logits, y)
         opt.zero_grad(set_to_none=True)
@@ -423,9 +425,9 @@ def export(args) -> int:
     _, val_stems = split_labelmefacade(src, 0)
     val = load_labelmefacade(src, val_stems)
     if args.calibrate:
-        logits = [predict_logits(model, rgb) for rgb, _ in val]
-        before = class_offsets(logits, [lb for _, lb in val], grid=[0.0], rounds=1)[1]
-        offsets, after = class_offsets(logits, [lb for _, lb in val])
+        logits, labels = [predict_logits(model, rgb) for rgb, _ in val], [lb for _, lb in val]
+        before = offset_scores(logits, labels, np.zeros(NUM_CLASSES, np.float32))
+        offsets, after = class_offsets(logits, labels)
         with torch.no_grad():
             model.classifier.bias += torch.from_numpy(offsets)
         print("class offsets (validation macro F1): " + ", ".join(

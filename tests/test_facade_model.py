@@ -110,7 +110,7 @@ def test_shipped_model_predicts_labels():
 
 
 def test_class_offsets_take_back_a_prior_shift():
-    from tasks.train_segmenter import class_offsets  # numpy-only
+    from tasks.train_segmenter import class_offsets, offset_scores  # numpy-only
     rng = np.random.default_rng(0)
     labels = [rng.integers(1, 4, (12, 16)).astype(np.uint8) for _ in range(2)]
     # right class scores 1.0, but class 2 (window) carries a prior of +1.2: everything is "window"
@@ -120,7 +120,7 @@ def test_class_offsets_take_back_a_prior_shift():
     offsets, scores = class_offsets(logits, labels)
     assert scores["accuracy"] == 1.0
     assert offsets[2] - max(offsets[1], offsets[3]) < -0.2
-    _, before = class_offsets(logits, labels, grid=[0.0], rounds=1)
+    before = offset_scores(logits, labels, np.zeros(NUM_CLASSES, np.float32))
     assert before["accuracy"] < 0.5
 
 
