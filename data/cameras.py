@@ -41,6 +41,19 @@ class Intrinsics:
             raise InputError(f"camera model {self.model} takes {len(_MODELS[self.model])} params "
                              f"({' '.join(_MODELS[self.model])}), got {len(self.params)}")
 
+    def problem(self) -> str | None:
+        """What makes this calibration impossible for its image size, or None."""
+        p = self.named()
+        if self.width <= 0 or self.height <= 0:
+            return f"the image size {self.width}x{self.height} is not positive"
+        if not all(np.isfinite(v) for v in p.values()):
+            return "a parameter is not a finite number"
+        if p["fx"] <= 0 or p["fy"] <= 0:
+            return f"the focal length ({p['fx']:g}, {p['fy']:g}) must be positive"
+        if not (0 < p["cx"] < self.width and 0 < p["cy"] < self.height):
+            return f"the principal point ({p['cx']:g}, {p['cy']:g}) lies outside the {self.width}x{self.height} image"
+        return None
+
     def named(self) -> dict[str, float]:
         values = dict(zip(_MODELS[self.model], self.params))
         if "f" in values:
@@ -78,10 +91,17 @@ def parse_camera_line(text: str, source: str = "camera.txt") -> Intrinsics:
     try:
         if words[0].isdigit():
             words = words[1:]  # a COLMAP cameras.txt row with its CAMERA_ID first
-        return Intrinsics(words[0], int(words[1]), int(words[2]), tuple(float(w) for w in words[3:]))
+        intrinsics = Intrinsics(words[0], int(words[1]), int(words[2]), tuple(float(w) for w in words[3:]))
     except (IndexError, ValueError) as err:
+        if isinstance(err, InputError):
+            raise InputError(f"{source}: {err}") from None
         raise InputError(f"{source}: cannot parse camera line {lines[0]!r} ({err}); expected "
                          "'MODEL WIDTH HEIGHT params...' as in COLMAP's cameras.txt") from err
+    problem = intrinsics.problem()
+    if problem:
+        raise InputError(f"{source}: {problem} in {lines[0]!r}; fix it (e.g. 'PINHOLE 3072 2048 2760 2760 1536 1024') "
+                         "or remove the file to let SfM estimate the calibration")
+    return intrinsics
 
 
 @dataclass

@@ -12,7 +12,8 @@ import cv2
 import numpy as np
 
 from data.cameras import CameraSet, Intrinsics, parse_camera_line
-from data.io import InputError, read_label_map, read_rgb
+from data.classes import NUM_CLASSES
+from data.io import InputError, image_file_problem, read_label_map, read_rgb
 
 IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 
@@ -23,6 +24,14 @@ def scaled_size(width: int, height: int, max_image_size: int) -> tuple[int, int]
         return width, height
     scale = max_image_size / max(width, height)
     return max(1, round(width * scale)), max(1, round(height * scale))
+
+
+def find_child(folder: Path, name: str) -> Path:
+    """folder/name, or the sub-folder whose name is `name` in another letter case (`Images/`)."""
+    exact = folder / name
+    if exact.is_dir() or not folder.is_dir():
+        return exact
+    return next((child for child in sorted(folder.iterdir()) if child.is_dir() and child.name.lower() == name), exact)
 
 
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -43,20 +52,28 @@ class Dataset:
     def __init__(self, root, name: str | None = None):
         self.root = Path(root).expanduser().resolve()
         self.name = name or self.root.name
-        if not self.root.is_dir():
-            raise InputError(f"dataset folder {self.root} does not exist; pass --dataset PATH of a "
-                             "folder that holds images/")
 
-    @property
+    @cached_property
     def images_dir(self) -> Path:
-        return self.root / "images"
+        return find_child(self.root, "images")
+
+    @cached_property
+    def labels_dir(self) -> Path:
+        return find_child(self.root, "labels")
 
     @property
-    def labels_dir(self) -> Path:
-        return self.root / "labels"
+    def camera_path(self) -> Path:
+        return self.root / "camera.txt"
+
+    @property
+    def gt_dir(self) -> Path:
+        return self.root / "gt"
 
     @cached_property
     def image_paths(self) -> list[Path]:
+        if not self.root.is_dir():
+            raise InputError(f"dataset folder {self.root} does not exist; pass --dataset PATH of a "
+                             "folder that holds images/")
         if not self.images_dir.is_dir():
             raise InputError(f"dataset {self.root} has no images/ folder: put the photos in "
                              f"{self.images_dir}")
@@ -82,7 +99,11 @@ class Dataset:
 
     def read_image(self, name: str, max_image_size: int = 0) -> tuple[np.ndarray, tuple[int, int]]:
         """RGB image downscaled on read, and its original (width, height)."""
-        image = read_rgb(self.image_path(name))
+        path = self.image_path(name)
+        problem = image_file_problem(path)
+        if problem:
+            raise InputError(f"image {path} cannot be used: {problem}, or remove it from {self.images_dir}")
+        image = read_rgb(path)
         original = (image.shape[1], image.shape[0])
         return resize_image(image, scaled_size(*original, max_image_size)), original
 
@@ -99,20 +120,20 @@ class Dataset:
         if not path.is_file():
             raise InputError(f"no label map {path} for image {self.image_path(name).name}: every image "
                              "needs one to use --segmenter gt (or pass a model as --segmenter)")
-        labels = read_label_map(path, expected_shape=(original_size[1], original_size[0]))
+        labels = read_label_map(path, expected_shape=(original_size[1], original_size[0]), num_classes=NUM_CLASSES)
         return resize_labels(labels, size)
 
     @cached_property
     def intrinsics(self) -> Intrinsics | None:
         """The known calibration from camera.txt at the stored resolution, if the dataset has one."""
-        path = self.root / "camera.txt"
+        path = self.camera_path
         if not path.is_file():
             return None
         return parse_camera_line(path.read_text(), source=str(path))
 
     @property
     def gt_sparse_dir(self) -> Path:
-        return self.root / "gt" / "sparse"
+        return self.gt_dir / "sparse"
 
     def gt_cameras(self) -> CameraSet | None:
         """Ground-truth cameras (names as stems), or None when the dataset has none."""
@@ -124,4 +145,4 @@ class Dataset:
 
     @property
     def gt_points_path(self) -> Path:
-        return self.root / "gt" / "points.ply"
+        return self.gt_dir / "points.ply"

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import secrets
 from pathlib import Path
 
 import cv2
@@ -20,12 +21,20 @@ class InputError(ValueError):
     """Bad user input: the message names the file at fault and what to do about it."""
 
 
+class MachineFault(RuntimeError):
+    """The machine, not the input: a full disk or an unwritable output, named with what to do."""
+
+
+# Errors whose message is the whole story: logged in one line, never with a traceback.
+USER_FACING_ERRORS = (InputError, MachineFault)
+
+
 @contextlib.contextmanager
 def atomic_path(final: str | os.PathLike):
     """Yield a temporary path beside `final`; rename it onto `final` only if the block succeeds."""
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     try:
         yield tmp
         os.replace(tmp, final)
@@ -92,22 +101,89 @@ def write_png(path, image: np.ndarray) -> None:
         tmp.write_bytes(buffer.tobytes())
 
 
-def read_label_map(path, expected_shape: tuple[int, int] | None = None) -> np.ndarray:
-    """Read a single-channel label PNG (pixel value = class id) as uint8."""
+def read_label_map(path, expected_shape: tuple[int, int] | None = None, num_classes: int | None = None) -> np.ndarray:
+    """Read a single-channel label PNG (pixel value = class id) as uint8. With num_classes, every
+    value must be a class id below it (8- or 16-bit PNGs; nothing is wrapped or clipped)."""
     labels = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if labels is None:
         raise InputError(f"cannot read label map {path}: replace it with a single-channel PNG")
     if labels.ndim != 2:
         raise InputError(f"label map {path} has {labels.shape[2]} channels; it must be a "
                          "single-channel PNG whose pixel values are class ids")
+    if labels.dtype not in (np.uint8, np.uint16):
+        raise InputError(f"label map {path} holds {labels.dtype} pixels; it must be an 8-bit PNG of class ids")
     if expected_shape is not None and labels.shape != tuple(expected_shape):
         raise InputError(f"label map {path} is {labels.shape[1]}x{labels.shape[0]} but its image "
                          f"is {expected_shape[1]}x{expected_shape[0]}: labels must match the image size")
+    if num_classes is not None:
+        bad = labels >= num_classes
+        if bad.any():
+            values = np.unique(labels[bad])
+            raise InputError(f"label map {path} holds values {values[:8].tolist()} in {int(bad.sum())} pixels; "
+                             f"class ids are 0..{num_classes - 1} (0 = unlabeled): fix the map or remove it")
+    elif labels.dtype != np.uint8:
+        raise InputError(f"label map {path} is a 16-bit PNG; write class ids as an 8-bit PNG")
     return labels.astype(np.uint8)
 
 
 def write_label_map(path, labels: np.ndarray) -> None:
     write_png(path, labels.astype(np.uint8))
+
+
+def _jpeg_problem(data: bytes) -> str | None:
+    """Walk a JPEG's markers to the end of its image (EOI): what is missing, or None. Data after
+    the EOI (a phone's trailer) is fine; a file cut short has no EOI for its image."""
+    if data[:2] != b"\xff\xd8":
+        return "it does not start like a JPEG"
+    pos, n = 2, len(data)
+    while pos < n:
+        if data[pos] != 0xFF:
+            return f"it is damaged at byte {pos}"
+        marker = data[pos + 1] if pos + 1 < n else None
+        if marker is None:
+            break
+        if marker == 0xD9:
+            return None
+        if marker == 0xFF or 0xD0 <= marker <= 0xD7 or marker == 0x01:  # fill bytes, standalone markers
+            pos += 1 if marker == 0xFF else 2
+            continue
+        if pos + 4 > n:
+            break
+        pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+        if marker == 0xDA:  # entropy-coded data up to the next marker that is not a restart or a stuffed 0xFF
+            while True:
+                pos = data.find(b"\xff", pos)
+                if pos < 0 or pos + 1 >= n:
+                    return "it is cut short (truncated): copy the photo again"
+                follower = data[pos + 1]
+                if follower == 0x00 or 0xD0 <= follower <= 0xD7 or follower == 0xFF:
+                    pos += 1 if follower == 0xFF else 2
+                    continue
+                break
+    return "it is cut short (truncated): copy the photo again"
+
+
+def _png_problem(data: bytes) -> str | None:
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        return "it does not start like a PNG"
+    pos = 8
+    while pos + 8 <= len(data):
+        length, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]
+        pos += 12 + length
+        if kind == b"IEND":
+            return None if pos <= len(data) else "it is cut short (truncated): copy it again"
+    return "it is cut short (truncated): copy it again"
+
+
+def image_file_problem(path) -> str | None:
+    """Why a JPEG or PNG file would not decode completely (OpenCV fills a cut-off JPEG with grey
+    and says nothing), or None. Other formats are left to the decoder."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".jpg", ".jpeg", ".png"):
+        return None
+    data = path.read_bytes()
+    return _jpeg_problem(data) if suffix in (".jpg", ".jpeg") else _png_problem(data)
 
 
 def read_rgb(path) -> np.ndarray:

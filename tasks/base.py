@@ -1,46 +1,61 @@
-"""What every stage task shares: parameters from luigi.cfg, configuration ids, atomic output folders.
+"""What every stage task shares: configuration ids that follow contents, whole output folders.
 
 A stage's output is one folder, `OUTPUT/<dataset name>/<stage>-<config id>/`, built under a
-temporary name and renamed when complete, so a killed run leaves nothing a rerun takes as done.
-The config id hashes the task's significant parameters and the folder names (so the config
-ids) of the stages it requires: a changed parameter, or a changed model behind one, reruns exactly
-the stages downstream of it. Stage classes inherit the parameters of the stages they require
-(`luigi.util.inherits`) so that `clone()` can build those.
+hidden temporary name unique to the process and renamed when whole (`tasks.cache.build_folder`);
+it counts as done only when it holds `stage.json`, written last. The config id hashes the task's
+parameters, its settings dataclass in full, the ids of the stages it requires, the digests of the
+dataset files it reads, and its code version (`tasks.cache`): any change to what could change a
+result reruns exactly the stages downstream of it, and nothing else. Stage classes inherit the
+parameters of the stages they require (`luigi.util.inherits`) so that `clone()` can build those.
 """
 from __future__ import annotations
 
-import hashlib
-import json
+import dataclasses
 import logging
-import shutil
 import time
 from pathlib import Path
 
 import luigi
 
 from data.dataset import Dataset
-from data.io import read_json, write_json
+from data.io import USER_FACING_ERRORS, InputError, read_json, write_json
+from tasks.cache import build_folder, code_version, config_digest, library_versions, tree_digest, writing_into
+from tasks.params import shared_parameter
 
 log = logging.getLogger("semantic_photogrammetry")
 
-# Parameters that locate results but do not change them.
-UNHASHED_PARAMS = frozenset({"output_root"})
+# Parameters that locate results but do not change them (the dataset counts by its contents).
+UNHASHED_PARAMS = frozenset({"output_root", "dataset"})
+STAGE_RECORD = "stage.json"
+CLAIM_FILE = "dataset.json"
 
 
-def shared_parameter(param_cls, name: str, default, **kwargs) -> luigi.Parameter:
-    """A parameter that many stages share, its default taken from luigi.cfg's [pipeline] section
-    (read when the stages are imported), else `default`. Luigi's own per-task sections would
-    need the value repeated for every stage that takes it."""
-    value = luigi.configuration.get_config().get("pipeline", name, None)
-    if value is not None:
-        default = param_cls(**kwargs).parse(value)
-    return param_cls(default=default, **kwargs)
+def is_stage_folder(path: Path) -> bool:
+    """A stage folder is whole once its stage.json is there (written last, inside the rename)."""
+    return (Path(path) / STAGE_RECORD).is_file()
 
 
-def semantic_parameter() -> luigi.BoolParameter:
-    """`--semantic false` runs the no-semantics baseline: no label constraint, no masks."""
-    return shared_parameter(luigi.BoolParameter, "semantic", True, parsing=luigi.BoolParameter.EXPLICIT_PARSING,
-                            description="false: the no-semantics baseline (no label constraint, no masks)")
+class StageTarget(luigi.LocalTarget):
+    """A stage folder: it exists for Luigi only when whole."""
+
+    def exists(self) -> bool:
+        return is_stage_folder(Path(self.path))
+
+
+def claim_run_dir(run_dir: Path, dataset_root: Path) -> None:
+    """Make OUTPUT/<dataset name>/ this dataset's: record its absolute path there on first use,
+    and refuse another dataset of the same folder name while the first one still exists."""
+    claim = Path(run_dir) / CLAIM_FILE
+    if claim.is_file():
+        owner = Path(read_json(claim).get("dataset", ""))
+        if owner == dataset_root:
+            return
+        if owner.is_dir():
+            raise InputError(f"{run_dir} holds the results of dataset {owner}, and {dataset_root} has the same "
+                             f"folder name: pass another --output for {dataset_root}, or rename one of the folders")
+        log.info("dataset %s has moved to %s: %s is now its results folder", owner, dataset_root, run_dir)
+    with writing_into(run_dir):
+        write_json(claim, {"dataset": str(dataset_root)})
 
 
 class Stage(luigi.Task):
@@ -53,11 +68,16 @@ class Stage(luigi.Task):
     output_root = shared_parameter(luigi.Parameter, "output", "output",
                                    description="folder that receives OUTPUT/<dataset name>/...")
 
-    def dataset_root(self) -> Path:
+    def scene_task(self):
+        """The built-in scene's task when no dataset is given (the one place that decides it)."""
         if self.dataset:
-            return Path(self.dataset).expanduser().resolve()
+            return None
         from tasks.builtin_scene import BuiltinScene
-        return BuiltinScene(output_root=self.output_root).dataset_root()
+        return BuiltinScene(output_root=self.output_root)
+
+    def dataset_root(self) -> Path:
+        scene = self.scene_task()
+        return scene.dataset_root() if scene else Path(self.dataset).expanduser().resolve()
 
     def dataset_reader(self) -> Dataset:
         return Dataset(self.dataset_root())
@@ -65,50 +85,68 @@ class Stage(luigi.Task):
     def run_dir(self) -> Path:
         return Path(self.output_root) / self.dataset_root().name
 
+    def dataset_inputs(self) -> list[Path]:
+        """The dataset files and folders this stage reads; their contents are in its id."""
+        return []
+
+    def settings(self):
+        """The settings dataclass this stage computes with, or None; hashed in full into the id."""
+        return None
+
     def config_params(self) -> dict:
         params = self.to_str_params(only_significant=True)
         for name in UNHASHED_PARAMS:
             params.pop(name, None)
-        params["dataset"] = str(self.dataset_root())
         params["requires"] = sorted(Path(t.path).name for t in luigi.task.flatten(self.input()))
+        root = self.dataset_root()
+        cache_dir = Path(self.output_root) / ".cache" / "digests"
+        params["dataset_files"] = {path.relative_to(root).as_posix(): tree_digest(path, cache_dir)
+                                   for path in self.dataset_inputs()}
+        settings = self.settings()
+        if settings is not None:
+            params["settings"] = {type(settings).__name__: dataclasses.asdict(settings)}
+        params["code"] = code_version(type(self).__module__)
+        params["libraries"] = library_versions()
         return params
 
     def config_id(self) -> str:
-        if not hasattr(self, "_config_id"):
-            blob = json.dumps({"stage": self.stage, "params": self.config_params()}, sort_keys=True)
-            self._config_id = hashlib.sha1(blob.encode()).hexdigest()[:10]
-        return self._config_id
+        """Recomputed on each call (file digests are cached by their stat), so a dataset changed
+        between two builds in one process gets new ids."""
+        return config_digest({"stage": self.stage, "params": self.config_params()})
 
-    def output(self) -> luigi.LocalTarget:
-        return luigi.LocalTarget(str(self.run_dir() / f"{self.stage}-{self.config_id()}"))
+    def output(self) -> StageTarget:
+        return StageTarget(str(self.run_dir() / f"{self.stage}-{self.config_id()}"))
 
     def input_dir(self, key: str) -> Path:
         return Path(self.input()[key].path)
 
     def run(self):
         target = Path(self.output().path)
-        for stale in target.parent.glob(f"{target.name}-luigi-tmp-*"):
-            shutil.rmtree(stale, ignore_errors=True)  # left by a killed run
         started = time.perf_counter()
         quiet_colmap()
-        log.info("%s: %s -> %s", self.stage, self.dataset_root().name, target)
-        with self.output().temporary_path() as tmp:
-            out_dir = Path(tmp)
-            out_dir.mkdir(parents=True)
-            try:
-                summary = self.build(out_dir) or {}
-            except BaseException:
-                shutil.rmtree(out_dir, ignore_errors=True)  # nothing half-written stays behind
-                raise
+        claim_run_dir(self.run_dir(), self.dataset_root())
+        with build_folder(target, is_stage_folder, self.stage) as out_dir:
+            if out_dir is None:
+                log.info("%s: %s was finished by another process", self.stage, target)
+                return
+            log.info("%s: %s -> %s", self.stage, self.dataset_root().name, target)
+            summary = self.build(out_dir) or {}
             seconds = time.perf_counter() - started
-            write_json(out_dir / "stage.json", {"stage": self.stage, "config_id": self.config_id(),
+            write_json(out_dir / STAGE_RECORD, {"stage": self.stage, "config_id": target.name.rsplit("-", 1)[1],
                                                  "params": self.config_params(),
                                                  "seconds": seconds, "summary": summary})
         log.info("%s: done in %.1f s", self.stage, seconds)
 
     def on_failure(self, exception):
-        """Record the error beside the dataset's results (the nightly batch reports it)."""
-        write_json(self.run_dir() / "failure.json", {"stage": self.stage, "error": f"{self.stage}: {exception}"})
+        """Record the error beside the dataset's results (the nightly batch reports it); a user's
+        mistake or a fault of the machine is its message alone, anything else keeps its traceback."""
+        message = f"{self.stage}: {exception}"
+        try:
+            write_json(self.run_dir() / "failure.json", {"stage": self.stage, "error": message})
+        except OSError as err:
+            log.error("%s: could not record the failure in %s (%s)", self.stage, self.run_dir(), err.strerror)
+        if isinstance(exception, USER_FACING_ERRORS):
+            return message
         return super().on_failure(exception)
 
     def build(self, out_dir: Path) -> dict | None:
@@ -123,49 +161,6 @@ class Stage(luigi.Task):
         self.set_status_message(f"{done}/{total} {message}")
 
 
-def entry_task(cls):
-    """Make an inheriting task an entry point: it takes `--output` (the contract's name) where
-    stages take `output_root`. Luigi names a task's targets `output()`, so an entry task never
-    uses that method (the parameter shadows it) and defines complete() itself."""
-    cls.output_root = None  # drop the parameter that `inherits` copied; `output` replaces it
-    return cls
-
-
-def output_parameter() -> luigi.Parameter:
-    return shared_parameter(luigi.Parameter, "output", "output", description="output folder")
-
-
-class PublishingEntry(luigi.Task):
-    """An entry task around one stage: it publishes an index file (`index_name`) of that stage's
-    results at OUTPUT/<dataset name>/, and is complete when the index there carries the stage's
-    current config id. Subclasses set `stage_class` and `index_name`, decorate themselves with
-    `entry_task` and `inherits(stage_class)`, and implement `publish(stage_dir, destination)`."""
-
-    stage_class: type = Stage
-    index_name: str = ""
-
-    output = output_parameter()
-
-    def stage_task(self) -> Stage:
-        return self.clone(self.stage_class, output_root=self.output)
-
-    def requires(self):
-        return self.stage_task()
-
-    def index_path(self) -> Path:
-        return self.stage_task().run_dir() / self.index_name
-
-    def complete(self) -> bool:
-        path = self.index_path()
-        return path.is_file() and read_json(path).get("config_id") == self.stage_task().config_id()
-
-    def run(self):
-        self.publish(Path(self.stage_task().output().path), self.index_path())
-
-    def publish(self, stage_dir: Path, destination: Path) -> None:
-        raise NotImplementedError
-
-
 def quiet_colmap() -> None:
     """COLMAP logs every bundle adjustment at INFO; our stages log their own progress, so keep
     COLMAP to warnings and errors."""
@@ -175,4 +170,4 @@ def quiet_colmap() -> None:
 
 def stage_record(stage_dir: Path) -> dict:
     """The stage.json that Stage.run wrote: parameters, seconds and summary."""
-    return read_json(Path(stage_dir) / "stage.json")
+    return read_json(Path(stage_dir) / STAGE_RECORD)

@@ -1,37 +1,58 @@
-"""The built-in synthetic scene as a Luigi task: the default dataset, generated on first use."""
+"""The built-in synthetic scene as a Luigi task: the default dataset, generated on first use.
+
+The scene lives at OUTPUT/builtin/<name>, its name saying what it is (seed, views, size), so each
+configuration has its own results folder OUTPUT/<name>/. The folder is complete when its marker
+carries the current generator id (configuration and generator code); a changed generator
+renders the scene again in place, and the stages see new contents.
+"""
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 
 import luigi
 
-from tasks.base import shared_parameter
+from data.io import read_json, write_json
+from tasks.cache import build_folder, code_version, config_digest
+from tasks.params import at_least, checked, shared_parameter
+
+MARKER = ".builtin_scene.json"
 
 
 class BuiltinScene(luigi.Task):
-    """Render the synthetic scene into OUTPUT/builtin/<config id>/synthetic (a dataset folder)."""
+    """Render the synthetic scene into OUTPUT/builtin/<name> (a dataset folder)."""
 
     output_root = shared_parameter(luigi.Parameter, "output", "output")
-    seed = luigi.IntParameter(default=0)
-    views = luigi.IntParameter(default=12)
-    width = luigi.IntParameter(default=960)
-    height = luigi.IntParameter(default=720)
+    seed = checked(luigi.IntParameter, "BuiltinScene-seed", 0, at_least(0), "1")
+    views = checked(luigi.IntParameter, "BuiltinScene-views", 12, at_least(2), "12")
+    width = checked(luigi.IntParameter, "BuiltinScene-width", 960, at_least(64), "960")
+    height = checked(luigi.IntParameter, "BuiltinScene-height", 720, at_least(64), "720")
 
     def scene_config(self):
         from data.synthetic import SceneConfig
         return SceneConfig(seed=self.seed, n_views=self.views, width=self.width, height=self.height)
 
+    def scene_name(self) -> str:
+        return f"synthetic-seed{self.seed}-{self.views}views-{self.width}x{self.height}"
+
     def dataset_root(self) -> Path:
-        key = json.dumps({"seed": self.seed, "views": self.views, "size": [self.width, self.height]})
-        config_id = hashlib.sha1(key.encode()).hexdigest()[:10]
-        return (Path(self.output_root) / "builtin" / config_id / "synthetic").resolve()
+        return (Path(self.output_root) / "builtin" / self.scene_name()).resolve()
+
+    def generator_id(self) -> str:
+        return config_digest({"config": repr(self.scene_config()), "code": code_version("data.synthetic")})
+
+    def is_current(self, folder: Path) -> bool:
+        marker = Path(folder) / MARKER
+        return marker.is_file() and read_json(marker).get("generator_id") == self.generator_id()
 
     def output(self):
         return luigi.LocalTarget(str(self.dataset_root()))
 
+    def complete(self) -> bool:
+        return self.is_current(self.dataset_root())
+
     def run(self):
         from data.synthetic import generate_scene
-        with self.output().temporary_path() as tmp:
-            generate_scene(Path(tmp), self.scene_config())
+        with build_folder(self.dataset_root(), self.is_current, "builtin scene") as tmp:
+            if tmp is not None:
+                generate_scene(tmp, self.scene_config())
+                write_json(tmp / MARKER, {"generator_id": self.generator_id()})

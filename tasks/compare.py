@@ -35,7 +35,9 @@ from data.cameras import CameraSet
 from data.classes import CLASS_ID
 from data.io import read_json, read_table, write_json, write_png, write_table
 from data.ply import ply_rgb, ply_xyz, read_ply
-from tasks.base import PublishingEntry, Stage, entry_task, stage_record
+from tasks.base import Stage, stage_record
+from tasks.features import METHODS
+from tasks.params import at_least, checked
 from tasks.evaluate import (
     Evaluate,
     GroundTruth,
@@ -306,12 +308,20 @@ def markdown(dataset: str, runs: list[dict], matching: dict, k_px: float) -> str
 RUN_INDEPENDENT = ("semantic", "feature_type")   # Comparison sets both itself
 
 
+def feature_type_list(names) -> str | None:
+    if not names or not all(n in METHODS for n in names):
+        return f"must be a non-empty JSON list of feature types ({', '.join(METHODS)})"
+    return None
+
+
 @inherits(Evaluate)
 class Comparison(Stage):
     """Semantic run vs baseline, per feature type: tables, markdown and pictures in one folder."""
     stage = "comparison"
-    feature_types = luigi.ListParameter(default=["sift", "orb"], description='feature types to compare, e.g. ["sift"]')
-    sky_border_px = luigi.FloatParameter(default=3.0, description="near a sky border: within this many pixels")
+    feature_types = checked(luigi.ListParameter, "feature_types", ["sift", "orb"], feature_type_list, """'["sift"]'""",
+                            description='feature types to compare, e.g. ["sift"]')
+    sky_border_px = checked(luigi.FloatParameter, "sky_border_px", 3.0, at_least(0), "3",
+                            description="near a sky border: within this many pixels")
 
     def evaluate_task(self, feature_type: str, semantic: bool) -> Evaluate:
         return self.clone(Evaluate, feature_type=feature_type, semantic=semantic)
@@ -319,6 +329,9 @@ class Comparison(Stage):
     def requires(self):
         return {f"{ft}_{'semantic' if sem else 'baseline'}": self.evaluate_task(ft, sem)
                 for ft in self.feature_types for sem in (False, True)}
+
+    def dataset_inputs(self) -> list[Path]:
+        return [self.dataset_reader().gt_dir]
 
     def config_params(self) -> dict:
         params = super().config_params()
@@ -389,16 +402,3 @@ def publish_comparison(comparison_dir: Path, destination: Path) -> None:
     for run in index["runs"]:
         run["report"] = rel(run["report"])
     write_json(destination, index)
-
-
-@entry_task
-@inherits(Comparison)
-class CompareSemantics(PublishingEntry):
-    """Semantic run and no-semantics baseline (per feature type), compared; publishes
-    OUTPUT/<dataset name>/comparison.json beside report.json."""
-
-    stage_class = Comparison
-    index_name = "comparison.json"
-
-    def publish(self, stage_dir: Path, destination: Path) -> None:
-        publish_comparison(stage_dir, destination)

@@ -14,11 +14,11 @@ import open3d as o3d
 from luigi.util import inherits
 
 from data.cameras import CameraSet
-from data.classes import UNLABELED, colourise
+from data.classes import NUM_CLASSES, UNLABELED, colourise
 from data.dataset import Dataset
 from data.io import read_json, read_table, write_json, write_png
 from data.ply import ply_rgb, ply_xyz, read_ply
-from tasks.base import Stage, stage_record
+from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import score_against_labels, segmentation_report, write_confusion
 from tasks.features import Features
 from tasks.ingest import Ingest, IngestedImages
@@ -128,14 +128,33 @@ OVERLAY_IMAGES = 4
 class GroundTruth:
     """What a dataset knows of the truth: cameras, labelled surface points, the scene's box."""
 
-    def __init__(self, dataset: Dataset):
-        self.cameras = dataset.gt_cameras()
-        self.xyz = self.labels = None
+    def __init__(self, dataset: Dataset, warnings: list[str] | None = None):
+        """Ground truth that cannot be read is left out, and said in `warnings`: it only scores."""
+        warnings = [] if warnings is None else warnings
+        self.cameras = self.xyz = self.labels = None
+        self.scene = {}
+        try:
+            self.cameras = dataset.gt_cameras()
+        except Exception as err:  # any reader's error: the reconstruction must still land
+            warnings.append(f"cannot read the ground-truth cameras in {dataset.gt_sparse_dir} ({err}); "
+                            "pose errors are null")
         if dataset.gt_points_path.is_file():
-            points = read_ply(dataset.gt_points_path)
-            self.xyz, self.labels = ply_xyz(points), points.get("label")
-        scene_file = dataset.root / "gt" / "scene.json"
-        self.scene = read_json(scene_file) if scene_file.is_file() else {}
+            try:
+                points = read_ply(dataset.gt_points_path)
+                self.xyz, self.labels = ply_xyz(points), points.get("label")
+            except Exception as err:
+                warnings.append(f"cannot read the ground-truth points {dataset.gt_points_path} ({err}); "
+                                "dense and label scores are null")
+        if self.labels is not None and np.any(self.labels >= NUM_CLASSES):
+            warnings.append(f"{dataset.gt_points_path} has labels outside the class table "
+                            f"(0..{NUM_CLASSES - 1}); label accuracies are null")
+            self.labels = None
+        scene_file = dataset.gt_dir / "scene.json"
+        if scene_file.is_file():
+            try:
+                self.scene = read_json(scene_file)
+            except (OSError, ValueError) as err:
+                warnings.append(f"cannot read {scene_file} ({err}); the scene size comes from the points")
         if "size" in self.scene:
             self.size = float(self.scene["size"])
         elif self.xyz is not None and len(self.xyz):
@@ -233,6 +252,10 @@ class Evaluate(Stage):
                 "match": self.clone(ConstrainedMatch), "mask": self.clone(Mask), "sfm": self.clone(SfM),
                 "mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer)}
 
+    def dataset_inputs(self) -> list[Path]:
+        dataset = self.dataset_reader()
+        return [dataset.labels_dir, dataset.gt_dir]
+
     def build(self, out_dir: Path) -> dict:
         started = time.perf_counter()
         dataset = self.dataset_reader()
@@ -242,9 +265,12 @@ class Evaluate(Stage):
         sparse = SparseModel(dirs["sfm"])
         dense = read_ply(dirs["transfer"] / "dense_labeled.ply")
         dense_xyz = ply_xyz(dense)
-        truth = GroundTruth(dataset)
+        warnings: list[str] = []
+        truth = GroundTruth(dataset, warnings)
 
-        confusion = score_against_labels(dataset, images, segmentation)
+        confusion = score_against_labels(dataset, images, segmentation, warnings)
+        for warning in warnings:
+            log.warning("evaluate: %s", warning)
         if confusion is not None:
             write_confusion(confusion, out_dir / "pictures", title=f"{self.segmenter} on {dataset.name}")
         sfm, to_truth = sfm_block(images, sparse, truth)
@@ -262,6 +288,7 @@ class Evaluate(Stage):
                 "sparse": transfer_block(sparse.points_xyz, dirs["transfer"], "sparse", truth, to_truth),
                 "dense": transfer_block(dense_xyz, dirs["transfer"], "dense", truth, to_truth)},
             "timings_s": {key: stage_record(path)["seconds"] for key, path in dirs.items()},
+            "warnings": warnings,
         }
         artefacts = {key: dirs[stage] / inner for key, (stage, inner) in ARTEFACTS.items()}
         artefacts.update(write_pictures(images, segmentation, sparse.cameras, dense, out_dir))
@@ -273,12 +300,11 @@ class Evaluate(Stage):
         return {"report": "report.json"}
 
 
-def publish_report(evaluate_dir: Path, destination: Path) -> None:
-    """Copy an Evaluate folder's report.json to destination, its paths made relative to there."""
+def publish_report(evaluate_dir: Path, destination: Path, dataset_root: Path) -> None:
+    """Copy an Evaluate folder's report.json to destination, its paths made relative to there,
+    with the dataset's absolute path (the folder's contents, not its place, identify the run)."""
     report = read_json(Path(evaluate_dir) / "report.json")
+    report["dataset_path"] = str(dataset_root)
     report["artefacts"] = {key: os.path.relpath(Path(evaluate_dir) / path, destination.parent)
                            for key, path in report["artefacts"].items()}
     write_json(destination, report)
-    failure = destination.with_name("failure.json")
-    if failure.is_file():
-        failure.unlink()

@@ -7,16 +7,18 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable, Sequence
 
+import logging
+
 import cv2
 import numpy as np
-from luigi.util import inherits
 
 from data.classes import CLASS_NAMES, NUM_CLASSES, SCORED_CLASSES, UNLABELED
 from data.dataset import Dataset
 from data.io import InputError, write_json, write_png, write_table
-from tasks.base import PublishingEntry, entry_task
 from tasks.ingest import IngestedImages
-from tasks.segment import Segment, SegmentedImages
+from tasks.segment import SegmentedImages
+
+log = logging.getLogger("semantic_photogrammetry")
 
 
 def confusion_matrix(pred: np.ndarray, truth: np.ndarray, num_classes: int = NUM_CLASSES,
@@ -163,18 +165,32 @@ def _short_count(n: int) -> str:
     return str(n)
 
 
-# --- scoring a Segment stage, and the Luigi entry task ---------------------------------------
+# --- scoring a Segment stage ------------------------------------------------------------------
 
-def score_against_labels(dataset: Dataset, images: IngestedImages, segmentation: SegmentedImages) -> np.ndarray | None:
+def score_against_labels(dataset: Dataset, images: IngestedImages, segmentation: SegmentedImages,
+                         warnings: list[str] | None = None) -> np.ndarray | None:
     """Confusion matrix of a Segment stage's label maps against the dataset's labels/ (at the
-    working resolution), or None when the dataset has no label map for some image."""
-    if not dataset.has_labels or not all(dataset.label_path(n).is_file() for n in images.names):
+    working resolution), over the images whose label map is there and sound; None when none is.
+    Each map left out is named in `warnings`: ground truth used only for scoring never stops a run."""
+    if not dataset.has_labels:
         return None
-    confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    warnings = [] if warnings is None else warnings
+    confusion, scored = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64), 0
+    missing = [n for n in images.names if not dataset.label_path(n).is_file()]
+    if missing:
+        warnings.append(f"{len(missing)} of {len(images.names)} images have no label map in {dataset.labels_dir} "
+                        f"(e.g. {missing[0]}); segmentation is scored on the others")
     for name in images.names:
-        truth = dataset.read_labels(name, images.original_size(name), images.size(name))
+        if name in missing:
+            continue
+        try:
+            truth = dataset.read_labels(name, images.original_size(name), images.size(name))
+        except InputError as err:
+            warnings.append(f"{err}; left out of the segmentation scores")
+            continue
         confusion += confusion_matrix(segmentation.labels(name), truth)
-    return confusion
+        scored += 1
+    return confusion if scored else None
 
 
 def segmentation_report(confusion: np.ndarray | None) -> dict:
@@ -192,28 +208,23 @@ def write_confusion(confusion: np.ndarray, out_dir: Path, title: str = "") -> No
     save_confusion_png(confusion, out_dir / "confusion.png", title=title)
 
 
-@entry_task
-@inherits(Segment)
-class EvaluateSegmentation(PublishingEntry):
-    """Score a segmenter on a dataset with labels/: OUTPUT/<dataset>/segmentation_report.json,
-    with the confusion matrix beside it (Parquet and PNG)."""
-
-    stage_class = Segment
-    index_name = "segmentation_report.json"
-
-    def publish(self, segment_dir: Path, destination: Path) -> None:
-        segment = self.stage_task()
-        dataset = segment.dataset_reader()
-        images = IngestedImages(Path(segment.requires()["ingest"].output().path))
-        confusion = score_against_labels(dataset, images, SegmentedImages(segment_dir))
-        if confusion is None:
-            raise InputError(f"dataset {dataset.root} needs a label map in {dataset.labels_dir} for every "
-                             "image to score a segmenter")
-        scores_dir = f"scores-{segment_dir.name}"  # one per segmenter: the report is the latest run's
-        write_confusion(confusion, destination.parent / scores_dir, title=f"{self.segmenter} on {dataset.name}")
-        write_json(destination, {"dataset": dataset.name, "segmenter": self.segmenter,
-                                 "config_id": segment.config_id(), "segment": segment_dir.name,
-                                 "images": len(images.names), "segmentation": segmentation_report(confusion),
-                                 "artefacts": {"confusion_png": f"{scores_dir}/confusion.png",
-                                               "confusion_table": f"{scores_dir}/confusion.parquet",
-                                               "labels_dir": f"{segment_dir.name}/labels"}})
+def publish_segmentation_report(dataset: Dataset, images: IngestedImages, segment_dir: Path, segmenter: str,
+                                index_id: str, destination: Path) -> None:
+    """Score a Segment folder against the dataset's labels/ and write segmentation_report.json at
+    destination, with the confusion matrix beside it (one scores folder per Segment folder)."""
+    warnings: list[str] = []
+    confusion = score_against_labels(dataset, images, SegmentedImages(segment_dir), warnings)
+    if confusion is None:
+        raise InputError(f"dataset {dataset.root} has no usable label map in {dataset.labels_dir} to score a "
+                         f"segmenter{': ' + warnings[-1] if warnings else ''}")
+    for warning in warnings:
+        log.warning("EvaluateSegmentation: %s", warning)
+    scores_dir = f"scores-{segment_dir.name}"
+    write_confusion(confusion, destination.parent / scores_dir, title=f"{segmenter} on {dataset.name}")
+    write_json(destination, {"dataset": dataset.name, "dataset_path": str(dataset.root), "segmenter": segmenter,
+                             "config_id": index_id, "segment": segment_dir.name,
+                             "images": len(images.names), "segmentation": segmentation_report(confusion),
+                             "warnings": warnings,
+                             "artefacts": {"confusion_png": f"{scores_dir}/confusion.png",
+                                           "confusion_table": f"{scores_dir}/confusion.parquet",
+                                           "labels_dir": f"{segment_dir.name}/labels"}})

@@ -28,7 +28,8 @@ import pyarrow as pa
 from luigi.util import inherits
 
 from data.io import InputError, read_rgb, read_table, write_table
-from tasks.base import Stage, shared_parameter
+from tasks.base import Stage
+from tasks.params import at_least, shared_parameter
 from tasks.ingest import Ingest, IngestedImages
 
 METHODS = ("sift", "orb")
@@ -206,9 +207,10 @@ def read_features(features_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray
 @inherits(Ingest)
 class Features(Stage):
     stage = "features"
-    feature_type = shared_parameter(luigi.ChoiceParameter, "feature_type", "sift", choices=["sift", "orb"],
+    feature_type = shared_parameter(luigi.ChoiceParameter, "feature_type", "sift", choices=METHODS, example="sift",
                                     description="keypoint detector and descriptor")
-    max_features = shared_parameter(luigi.IntParameter, "max_features", 8192)
+    max_features = shared_parameter(luigi.IntParameter, "max_features", 8192, check=at_least(0), example="8192",
+                                    description="most detections per image (0: no limit)")
 
     def requires(self):
         return {"ingest": self.clone(Ingest)}

@@ -16,7 +16,8 @@ import pyarrow as pa
 from data.cameras import Intrinsics, parse_camera_line
 from data.dataset import Dataset
 from data.io import InputError, read_rgb, read_table, write_png, write_table
-from tasks.base import Stage, shared_parameter
+from tasks.base import Stage
+from tasks.params import positive, shared_parameter
 
 IMAGES_SCHEMA = pa.schema([
     ("name", pa.string()), ("source", pa.string()),
@@ -42,7 +43,7 @@ def ingest_images(dataset: Dataset, max_image_size: int, out_dir: Path, progress
     if intrinsics is not None:
         sizes = set(zip(rows["original_width"], rows["original_height"]))
         if sizes != {(intrinsics.width, intrinsics.height)}:
-            raise InputError(f"{dataset.root / 'camera.txt'} is for {intrinsics.width}x{intrinsics.height} "
+            raise InputError(f"{dataset.camera_path} is for {intrinsics.width}x{intrinsics.height} "
                              f"images but {dataset.images_dir} holds {sorted(sizes)}: fix camera.txt or "
                              "remove it to let SfM estimate the calibration")
         scaled = intrinsics.scaled(rows["width"][0], rows["height"][0])
@@ -80,14 +81,15 @@ class IngestedImages:
 
 class Ingest(Stage):
     stage = "ingest"
-    max_image_size = shared_parameter(luigi.IntParameter, "max_image_size", 1600,
+    max_image_size = shared_parameter(luigi.IntParameter, "max_image_size", 1600, check=positive, example="1600",
                                       description="longest image side after downscaling on read")
 
     def requires(self):
-        if not self.dataset:
-            from tasks.builtin_scene import BuiltinScene
-            return BuiltinScene(output_root=self.output_root)
-        return []
+        return self.scene_task() or []
+
+    def dataset_inputs(self) -> list[Path]:
+        dataset = self.dataset_reader()
+        return [dataset.images_dir, dataset.camera_path]
 
     def build(self, out_dir: Path) -> dict:
         rows = ingest_images(self.dataset_reader(), self.max_image_size, out_dir, self.progress)

@@ -58,6 +58,7 @@ from data.classes import NUM_CLASSES, UNLABELED
 from data.io import write_table
 from data.ply import ply_rgb, ply_xyz, read_ply, write_ply
 from tasks.base import Stage
+from tasks.params import at_least, checked
 from tasks.mvs import MVS
 from tasks.segment import Segment, SegmentedImages
 from tasks.sfm import SfM, SparseModel
@@ -434,11 +435,16 @@ def summary(result: TransferResult) -> dict:
 class LabelTransfer(Stage):
     """Labels for every sparse point (from its track) and dense point (z-buffered votes)."""
     stage = "transfer"
-    depth_tolerance = luigi.FloatParameter(default=0.01, description="relative z-buffer depth tolerance")
-    splat_radius = luigi.IntParameter(default=1, description="z-buffer splat radius in pixels")
+    depth_tolerance = checked(luigi.FloatParameter, "depth_tolerance", TransferParams.depth_tolerance, at_least(0),
+                              "0.01", description="relative z-buffer depth tolerance")
+    splat_radius = checked(luigi.IntParameter, "splat_radius", TransferParams.splat_radius, at_least(0), "1",
+                           description="z-buffer splat radius in pixels")
 
     def requires(self):
         return {"segment": self.clone(Segment), "sfm": self.clone(SfM), "mvs": self.clone(MVS)}
+
+    def settings(self) -> TransferParams:
+        return TransferParams(depth_tolerance=self.depth_tolerance, splat_radius=self.splat_radius)
 
     def build(self, out_dir: Path) -> dict:
         segmentation = SegmentedImages(self.input_dir("segment"))
@@ -446,7 +452,7 @@ class LabelTransfer(Stage):
         cameras = sparse.cameras
         label_maps = [segmentation.labels(name) for name in cameras.names]
         confidences = [segmentation.confidence(name) for name in cameras.names]
-        params = TransferParams(depth_tolerance=self.depth_tolerance, splat_radius=self.splat_radius)
+        params = self.settings()
 
         sparse_result = transfer_from_tracks(len(sparse.points_xyz), sparse.track_point_index,
                                              sparse.track_camera_index, sparse.track_xy, label_maps,

@@ -16,7 +16,8 @@ from luigi.util import inherits
 
 from data.classes import class_ids
 from data.io import read_label_map, write_png, write_table
-from tasks.base import Stage, semantic_parameter, shared_parameter
+from tasks.base import Stage
+from tasks.params import at_least, known_classes, semantic_parameter, shared_parameter
 from tasks.segment import Segment, SegmentedImages
 
 MASKS_SCHEMA = pa.schema([("name", pa.string()), ("masked_fraction", pa.float32())])
@@ -46,9 +47,9 @@ def write_masks(labels_dir: Path, names: list[str], masked_ids, dilation_px: int
 @inherits(Segment)
 class Mask(Stage):
     stage = "mask"
-    mask_classes = shared_parameter(luigi.ListParameter, "mask_classes", ["sky"],
-                                    description="classes left out of dense matching")
-    mask_dilation = shared_parameter(luigi.IntParameter, "mask_dilation", 2,
+    mask_classes = shared_parameter(luigi.ListParameter, "mask_classes", ["sky"], check=known_classes,
+                                    example="'[\"sky\"]'", description="classes left out of dense matching")
+    mask_dilation = shared_parameter(luigi.IntParameter, "mask_dilation", 2, check=at_least(0), example="2",
                                      description="pixels by which masks grow")
     semantic = semantic_parameter()
 

@@ -23,7 +23,8 @@ from luigi.util import inherits
 
 from data.cameras import Intrinsics
 from data.io import InputError, write_table
-from tasks.base import Stage, log, shared_parameter
+from tasks.base import Stage, log
+from tasks.params import at_least, checked, fraction, shared_parameter
 from tasks.features import Features, read_features
 from tasks.gemm import RowDistances
 from tasks.ingest import Ingest, IngestedImages
@@ -502,12 +503,13 @@ class ConstrainedMatch(Stage):
     """Tie points between features under the same label, and unconstrained ones for comparison;
     both geometrically verified into COLMAP databases."""
     stage = "match"
-    ratio_threshold = shared_parameter(luigi.FloatParameter, "ratio_threshold", 0.65,
-                                       description="Lowe ratio test threshold")
+    ratio_threshold = shared_parameter(luigi.FloatParameter, "ratio_threshold", 0.65, check=fraction,
+                                       example="0.65", description="Lowe ratio test threshold")
     pairing = shared_parameter(luigi.ChoiceParameter, "pairing", "auto", choices=["exhaustive", "sequential", "auto"],
-                               description="image pairs: all, a sliding window, or all up to 50 images")
-    pairing_window = luigi.IntParameter(default=10, description="neighbours per image for sequential pairing")
-    ratio_scope = luigi.ChoiceParameter(default="all", choices=RATIO_SCOPES,
+                               example="auto", description="image pairs: all, a sliding window, or all up to 50 images")
+    pairing_window = checked(luigi.IntParameter, "pairing_window", 10, at_least(1), "10",
+                             description="neighbours per image for sequential pairing")
+    ratio_scope = checked(luigi.ChoiceParameter, "ratio_scope", "all", choices=RATIO_SCOPES, example="all",
                                         description="constrained matching's ratio test among all keypoints (the "
                                                     "label only removes matches) or among same-label ones")
 

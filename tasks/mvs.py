@@ -50,6 +50,7 @@ from data.classes import UNLABELED
 from data.io import read_mask, write_json
 from data.ply import write_ply
 from tasks.base import Stage
+from tasks.params import at_least, checked
 from tasks.ingest import Ingest, IngestedImages
 from tasks.mask import Mask
 from tasks.segment import Segment, SegmentedImages
@@ -988,15 +989,22 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
 class MVS(Stage):
     """A dense point cloud on the CPU: masked, label-checked, fused."""
     stage = "mvs"
-    mvs_neighbours = luigi.IntParameter(default=MVSParams.n_neighbours, description="neighbour views per depth map")
-    mvs_image_size = luigi.IntParameter(default=MVSParams.max_image_size,
-                                        description="longest image side for dense stereo (0: as ingested)")
-    mvs_label_check = luigi.BoolParameter(default=True, parsing=luigi.BoolParameter.EXPLICIT_PARSING,
-                                          description="reject depths whose labels disagree between views")
+    mvs_neighbours = checked(luigi.IntParameter, "mvs_neighbours", MVSParams.n_neighbours, at_least(1), "2",
+                             description="neighbour views per depth map")
+    mvs_image_size = checked(luigi.IntParameter, "mvs_image_size", MVSParams.max_image_size, at_least(0), "1024",
+                             description="longest image side for dense stereo (0: as ingested)")
+    mvs_label_check = checked(luigi.BoolParameter, "mvs_label_check", True, example="false",
+                              parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+                              description="reject depths whose labels disagree between views")
 
     def requires(self):
         return {"ingest": self.clone(Ingest), "segment": self.clone(Segment),
                 "mask": self.clone(Mask), "sfm": self.clone(SfM)}
+
+    def settings(self) -> MVSParams:
+        use_labels = self.semantic and self.mvs_label_check
+        return MVSParams(n_neighbours=self.mvs_neighbours, max_image_size=self.mvs_image_size,
+                         label_check=use_labels, fusion_label_check=use_labels)
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
@@ -1004,9 +1012,8 @@ class MVS(Stage):
         sparse = SparseModel(self.input_dir("sfm"))
         names = sparse.cameras.names
         mask_dir = self.input_dir("mask") / "masks"
-        use_labels = self.semantic and self.mvs_label_check
-        params = MVSParams(n_neighbours=self.mvs_neighbours, max_image_size=self.mvs_image_size,
-                           label_check=use_labels, fusion_label_check=use_labels)
+        params = self.settings()
+        use_labels = params.label_check
         cloud = run_mvs(sparse.cameras, [images.read(n) for n in names],
                         [read_mask(mask_dir / f"{n}.png") for n in names],
                         [segmentation.labels(n) for n in names] if use_labels else None,

@@ -36,7 +36,9 @@ from luigi.util import inherits
 from data.classes import CLASS_ID, CLASS_NAMES, NUM_CLASSES
 from data.dataset import Dataset
 from data.io import InputError, read_label_map, read_table, write_label_map, write_png, write_table
-from tasks.base import Stage, shared_parameter
+from tasks.base import Stage
+from tasks.cache import file_digest
+from tasks.params import shared_parameter
 from tasks.ingest import Ingest, IngestedImages
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -100,6 +102,9 @@ class ModelConfig:
         candidate = Path(text).expanduser()
         looks_like_path = text.endswith(".json") or "/" in text or os.sep in text
         path = candidate if looks_like_path or candidate.is_file() else MODELS_DIR / f"{text}.json"
+        if path.suffix.lower() == ".onnx":
+            raise InputError(f"{path} is a model file; pass the model's .json config instead (it names the ONNX file, "
+                             "its input and its classes), e.g. --segmenter models/facade-deeplab.json")
         if not path.is_file():
             names = available_models()
             raise InputError(f"no model config {path}: pass --segmenter gt, one of the shipped models "
@@ -208,9 +213,7 @@ class ModelConfig:
         settings.pop("config_path")
         settings.pop("onnx_path")
         h = hashlib.sha256(json.dumps(settings, sort_keys=True).encode())
-        with open(self.onnx_path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
+        h.update(file_digest(self.onnx_path).encode())
         return h.hexdigest()
 
 
@@ -549,6 +552,9 @@ class Segment(Stage):
 
     def config_params(self) -> dict:
         return {**super().config_params(), "segmenter": segmenter_fingerprint(self.segmenter)}
+
+    def dataset_inputs(self) -> list[Path]:
+        return [self.dataset_reader().labels_dir] if self.segmenter == GT_SEGMENTER else []
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))

@@ -23,7 +23,8 @@ from luigi.util import inherits
 from data.cameras import CameraSet
 from data.io import InputError, column_2d, read_table, write_table
 from data.ply import write_ply
-from tasks.base import Stage, semantic_parameter
+from tasks.base import Stage
+from tasks.params import checked, semantic_parameter
 from tasks.ingest import Ingest, IngestedImages
 from tasks.match import ConstrainedMatch, database_path
 
@@ -382,7 +383,8 @@ class SfM(Stage):
     """Cameras and sparse points: incremental mapping on our own verified matches."""
     stage = "sfm"
     semantic = semantic_parameter()
-    refine_intrinsics = luigi.BoolParameter(default=False, parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+    refine_intrinsics = checked(luigi.BoolParameter, "refine_intrinsics", False, example="true",
+                                parsing=luigi.BoolParameter.EXPLICIT_PARSING,
                                             description="refine a known camera.txt calibration in SfM")
 
     def requires(self):

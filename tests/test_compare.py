@@ -81,7 +81,7 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
     task = CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt", feature_types=["sift"])
     assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     assert task.complete()
-    run_dir = tmp_path / "synthetic"
+    run_dir = task.stage_task().run_dir()
     index = read_json(run_dir / "comparison.json")
     for key in ("pairs_table", "runs_table", "markdown", "matches_sift_png", "dense_sift_png"):
         assert (run_dir / index["artefacts"][key]).is_file(), key

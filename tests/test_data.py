@@ -75,7 +75,7 @@ def test_scaled_size_never_upscales():
 
 def test_dataset_errors_name_the_file(tmp_path):
     with pytest.raises(InputError, match="does not exist"):
-        Dataset(tmp_path / "missing")
+        Dataset(tmp_path / "missing").image_paths
     with pytest.raises(InputError, match="no images/ folder"):
         Dataset(tmp_path).image_paths
     (tmp_path / "images").mkdir()

@@ -40,8 +40,8 @@ def first_run(tmp_path_factory, small_scene_config):
 
 
 def test_end_to_end_report(first_run):
-    output, _ = first_run
-    run_dir = output / "synthetic"
+    output, task = first_run
+    run_dir = task.stage_task().run_dir()
     report = read_json(run_dir / "report.json")
     for key in ("dataset", "artefacts", "segmentation", "matching", "sfm", "mvs", "label_transfer", "timings_s"):
         assert key in report
@@ -66,7 +66,7 @@ def test_end_to_end_report(first_run):
 def test_rerun_is_cached_and_changed_mask_reruns_only_downstream(first_run):
     from workflow import FullPipeline
     output, task = first_run
-    run_dir = output / "synthetic"
+    run_dir = task.stage_task().run_dir()
     before = stage_dirs(run_dir)
     assert all(len(v) == 1 for v in before.values())
     assert FullPipeline(output=str(output), max_image_size=480, segmenter="gt").complete()
@@ -89,15 +89,15 @@ def test_bad_dataset_fails_with_its_file_named(tmp_path):
     output = tmp_path / "out"
     assert not run(FullPipeline(dataset=str(dataset), output=str(output)))
     failure = read_json(output / "broken" / "failure.json")
-    assert "b.jpg" in failure["error"] and failure["stage"] == "ingest"
-    assert not list((output / "broken").glob("ingest-*")), "nothing half-written stays behind"
+    assert "b.jpg" in failure["error"] and failure["stage"] == "inputs"
+    assert not list((output / "broken").glob("*-*")), "no stage ran"
 
 
 def test_batch_reports_failed_dataset_and_runs_the_others(tmp_path, first_run):
     from workflow import BatchPipeline
-    output, _ = first_run
+    output, task = first_run
     survey = tmp_path / "survey"
-    shutil.copytree(next((output / "builtin").glob("*/synthetic")), survey / "synthetic")
+    shutil.copytree(task.stage_task().dataset_root(), survey / "synthetic")
     (survey / "empty" / "images").mkdir(parents=True)
     batch_output = tmp_path / "batch"
     assert not run(BatchPipeline(survey_root=str(survey), output=str(batch_output)))
@@ -111,12 +111,12 @@ def test_batch_reports_failed_dataset_and_runs_the_others(tmp_path, first_run):
 
 def test_evaluate_segmentation_entry_scores_a_segmenter(first_run):
     from workflow import EvaluateSegmentation
-    output, _ = first_run
-    dataset = next((output / "builtin").glob("*/synthetic"))
+    output, pipeline = first_run
+    dataset = pipeline.stage_task().dataset_root()
     task = EvaluateSegmentation(dataset=str(dataset), output=str(output), max_image_size=480, segmenter="gt")
     assert run(task) and task.complete()
-    report = read_json(output / "synthetic" / "segmentation_report.json")
+    report = read_json(output / dataset.name / "segmentation_report.json")
     assert report["segmentation"]["accuracy"] == pytest.approx(1.0)
     assert set(report["segmentation"]["per_class"]) >= {"building", "window", "door", "sky"}
     for artefact in report["artefacts"].values():
-        assert (output / "synthetic" / artefact).exists()
+        assert (output / dataset.name / artefact).exists()

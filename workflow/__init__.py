@@ -1,11 +1,12 @@
 """Luigi entry points: `luigi --module workflow FullPipeline --local-scheduler` and friends.
 
 Every stage task is importable from here, so `luigi --module workflow SfM ...` runs one stage.
+Importing this module also makes Luigi's log say a user's mistake or a fault of the machine in
+one line, without a traceback (`workflow.errors`).
 """
 from tasks.builtin_scene import BuiltinScene
-from tasks.compare import CompareSemantics, Comparison
+from tasks.compare import Comparison
 from tasks.evaluate import Evaluate
-from tasks.evaluate_segmentation import EvaluateSegmentation
 from tasks.features import Features
 from tasks.ingest import Ingest
 from tasks.label_transfer import LabelTransfer
@@ -14,8 +15,12 @@ from tasks.match import ConstrainedMatch
 from tasks.mvs import MVS
 from tasks.segment import Segment
 from tasks.sfm import SfM
-from workflow.pipeline import BatchPipeline, DatasetRun, FullPipeline
+from workflow.entry import CheckInputs
+from workflow.errors import install_clean_errors
+from workflow.pipeline import BatchPipeline, CompareSemantics, DatasetRun, EvaluateSegmentation, FullPipeline
 
-__all__ = ["BatchPipeline", "BuiltinScene", "CompareSemantics", "Comparison", "ConstrainedMatch", "DatasetRun",
-           "Evaluate", "EvaluateSegmentation", "Features", "FullPipeline", "Ingest", "LabelTransfer", "MVS",
-           "Mask", "Segment", "SfM"]
+install_clean_errors()
+
+__all__ = ["BatchPipeline", "BuiltinScene", "CheckInputs", "CompareSemantics", "Comparison", "ConstrainedMatch",
+           "DatasetRun", "Evaluate", "EvaluateSegmentation", "Features", "FullPipeline", "Ingest", "LabelTransfer",
+           "MVS", "Mask", "Segment", "SfM"]

@@ -12,10 +12,15 @@ import luigi.util
 from luigi.parameter import ParameterVisibility
 import pyarrow as pa
 
-from data.dataset import IMAGE_EXTENSIONS
+from data.dataset import IMAGE_EXTENSIONS, Dataset, find_child
 from data.io import read_json, write_json, write_table
-from tasks.base import PublishingEntry, entry_task, output_parameter
+from tasks.compare import Comparison, publish_comparison
 from tasks.evaluate import Evaluate, publish_report
+from tasks.evaluate_segmentation import publish_segmentation_report
+from tasks.ingest import IngestedImages
+from tasks.params import output_parameter
+from tasks.segment import Segment
+from workflow.entry import PublishingEntry, entry_task
 
 log = logging.getLogger("semantic_photogrammetry")
 
@@ -32,21 +37,57 @@ class FullPipeline(PublishingEntry):
     index_name = "report.json"
 
     def publish(self, stage_dir: Path, destination: Path) -> None:
-        publish_report(stage_dir, destination)
+        publish_report(stage_dir, destination, self.stage_task().dataset_root())
 
 
+@entry_task
+@luigi.util.inherits(Comparison)
+class CompareSemantics(PublishingEntry):
+    """Semantic run and no-semantics baseline (per feature type), compared; publishes
+    OUTPUT/<dataset name>/comparison.json beside report.json."""
+
+    stage_class = Comparison
+    index_name = "comparison.json"
+
+    def publish(self, stage_dir: Path, destination: Path) -> None:
+        publish_comparison(stage_dir, destination)
+
+
+@entry_task
+@luigi.util.inherits(Evaluate)
+class EvaluateSegmentation(PublishingEntry):
+    """Score a segmenter on a dataset with labels/: OUTPUT/<dataset>/segmentation_report.json,
+    with the confusion matrix beside it (Parquet and PNG). It takes every pipeline parameter and
+    uses those of Ingest and Segment."""
+
+    stage_class = Segment
+    index_name = "segmentation_report.json"
+
+    def index_id(self) -> str:
+        """Segment's id and the labels it is scored against (Segment reads them only for gt)."""
+        from tasks.cache import config_digest, tree_digest
+        segment = self.stage_task()
+        return config_digest({"segment": segment.config_id(),
+                              "labels": tree_digest(segment.dataset_reader().labels_dir)})
+
+    def publish(self, segment_dir: Path, destination: Path) -> None:
+        segment = self.stage_task()
+        images = IngestedImages(Path(segment.requires()["ingest"].output().path))
+        publish_segmentation_report(segment.dataset_reader(), images, segment_dir, self.segmenter,
+                                    self.index_id(), destination)
+
+
+@luigi.util.inherits(Evaluate)
 class DatasetRun(luigi.Task):
     """FullPipeline for one dataset of a batch, run so that its failure is recorded, not raised:
     one bad dataset must not stop the others. Done when the dataset's pipeline is complete, or
     when this batch (`batch_id`, one per process) already tried it; so the next nightly run retries
     failed datasets. Under `luigid`, workers share a batch dataset by dataset."""
 
-    dataset = luigi.Parameter()
-    output_root = luigi.Parameter()
     batch_id = luigi.Parameter(significant=False)
 
     def pipeline_task(self) -> FullPipeline:
-        return FullPipeline(dataset=self.dataset, output=self.output_root)
+        return self.clone(FullPipeline, output=self.output_root)
 
     def output(self) -> luigi.LocalTarget:
         return luigi.LocalTarget(str(self.pipeline_task().index_path().with_name("status.json")))
@@ -75,36 +116,52 @@ def _failure_message(task: FullPipeline) -> str | None:
     return read_json(path)["error"] if path.is_file() else None
 
 
+def survey_folders(root: Path) -> tuple[list[Path], dict[str, str]]:
+    """The dataset folders under a survey root (an images/ folder in any letter case), and the
+    folders that hold photos but no images/ folder, each with what to do."""
+    if not root.is_dir():
+        raise FileNotFoundError(f"survey root {root} does not exist: pass --survey-root PATH")
+    datasets, misplaced = [], {}
+    for folder in sorted(d for d in root.iterdir() if d.is_dir() and not d.name.startswith(".")):
+        if Dataset(folder).images_dir.is_dir():
+            datasets.append(folder)
+        elif any(p.suffix.lower() in IMAGE_EXTENSIONS for p in folder.iterdir() if p.is_file()):
+            misplaced[folder.name] = (f"{folder} holds photos but no images/ folder: move them into "
+                                      f"{find_child(folder, 'images')}")
+        else:
+            log.info("batch: %s has no images/ folder; not a dataset, left out", folder)
+    if not datasets and not misplaced:
+        raise FileNotFoundError(f"no dataset folders under {root}: each needs an images/ folder "
+                                f"with photos ({', '.join(sorted(IMAGE_EXTENSIONS))})")
+    return datasets, misplaced
+
+
+@luigi.util.inherits(Evaluate)
 class BatchPipeline(luigi.Task):
-    """FullPipeline for every dataset folder under survey_root; OUTPUT/summary.json and .parquet.
+    """FullPipeline for every dataset folder under survey_root, with the same pipeline parameters;
+    OUTPUT/summary.json and .parquet.
 
     Finished datasets are skipped; failed ones are retried on the next run. The command exits
     non-zero when any dataset failed, after writing the summary."""
 
+    dataset = None  # the datasets are the survey root's folders
+    output_root = None
     survey_root = luigi.Parameter(description="folder whose sub-folders are datasets (each with images/)")
     output = output_parameter()
     batch_id = luigi.Parameter(default=f"{os.getpid()}-{time.time()}", significant=False, visibility=ParameterVisibility.PRIVATE)
 
-    def dataset_dirs(self) -> list[Path]:
-        root = Path(self.survey_root).expanduser().resolve()
-        if not root.is_dir():
-            raise FileNotFoundError(f"survey root {root} does not exist: pass --survey-root PATH")
-        dirs = sorted(d for d in root.iterdir() if (d / "images").is_dir())
-        if not dirs:
-            raise FileNotFoundError(f"no dataset folders under {root}: each needs an images/ folder "
-                                    f"with photos ({', '.join(sorted(IMAGE_EXTENSIONS))})")
-        return dirs
+    def folders(self) -> tuple[list[Path], dict[str, str]]:
+        return survey_folders(Path(self.survey_root).expanduser().resolve())
 
     def requires(self):
-        return [DatasetRun(dataset=str(d), output_root=self.output, batch_id=self.batch_id)
-                for d in self.dataset_dirs()]
+        return [self.clone(DatasetRun, dataset=str(d), output_root=self.output) for d in self.folders()[0]]
 
     def summary_path(self) -> Path:
         return Path(self.output) / "summary.json"
 
     def complete(self) -> bool:
         path = self.summary_path()
-        if not path.is_file():
+        if not path.is_file() or self.folders()[1]:
             return False
         return all(task.pipeline_task().complete() for task in self.requires())
 
@@ -120,6 +177,9 @@ class BatchPipeline(luigi.Task):
                 status = read_json(run.output().path) if Path(run.output().path).is_file() else {}
                 rows.append({"name": name, "status": "failed", "report": None,
                              "error": status.get("error") or "did not run"})
+        for name, error in self.folders()[1].items():
+            rows.append({"name": name, "status": "failed", "report": None, "error": error})
+        rows.sort(key=lambda row: row["name"])
         write_json(self.summary_path(), {"datasets": rows})
         write_table(self.summary_path().with_suffix(".parquet"),
                     {k: [r[k] for r in rows] for k in SUMMARY_SCHEMA.names}, SUMMARY_SCHEMA)

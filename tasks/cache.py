@@ -1,0 +1,231 @@
+"""What makes a cached stage folder a promise: ids that follow contents, and folders that appear whole.
+
+A stage's id (`config_digest`) hashes everything that can change its result:
+- its parameters and its settings dataclasses in full (`Stage.config_params`);
+- the ids of the stages it reads (so a change upstream reruns everything downstream);
+- the digests of the dataset files it reads (`tree_digest`: names and bytes of every file);
+- its code version (`code_version`: the source of its module and of every project module that
+  module imports, transitively) and the versions of the libraries that compute results.
+
+File digests are cached per output root, keyed by path, size, mtime, ctime and inode, so a rerun
+over hundreds of photos reads none of them again; a file rewritten in any way gets a new ctime.
+
+A stage folder is built under a hidden name unique to the process (`build_folder`), while the
+process holds an exclusive lock on that stage's lock file, and renamed into place when whole. A
+second process that wants the same folder waits on the lock and then finds the folder done; any
+temporary folder found while holding the lock belongs to a process that died (the lock dies with
+its holder), so it is swept away.
+"""
+from __future__ import annotations
+
+import ast
+import contextlib
+import errno
+import fcntl
+import hashlib
+import importlib.metadata
+import json
+import logging
+import os
+import secrets
+import shutil
+import socket
+from functools import lru_cache
+from pathlib import Path
+
+from data.io import MachineFault
+
+log = logging.getLogger("semantic_photogrammetry")
+
+PROJECT_PACKAGES = ("data", "tasks", "workflow")
+REPO_ROOT = Path(__file__).resolve().parents[1]
+# Libraries whose version can change a stage's numbers.
+RESULT_LIBRARIES = ("numpy", "opencv-python-headless", "pycolmap", "open3d", "onnxruntime", "pyarrow")
+ID_LENGTH = 12
+_CHUNK = 1 << 20
+
+
+def config_digest(config: dict) -> str:
+    """The short id of a JSON-able configuration (key order does not matter)."""
+    blob = json.dumps(config, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:ID_LENGTH]
+
+
+# ------------------------------------------------------------------------------ file contents
+_memory: dict[tuple, str] = {}
+
+
+def _stat_key(path: Path) -> tuple:
+    st = path.stat()
+    return str(path.resolve()), st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino
+
+
+def file_digest(path: os.PathLike, cache_dir: Path | None = None) -> str:
+    """sha256 of a file's bytes, remembered in memory and (when given) in cache_dir."""
+    path = Path(path)
+    key = _stat_key(path)
+    if key in _memory:
+        return _memory[key]
+    entry = None
+    if cache_dir is not None:
+        entry = Path(cache_dir) / hashlib.sha1(key[0].encode()).hexdigest()
+        with contextlib.suppress(OSError, ValueError):
+            stored = json.loads(entry.read_text())
+            if tuple(stored["key"]) == key:
+                _memory[key] = stored["digest"]
+                return stored["digest"]
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(_CHUNK), b""):
+            h.update(chunk)
+    digest = _memory[key] = h.hexdigest()
+    if entry is not None:
+        with contextlib.suppress(OSError):  # the cache only saves time: a read-only output is fine
+            entry.parent.mkdir(parents=True, exist_ok=True)
+            tmp = entry.with_name(f".{entry.name}.{os.getpid()}-{secrets.token_hex(4)}")
+            tmp.write_text(json.dumps({"key": key, "digest": digest}))
+            os.replace(tmp, entry)
+    return digest
+
+
+def tree_digest(path: os.PathLike, cache_dir: Path | None = None) -> str | None:
+    """Digest of a file, or of a folder's relative file names and contents (recursively); None
+    when nothing is there. Unreadable files count by their name, so a check can name them."""
+    path = Path(path)
+    if path.is_file():
+        return file_digest(path, cache_dir)
+    if not path.is_dir():
+        return None
+    h = hashlib.sha256()
+    for file in sorted(p for p in path.rglob("*") if p.is_file()):
+        try:
+            digest = file_digest(file, cache_dir)
+        except OSError as err:
+            digest = f"unreadable: {err.strerror}"
+        h.update(f"{file.relative_to(path).as_posix()}\0{digest}\n".encode())
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------------------ code versions
+def _module_file(name: str) -> Path | None:
+    """The source file of a project module by its dotted name (nothing is imported), or None."""
+    base = REPO_ROOT.joinpath(*name.split("."))
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
+
+
+def _project_imports(source: str) -> set[str]:
+    """Project modules that a module's source imports (anywhere in it, lazy imports included)."""
+    found = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.add(node.module)
+            found.update(f"{node.module}.{alias.name}" for alias in node.names)
+    return {name for name in found if name.split(".")[0] in PROJECT_PACKAGES and _module_file(name)}
+
+
+@lru_cache(maxsize=None)
+def code_version(module: str) -> str:
+    """Digest of a module's source and of every project module it imports, transitively."""
+    seen, todo, h = set(), [module], hashlib.sha256()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        source = _module_file(name).read_text()
+        todo.extend(_project_imports(source) - seen)
+    for name in sorted(seen):
+        h.update(f"{name}\0{_module_file(name).read_text()}\0".encode())
+    return h.hexdigest()[:ID_LENGTH]
+
+
+@lru_cache(maxsize=None)
+def library_versions() -> dict[str, str | None]:
+    versions = {}
+    for name in RESULT_LIBRARIES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+# ------------------------------------------------------------------------------ whole folders
+FAULT_ERRNOS = {errno.ENOSPC: "the disk is full: free space there or pass --output on another disk",
+                errno.EDQUOT: "the disk quota is exceeded: free space there or pass --output elsewhere",
+                errno.EROFS: "the file system is read-only: pass --output PATH of a writable folder",
+                errno.EACCES: "permission denied: make it writable or pass --output PATH of a writable folder",
+                errno.EPERM: "permission denied: make it writable or pass --output PATH of a writable folder"}
+
+
+def machine_fault(err: BaseException, where: Path) -> MachineFault | None:
+    """The one-line MachineFault for a full disk or an unwritable output, else None. COLMAP's
+    SQLite reports a full disk in its message, not its errno."""
+    if isinstance(err, OSError) and err.errno in FAULT_ERRNOS:
+        return MachineFault(f"cannot write {err.filename or where}: {FAULT_ERRNOS[err.errno]}")
+    text = str(err).lower()
+    if "disk is full" in text or "no space left" in text:
+        return MachineFault(f"cannot write in {where}: {FAULT_ERRNOS[errno.ENOSPC]}")
+    if "readonly database" in text or "read-only file system" in text:
+        return MachineFault(f"cannot write in {where}: {FAULT_ERRNOS[errno.EROFS]}")
+    return None
+
+
+@contextlib.contextmanager
+def writing_into(where: Path):
+    """Turn a full disk or an unwritable output inside the block into one MachineFault."""
+    try:
+        yield
+    except MachineFault:
+        raise
+    except Exception as err:
+        fault = machine_fault(err, where)
+        if fault is None:
+            raise
+        raise fault from err
+
+
+def _temporary_prefix(target: Path) -> str:
+    return f".{target.name}.tmp-"
+
+
+@contextlib.contextmanager
+def build_folder(target: Path, is_complete, what: str = ""):
+    """Yield a fresh temporary folder to fill for `target` and rename it into place when the
+    block ends; yield None when another process completed target while this one waited.
+    `is_complete(path)` says whether a folder is whole."""
+    target = Path(target)
+    locks = target.parent / ".locks"
+    with writing_into(target.parent):
+        locks.mkdir(parents=True, exist_ok=True)
+        lock = open(locks / f"{target.name}.lock", "a+")
+    with lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("%s: another process is building %s; waiting for it to finish", what or "build", target)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        if is_complete(target):
+            yield None
+            return
+        for abandoned in target.parent.glob(_temporary_prefix(target) + "*"):
+            log.info("%s: removing %s, left by a process that was stopped", what or "build", abandoned)
+            shutil.rmtree(abandoned, ignore_errors=True)
+        tmp = target.parent / f"{_temporary_prefix(target)}{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(4)}"
+        with writing_into(tmp):
+            tmp.mkdir()
+            try:
+                yield tmp
+                if target.exists():  # an incomplete folder of an older version: replace it
+                    stale = target.parent / f"{_temporary_prefix(target)}stale-{secrets.token_hex(4)}"
+                    os.rename(target, stale)
+                    shutil.rmtree(stale, ignore_errors=True)
+                os.rename(tmp, target)
+            finally:
+                if tmp.exists():
+                    shutil.rmtree(tmp, ignore_errors=True)

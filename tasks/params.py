@@ -1,0 +1,100 @@
+"""Pipeline parameters: defaults from luigi.cfg's [pipeline] section, values checked on arrival.
+
+Every parameter that a user can get wrong is checked when a task is created, from the command
+line, luigi.cfg or Python alike, so a bad value stops the run before any stage starts, with a
+message that names the parameter, says what is wrong and gives a valid example.
+"""
+from __future__ import annotations
+
+import json
+
+import luigi
+
+from data.classes import CLASS_NAMES
+from data.io import InputError
+
+
+class ParameterError(InputError):
+    """A parameter's value is unusable; the message names it and gives a valid example."""
+
+
+def _checked_class(param_cls):
+    class Checked(param_cls):
+        def __init__(self, *args, flag: str, check=None, example: str = "", **kwargs):
+            self.flag, self.check, self.example = flag, check, example
+            super().__init__(*args, **kwargs)
+
+        def _fail(self, value, why: str):
+            example = f" (e.g. --{self.flag} {self.example})" if self.example else ""
+            shown = f"'{json.dumps(list(value))}'" if isinstance(value, (list, tuple)) else repr(value)
+            return ParameterError(f"--{self.flag} {shown}: {why}{example}")
+
+        def parse(self, x):
+            try:
+                return super().parse(x)
+            except (ValueError, TypeError, KeyError) as err:
+                raise self._fail(x, f"cannot be read ({err.__class__.__name__}: {err})") from None
+
+        def normalize(self, x):
+            try:
+                value = super().normalize(x)
+            except (ValueError, TypeError) as err:
+                raise self._fail(x, f"cannot be read ({err})") from None
+            problem = self.check(value) if self.check else None
+            if problem:
+                raise self._fail(value, problem)
+            return value
+
+    Checked.__name__ = Checked.__qualname__ = f"Checked{param_cls.__name__}"
+    return Checked
+
+
+_CHECKED = {}
+
+
+def checked(param_cls, name: str, default, check=None, example: str = "", shared: bool = False, **kwargs):
+    """A parameter whose values `check(value) -> problem or None` vets. `shared`: its default
+    comes from luigi.cfg's [pipeline] section (read when the stages are imported), where many
+    stages take it; otherwise from Luigi's own per-task sections."""
+    cls = _CHECKED.setdefault(param_cls, _checked_class(param_cls))
+    param = cls(default=default, flag=name.replace("_", "-"), check=check, example=example, **kwargs)
+    if shared:
+        value = luigi.configuration.get_config().get("pipeline", name, None)
+        if value is not None:
+            param._default = param.normalize(param.parse(value))
+    return param
+
+
+def shared_parameter(param_cls, name: str, default, **kwargs) -> luigi.Parameter:
+    """A parameter that many stages share, its default taken from luigi.cfg's [pipeline] section."""
+    return checked(param_cls, name, default, shared=True, **kwargs)
+
+
+def at_least(low):
+    return lambda v: None if v >= low else f"must be at least {low}"
+
+
+def positive(v):
+    return None if v > 0 else "must be positive"
+
+
+def fraction(v):
+    return None if 0 < v <= 1 else "must lie in (0, 1]"
+
+
+def known_classes(names):
+    if not all(isinstance(n, str) for n in names):
+        return "must be a JSON list of class names"
+    unknown = [n for n in names if n not in CLASS_NAMES[1:]]
+    return f"unknown class {unknown[0]!r}; known: {', '.join(CLASS_NAMES[1:])}" if unknown else None
+
+
+def semantic_parameter() -> luigi.BoolParameter:
+    """`--semantic false` runs the no-semantics baseline: no label constraint, no masks."""
+    return shared_parameter(luigi.BoolParameter, "semantic", True, parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+                            example="false",
+                            description="false: the no-semantics baseline (no label constraint, no masks)")
+
+
+def output_parameter() -> luigi.Parameter:
+    return shared_parameter(luigi.Parameter, "output", "output", description="output folder")

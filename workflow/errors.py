@@ -1,0 +1,42 @@
+"""One line for a user's mistake or a fault of the machine, in Luigi's own log.
+
+Luigi logs a failing task (and an error while creating tasks from the command line) with its
+traceback on the `luigi-interface` logger. When the error, or one it was raised from, is one of
+ours that already says what is wrong and what to do (`data.io.USER_FACING_ERRORS`), the filter
+drops the traceback and keeps that message; any other error keeps its traceback for a bug report.
+"""
+from __future__ import annotations
+
+import logging
+
+from data.io import USER_FACING_ERRORS
+
+
+def user_facing(error: BaseException | None) -> BaseException | None:
+    """The user-facing error in an exception's chain (its causes and contexts), or None."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, USER_FACING_ERRORS):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
+
+
+class CleanErrors(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and record.exc_info[1] is not None:
+            error = user_facing(record.exc_info[1])
+            if error is not None:
+                prefix = record.getMessage()
+                if prefix.startswith("Uncaught exception"):
+                    prefix = "cannot start"
+                record.msg, record.args = "%s: %s", (prefix, error)
+                record.exc_info = record.exc_text = None
+        return True
+
+
+def install_clean_errors() -> None:
+    logger = logging.getLogger("luigi-interface")
+    if not any(isinstance(f, CleanErrors) for f in logger.filters):
+        logger.addFilter(CleanErrors())
