@@ -42,12 +42,20 @@ class StageTarget(luigi.LocalTarget):
         return is_stage_folder(Path(self.path))
 
 
+def run_dir_owner(run_dir: Path) -> Path | None:
+    """The dataset whose results OUTPUT/<dataset name>/ holds, or None before its first run."""
+    claim = Path(run_dir) / CLAIM_FILE
+    try:
+        return Path(read_json(claim)["dataset"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def claim_run_dir(run_dir: Path, dataset_root: Path) -> None:
     """Make OUTPUT/<dataset name>/ this dataset's: record its absolute path there on first use,
     and refuse another dataset of the same folder name while the first one still exists."""
-    claim = Path(run_dir) / CLAIM_FILE
-    if claim.is_file():
-        owner = Path(read_json(claim).get("dataset", ""))
+    owner = run_dir_owner(run_dir)
+    if owner is not None:
         if owner == dataset_root:
             return
         if owner.is_dir():
@@ -55,7 +63,7 @@ def claim_run_dir(run_dir: Path, dataset_root: Path) -> None:
                              f"folder name: pass another --output for {dataset_root}, or rename one of the folders")
         log.info("dataset %s has moved to %s: %s is now its results folder", owner, dataset_root, run_dir)
     with writing_into(run_dir):
-        write_json(claim, {"dataset": str(dataset_root)})
+        write_json(Path(run_dir) / CLAIM_FILE, {"dataset": str(dataset_root)})
 
 
 class Stage(luigi.Task):

@@ -54,7 +54,7 @@ def mapping_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: i
 
 
 def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = False,
-                seed: int | None = 0, num_threads: int = -1, min_registered: int = 2,
+                seed: int | None = 0, num_threads: int = 1, min_registered: int = 2,
                 options=None):
     """Incremental mapping; returns the largest pycolmap.Reconstruction (also written to out_dir).
 
@@ -63,6 +63,9 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
     unless `refine_intrinsics`; guessed cameras get COLMAP's default refinement (focal and
     distortion). Fewer than `min_registered` registered images raise `data.io.InputError` naming
     the images that did not register. `options` (IncrementalPipelineOptions) overrides all that.
+    One thread by default: multi-threaded bundle adjustment sums in an order that depends on
+    timing, so two runs of the same inputs would differ in the last digits and, through MVS, in
+    the dense point count; a cached result must equal a fresh one.
     """
     import pycolmap
     database_path, out_dir = Path(database_path), Path(out_dir)

@@ -44,3 +44,13 @@ def builtin_scene_size():
     """A context manager that renders the built-in scene at a test size while it is open, set the
     way luigi.cfg would set it: `with builtin_scene_size(views, width, height): ...`."""
     return _builtin_scene_size
+
+
+@pytest.fixture(scope="session")
+def small_scene(tmp_path_factory) -> Path:
+    """The built-in scene rendered once as a user's dataset folder (6 views, 320x240, with labels/,
+    camera.txt and gt/); tests copy it before changing anything in it."""
+    from data.synthetic import SceneConfig, generate_scene
+    root = tmp_path_factory.mktemp("scene") / "facade"
+    generate_scene(root, SceneConfig(n_views=6, width=320, height=240))
+    return root

@@ -15,7 +15,7 @@ from luigi.util import inherits
 
 from data.dataset import Dataset
 from data.io import USER_FACING_ERRORS, InputError, read_json, write_json
-from tasks.base import Stage, claim_run_dir
+from tasks.base import Stage, claim_run_dir, run_dir_owner
 from tasks.cache import config_digest, tree_digest, writing_into
 from tasks.check_inputs import check_dataset
 from tasks.evaluate import Evaluate
@@ -100,8 +100,11 @@ class PublishingEntry(luigi.Task):
         return self.stage_task().config_id()
 
     def complete(self) -> bool:
+        """The index carries the current id, and the results folder is this dataset's (another
+        dataset of the same name and contents would otherwise pass as done)."""
         path = self.index_path()
-        if not path.is_file():
+        stage = self.stage_task()
+        if not path.is_file() or run_dir_owner(stage.run_dir()) != stage.dataset_root():
             return False
         try:
             return read_json(path).get("config_id") == self.index_id()

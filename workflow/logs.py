@@ -1,7 +1,8 @@
-"""One line for a user's mistake or a fault of the machine, in Luigi's own log.
+"""The log a person reads: the stages' own lines beside Luigi's, and one line for a user's mistake.
 
-Luigi logs a failing task (and an error while creating tasks from the command line) with its
-traceback on the `luigi-interface` logger. When the error, or one it was raised from, is one of
+The stages log their steps and progress on the `semantic_photogrammetry` logger, printed in
+Luigi's format. Luigi logs a failing task (and an error while creating tasks from the command
+line) with its traceback on the `luigi-interface` logger. When the error, or one it was raised from, is one of
 ours that already says what is wrong and what to do (`data.io.USER_FACING_ERRORS`), the filter
 drops the traceback and keeps that message; any other error keeps its traceback for a bug report.
 """
@@ -36,7 +37,14 @@ class CleanErrors(logging.Filter):
         return True
 
 
-def install_clean_errors() -> None:
-    logger = logging.getLogger("luigi-interface")
-    if not any(isinstance(f, CleanErrors) for f in logger.filters):
-        logger.addFilter(CleanErrors())
+def install_logging() -> None:
+    luigi_logger = logging.getLogger("luigi-interface")
+    if not any(isinstance(f, CleanErrors) for f in luigi_logger.filters):
+        luigi_logger.addFilter(CleanErrors())
+    ours = logging.getLogger("semantic_photogrammetry")
+    if not ours.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
+        ours.addHandler(handler)
+        ours.setLevel(logging.INFO)
+        ours.propagate = False

@@ -1,0 +1,172 @@
+"""Cache ids that follow contents, settings and code; stage folders that appear only when whole."""
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from data.io import write_png
+from tasks import cache
+from tasks.cache import build_folder, code_version, file_digest, tree_digest
+
+
+def _dataset(root: Path, n: int = 3) -> Path:
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        write_png(root / "images" / f"{i:04d}.png", rng.integers(0, 255, (24, 32, 3), dtype=np.uint8))
+    return root
+
+
+def test_tree_digest_follows_names_and_contents(tmp_path):
+    root = _dataset(tmp_path / "d")
+    first = tree_digest(root / "images")
+    assert tree_digest(root / "images") == first
+    assert tree_digest(root / "missing") is None
+    image = root / "images" / "0001.png"
+    stat = image.stat()
+    data = bytearray(image.read_bytes())
+    data[-20] ^= 0xFF
+    image.write_bytes(bytes(data))
+    os.utime(image, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # same size and mtime: ctime still moves
+    assert tree_digest(root / "images") != first
+    image.rename(root / "images" / "0009.png")
+    assert tree_digest(root / "images") not in (first, None)
+
+
+def test_file_digest_cache_survives_the_process_and_misses_on_change(tmp_path):
+    path = tmp_path / "f.bin"
+    path.write_bytes(b"a" * 1000)
+    cache_dir = tmp_path / "cache"
+    digest = file_digest(path, cache_dir)
+    assert len(list(cache_dir.iterdir())) == 1
+    cache._memory.clear()  # as a new process would start
+    assert file_digest(path, cache_dir) == digest
+    path.write_bytes(b"b" * 1000)
+    cache._memory.clear()
+    assert file_digest(path, cache_dir) != digest
+
+
+def test_code_version_covers_imported_project_modules():
+    closure = cache._project_imports((cache.REPO_ROOT / "tasks" / "mvs.py").read_text())
+    assert {"tasks.sfm", "tasks.base", "data.cameras"} <= closure
+    assert code_version("tasks.mvs") != code_version("tasks.ingest")
+    assert cache._module_file("data.io.write_png") is None  # a name, not a module
+
+
+def _stage_tasks(tmp_path):
+    from tasks.label_transfer import LabelTransfer
+    from tasks.mvs import MVS
+    dataset = _dataset(tmp_path / "ds")
+    kwargs = {"dataset": str(dataset), "output_root": str(tmp_path / "out"), "segmenter": "gt"}
+    return [MVS(**kwargs), LabelTransfer(**kwargs)]
+
+
+def _other_value(value):
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, (int, float)):
+        return value + 1
+    if isinstance(value, str):
+        return value + "x"
+    if isinstance(value, tuple):
+        return tuple(_other_value(v) for v in value)
+    raise TypeError(f"add a case for {type(value).__name__}")
+
+
+def test_every_settings_field_reaches_the_id(tmp_path, monkeypatch):
+    """A field added to a stage's settings dataclass changes that stage's id without more code."""
+    for task in _stage_tasks(tmp_path):
+        settings = task.settings()
+        assert dataclasses.is_dataclass(settings)
+        base_id = task.config_id()
+        for field in dataclasses.fields(settings):
+            changed = dataclasses.replace(settings, **{field.name: _other_value(getattr(settings, field.name))})
+            monkeypatch.setattr(type(task), "settings", lambda self, changed=changed: changed)
+            assert task.config_id() != base_id, f"{type(settings).__name__}.{field.name} does not reach the id"
+            monkeypatch.undo()
+
+
+def test_stage_id_follows_code_version_and_dataset_contents(tmp_path, monkeypatch):
+    from tasks.ingest import Ingest
+    dataset = _dataset(tmp_path / "ds")
+    task = Ingest(dataset=str(dataset), output_root=str(tmp_path / "out"))
+    first = task.config_id()
+    (dataset / "camera.txt").write_text("PINHOLE 32 24 30 30 16 12\n")
+    with_camera = task.config_id()
+    assert with_camera != first
+    (dataset / "camera.txt").write_text("PINHOLE 32 24 31 31 16 12\n")
+    assert task.config_id() not in (first, with_camera)
+    monkeypatch.setattr("tasks.base.code_version", lambda module: "another")
+    changed_code = task.config_id()
+    monkeypatch.undo()
+    assert changed_code != task.config_id()
+
+
+def test_moved_dataset_keeps_its_ids(tmp_path):
+    from tasks.ingest import Ingest
+    dataset = _dataset(tmp_path / "site")
+    before = Ingest(dataset=str(dataset), output_root=str(tmp_path / "out")).config_id()
+    moved = tmp_path / "elsewhere" / "site"
+    moved.parent.mkdir()
+    dataset.rename(moved)
+    assert Ingest(dataset=str(moved), output_root=str(tmp_path / "out")).config_id() == before
+
+
+def _hold_build(target: str, seconds: float, started) -> None:
+    with build_folder(Path(target), lambda p: (Path(p) / "done").is_file()) as tmp:
+        started.set()
+        time.sleep(seconds)
+        (tmp / "done").write_text("yes")
+
+
+def test_second_builder_waits_and_takes_the_finished_folder(tmp_path):
+    target = tmp_path / "stage-abc"
+    started = multiprocessing.Event()
+    holder = multiprocessing.Process(target=_hold_build, args=(str(target), 1.0, started))
+    holder.start()
+    assert started.wait(10)
+    assert not target.exists(), "not visible while being built"
+    with build_folder(target, lambda p: (Path(p) / "done").is_file()) as tmp:
+        assert tmp is None, "the other process finished it while this one waited"
+    holder.join(10)
+    assert (target / "done").is_file()
+
+
+def test_folder_left_by_a_killed_builder_is_swept(tmp_path):
+    target = tmp_path / "stage-abc"
+    started = multiprocessing.Event()
+    holder = multiprocessing.Process(target=_hold_build, args=(str(target), 30, started))
+    holder.start()
+    assert started.wait(10)
+    holder.kill()
+    holder.join(10)
+    leftovers = list(tmp_path.glob(".stage-abc.tmp-*"))
+    assert len(leftovers) == 1 and not target.exists()
+    with build_folder(target, lambda p: (Path(p) / "done").is_file()) as tmp:
+        (tmp / "done").write_text("yes")
+    assert (target / "done").is_file() and not list(tmp_path.glob(".stage-abc.tmp-*"))
+
+
+def test_failed_build_leaves_nothing(tmp_path):
+    target = tmp_path / "stage-abc"
+    with pytest.raises(RuntimeError):
+        with build_folder(target, lambda p: False) as tmp:
+            (tmp / "half").write_text("x")
+            raise RuntimeError("stage failed")
+    assert not target.exists() and not list(tmp_path.glob(".stage-abc.tmp-*"))
+
+
+def test_incomplete_stage_folder_is_not_done_and_is_replaced(tmp_path):
+    """A folder without stage.json (say, from an older version's race) is rebuilt, not trusted."""
+    from tasks.base import StageTarget, is_stage_folder
+    target = tmp_path / "segment-abc"
+    (target / "labels").mkdir(parents=True)
+    assert not StageTarget(str(target)).exists()
+    with build_folder(target, is_stage_folder) as tmp:
+        (tmp / "stage.json").write_text("{}")
+    assert is_stage_folder(target) and not (target / "labels").exists()

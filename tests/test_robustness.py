@@ -1,0 +1,202 @@
+"""The command line as a nightly job meets it: kills and Ctrl-C mid-stage, two runs racing on one
+output, a real luigid with two workers, a full disk, a read-only output, a mistyped parameter."""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+LUIGI = str(Path(sys.executable).with_name("luigi"))
+STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "evaluate")
+# What differs between two runs of the same inputs: the clock, and where the dataset lies.
+RUN_SPECIFIC = ("timings_s", "dataset_path")
+
+
+def pipeline_args(dataset: Path, output: Path, *extra: str) -> list[str]:
+    return [LUIGI, "--module", "workflow", "FullPipeline", "--dataset", str(dataset), "--output", str(output),
+            "--segmenter", "gt", "--max-image-size", "320", *extra]
+
+
+def start(args: list[str], log: Path) -> subprocess.Popen:
+    return subprocess.Popen(args, cwd=REPO_ROOT, stdout=log.open("w"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+
+
+def finish(args: list[str], log: Path, timeout: float = 300) -> tuple[int, str]:
+    process = start(args, log)
+    code = process.wait(timeout)
+    return code, log.read_text()
+
+
+def comparable(report: dict) -> dict:
+    return {key: value for key, value in report.items() if key not in RUN_SPECIFIC}
+
+
+def finished_stages(run_dir: Path) -> dict[str, int]:
+    """Stage folder -> mtime of its stage.json (written last), for the folders that are whole."""
+    return {p.parent.name: p.stat().st_mtime_ns for p in run_dir.glob("*-*/stage.json")}
+
+
+@pytest.fixture(scope="module")
+def dataset(small_scene, tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("robust") / "facade"
+    shutil.copytree(small_scene, root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(dataset, tmp_path_factory) -> dict:
+    """An uninterrupted run's report."""
+    output = tmp_path_factory.mktemp("reference")
+    code, log = finish(pipeline_args(dataset, output, "--local-scheduler"), output / "log.txt")
+    assert code == 0, log
+    return json.loads((output / dataset.name / "report.json").read_text())
+
+
+@pytest.mark.parametrize("stage, sig", [("match", signal.SIGKILL), ("mvs", signal.SIGKILL),
+                                        ("sfm", signal.SIGINT), ("transfer", signal.SIGINT)])
+def test_stopped_mid_stage_then_rerun(dataset, reference, tmp_path, stage, sig):
+    """kill -9 or Ctrl-C while a stage is being built; the rerun builds only the stages that were
+    not finished, leaves no temporary folder, and its report equals an uninterrupted run's."""
+    output = tmp_path / "out"
+    run_dir = output / dataset.name
+    process = start(pipeline_args(dataset, output, "--local-scheduler"), tmp_path / "first.txt")
+    deadline = time.monotonic() + 240
+    while not list(run_dir.glob(f".{stage}-*.tmp-*")):
+        assert process.poll() is None, f"the run ended before {stage} started"
+        assert time.monotonic() < deadline, f"{stage} never started"
+        time.sleep(0.01)
+    os.killpg(process.pid, sig)
+    process.wait(60)
+    assert process.returncode != 0
+    assert not list(run_dir.glob(f"{stage}-*")), f"a stopped {stage} must not look finished"
+    before = finished_stages(run_dir)
+
+    code, log = finish(pipeline_args(dataset, output, "--local-scheduler"), tmp_path / "rerun.txt")
+    assert code == 0, log
+    after = finished_stages(run_dir)
+    assert all(after[name] == mtime for name, mtime in before.items()), "a finished stage ran again"
+    rebuilt = {name.split("-")[0] for name in set(after) - set(before)}
+    assert rebuilt == set(STAGES) - {name.split("-")[0] for name in before}
+    assert stage in rebuilt
+    assert not list(run_dir.glob(".*.tmp-*")), "a temporary folder was left behind"
+    report = json.loads((run_dir / "report.json").read_text())
+    assert comparable(report) == comparable(reference)
+
+
+def test_two_runs_at_once_on_one_output(dataset, reference, tmp_path):
+    """Two runs 1.5 s apart into one output, sharing their first stages: both finish correctly,
+    and each stage the two share is built once."""
+    output = tmp_path / "out"
+    first = start(pipeline_args(dataset, output, "--local-scheduler"), tmp_path / "a.txt")
+    time.sleep(1.5)
+    second = start(pipeline_args(dataset, output, "--local-scheduler", "--mask-dilation", "2",
+                                 "--mask-classes", '["sky", "obstacle"]'), tmp_path / "b.txt")
+    assert first.wait(300) == 0, (tmp_path / "a.txt").read_text()
+    assert second.wait(300) == 0, (tmp_path / "b.txt").read_text()
+    run_dir = output / dataset.name
+    folders = {stage: sorted(p.name for p in run_dir.glob(f"{stage}-*")) for stage in STAGES}
+    for stage in STAGES:
+        expected = 2 if stage in ("mask", "mvs", "transfer", "evaluate") else 1
+        assert len(folders[stage]) == expected, folders
+        assert all((run_dir / name / "stage.json").is_file() for name in folders[stage])
+    reports = {r["config_id"]: r for r in (json.loads((run_dir / name / "report.json").read_text())
+                                           for name in folders["evaluate"])}
+    same = reports.pop(reference["config_id"])  # its artefact paths are relative to its own folder
+    assert comparable({**same, "artefacts": None}) == comparable({**reference, "artefacts": None})
+    (masked,) = reports.values()
+    assert masked["mvs"]["removed_by_mask_pct"] > reference["mvs"]["removed_by_mask_pct"]
+    assert not list(run_dir.glob(".*.tmp-*"))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_luigid_with_two_workers(dataset, reference, tmp_path):
+    """The same pipeline under a real central scheduler on the loopback, two worker processes."""
+    port = _free_port()
+    luigid = subprocess.Popen([str(Path(sys.executable).with_name("luigid")), "--address", "127.0.0.1",
+                               "--port", str(port), "--state-path", str(tmp_path / "state.pickle"),
+                               "--logdir", str(tmp_path)], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+                break
+            assert time.monotonic() < deadline, "luigid did not start"
+            time.sleep(0.2)
+        output = tmp_path / "out"
+        code, log = finish(pipeline_args(dataset, output, "--scheduler-host", "127.0.0.1", "--scheduler-port",
+                                         str(port), "--workers", "2"), tmp_path / "log.txt")
+        assert code == 0, log
+        assert "local-scheduler" not in log
+        report = json.loads((output / dataset.name / "report.json").read_text())
+        assert comparable(report) == comparable(reference)
+    finally:
+        os.killpg(luigid.pid, signal.SIGTERM)
+        luigid.wait(30)
+
+
+@contextlib.contextmanager
+def small_mount(path: Path, options: str):
+    path.mkdir(parents=True, exist_ok=True)
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True)
+    if result.returncode != 0:
+        pytest.skip(f"cannot mount a small file system here ({result.stderr.decode().strip()})")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+@pytest.mark.parametrize("options, words", [("size=600k", "the disk is full"), ("ro,size=1m", "read-only")])
+def test_full_or_read_only_output_says_so_in_one_line(dataset, tmp_path, options, words):
+    with small_mount(tmp_path / "mnt", options) as output:
+        code, log = finish(pipeline_args(dataset, output, "--local-scheduler"), tmp_path / "log.txt")
+        assert code != 0
+        assert words in log and str(output) in log, log
+        assert "Traceback" not in log, log
+        assert not list(output.rglob(".*.tmp-*")), "a temporary folder was left behind"
+    if "ro" not in options:  # with room again, the same command finishes
+        code, log = finish(pipeline_args(dataset, tmp_path / "roomy", "--local-scheduler"), tmp_path / "again.txt")
+        assert code == 0, log
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--mask-classes", "notjson"], "--mask-classes 'notjson': cannot be read"),
+    (["--max-image-size", "0"], "--max-image-size 0: must be positive"),
+    (["--ratio-threshold", "2"], "--ratio-threshold 2.0: must lie in (0, 1]"),
+    (["--semantic", "maybe"], "--semantic 'maybe': cannot be read"),
+])
+def test_mistyped_parameter_is_one_line_before_any_work(dataset, tmp_path, args, words):
+    output = tmp_path / "out"
+    code, log = finish(pipeline_args(dataset, output, "--local-scheduler", *args), tmp_path / "log.txt")
+    assert code != 0 and words in log, log
+    assert "Traceback" not in log, log
+    assert not output.exists(), "nothing was written"
+
+
+def test_two_scene_generations_at_once(tmp_path):
+    """Two processes rendering the same built-in scene into one output both succeed."""
+    args = [LUIGI, "--module", "workflow", "BuiltinScene", "--output-root", str(tmp_path), "--views", "3",
+            "--width", "96", "--height", "72", "--local-scheduler", "--no-lock"]  # two jobs, not one twice
+    processes = [start(args, tmp_path / f"{i}.txt") for i in range(2)]
+    for i, process in enumerate(processes):
+        assert process.wait(120) == 0, (tmp_path / f"{i}.txt").read_text()
+    scenes = list((tmp_path / "builtin").iterdir())
+    assert [p.name for p in scenes if not p.name.startswith(".")] == ["synthetic-seed0-3views-96x72"]
+    assert not list((tmp_path / "builtin").glob(".*.tmp-*"))
