@@ -117,39 +117,45 @@ def test_moved_dataset_keeps_its_ids(tmp_path):
     assert Ingest(dataset=str(moved), output_root=str(tmp_path / "out")).config_id() == before
 
 
+def _done(path) -> bool:
+    return (Path(path) / "done").is_file()
+
+
 def _hold_build(target: str, seconds: float, started) -> None:
-    with build_folder(Path(target), lambda p: (Path(p) / "done").is_file()) as tmp:
+    with build_folder(Path(target), _done) as tmp:
         started.set()
         time.sleep(seconds)
         (tmp / "done").write_text("yes")
 
 
-def test_second_builder_waits_and_takes_the_finished_folder(tmp_path):
-    target = tmp_path / "stage-abc"
+def _builder_in_another_process(target: Path, seconds: float) -> multiprocessing.Process:
+    """A process that holds target's build for `seconds`, returned once it has started."""
     started = multiprocessing.Event()
-    holder = multiprocessing.Process(target=_hold_build, args=(str(target), 1.0, started))
+    holder = multiprocessing.Process(target=_hold_build, args=(str(target), seconds, started))
     holder.start()
     assert started.wait(10)
+    return holder
+
+
+def test_second_builder_waits_and_takes_the_finished_folder(tmp_path):
+    target = tmp_path / "stage-abc"
+    holder = _builder_in_another_process(target, 1.0)
     assert not target.exists(), "not visible while being built"
-    with build_folder(target, lambda p: (Path(p) / "done").is_file()) as tmp:
+    with build_folder(target, _done) as tmp:
         assert tmp is None, "the other process finished it while this one waited"
     holder.join(10)
-    assert (target / "done").is_file()
+    assert _done(target)
 
 
 def test_folder_left_by_a_killed_builder_is_swept(tmp_path):
     target = tmp_path / "stage-abc"
-    started = multiprocessing.Event()
-    holder = multiprocessing.Process(target=_hold_build, args=(str(target), 30, started))
-    holder.start()
-    assert started.wait(10)
+    holder = _builder_in_another_process(target, 30)
     holder.kill()
     holder.join(10)
-    leftovers = list(tmp_path.glob(".stage-abc.tmp-*"))
-    assert len(leftovers) == 1 and not target.exists()
-    with build_folder(target, lambda p: (Path(p) / "done").is_file()) as tmp:
+    assert len(list(tmp_path.glob(".stage-abc.tmp-*"))) == 1 and not target.exists()
+    with build_folder(target, _done) as tmp:
         (tmp / "done").write_text("yes")
-    assert (target / "done").is_file() and not list(tmp_path.glob(".stage-abc.tmp-*"))
+    assert _done(target) and not list(tmp_path.glob(".stage-abc.tmp-*"))
 
 
 def test_failed_build_leaves_nothing(tmp_path):
