@@ -70,6 +70,8 @@ class Stage(luigi.Task):
     """A pipeline stage over one dataset; subclasses set `stage` and implement `build(out_dir)`."""
 
     stage: str = ""
+    # report key -> path inside the stage's folder, for report.json's artefacts
+    publishes: dict[str, str] = {}
 
     dataset = shared_parameter(luigi.Parameter, "dataset", "",
                                description="dataset folder; empty: the built-in synthetic scene")

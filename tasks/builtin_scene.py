@@ -28,7 +28,7 @@ class BuiltinScene(luigi.Task):
     height = checked(luigi.IntParameter, "BuiltinScene-height", 720, at_least(64), "720")
 
     def scene_config(self):
-        from data.synthetic import SceneConfig
+        from scenes.synthetic import SceneConfig
         return SceneConfig(seed=self.seed, n_views=self.views, width=self.width, height=self.height)
 
     def scene_name(self) -> str:
@@ -38,7 +38,7 @@ class BuiltinScene(luigi.Task):
         return (Path(self.output_root) / "builtin" / self.scene_name()).resolve()
 
     def generator_id(self) -> str:
-        return config_digest({"config": repr(self.scene_config()), "code": code_version("data.synthetic")})
+        return config_digest({"config": repr(self.scene_config()), "code": code_version("scenes.synthetic")})
 
     def is_current(self, folder: Path) -> bool:
         marker = Path(folder) / MARKER
@@ -51,7 +51,7 @@ class BuiltinScene(luigi.Task):
         return self.is_current(self.dataset_root())
 
     def run(self):
-        from data.synthetic import generate_scene
+        from scenes.synthetic import generate_scene
         with build_folder(self.dataset_root(), self.is_current, "builtin scene") as tmp:
             if tmp is not None:
                 generate_scene(tmp, self.scene_config())

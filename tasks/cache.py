@@ -30,6 +30,7 @@ import os
 import secrets
 import shutil
 import socket
+import sys
 from functools import lru_cache
 from pathlib import Path
 
@@ -37,7 +38,6 @@ from data.io import MachineFault
 
 log = logging.getLogger("semantic_photogrammetry")
 
-PROJECT_PACKAGES = ("data", "tasks", "workflow")
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # Libraries whose version can change a stage's numbers.
 RESULT_LIBRARIES = ("numpy", "opencv-python-headless", "pycolmap", "open3d", "onnxruntime", "pyarrow")
@@ -108,12 +108,14 @@ def tree_digest(path: os.PathLike, cache_dir: Path | None = None) -> str | None:
 
 # ------------------------------------------------------------------------------ code versions
 def _module_file(name: str) -> Path | None:
-    """The source file of a project module by its dotted name (nothing is imported), or None."""
+    """The source file of a project module by its dotted name (nothing is imported), or of a
+    module already loaded from elsewhere (a stage defined outside the project); else None."""
     base = REPO_ROOT.joinpath(*name.split("."))
     for path in (base.with_suffix(".py"), base / "__init__.py"):
         if path.is_file():
             return path
-    return None
+    origin = getattr(sys.modules.get(name), "__file__", None)
+    return Path(origin) if origin and origin.endswith(".py") else None
 
 
 def _project_imports(source: str) -> set[str]:
@@ -125,7 +127,8 @@ def _project_imports(source: str) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             found.add(node.module)
             found.update(f"{node.module}.{alias.name}" for alias in node.names)
-    return {name for name in found if name.split(".")[0] in PROJECT_PACKAGES and _module_file(name)}
+    return {name for name in found if (REPO_ROOT / name.split(".")[0] / "__init__.py").is_file()
+            and _module_file(name)}
 
 
 @lru_cache(maxsize=None)

@@ -33,19 +33,15 @@ from luigi.util import inherits
 
 from data.cameras import CameraSet
 from data.classes import CLASS_ID
-from data.io import read_json, read_table, write_json, write_png, write_table
-from data.ply import ply_rgb, ply_xyz, read_ply
+from data.io import read_json, write_json, write_png, write_table
+from data.ply import ply_rgb, ply_xyz
 from tasks.base import Stage, stage_record
+from tasks.evaluate import REPORT, Evaluate, GroundTruth, nearest_distances, read_report, render_points, similarity
 from tasks.features import METHODS
+from tasks.label_transfer import TransferParams, TransferredLabels, visible_points
+from tasks.match import read_pairs
+from tasks.mvs import DenseResult
 from tasks.params import at_least, checked
-from tasks.evaluate import (
-    Evaluate,
-    GroundTruth,
-    nearest_distances,
-    render_points,
-    similarity,
-)
-from tasks.label_transfer import TransferParams, visible_points
 from tasks.segment import SegmentedImages
 from tasks.sfm import SparseModel, pose_errors
 
@@ -176,13 +172,14 @@ def off_surface(points: np.ndarray, cameras: CameraSet, truth: GroundTruth) -> n
     return distance > truth.tau
 
 
-def run_figures(evaluate: Evaluate, k_px: float, truth: GroundTruth | None = None) -> tuple[dict, dict]:
-    """The comparison's figures for one Evaluate run, and what the pictures need of it."""
-    dirs = {key: Path(task.output().path) for key, task in evaluate.requires().items()}
-    report = read_json(Path(evaluate.output().path) / "report.json")
+def run_figures(dirs: dict[str, Path], feature_type: str, semantic: bool, k_px: float,
+                truth: GroundTruth | None = None) -> tuple[dict, dict]:
+    """The comparison's figures for one run, from its stage folders (`dirs`: stage name ->
+    folder, "evaluate" included), and what the pictures need of it."""
+    report = read_report(dirs["evaluate"])
     sparse = SparseModel(dirs["sfm"])
     segmentation = SegmentedImages(dirs["segment"])
-    dense = read_ply(dirs["transfer"] / "dense_labeled.ply")
+    dense = TransferredLabels(dirs["transfer"]).cloud("dense")
     xyz = ply_xyz(dense)
     cameras = sparse.cameras
     counts = sky_border_counts(xyz, cameras, [segmentation.labels(n) for n in cameras.names], k_px)
@@ -192,11 +189,11 @@ def run_figures(evaluate: Evaluate, k_px: float, truth: GroundTruth | None = Non
     far_near = far_sky = None
     if far is not None:
         far_near, far_sky = int(far[near[suspect]].sum()), int(far[counts["on_sky"][suspect]].sum())
-    mvs = read_json(dirs["mvs"] / "mvs.json")
-    track_length = read_table(dirs["sfm"] / "points.parquet").column("track_length").to_numpy()
+    mvs = DenseResult(dirs["mvs"]).stats()
+    track_length = sparse.track_lengths
     sfm, transfer = report["sfm"], report["label_transfer"]
     figures = {
-        "feature_type": evaluate.feature_type, "semantic": bool(evaluate.semantic),
+        "feature_type": feature_type, "semantic": bool(semantic),
         "images": sfm["images"], "registered": sfm["registered"], "points3d": sfm["points3d"],
         "mean_reprojection_error": sfm["mean_reprojection_error"],
         "mean_track_length": float(track_length.mean()) if len(track_length) else None,
@@ -217,7 +214,7 @@ def run_figures(evaluate: Evaluate, k_px: float, truth: GroundTruth | None = Non
         "dense_ambiguous_pct": transfer["dense"].get("ambiguous_pct"),
         "sparse_ambiguous_pct": transfer["sparse"].get("ambiguous_pct"),
         "dense_label_accuracy": transfer["dense"].get("accuracy"),
-        "report": str(Path(evaluate.output().path) / "report.json"),
+        "report": str(Path(dirs["evaluate"]) / REPORT),
     }
     return figures, {"cameras": cameras, "xyz": xyz, "rgb": ply_rgb(dense), "near": counts["near_border"],
                      "near_per_view": dict(zip(cameras.names, counts["per_view"].tolist())),
@@ -306,6 +303,7 @@ def markdown(dataset: str, runs: list[dict], matching: dict, k_px: float) -> str
 
 # ----------------------------------------------------------------------------- the Luigi tasks
 RUN_INDEPENDENT = ("semantic", "feature_type")   # Comparison sets both itself
+COMPARISON_INDEX = "comparison.json"
 
 
 def feature_type_list(names) -> str | None:
@@ -340,63 +338,83 @@ class Comparison(Stage):
         return params
 
     def build(self, out_dir: Path) -> dict:
-        dataset = self.dataset_root().name
-        runs, pairs_rows, matching, artefacts = [], {}, {}, {}
-        truth = GroundTruth(self.dataset_reader())
-        for ft in self.feature_types:
-            data = {}
-            for sem in (False, True):
-                figures, data[sem] = run_figures(self.evaluate_task(ft, sem), self.sky_border_px, truth)
-                figures["report"] = os.path.relpath(figures["report"], out_dir)
-                runs.append(figures)
-            # matching is shared by both runs (one ConstrainedMatch computes both kinds)
-            pairs = read_table(data[True]["match_dir"] / "pairs.parquet")
-            matching[ft] = stage_record(data[True]["match_dir"])["summary"]
-            cols = {c: pairs.column(c).to_numpy(zero_copy_only=False) for c in pairs.column_names}
-            good_u, good_c = cols["good_unconstrained"].astype(float), cols["good_constrained"].astype(float)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                change = np.where(good_u > 0, 100 * (good_c - good_u) / good_u, np.nan)
-                ratio_u = np.where(good_u > 0, cols["inliers_unconstrained"] / good_u, np.nan)
-                ratio_c = np.where(good_c > 0, cols["inliers_constrained"] / good_c, np.nan)
-            rows = {"feature_type": [ft] * len(good_u), "image1": cols["image1"].tolist(), "image2": cols["image2"].tolist(),
-                    "good_unconstrained": cols["good_unconstrained"], "good_constrained": cols["good_constrained"],
-                    "good_change_pct": change,
-                    "inliers_unconstrained": cols["inliers_unconstrained"], "inliers_constrained": cols["inliers_constrained"],
-                    "inlier_ratio_unconstrained": ratio_u, "inlier_ratio_constrained": ratio_c,
-                    "config_unconstrained": cols["config_unconstrained"].tolist(),
-                    "config_constrained": cols["config_constrained"].tolist()}
-            for key, value in rows.items():
-                pairs_rows.setdefault(key, []).extend(list(value))
-            chart = match_bar_chart(cols["good_unconstrained"], cols["good_constrained"],
-                                    f"{dataset}, {ft}: good matches per pair (change "
-                                    f"{_cell(matching[ft]['good_matches_change_pct'], '{:+.1f}')} %)")
-            write_png(out_dir / "pictures" / f"matches_{ft}.png", chart)
-            artefacts[f"matches_{ft}_png"] = f"pictures/matches_{ft}.png"
-            common = [n for n in data[True]["cameras"].names if n in set(data[False]["cameras"].names)]
-            if common:
-                # the view where the baseline shows the most points near a sky border
-                view = max(common, key=lambda n: (data[False]["near_per_view"].get(n, 0), -abs(
-                    common.index(n) - len(common) // 2)))
-                panels = [(render_highlighted(data[sem], view),
-                           (f"{'semantic' if sem else 'baseline'} {ft}: {int(data[sem]['near'].sum()):,} of "
-                           f"{len(data[sem]['xyz']):,} near sky border")) for sem in (False, True)]
-                write_png(out_dir / "pictures" / f"dense_{ft}.png", side_by_side(panels))
-                artefacts[f"dense_{ft}_png"] = f"pictures/dense_{ft}.png"
-        write_table(out_dir / "pairs.parquet", {k: (v if v and isinstance(v[0], str) else np.asarray(v))
-                                                for k, v in pairs_rows.items()})
-        write_table(out_dir / "runs.parquet", {k: [r[k] for r in runs] for k in runs[0]})
-        (out_dir / "comparison.md").write_text(markdown(dataset, runs, matching, self.sky_border_px))
-        artefacts.update({"pairs_table": "pairs.parquet", "runs_table": "runs.parquet", "markdown": "comparison.md"})
-        index = {"dataset": dataset, "config_id": self.config_id(), "feature_types": list(self.feature_types),
-                 "sky_border_px": self.sky_border_px, "matching": matching, "runs": runs, "artefacts": artefacts}
-        write_json(out_dir / "comparison.json", index)
-        return {"runs": len(runs), "near_sky_border_points": {f"{r['feature_type']}_{r['semantic']}": r["near_sky_border_points"]
-                                                               for r in runs}}
+        runs = {(ft, sem): run_dirs(self.evaluate_task(ft, sem)) for ft in self.feature_types for sem in (False, True)}
+        index = compare_runs(self.dataset_root().name, runs, GroundTruth(self.dataset_reader()),
+                             self.sky_border_px, out_dir)
+        write_json(out_dir / COMPARISON_INDEX, {**index, "config_id": self.config_id()})
+        return {"runs": len(index["runs"]),
+                "near_sky_border_points": {f"{r['feature_type']}_{r['semantic']}": r["near_sky_border_points"]
+                                           for r in index["runs"]}}
+
+
+def run_dirs(evaluate: Evaluate) -> dict[str, Path]:
+    """An Evaluate task's folder and those of the stages it reports on, by stage name."""
+    dirs = {key: Path(task.output().path) for key, task in evaluate.requires().items()}
+    return {**dirs, "evaluate": Path(evaluate.output().path)}
+
+
+def pair_rows(feature_type: str, cols: dict[str, np.ndarray]) -> dict[str, list]:
+    """The comparison's per-pair rows from a ConstrainedMatch pairs table: good matches and
+    inliers of both sets, the change in good matches and both inlier ratios."""
+    good_u, good_c = cols["good_unconstrained"].astype(float), cols["good_constrained"].astype(float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        change = np.where(good_u > 0, 100 * (good_c - good_u) / good_u, np.nan)
+        ratio_u = np.where(good_u > 0, cols["inliers_unconstrained"] / good_u, np.nan)
+        ratio_c = np.where(good_c > 0, cols["inliers_constrained"] / good_c, np.nan)
+    rows = {"feature_type": [feature_type] * len(good_u), "image1": cols["image1"].tolist(),
+            "image2": cols["image2"].tolist(),
+            "good_unconstrained": cols["good_unconstrained"], "good_constrained": cols["good_constrained"],
+            "good_change_pct": change,
+            "inliers_unconstrained": cols["inliers_unconstrained"], "inliers_constrained": cols["inliers_constrained"],
+            "inlier_ratio_unconstrained": ratio_u, "inlier_ratio_constrained": ratio_c,
+            "config_unconstrained": cols["config_unconstrained"].tolist(),
+            "config_constrained": cols["config_constrained"].tolist()}
+    return {key: list(value) for key, value in rows.items()}
+
+
+def compare_runs(dataset: str, runs: dict[tuple[str, bool], dict[str, Path]], truth: GroundTruth,
+                 k_px: float, out_dir: Path) -> dict:
+    """Compare semantic runs with their baselines (`runs`: (feature type, semantic) -> the run's
+    stage folders): tables, markdown and pictures into out_dir; returns the comparison's index."""
+    figures_of, pairs_rows, matching, artefacts = [], {}, {}, {}
+    for ft in dict.fromkeys(ft for ft, _ in runs):
+        data = {}
+        for sem in (False, True):
+            figures, data[sem] = run_figures(runs[ft, sem], ft, sem, k_px, truth)
+            figures["report"] = os.path.relpath(figures["report"], out_dir)
+            figures_of.append(figures)
+        # matching is shared by both runs (one ConstrainedMatch computes both kinds)
+        cols = read_pairs(data[True]["match_dir"])
+        matching[ft] = stage_record(data[True]["match_dir"])["summary"]
+        for key, value in pair_rows(ft, cols).items():
+            pairs_rows.setdefault(key, []).extend(value)
+        chart = match_bar_chart(cols["good_unconstrained"], cols["good_constrained"],
+                                f"{dataset}, {ft}: good matches per pair (change "
+                                f"{_cell(matching[ft]['good_matches_change_pct'], '{:+.1f}')} %)")
+        write_png(out_dir / "pictures" / f"matches_{ft}.png", chart)
+        artefacts[f"matches_{ft}_png"] = f"pictures/matches_{ft}.png"
+        common = [n for n in data[True]["cameras"].names if n in set(data[False]["cameras"].names)]
+        if common:
+            # the view where the baseline shows the most points near a sky border
+            view = max(common, key=lambda n: (data[False]["near_per_view"].get(n, 0), -abs(
+                common.index(n) - len(common) // 2)))
+            panels = [(render_highlighted(data[sem], view),
+                       (f"{'semantic' if sem else 'baseline'} {ft}: {int(data[sem]['near'].sum()):,} of "
+                       f"{len(data[sem]['xyz']):,} near sky border")) for sem in (False, True)]
+            write_png(out_dir / "pictures" / f"dense_{ft}.png", side_by_side(panels))
+            artefacts[f"dense_{ft}_png"] = f"pictures/dense_{ft}.png"
+    write_table(out_dir / "pairs.parquet", {k: (v if v and isinstance(v[0], str) else np.asarray(v))
+                                            for k, v in pairs_rows.items()})
+    write_table(out_dir / "runs.parquet", {k: [r[k] for r in figures_of] for k in figures_of[0]})
+    (out_dir / "comparison.md").write_text(markdown(dataset, figures_of, matching, k_px))
+    artefacts.update({"pairs_table": "pairs.parquet", "runs_table": "runs.parquet", "markdown": "comparison.md"})
+    return {"dataset": dataset, "feature_types": list(matching), "sky_border_px": k_px,
+            "matching": matching, "runs": figures_of, "artefacts": artefacts}
 
 
 def publish_comparison(comparison_dir: Path, destination: Path) -> None:
     """Copy a Comparison folder's comparison.json to destination, paths relative to there."""
-    index = read_json(Path(comparison_dir) / "comparison.json")
+    index = read_json(Path(comparison_dir) / COMPARISON_INDEX)
     rel = lambda p: os.path.relpath(Path(comparison_dir) / p, destination.parent)
     index["artefacts"] = {key: rel(path) for key, path in index["artefacts"].items()}
     for run in index["runs"]:

@@ -16,21 +16,20 @@ from luigi.util import inherits
 from data.cameras import CameraSet
 from data.classes import NUM_CLASSES, UNLABELED, colourise
 from data.dataset import Dataset
-from data.io import read_json, read_table, write_json, write_png
+from data.io import read_json, write_json, write_png
 from data.ply import ply_rgb, ply_xyz, read_ply
+from tasks import registry
 from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import score_against_labels, segmentation_report, write_confusion
-from tasks.features import Features
-from tasks.ingest import Ingest, IngestedImages
-from tasks.label_transfer import LabelTransfer
-from tasks.mask import Mask
-from tasks.match import ConstrainedMatch
-from tasks.mvs import MVS
-from tasks.segment import Segment, SegmentedImages
-from tasks.sfm import SfM, SparseModel, pose_errors
+from tasks.ingest import IngestedImages
+from tasks.label_transfer import TransferredLabels
+from tasks.mvs import DenseResult
+from tasks.segment import SegmentedImages
+from tasks.sfm import SparseModel, pose_errors
 
 # Distances are scored at tau = 1 % of the scene's size (its box diagonal).
 TAU_FRACTION = 0.01
+REPORT = "report.json"
 
 
 def nearest_distances(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -110,18 +109,6 @@ def render_points(points: np.ndarray, colours: np.ndarray, cameras: CameraSet, i
 
 # --- the Luigi task -------------------------------------------------------------------------
 
-ARTEFACTS = {  # report key -> (input key, path inside that stage's folder)
-    "sparse_ply": ("sfm", "sparse.ply"),
-    "dense_ply": ("mvs", "dense.ply"),
-    "sparse_labeled_ply": ("transfer", "sparse_labeled.ply"),
-    "dense_labeled_ply": ("transfer", "dense_labeled.ply"),
-    "colmap_model": ("sfm", "model"),
-    "labels_dir": ("segment", "labels"),
-    "masks_dir": ("mask", "masks"),
-    "confidence_dir": ("segment", "confidence"),
-    "images_dir": ("ingest", "images"),
-    "pairs_table": ("match", "pairs.parquet"),
-}
 OVERLAY_IMAGES = 4
 
 
@@ -213,12 +200,12 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
     return block
 
 
-def transfer_block(xyz: np.ndarray, transfer_dir: Path, kind: str, truth: GroundTruth, to_truth) -> dict:
+def transfer_block(xyz: np.ndarray, transferred: TransferredLabels, kind: str, truth: GroundTruth, to_truth) -> dict:
     """LabelTransfer's own counts for one cloud, and its label accuracy against the labelled
     ground truth (nearest ground-truth point within tau)."""
-    block = {**stage_record(transfer_dir)["summary"][kind], "accuracy": None}
+    block = {**stage_record(transferred.dir)["summary"][kind], "accuracy": None}
     if to_truth is not None and truth.labels is not None and truth.tau and len(xyz):
-        labels = read_table(transfer_dir / f"{kind}_labels.parquet").column("label").to_numpy()
+        labels = transferred.labels(kind)
         block["accuracy"] = label_accuracy(to_truth(xyz), labels, truth.xyz, truth.labels, truth.tau)
     return block
 
@@ -242,15 +229,13 @@ def write_pictures(images: IngestedImages, segmentation: SegmentedImages, camera
     return pictures
 
 
-@inherits(LabelTransfer)
+@inherits(*registry.PIPELINE_STAGES)
 class Evaluate(Stage):
     """report.json: every stage's figures, against ground truth wherever the dataset has it."""
     stage = "evaluate"
 
     def requires(self):
-        return {"ingest": self.clone(Ingest), "segment": self.clone(Segment), "features": self.clone(Features),
-                "match": self.clone(ConstrainedMatch), "mask": self.clone(Mask), "sfm": self.clone(SfM),
-                "mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer)}
+        return {cls.stage: self.clone(cls) for cls in registry.PIPELINE_STAGES}
 
     def dataset_inputs(self) -> list[Path]:
         dataset = self.dataset_reader()
@@ -263,7 +248,8 @@ class Evaluate(Stage):
         images = IngestedImages(dirs["ingest"])
         segmentation = SegmentedImages(dirs["segment"])
         sparse = SparseModel(dirs["sfm"])
-        dense = read_ply(dirs["transfer"] / "dense_labeled.ply")
+        transferred = TransferredLabels(dirs["transfer"])
+        dense = transferred.cloud("dense")
         dense_xyz = ply_xyz(dense)
         warnings: list[str] = []
         truth = GroundTruth(dataset, warnings)
@@ -283,27 +269,33 @@ class Evaluate(Stage):
             "segmentation": segmentation_report(confusion),
             "matching": stage_record(dirs["match"])["summary"],
             "sfm": sfm,
-            "mvs": mvs_block(dense_xyz, read_json(dirs["mvs"] / "mvs.json"), truth, to_truth),
+            "mvs": mvs_block(dense_xyz, DenseResult(dirs["mvs"]).stats(), truth, to_truth),
             "label_transfer": {
-                "sparse": transfer_block(sparse.points_xyz, dirs["transfer"], "sparse", truth, to_truth),
-                "dense": transfer_block(dense_xyz, dirs["transfer"], "dense", truth, to_truth)},
+                "sparse": transfer_block(sparse.points_xyz, transferred, "sparse", truth, to_truth),
+                "dense": transfer_block(dense_xyz, transferred, "dense", truth, to_truth)},
             "timings_s": {key: stage_record(path)["seconds"] for key, path in dirs.items()},
             "warnings": warnings,
         }
-        artefacts = {key: dirs[stage] / inner for key, (stage, inner) in ARTEFACTS.items()}
+        artefacts = {key: dirs[cls.stage] / inner for cls in registry.PIPELINE_STAGES
+                     for key, inner in cls.publishes.items()}
         artefacts.update(write_pictures(images, segmentation, sparse.cameras, dense, out_dir))
         if confusion is not None:
             artefacts["confusion_png"] = out_dir / "pictures" / "confusion.png"
         report["artefacts"] = {key: os.path.relpath(path, out_dir) for key, path in artefacts.items()}
         report["timings_s"]["evaluate"] = time.perf_counter() - started
-        write_json(out_dir / "report.json", report)
-        return {"report": "report.json"}
+        write_json(out_dir / REPORT, report)
+        return {"report": REPORT}
+
+
+def read_report(evaluate_dir: Path) -> dict:
+    """An Evaluate folder's report (artefact paths relative to that folder)."""
+    return read_json(Path(evaluate_dir) / REPORT)
 
 
 def publish_report(evaluate_dir: Path, destination: Path, dataset_root: Path) -> None:
     """Copy an Evaluate folder's report.json to destination, its paths made relative to there,
     with the dataset's absolute path (the folder's contents, not its place, identify the run)."""
-    report = read_json(Path(evaluate_dir) / "report.json")
+    report = read_report(evaluate_dir)
     report["dataset_path"] = str(dataset_root)
     report["artefacts"] = {key: os.path.relpath(Path(evaluate_dir) / path, destination.parent)
                            for key, path in report["artefacts"].items()}

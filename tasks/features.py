@@ -218,7 +218,7 @@ class Features(Stage):
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
         self.progress(0, len(images.names), f"{self.feature_type} features")
-        features = extract_folder(images.dir / "images", [images.path(n).name for n in images.names],
+        features = extract_folder(images.images_dir, [images.path(n).name for n in images.names],
                                   self.feature_type, self.max_features)
         for name, (keypoints, descriptors) in features.items():
             write_features(out_dir / "keypoints" / f"{name}.parquet", keypoints, descriptors)

@@ -16,7 +16,7 @@ CPUs without VNNI compute uint8 x int8 products through saturating 16-bit sums, 
 exact; a self-test with the worst case finds that out once per process, and `RowDistances` then
 computes the same Y with a float64 GEMM.
 
-The one-node ONNX graph is written by `data.onnx_proto` (the `onnx` package is only a training
+The one-node ONNX graph is written by `tasks.onnx_proto` (the `onnx` package is only a training
 extra).
 """
 from __future__ import annotations
@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from data import onnx_proto
+from tasks import onnx_proto
 
 _EXACT = 2 ** 24  # float32 holds every integer below this
 

@@ -19,6 +19,7 @@ from data.io import InputError, read_rgb, read_table, write_png, write_table
 from tasks.base import Stage
 from tasks.params import positive, shared_parameter
 
+IMAGES_DIR, IMAGES_TABLE, CAMERA_FILE = "images", "images.parquet", "camera.txt"
 IMAGES_SCHEMA = pa.schema([
     ("name", pa.string()), ("source", pa.string()),
     ("width", pa.int32()), ("height", pa.int32()),
@@ -32,7 +33,7 @@ def ingest_images(dataset: Dataset, max_image_size: int, out_dir: Path, progress
     names = dataset.image_names
     for i, name in enumerate(names):
         image, (width, height) = dataset.read_image(name, max_image_size)
-        write_png(out_dir / "images" / f"{name}.png", image)
+        write_png(out_dir / IMAGES_DIR / f"{name}.png", image)
         for key, value in (("name", name), ("source", dataset.image_path(name).name),
                            ("width", image.shape[1]), ("height", image.shape[0]),
                            ("original_width", width), ("original_height", height)):
@@ -47,7 +48,7 @@ def ingest_images(dataset: Dataset, max_image_size: int, out_dir: Path, progress
                              f"images but {dataset.images_dir} holds {sorted(sizes)}: fix camera.txt or "
                              "remove it to let SfM estimate the calibration")
         scaled = intrinsics.scaled(rows["width"][0], rows["height"][0])
-        (out_dir / "camera.txt").write_text(scaled.to_colmap_line() + "\n")
+        (out_dir / CAMERA_FILE).write_text(scaled.to_colmap_line() + "\n")
     return rows
 
 
@@ -56,11 +57,15 @@ class IngestedImages:
 
     def __init__(self, ingest_dir: Path):
         self.dir = Path(ingest_dir)
-        self.table = read_table(self.dir / "images.parquet")
+        self.table = read_table(self.dir / IMAGES_TABLE)
         self.names: list[str] = self.table.column("name").to_pylist()
 
+    @property
+    def images_dir(self) -> Path:
+        return self.dir / IMAGES_DIR
+
     def path(self, name: str) -> Path:
-        return self.dir / "images" / f"{name}.png"
+        return self.images_dir / f"{name}.png"
 
     def read(self, name: str) -> np.ndarray:
         return read_rgb(self.path(name))
@@ -75,12 +80,13 @@ class IngestedImages:
 
     @property
     def intrinsics(self) -> Intrinsics | None:
-        path = self.dir / "camera.txt"
+        path = self.dir / CAMERA_FILE
         return parse_camera_line(path.read_text(), str(path)) if path.is_file() else None
 
 
 class Ingest(Stage):
     stage = "ingest"
+    publishes = {"images_dir": IMAGES_DIR}
     max_image_size = shared_parameter(luigi.IntParameter, "max_image_size", 1600, check=positive, example="1600",
                                       description="longest image side after downscaling on read")
 
@@ -93,5 +99,5 @@ class Ingest(Stage):
 
     def build(self, out_dir: Path) -> dict:
         rows = ingest_images(self.dataset_reader(), self.max_image_size, out_dir, self.progress)
-        write_table(out_dir / "images.parquet", rows, IMAGES_SCHEMA)
+        write_table(out_dir / IMAGES_TABLE, rows, IMAGES_SCHEMA)
         return {"images": len(rows["name"])}

@@ -55,11 +55,11 @@ from luigi.util import inherits
 
 from data.cameras import CameraSet, project_chunk
 from data.classes import NUM_CLASSES, UNLABELED
-from data.io import write_table
+from data.io import read_table, write_table
 from data.ply import ply_rgb, ply_xyz, read_ply, write_ply
 from tasks.base import Stage
 from tasks.params import at_least, checked
-from tasks.mvs import MVS
+from tasks.mvs import MVS, DenseResult
 from tasks.segment import Segment, SegmentedImages
 from tasks.sfm import SfM, SparseModel
 
@@ -412,14 +412,42 @@ def transfer_labels_loop(points, cameras: CameraSet, label_maps, confidences=Non
 
 # --- the Luigi task -------------------------------------------------------------------------
 
+KINDS = ("sparse", "dense")
+
+
+def _labeled_ply(kind: str) -> str:
+    return f"{kind}_labeled.ply"
+
+
+def _labels_table(kind: str) -> str:
+    return f"{kind}_labels.parquet"
+
+
+class TransferredLabels:
+    """Read access to a LabelTransfer folder: per kind ("sparse", "dense"), the labelled cloud and
+    its per-point table (label, votes, agreement, ambiguous)."""
+
+    def __init__(self, transfer_dir: Path):
+        self.dir = Path(transfer_dir)
+
+    def ply_path(self, kind: str) -> Path:
+        return self.dir / _labeled_ply(kind)
+
+    def cloud(self, kind: str) -> dict[str, np.ndarray]:
+        return read_ply(self.ply_path(kind))
+
+    def labels(self, kind: str) -> np.ndarray:
+        return read_table(self.dir / _labels_table(kind)).column("label").to_numpy()
+
+
 POINT_LABELS_SCHEMA = pa.schema([("label", pa.uint8()), ("votes", pa.uint16()),
                                  ("agreement", pa.float32()), ("ambiguous", pa.bool_())])
 
 
 def write_result(out_dir: Path, kind: str, xyz, rgb, result: TransferResult) -> None:
     """The labelled PLY of the contract and the per-point table beside it."""
-    write_ply(out_dir / f"{kind}_labeled.ply", xyz, rgb, labels=result.labels, votes=result.votes)
-    write_table(out_dir / f"{kind}_labels.parquet",
+    write_ply(out_dir / _labeled_ply(kind), xyz, rgb, labels=result.labels, votes=result.votes)
+    write_table(out_dir / _labels_table(kind),
                 {"label": result.labels, "votes": result.votes, "agreement": result.agreement,
                  "ambiguous": result.ambiguous}, POINT_LABELS_SCHEMA)
 
@@ -435,6 +463,7 @@ def summary(result: TransferResult) -> dict:
 class LabelTransfer(Stage):
     """Labels for every sparse point (from its track) and dense point (z-buffered votes)."""
     stage = "transfer"
+    publishes = {f"{kind}_labeled_ply": _labeled_ply(kind) for kind in KINDS}
     depth_tolerance = checked(luigi.FloatParameter, "depth_tolerance", TransferParams.depth_tolerance, at_least(0),
                               "0.01", description="relative z-buffer depth tolerance")
     splat_radius = checked(luigi.IntParameter, "splat_radius", TransferParams.splat_radius, at_least(0), "1",
@@ -460,7 +489,7 @@ class LabelTransfer(Stage):
         write_result(out_dir, "sparse", sparse.points_xyz, sparse.points_rgb, sparse_result)
         self.progress(1, 2, f"sparse: {len(sparse_result)} points")
 
-        dense = read_ply(self.input_dir("mvs") / "dense.ply")
+        dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
         dense_result = transfer_labels(ply_xyz(dense), cameras, label_maps, confidences, params)
         write_result(out_dir, "dense", ply_xyz(dense), ply_rgb(dense), dense_result)
         self.progress(2, 2, f"dense: {len(dense_result)} points")

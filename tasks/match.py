@@ -22,7 +22,7 @@ import pyarrow as pa
 from luigi.util import inherits
 
 from data.cameras import Intrinsics
-from data.io import InputError, write_table
+from data.io import InputError, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import at_least, checked, fraction, shared_parameter
 from tasks.features import Features, read_features
@@ -493,9 +493,18 @@ def matching_summary(pairs: dict) -> dict:
     return summary
 
 
+PAIRS_TABLE = "pairs.parquet"
+
+
 def database_path(match_dir: Path, kind: str) -> Path:
     """The verified COLMAP database of one match set, ready for mapping."""
     return Path(match_dir) / f"database_{kind}.db"
+
+
+def read_pairs(match_dir: Path) -> dict[str, np.ndarray]:
+    """A ConstrainedMatch folder's per-pair table as numpy columns (`pair_table`'s)."""
+    table = read_table(Path(match_dir) / PAIRS_TABLE)
+    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
 
 
 @inherits(Features, Segment)
@@ -503,6 +512,7 @@ class ConstrainedMatch(Stage):
     """Tie points between features under the same label, and unconstrained ones for comparison;
     both geometrically verified into COLMAP databases."""
     stage = "match"
+    publishes = {"pairs_table": PAIRS_TABLE}
     ratio_threshold = shared_parameter(luigi.FloatParameter, "ratio_threshold", 0.65, check=fraction,
                                        example="0.65", description="Lowe ratio test threshold")
     pairing = shared_parameter(luigi.ChoiceParameter, "pairing", "auto", choices=["exhaustive", "sequential", "auto"],
@@ -536,5 +546,5 @@ class ConstrainedMatch(Stage):
             verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints, matches[kind],
                                             images.intrinsics)
         rows = pair_table(verified)
-        write_table(out_dir / "pairs.parquet", rows)
+        write_table(out_dir / PAIRS_TABLE, rows)
         return matching_summary(rows)

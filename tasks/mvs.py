@@ -47,12 +47,12 @@ from luigi.util import inherits
 
 from data.cameras import CameraSet
 from data.classes import UNLABELED
-from data.io import read_mask, write_json
+from data.io import read_json, write_json
 from data.ply import write_ply
 from tasks.base import Stage
 from tasks.params import at_least, checked
 from tasks.ingest import Ingest, IngestedImages
-from tasks.mask import Mask
+from tasks.mask import Mask, MaskSet
 from tasks.segment import Segment, SegmentedImages
 from tasks.sfm import SfM, SparseModel
 
@@ -985,10 +985,28 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
 
 
 # --------------------------------------------------------------------------- the Luigi task
+DENSE_PLY, MVS_STATS = "dense.ply", "mvs.json"
+
+
+class DenseResult:
+    """Read access to an MVS folder: the dense cloud (PLY) and the stage's statistics."""
+
+    def __init__(self, mvs_dir: Path):
+        self.dir = Path(mvs_dir)
+
+    @property
+    def ply_path(self) -> Path:
+        return self.dir / DENSE_PLY
+
+    def stats(self) -> dict:
+        return read_json(self.dir / MVS_STATS)
+
+
 @inherits(SfM, Mask)
 class MVS(Stage):
     """A dense point cloud on the CPU: masked, label-checked, fused."""
     stage = "mvs"
+    publishes = {"dense_ply": DENSE_PLY}
     mvs_neighbours = checked(luigi.IntParameter, "mvs_neighbours", MVSParams.n_neighbours, at_least(1), "2",
                              description="neighbour views per depth map")
     mvs_image_size = checked(luigi.IntParameter, "mvs_image_size", MVSParams.max_image_size, at_least(0), "1024",
@@ -1011,14 +1029,14 @@ class MVS(Stage):
         segmentation = SegmentedImages(self.input_dir("segment"))
         sparse = SparseModel(self.input_dir("sfm"))
         names = sparse.cameras.names
-        mask_dir = self.input_dir("mask") / "masks"
+        masks = MaskSet(self.input_dir("mask"))
         params = self.settings()
         use_labels = params.label_check
         cloud = run_mvs(sparse.cameras, [images.read(n) for n in names],
-                        [read_mask(mask_dir / f"{n}.png") for n in names],
+                        [masks.mask(n) for n in names],
                         [segmentation.labels(n) for n in names] if use_labels else None,
                         sparse.points_xyz, sparse.track_point_index, sparse.track_camera_index,
                         params, progress=self.progress)
-        write_ply(out_dir / "dense.ply", cloud.xyz, cloud.rgb, normals=cloud.normals)
-        write_json(out_dir / "mvs.json", cloud.stats)
+        write_ply(out_dir / DENSE_PLY, cloud.xyz, cloud.rgb, normals=cloud.normals)
+        write_json(out_dir / MVS_STATS, cloud.stats)
         return {"dense_points": len(cloud), "removed_by_mask_pct": cloud.stats.get("removed_by_mask_pct")}

@@ -478,6 +478,7 @@ def _resize_channels(array: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
 # --- the Luigi task -------------------------------------------------------------------------
 
 GT_SEGMENTER = "gt"
+LABELS_DIR, CONFIDENCE_DIR, SEGMENT_TABLE = "labels", "confidence", "segment.parquet"
 DEFAULT_SEGMENTER = "facade-deeplab"  # the project's own shipped model (models/MODEL_CARD.md)
 SEGMENT_SCHEMA = pa.schema([
     ("name", pa.string()), ("seconds", pa.float32()), ("mean_confidence", pa.float32()),
@@ -505,8 +506,8 @@ def segment_images(images: IngestedImages, dataset: Dataset, segmenter: str, out
             confidence = np.ones(labels.shape, np.float32)
         else:
             labels, confidence = model.predict(images.read(name))
-        write_label_map(out_dir / "labels" / f"{name}.png", labels)
-        write_png(out_dir / "confidence" / f"{name}.png", np.round(confidence * 255).astype(np.uint8))
+        write_label_map(out_dir / LABELS_DIR / f"{name}.png", labels)
+        write_png(out_dir / CONFIDENCE_DIR / f"{name}.png", np.round(confidence * 255).astype(np.uint8))
         rows["name"].append(name)
         rows["seconds"].append(time.perf_counter() - started)
         rows["mean_confidence"].append(float(confidence.mean()))
@@ -521,17 +522,17 @@ class SegmentedImages:
 
     def __init__(self, segment_dir: Path):
         self.dir = Path(segment_dir)
-        self.names: list[str] = read_table(self.dir / "segment.parquet").column("name").to_pylist()
+        self.names: list[str] = read_table(self.dir / SEGMENT_TABLE).column("name").to_pylist()
 
     @property
     def labels_dir(self) -> Path:
-        return self.dir / "labels"
+        return self.dir / LABELS_DIR
 
     def labels(self, name: str) -> np.ndarray:
         return read_label_map(self.labels_dir / f"{name}.png")
 
     def confidence(self, name: str) -> np.ndarray:
-        return cv2.imread(str(self.dir / "confidence" / f"{name}.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255
+        return cv2.imread(str(self.dir / CONFIDENCE_DIR / f"{name}.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255
 
 
 def segmenter_fingerprint(segmenter: str) -> str:
@@ -543,6 +544,7 @@ def segmenter_fingerprint(segmenter: str) -> str:
 @inherits(Ingest)
 class Segment(Stage):
     stage = "segment"
+    publishes = {"labels_dir": LABELS_DIR, "confidence_dir": CONFIDENCE_DIR}
     segmenter = shared_parameter(luigi.Parameter, "segmenter", DEFAULT_SEGMENTER,
                                  description="a model name (models/<name>.json), the path of a model "
                                  "config, or gt: the dataset's labels/")
@@ -559,5 +561,5 @@ class Segment(Stage):
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
         rows = segment_images(images, self.dataset_reader(), self.segmenter, out_dir, self.progress)
-        write_table(out_dir / "segment.parquet", rows, SEGMENT_SCHEMA)
+        write_table(out_dir / SEGMENT_TABLE, rows, SEGMENT_SCHEMA)
         return {"images": len(rows["name"]), "seconds_per_image": float(np.mean(rows["seconds"]))}

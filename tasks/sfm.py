@@ -357,19 +357,23 @@ def pose_errors(estimated: CameraSet, truth: CameraSet, threshold: float | None 
 
 
 # ----------------------------------------------------------------------------- the Luigi task
+MODEL_DIR, SPARSE_PLY, POINTS_TABLE, TRACKS_TABLE = "model", "sparse.ply", "points.parquet", "tracks.parquet"
+
+
 class SparseModel:
     """Read access to an SfM folder: registered cameras (names as stems), points and tracks."""
 
     def __init__(self, sfm_dir: Path):
         import pycolmap
         self.dir = Path(sfm_dir)
-        self.reconstruction = pycolmap.Reconstruction(str(self.dir / "model"))
+        self.reconstruction = pycolmap.Reconstruction(str(self.dir / MODEL_DIR))
         self.cameras = CameraSet.from_reconstruction(self.reconstruction)
         self.cameras.names = [_stem(n) for n in self.cameras.names]
-        points = read_table(self.dir / "points.parquet")
+        points = read_table(self.dir / POINTS_TABLE)
+        self.track_lengths = points.column("track_length").to_numpy()
         self.points_xyz = column_2d(points, "xyz")
         self.points_rgb = column_2d(points, "rgb").astype(np.uint8)
-        tracks = read_table(self.dir / "tracks.parquet")
+        tracks = read_table(self.dir / TRACKS_TABLE)
         row_of_point = {pid: k for k, pid in enumerate(points.column("point3D_id").to_pylist())}
         camera_of_image = {name: k for k, name in enumerate(self.cameras.names)}
         self.track_point_index = np.array([row_of_point[p] for p in tracks.column("point3D_id").to_pylist()], np.int64)
@@ -385,6 +389,7 @@ class SparseModel:
 class SfM(Stage):
     """Cameras and sparse points: incremental mapping on our own verified matches."""
     stage = "sfm"
+    publishes = {"sparse_ply": SPARSE_PLY, "colmap_model": MODEL_DIR}
     semantic = semantic_parameter()
     refine_intrinsics = checked(luigi.BoolParameter, "refine_intrinsics", False, example="true",
                                 parsing=luigi.BoolParameter.EXPLICIT_PARSING,
@@ -399,13 +404,13 @@ class SfM(Stage):
         database = out_dir / "database.db"
         shutil.copyfile(database_path(self.input_dir("match"), kind), database)
         self.progress(0, 1, f"incremental mapping on {kind} matches")
-        reconstruction = reconstruct(database, images.dir / "images", out_dir / "model",
+        reconstruction = reconstruct(database, images.images_dir, out_dir / MODEL_DIR,
                                      refine_intrinsics=self.refine_intrinsics)
         database.unlink()
         tables = reconstruction_tables(reconstruction, [images.path(n).name for n in images.names])
         for name, columns in tables.items():
             write_table(out_dir / f"{name}.parquet", columns)
-        write_sparse_ply(reconstruction, out_dir / "sparse.ply")
+        write_sparse_ply(reconstruction, out_dir / SPARSE_PLY)
         registered = reconstruction.num_reg_images()
         self.progress(1, 1, f"{registered}/{len(images.names)} images registered")
         return {"matches": kind, "images": len(images.names), "registered": registered,

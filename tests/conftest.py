@@ -50,7 +50,7 @@ def builtin_scene_size():
 def small_scene(tmp_path_factory) -> Path:
     """The built-in scene rendered once as a user's dataset folder (6 views, 320x240, with labels/,
     camera.txt and gt/); tests copy it before changing anything in it."""
-    from data.synthetic import SceneConfig, generate_scene
+    from scenes.synthetic import SceneConfig, generate_scene
     root = tmp_path_factory.mktemp("scene") / "facade"
     generate_scene(root, SceneConfig(n_views=6, width=320, height=240))
     return root

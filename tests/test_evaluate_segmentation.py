@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from data.classes import CLASS_NAMES, NUM_CLASSES
-from tasks.evaluate_segmentation import confusion_matrix, save_confusion_png, segmentation_scores
+from scoring.segmentation import confusion_matrix, save_confusion_png, segmentation_scores
 
 B, W, D, S, V = 1, 2, 3, 4, 5  # building, window, door, sky, vegetation
 

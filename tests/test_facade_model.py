@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from data import labelmefacade as lmf
+from converters import labelmefacade as lmf
 from data.classes import CLASS_ID, NUM_CLASSES, UNLABELED
 from data.io import read_label_map
 from tasks.segment import MODELS_DIR, ModelConfig, OnnxSegmenter
@@ -74,7 +74,7 @@ def test_heldout_split_is_fixed():
 
 
 def test_heldout_part_of_labelmefacade_is_not_trained_on(shared_dir):
-    from tasks.train_segmenter import split_labelmefacade  # numpy-only at import time
+    from training.train_segmenter import split_labelmefacade  # numpy-only at import time
     src = shared_dir / "segmentation" / "labelmefacade"
     train, val = split_labelmefacade(src)
     held = {s for s in lmf.read_split(src, "test.txt") if lmf.heldout(s)}
@@ -85,7 +85,7 @@ def test_heldout_part_of_labelmefacade_is_not_trained_on(shared_dir):
 @pytest.mark.skipif(not HAVE_TORCH, reason="torch is a training extra (pip install .[train])")
 def test_network_forward_shape():
     import torch
-    from tasks.train_segmenter import build_model
+    from training.train_segmenter import build_model
     model = build_model().eval()
     n_params = sum(p.numel() for p in model.parameters())
     assert 2e6 < n_params < 4.5e6
@@ -110,7 +110,7 @@ def test_shipped_model_predicts_labels():
 
 
 def test_class_offsets_take_back_a_prior_shift():
-    from tasks.train_segmenter import class_offsets, offset_scores  # numpy-only
+    from training.train_segmenter import class_offsets, offset_scores  # numpy-only
     rng = np.random.default_rng(0)
     labels = [rng.integers(1, 4, (12, 16)).astype(np.uint8) for _ in range(2)]
     # right class scores 1.0, but class 2 (window) carries a prior of +1.2: everything is "window"
@@ -127,7 +127,7 @@ def test_class_offsets_take_back_a_prior_shift():
 @pytest.mark.skipif(not HAVE_TORCH, reason="torch is a training extra (pip install .[train])")
 def test_soft_dice_loss_scores_as_f1_and_ignores_void():
     import torch
-    from tasks.train_segmenter import soft_dice_loss
+    from training.train_segmenter import soft_dice_loss
     labels = torch.tensor([[[1, 1, 2, 2], [3, 4, 5, 6], [7, 7, 0, 0]]])
     confident = torch.nn.functional.one_hot(labels, NUM_CLASSES).permute(0, 3, 1, 2).float() * 60
     assert soft_dice_loss(confident, labels).item() < 1e-3

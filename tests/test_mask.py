@@ -1,7 +1,7 @@
 """Mask: the configured classes, dilated, become the excluded pixels."""
 import numpy as np
 
-from data.io import read_mask, write_label_map
+from data.io import read_mask
 from tasks.mask import class_mask, write_masks
 
 
@@ -21,7 +21,6 @@ def test_class_mask_selects_classes_and_dilates():
 def test_write_masks_writes_pngs_and_fractions(tmp_path):
     labels = np.zeros((4, 5), np.uint8)
     labels[:2] = 4
-    write_label_map(tmp_path / "labels" / "a.png", labels)
-    rows = write_masks(tmp_path / "labels", ["a"], [4], 0, tmp_path / "out")
+    rows = write_masks(["a"], {"a": labels}.get, [4], 0, tmp_path / "out")
     assert rows["masked_fraction"] == [0.5]
     np.testing.assert_array_equal(read_mask(tmp_path / "out" / "masks" / "a.png"), labels == 4)

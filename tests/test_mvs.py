@@ -382,7 +382,7 @@ def _triangulated_sparse(cameras, images, max_gap=2):
 
 def test_synthetic_scene_small(tmp_path_factory):
     """The project's synthetic facade, 6 views at 320x240, sky masked: accurate and nearly sky-free."""
-    synthetic = pytest.importorskip("data.synthetic")
+    synthetic = pytest.importorskip("scenes.synthetic")
     from data.classes import CLASS_ID
     from data.dataset import Dataset
     from data.io import read_json

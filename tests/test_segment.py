@@ -12,11 +12,11 @@ import cv2
 import numpy as np
 import pytest
 
-from data import onnx_proto
+from tasks import onnx_proto
 from data.classes import CLASS_ID
 from data.dataset import resize_image, resize_labels, scaled_size
 from data.io import InputError, read_rgb
-from tasks.evaluate_segmentation import confusion_matrix, segmentation_scores
+from scoring.segmentation import confusion_matrix, segmentation_scores
 from tasks.segment import MODELS_DIR, ModelConfig, OnnxSegmenter
 
 

@@ -13,7 +13,7 @@ from data.classes import CLASS_ID, CLASS_NAMES, SCORED_CLASSES
 from data.dataset import Dataset
 from data.io import read_label_map, read_rgb
 from data.ply import ply_rgb, ply_xyz, read_ply
-from data.synthetic import SceneConfig, generate_scene, main, raycasting_scene
+from scenes.synthetic import SceneConfig, generate_scene, main, raycasting_scene
 
 SMALL = SceneConfig(seed=0, n_views=4, width=320, height=240)
 TINY = SceneConfig(seed=0, n_views=2, width=160, height=120)

@@ -7,7 +7,7 @@ and `test.txt` listing `images/<stem>.jpg` lines. This module maps its colours t
     OUT/images/<stem>.jpg   the photo, copied byte for byte
     OUT/labels/<stem>.png   single-channel class ids (void -> 0 "unlabeled")
 
-    python -m data.labelmefacade SRC OUT [--split test.txt] [--subset heldout|trainable|all]
+    python -m converters.labelmefacade SRC OUT [--split test.txt] [--subset heldout|trainable|all]
 
 Colour map (R,G,B): various 0,0,0 -> unlabeled (void, ignored when scoring); building 128,0,0;
 car 128,0,128 -> obstacle; door 128,128,0; pavement 128,128,128 and road 128,64,0 -> ground;

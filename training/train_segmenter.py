@@ -1,8 +1,8 @@
 """Train the project's own facade segmenter (`models/facade-deeplab`) from scratch on the CPU, and
 export it to ONNX.
 
-    python -m tasks.train_segmenter train --out runs/facade [--minutes 40] [--resume]
-    python -m tasks.train_segmenter export --checkpoint runs/facade/best.pt --out models/facade-deeplab.onnx
+    python -m training.train_segmenter train --out runs/facade [--minutes 40] [--resume]
+    python -m training.train_segmenter export --checkpoint runs/facade/best.pt --out models/facade-deeplab.onnx
 
 Export first fits one logit offset per class on the validation images (`class_offsets`, macro F1;
 `--no-calibrate` skips it) and folds them into the classifier's bias.
@@ -14,10 +14,10 @@ normalised as (rgb / 255 - mean) / std (MEAN, STD below); its output is NCHW log
 classes (data.classes; class 0 "unlabeled" is never a training target), at the input's size.
 
 Data: LabelMeFacade (`../shared/segmentation/labelmefacade`, colour codes mapped by
-data.labelmefacade) and renders of the built-in synthetic scene with seeds other than 0
-(`--synthetic DIR ...`, dataset folders written by `python -m data.synthetic`).
+converters.labelmefacade) and renders of the built-in synthetic scene with seeds other than 0
+(`--synthetic DIR ...`, dataset folders written by `python -m scenes.synthetic`).
 Split (fixed): validation = VAL_COUNT images of train.txt chosen with the seed; training = the
-rest of train.txt plus the test.txt images for which `data.labelmefacade.heldout` is false;
+rest of train.txt plus the test.txt images for which `converters.labelmefacade.heldout` is false;
 the held-out test.txt images are never read here.
 
 torch is imported only in this module (a training extra: `pip install .[train]`); the pipeline
@@ -37,7 +37,7 @@ import numpy as np
 
 from data.classes import CLASS_NAMES, NUM_CLASSES, SCORED_CLASSES, UNLABELED
 from data.io import read_label_map, read_rgb
-from data import labelmefacade as lmf
+from converters import labelmefacade as lmf
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_LMF = REPO_ROOT.parent / "shared" / "segmentation" / "labelmefacade"
@@ -222,7 +222,7 @@ def predict_numpy(model, rgb: np.ndarray) -> np.ndarray:
 
 
 def evaluate(model, samples) -> dict:
-    from tasks.evaluate_segmentation import confusion_matrix, segmentation_scores
+    from scoring.segmentation import confusion_matrix, segmentation_scores
     model.eval()
     confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
     for rgb, labels in samples:
@@ -233,7 +233,7 @@ def evaluate(model, samples) -> dict:
 
 def offset_scores(logits: list[np.ndarray], labels: list[np.ndarray], offsets: np.ndarray) -> dict:
     """Segmentation scores of argmax(logits + offsets per class) against labels."""
-    from tasks.evaluate_segmentation import confusion_matrix, segmentation_scores
+    from scoring.segmentation import confusion_matrix, segmentation_scores
     confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
     for lg, lb in zip(logits, labels):
         confusion += confusion_matrix((lg + offsets[:, None, None]).argmax(0).astype(np.uint8), lb)
@@ -463,13 +463,13 @@ def export(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tasks.train_segmenter",
+    parser = argparse.ArgumentParser(prog="python -m training.train_segmenter",
                                      description="Train the facade DeepLab segmenter on the CPU; export it to ONNX.")
     sub = parser.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train (or --resume) a model; checkpoints last.pt and best.pt in --out")
     t.add_argument("--data", type=Path, default=DEFAULT_LMF, help="LabelMeFacade folder (default ../shared/...)")
     t.add_argument("--synthetic", type=Path, nargs="*", default=[],
-                   help="synthetic dataset folders (python -m data.synthetic DIR --seed N, N != 0)")
+                   help="synthetic dataset folders (python -m scenes.synthetic DIR --seed N, N != 0)")
     t.add_argument("--out", type=Path, required=True, help="run folder (train.log, split.json, *.pt)")
     t.add_argument("--minutes", type=float, default=40.0, help="training-time budget (LR schedule ends there)")
     t.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: time only)")

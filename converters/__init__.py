@@ -1,0 +1,1 @@
+"""Dataset converters: public labelled sets into the contract's dataset folder."""

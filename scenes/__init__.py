@@ -1,0 +1,1 @@
+"""Scene generation: the built-in synthetic dataset with exact ground truth."""

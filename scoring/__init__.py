@@ -1,0 +1,1 @@
+"""Metrics as pure functions of arrays: what every scorer of the project shares."""

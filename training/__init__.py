@@ -1,0 +1,1 @@
+"""Training the shipped segmentation model (torch, a training extra): see models/MODEL_CARD.md."""
