@@ -73,9 +73,9 @@ class Stage(luigi.Task):
     # report key -> path inside the stage's folder, for report.json's artefacts
     publishes: dict[str, str] = {}
 
-    dataset = shared_parameter(luigi.Parameter, "dataset", "",
+    dataset = shared_parameter(luigi.Parameter, "dataset",
                                description="dataset folder; empty: the built-in synthetic scene")
-    output_root = shared_parameter(luigi.Parameter, "output", "output",
+    output_root = shared_parameter(luigi.Parameter, "output",
                                    description="folder that receives OUTPUT/<dataset name>/...")
 
     def scene_task(self):

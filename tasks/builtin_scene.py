@@ -13,6 +13,7 @@ import luigi
 
 from data.io import read_json, write_json
 from tasks.cache import build_folder, code_version, config_digest
+from scenes.layout import SceneConfig
 from tasks.params import at_least, checked, shared_parameter
 
 MARKER = ".builtin_scene.json"
@@ -21,14 +22,13 @@ MARKER = ".builtin_scene.json"
 class BuiltinScene(luigi.Task):
     """Render the synthetic scene into OUTPUT/builtin/<name> (a dataset folder)."""
 
-    output_root = shared_parameter(luigi.Parameter, "output", "output")
-    seed = checked(luigi.IntParameter, "BuiltinScene-seed", 0, at_least(0), "1")
-    views = checked(luigi.IntParameter, "BuiltinScene-views", 12, at_least(2), "12")
-    width = checked(luigi.IntParameter, "BuiltinScene-width", 960, at_least(64), "960")
-    height = checked(luigi.IntParameter, "BuiltinScene-height", 720, at_least(64), "720")
+    output_root = shared_parameter(luigi.Parameter, "output")
+    seed = checked(luigi.IntParameter, "BuiltinScene-seed", SceneConfig.seed, at_least(0), "1")
+    views = checked(luigi.IntParameter, "BuiltinScene-views", SceneConfig.n_views, at_least(2), "12")
+    width = checked(luigi.IntParameter, "BuiltinScene-width", SceneConfig.width, at_least(64), "960")
+    height = checked(luigi.IntParameter, "BuiltinScene-height", SceneConfig.height, at_least(64), "720")
 
-    def scene_config(self):
-        from scenes.synthetic import SceneConfig
+    def scene_config(self) -> SceneConfig:
         return SceneConfig(seed=self.seed, n_views=self.views, width=self.width, height=self.height)
 
     def scene_name(self) -> str:

@@ -33,6 +33,7 @@ from tasks.params import at_least, shared_parameter
 from tasks.ingest import Ingest, IngestedImages
 
 METHODS = ("sift", "orb")
+COLMAP_SIFT_BUDGET = 8192  # COLMAP's SiftExtractionOptions.max_num_features, its detection budget
 SIFT_DIM = 128
 ORB_DIM = 32
 
@@ -69,7 +70,7 @@ def _as_uint8_image(rgb: np.ndarray) -> np.ndarray:
 
 
 def extract_features(rgb: np.ndarray, method: str = "sift",
-                     max_features: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+                     max_features: int = COLMAP_SIFT_BUDGET) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints (N, 4) float32 [x, y, scale, orientation] and descriptors (N, D) uint8.
 
     `rgb` is an (H, W, 3) RGB or (H, W) grey uint8 image. SIFT: D = 128 (COLMAP CPU SIFT);
@@ -80,7 +81,7 @@ def extract_features(rgb: np.ndarray, method: str = "sift",
     image = _as_uint8_image(rgb)
     if method == "sift":
         import pycolmap
-        budget = max_features if max_features > 0 else 8192
+        budget = max_features if max_features > 0 else COLMAP_SIFT_BUDGET
         # COLMAP's own RGB -> grey conversion, as in pycolmap.extract_features
         bitmap = pycolmap.Bitmap.from_array(image)
         if not bitmap.is_grey:
@@ -107,7 +108,7 @@ def extract_features(rgb: np.ndarray, method: str = "sift",
 
 
 def extract_many(load: Callable[[str], np.ndarray], names: Iterable[str], method: str = "sift",
-                 max_features: int = 8192, num_threads: int = 2) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+                 max_features: int = COLMAP_SIFT_BUDGET, num_threads: int = 2) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """`extract_features` over many images from a loader; returns {name: (keypoints, descriptors)}.
 
     `load(name)` returns the RGB image of `name`, called inside the worker so that only
@@ -138,7 +139,7 @@ def affine_to_keypoints(affine: np.ndarray) -> np.ndarray:
     return np.stack([x, y, scale, np.arctan2(a21, a11)], axis=1).astype(np.float32)
 
 
-def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_features: int = 8192,
+def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_features: int = COLMAP_SIFT_BUDGET,
                    num_threads: int = -1) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Features of image files under `image_dir`, keyed by file stem (the image name).
 
@@ -162,7 +163,7 @@ def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_fe
     import pycolmap
     options = pycolmap.FeatureExtractionOptions()
     options.num_threads = int(num_threads)
-    options.sift.max_num_features = int(max_features) if max_features > 0 else 8192
+    options.sift.max_num_features = int(max_features) if max_features > 0 else COLMAP_SIFT_BUDGET
     out = {}
     with tempfile.TemporaryDirectory(prefix="features-") as tmp:
         database = Path(tmp) / "features.db"
@@ -207,9 +208,9 @@ def read_features(features_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray
 @inherits(Ingest)
 class Features(Stage):
     stage = "features"
-    feature_type = shared_parameter(luigi.ChoiceParameter, "feature_type", "sift", choices=METHODS, example="sift",
+    feature_type = shared_parameter(luigi.ChoiceParameter, "feature_type", choices=METHODS, example="sift",
                                     description="keypoint detector and descriptor")
-    max_features = shared_parameter(luigi.IntParameter, "max_features", 8192, check=at_least(0), example="8192",
+    max_features = shared_parameter(luigi.IntParameter, "max_features", check=at_least(0), example="8192",
                                     description="most detections per image (0: no limit)")
 
     def requires(self):

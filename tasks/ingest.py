@@ -87,7 +87,7 @@ class IngestedImages:
 class Ingest(Stage):
     stage = "ingest"
     publishes = {"images_dir": IMAGES_DIR}
-    max_image_size = shared_parameter(luigi.IntParameter, "max_image_size", 1600, check=positive, example="1600",
+    max_image_size = shared_parameter(luigi.IntParameter, "max_image_size", check=positive, example="1600",
                                       description="longest image side after downscaling on read")
 
     def requires(self):

@@ -63,9 +63,9 @@ class MaskSet:
 class Mask(Stage):
     stage = "mask"
     publishes = {"masks_dir": MASKS_DIR}
-    mask_classes = shared_parameter(luigi.ListParameter, "mask_classes", ["sky"], check=known_classes,
+    mask_classes = shared_parameter(luigi.ListParameter, "mask_classes", check=known_classes,
                                     example="'[\"sky\"]'", description="classes left out of dense matching")
-    mask_dilation = shared_parameter(luigi.IntParameter, "mask_dilation", 2, check=at_least(0), example="2",
+    mask_dilation = shared_parameter(luigi.IntParameter, "mask_dilation", check=at_least(0), example="2",
                                      description="pixels by which masks grow")
     semantic = semantic_parameter()
 

@@ -150,7 +150,7 @@ def _unique_second(idx1: np.ndarray, idx2: np.ndarray, dist: np.ndarray) -> np.n
     return np.stack([idx1, idx2], axis=1).astype(np.int32)
 
 
-def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.65,
+def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float,
                labels1: np.ndarray | None = None, labels2: np.ndarray | None = None,
                metric: str | None = None, cross_check: bool = True,
                ratio_scope: str = "all") -> dict[str, np.ndarray]:
@@ -234,7 +234,7 @@ def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.
     return {kind: _unique_second(perm1[rows], perm2[cols], dist) for kind, (rows, cols, dist) in passing.items()}
 
 
-def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float = 0.65,
+def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float,
                       labels1: np.ndarray | None = None, labels2: np.ndarray | None = None,
                       metric: str | None = None, cross_check: bool = True,
                       ratio_scope: str = "all") -> np.ndarray:
@@ -244,7 +244,7 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: flo
 
 
 def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, str]],
-              ratio_threshold: float = 0.65, labels: Mapping[str, np.ndarray] | None = None,
+              ratio_threshold: float, labels: Mapping[str, np.ndarray] | None = None,
               metric: str | None = None, cross_check: bool = True, ratio_scope: str = "all",
               progress=None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
     """`match_pair` over `pairs`: {kind: {(a, b): matches}}, "constrained" only with `labels`
@@ -513,9 +513,9 @@ class ConstrainedMatch(Stage):
     both geometrically verified into COLMAP databases."""
     stage = "match"
     publishes = {"pairs_table": PAIRS_TABLE}
-    ratio_threshold = shared_parameter(luigi.FloatParameter, "ratio_threshold", 0.65, check=fraction,
+    ratio_threshold = shared_parameter(luigi.FloatParameter, "ratio_threshold", check=fraction,
                                        example="0.65", description="Lowe ratio test threshold")
-    pairing = shared_parameter(luigi.ChoiceParameter, "pairing", "auto", choices=["exhaustive", "sequential", "auto"],
+    pairing = shared_parameter(luigi.ChoiceParameter, "pairing", choices=["exhaustive", "sequential", "auto"],
                                example="auto", description="image pairs: all, a sliding window, or all up to 50 images")
     pairing_window = checked(luigi.IntParameter, "pairing_window", 10, at_least(1), "10",
                              description="neighbours per image for sequential pairing")

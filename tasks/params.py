@@ -3,12 +3,20 @@
 Every parameter that a user can get wrong is checked when a task is created, from the command
 line, luigi.cfg or Python alike, so a bad value stops the run before any stage starts, with a
 message that names the parameter, says what is wrong and gives a valid example.
+
+Where defaults live (each in one place): the parameters that many stages share are in the
+project's luigi.cfg `[pipeline]` section and nowhere else; every other parameter's default is in
+the code that declares it (a settings dataclass where there is one). The project's luigi.cfg is
+loaded first wherever the command runs (a cron job's folder is not the project's), and a
+./luigi.cfg or LUIGI_CONFIG_PATH there overrides it.
 """
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import luigi
+from luigi.configuration.cfg_parser import LuigiConfigParser
 
 from data.classes import CLASS_NAMES
 from data.io import InputError
@@ -52,22 +60,36 @@ def _checked_class(param_cls):
 _CHECKED = {}
 
 
-def checked(param_cls, name: str, default, check=None, example: str = "", shared: bool = False, **kwargs):
-    """A parameter whose values `check(value) -> problem or None` vets. `shared`: its default
-    comes from luigi.cfg's [pipeline] section (read when the stages are imported), where many
-    stages take it; otherwise from Luigi's own per-task sections."""
+PROJECT_CONFIG = Path(__file__).resolve().parents[1] / "luigi.cfg"
+
+
+def load_project_config() -> None:
+    """The project's luigi.cfg as the lowest layer of Luigi's configuration."""
+    path = str(PROJECT_CONFIG)
+    if path not in LuigiConfigParser._config_paths:
+        LuigiConfigParser._config_paths.insert(0, path)
+        LuigiConfigParser.reload()
+
+
+load_project_config()
+
+
+def checked(param_cls, name: str, default, check=None, example: str = "", **kwargs):
+    """A parameter whose values `check(value) -> problem or None` vets; its default can be
+    overridden in Luigi's per-task sections of luigi.cfg."""
     cls = _CHECKED.setdefault(param_cls, _checked_class(param_cls))
-    param = cls(default=default, flag=name.replace("_", "-"), check=check, example=example, **kwargs)
-    if shared:
-        value = luigi.configuration.get_config().get("pipeline", name, None)
-        if value is not None:
-            param._default = param.normalize(param.parse(value))
+    return cls(default=default, flag=name.replace("_", "-"), check=check, example=example, **kwargs)
+
+
+def shared_parameter(param_cls, name: str, **kwargs) -> luigi.Parameter:
+    """A parameter that many stages share, its default read from luigi.cfg's [pipeline] section
+    when the stages are imported (the one place it is written)."""
+    value = luigi.configuration.get_config().get("pipeline", name, None)
+    if value is None:
+        raise RuntimeError(f"{PROJECT_CONFIG} has no '{name}' in its [pipeline] section; restore it from git")
+    param = checked(param_cls, name, None, **kwargs)
+    param._default = param.normalize(param.parse(value))
     return param
-
-
-def shared_parameter(param_cls, name: str, default, **kwargs) -> luigi.Parameter:
-    """A parameter that many stages share, its default taken from luigi.cfg's [pipeline] section."""
-    return checked(param_cls, name, default, shared=True, **kwargs)
 
 
 def at_least(low):
@@ -91,10 +113,10 @@ def known_classes(names):
 
 def semantic_parameter() -> luigi.BoolParameter:
     """`--semantic false` runs the no-semantics baseline: no label constraint, no masks."""
-    return shared_parameter(luigi.BoolParameter, "semantic", True, parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+    return shared_parameter(luigi.BoolParameter, "semantic", parsing=luigi.BoolParameter.EXPLICIT_PARSING,
                             example="false",
                             description="false: the no-semantics baseline (no label constraint, no masks)")
 
 
 def output_parameter() -> luigi.Parameter:
-    return shared_parameter(luigi.Parameter, "output", "output", description="output folder")
+    return shared_parameter(luigi.Parameter, "output", description="output folder")

@@ -479,7 +479,6 @@ def _resize_channels(array: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
 
 GT_SEGMENTER = "gt"
 LABELS_DIR, CONFIDENCE_DIR, SEGMENT_TABLE = "labels", "confidence", "segment.parquet"
-DEFAULT_SEGMENTER = "facade-deeplab"  # the project's own shipped model (models/MODEL_CARD.md)
 SEGMENT_SCHEMA = pa.schema([
     ("name", pa.string()), ("seconds", pa.float32()), ("mean_confidence", pa.float32()),
     ("class_fractions", pa.list_(pa.float32(), NUM_CLASSES)),
@@ -545,7 +544,7 @@ def segmenter_fingerprint(segmenter: str) -> str:
 class Segment(Stage):
     stage = "segment"
     publishes = {"labels_dir": LABELS_DIR, "confidence_dir": CONFIDENCE_DIR}
-    segmenter = shared_parameter(luigi.Parameter, "segmenter", DEFAULT_SEGMENTER,
+    segmenter = shared_parameter(luigi.Parameter, "segmenter",
                                  description="a model name (models/<name>.json), the path of a model "
                                  "config, or gt: the dataset's labels/")
 

@@ -28,6 +28,8 @@ def shared_dir() -> Path:
 @contextlib.contextmanager
 def _builtin_scene_size(views: int, width: int, height: int):
     config = luigi.configuration.get_config()
+    if not config.has_section("BuiltinScene"):
+        config.add_section("BuiltinScene")
     saved = {key: config.get("BuiltinScene", key, None) for key in ("views", "width", "height")}
     for key, value in (("views", views), ("width", width), ("height", height)):
         config.set("BuiltinScene", key, str(value))
@@ -35,7 +37,9 @@ def _builtin_scene_size(views: int, width: int, height: int):
         yield
     finally:
         for key, value in saved.items():
-            if value is not None:
+            if value is None:
+                config.remove_option("BuiltinScene", key)
+            else:
                 config.set("BuiltinScene", key, value)
 
 

@@ -6,6 +6,8 @@ from data.cameras import Intrinsics
 from tasks.match import (descriptor_metric, keypoint_labels, match_all, match_descriptors, match_pair,
                          select_pairs, verify_matches, write_database)
 
+RATIO = 0.65  # the paper's Lowe ratio, luigi.cfg's default
+
 
 def _f(rows):
     """Hand-made L2 descriptors: 2-D rows padded to 4 columns."""
@@ -18,9 +20,9 @@ def test_ratio_test_keeps_and_drops():
     desc1 = _f([[1, 0],     # 1 vs 9: ratio 0.11, kept -> 0
                 [5, 0],     # 5 vs 5: ambiguous, dropped
                 [0, 6]])    # 4 vs 6: ratio 0.667, dropped at 0.65, kept at 0.7 -> 2
-    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65), [[0, 0]])
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, RATIO), [[0, 0]])
     np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.7), [[0, 0], [2, 2]])
-    out = match_descriptors(desc1, desc2)
+    out = match_descriptors(desc1, desc2, RATIO)
     assert out.dtype == np.int32 and out.shape == (1, 2)
     # the test is strict: exactly at the ratio is dropped
     np.testing.assert_array_equal(match_descriptors(_f([[0, 4]]), _f([[0, 0], [0, 10]]), 4 / 6 + 1e-6), [[0, 0]])
@@ -31,18 +33,18 @@ def test_cross_check_and_uniqueness():
     desc2 = _f([[0, 0], [4, 0]])
     desc1 = _f([[-3, 0],    # 3 vs 7: passes the ratio test, to 0
                 [1.9, 0]])  # 1.9 vs 2.1: fails it, but is descriptor 0's nearest neighbour
-    assert len(match_descriptors(desc1, desc2, 0.65, cross_check=True)) == 0
-    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65, cross_check=False), [[0, 0]])
+    assert len(match_descriptors(desc1, desc2, RATIO, cross_check=True)) == 0
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, RATIO, cross_check=False), [[0, 0]])
     # without cross-check each descriptor of image 2 is used at most once (the closest wins)
     desc1 = _f([[-3, 0], [-1, 0], [5, 0]])
-    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65, cross_check=False), [[1, 0], [2, 1]])
-    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65, cross_check=True), [[1, 0], [2, 1]])
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, RATIO, cross_check=False), [[1, 0], [2, 1]])
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, RATIO, cross_check=True), [[1, 0], [2, 1]])
 
 
 def test_lone_candidate_passes_and_empty_inputs():
-    np.testing.assert_array_equal(match_descriptors(_f([[1, 0], [7, 7]]), _f([[0, 0]])), [[0, 0]])
-    assert match_descriptors(np.zeros((0, 4), np.float32), _f([[0, 0]])).shape == (0, 2)
-    assert match_descriptors(_f([[0, 0]]), np.zeros((0, 4), np.float32)).shape == (0, 2)
+    np.testing.assert_array_equal(match_descriptors(_f([[1, 0], [7, 7]]), _f([[0, 0]]), RATIO), [[0, 0]])
+    assert match_descriptors(np.zeros((0, 4), np.float32), _f([[0, 0]]), RATIO).shape == (0, 2)
+    assert match_descriptors(_f([[0, 0]]), np.zeros((0, 4), np.float32), RATIO).shape == (0, 2)
 
 
 def test_constraint_never_crosses_labels():
@@ -51,23 +53,23 @@ def test_constraint_never_crosses_labels():
     desc1 = _f([[0.1, 0], [0.9, 0], [10, 9]])
     labels1 = np.array([2, 1, 0])
     # unconstrained: plain nearest neighbours
-    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65), [[0, 0], [1, 1], [2, 2]])
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, RATIO), [[0, 0], [1, 1], [2, 2]])
     # ratio scope "label": each row has one candidate of its label; the matches swap to those
-    constrained = match_descriptors(desc1, desc2, 0.65, labels1, labels2, ratio_scope="label")
+    constrained = match_descriptors(desc1, desc2, RATIO, labels1, labels2, ratio_scope="label")
     np.testing.assert_array_equal(constrained, [[0, 1], [1, 0], [2, 2]])
     # ratio scope "all" (default): the unconstrained matches whose labels agree
-    np.testing.assert_array_equal(match_descriptors(desc1, desc2, 0.65, labels1, labels2), [[2, 2]])
+    np.testing.assert_array_equal(match_descriptors(desc1, desc2, RATIO, labels1, labels2), [[2, 2]])
     # label 0 (unlabeled) only matches label 0
     np.testing.assert_array_equal(
-        match_descriptors(desc1, desc2, 0.65, np.array([2, 1, 1]), labels2, ratio_scope="label"), [[0, 1], [1, 0]])
-    assert len(match_descriptors(desc1, desc2, 0.65, np.array([1, 2, 1]), labels2)) == 2
+        match_descriptors(desc1, desc2, RATIO, np.array([2, 1, 1]), labels2, ratio_scope="label"), [[0, 1], [1, 0]])
+    assert len(match_descriptors(desc1, desc2, RATIO, np.array([1, 2, 1]), labels2)) == 2
     # a label that the other image lacks matches nothing
     for scope in ("all", "label"):
-        assert len(match_descriptors(desc1, desc2, 0.65, np.array([5, 5, 5]), labels2, ratio_scope=scope)) == 0
+        assert len(match_descriptors(desc1, desc2, RATIO, np.array([5, 5, 5]), labels2, ratio_scope=scope)) == 0
     with pytest.raises(ValueError, match="both images"):
-        match_descriptors(desc1, desc2, 0.65, labels1, None)
+        match_descriptors(desc1, desc2, RATIO, labels1, None)
     with pytest.raises(ValueError, match="ratio scope"):
-        match_descriptors(desc1, desc2, 0.65, labels1, labels2, ratio_scope="class")
+        match_descriptors(desc1, desc2, RATIO, labels1, labels2, ratio_scope="class")
 
 
 def test_constraint_on_random_descriptors():
@@ -78,11 +80,11 @@ def test_constraint_on_random_descriptors():
     labels2 = rng.integers(0, 4, 400).astype(np.uint8)
     labels1 = labels2[perm].copy()
     labels1[:50] = (labels1[:50] + 1) % 4  # 50 keypoints whose label disagrees with their twin
-    plain = match_descriptors(desc1, desc2)
-    constrained = match_descriptors(desc1, desc2, labels1=labels1, labels2=labels2, ratio_scope="label")
+    plain = match_descriptors(desc1, desc2, RATIO)
+    constrained = match_descriptors(desc1, desc2, RATIO, labels1=labels1, labels2=labels2, ratio_scope="label")
     assert len(plain) == 400 and np.array_equal(plain[:, 1], perm)
     # ratio scope "all": the 350 twins whose labels agree
-    agreeing = match_descriptors(desc1, desc2, labels1=labels1, labels2=labels2)
+    agreeing = match_descriptors(desc1, desc2, RATIO, labels1=labels1, labels2=labels2)
     np.testing.assert_array_equal(agreeing, plain[50:])
     assert np.all(labels1[constrained[:, 0]] == labels2[constrained[:, 1]])
     correct = constrained[:, 1] == perm[constrained[:, 0]]
@@ -90,13 +92,13 @@ def test_constraint_on_random_descriptors():
     # one label everywhere: the constraint changes nothing
     ones = np.ones(400, np.uint8)
     for scope in ("all", "label"):
-        same = match_descriptors(desc1, desc2, labels1=ones, labels2=ones, ratio_scope=scope)
+        same = match_descriptors(desc1, desc2, RATIO, labels1=ones, labels2=ones, ratio_scope=scope)
         np.testing.assert_array_equal(same, plain)
     # match_all over pairs
-    out = match_all({"a": desc1, "b": desc2}, [("a", "b")], labels={"a": labels1, "b": labels2}, ratio_scope="label")
+    out = match_all({"a": desc1, "b": desc2}, [("a", "b")], RATIO, labels={"a": labels1, "b": labels2}, ratio_scope="label")
     np.testing.assert_array_equal(out["constrained"][("a", "b")], constrained)
     np.testing.assert_array_equal(out["unconstrained"][("a", "b")], plain)
-    assert list(match_all({"a": desc1, "b": desc2}, [("a", "b")])) == ["unconstrained"]
+    assert list(match_all({"a": desc1, "b": desc2}, [("a", "b")], RATIO)) == ["unconstrained"]
 
 
 def _reference_matches(desc1, desc2, ratio, labels1=None, labels2=None, cross_check=True):
@@ -153,11 +155,11 @@ def test_hamming_for_binary_descriptors():
     query = base.copy()
     query[:, 31] ^= 1    # one bit off each
     assert descriptor_metric(query) == "hamming" and descriptor_metric(np.zeros((1, 128), np.uint8)) == "l2"
-    np.testing.assert_array_equal(match_descriptors(query, base), [[0, 0], [1, 1], [2, 2]])
+    np.testing.assert_array_equal(match_descriptors(query, base, RATIO), [[0, 0], [1, 1], [2, 2]])
     # a query halfway between two descriptors is ambiguous
     half = base[:1].copy()
     half[0, :2] = 255    # 16 bits from row 0 and from row 1
-    assert len(match_descriptors(half, base)) == 0
+    assert len(match_descriptors(half, base, RATIO)) == 0
 
 
 def test_keypoint_labels_nearest_pixel():

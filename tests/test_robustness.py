@@ -200,3 +200,12 @@ def test_two_scene_generations_at_once(tmp_path):
     scenes = list((tmp_path / "builtin").iterdir())
     assert [p.name for p in scenes if not p.name.startswith(".")] == ["synthetic-seed0-3views-96x72"]
     assert not list((tmp_path / "builtin").glob(".*.tmp-*"))
+
+
+def test_exit_status_from_another_folder(tmp_path):
+    """A cron job runs in its own folder: the project's luigi.cfg (defaults, exit codes) still holds."""
+    args = [LUIGI, "--module", "workflow", "FullPipeline", "--dataset", str(tmp_path / "missing"),
+            "--output", str(tmp_path / "out"), "--local-scheduler"]
+    result = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 30, result.stderr  # luigi.cfg [retcode] task_failed
+    assert "does not exist" in result.stderr and "Traceback" not in result.stderr

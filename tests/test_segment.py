@@ -273,13 +273,13 @@ def test_segment_stage_defaults_to_the_shipped_model_on_photos_without_labels(tm
     import luigi
 
     from data.io import read_json, write_png
-    from tasks.segment import DEFAULT_SEGMENTER, Segment, SegmentedImages
+    from tasks.segment import Segment, SegmentedImages
     dataset = tmp_path / "photos"
     (dataset / "images").mkdir(parents=True)
     for name in ("a", "b"):
         write_png(dataset / "images" / f"{name}.png", two_colour_image(48, 64))
     task = Segment(dataset=str(dataset), output_root=str(tmp_path / "out"))
-    assert task.segmenter == DEFAULT_SEGMENTER == "facade-deeplab"
+    assert task.segmenter == "facade-deeplab"  # luigi.cfg's default
     assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     out = SegmentedImages(task.output().path)
     labels, confidence = out.labels("a"), out.confidence("a")

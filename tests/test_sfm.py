@@ -93,7 +93,7 @@ def test_noise_images_raise_a_clear_error(tmp_path):
         loaded[name] = rgb
         images.append({"name": name, "width": 320, "height": 240})
     feats = extract_many(loaded.__getitem__, list(loaded), max_features=1000)
-    matches = match_all({n: f[1] for n, f in feats.items()}, select_pairs(list(loaded)))["unconstrained"]
+    matches = match_all({n: f[1] for n, f in feats.items()}, select_pairs(list(loaded)), 0.65)["unconstrained"]
     verify_matches(tmp_path / "database.db", images, {n: f[0] for n, f in feats.items()}, matches)
     with pytest.raises(InputError) as info:
         reconstruct(tmp_path / "database.db", tmp_path / "images", tmp_path / "sparse")
