@@ -6,6 +6,7 @@ confusion matrix beside the report.
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -68,7 +69,8 @@ def publish_segmentation_report(dataset: Dataset, images: IngestedImages, segmen
     """Score a Segment folder against the dataset's labels/ and write segmentation_report.json at
     destination, with the confusion matrix beside it (one scores folder per Segment folder)."""
     warnings: list[str] = []
-    confusion = score_against_labels(dataset, images, SegmentedImages(segment_dir), warnings)
+    segmentation = SegmentedImages(segment_dir)
+    confusion = score_against_labels(dataset, images, segmentation, warnings)
     if confusion is None:
         raise InputError(f"dataset {dataset.root} has no usable label map in {dataset.labels_dir} to score a "
                          f"segmenter{': ' + warnings[-1] if warnings else ''}")
@@ -82,4 +84,4 @@ def publish_segmentation_report(dataset: Dataset, images: IngestedImages, segmen
                              "warnings": warnings,
                              "artefacts": {"confusion_png": f"{scores_dir}/confusion.png",
                                            "confusion_table": f"{scores_dir}/confusion.parquet",
-                                           "labels_dir": f"{segment_dir.name}/labels"}})
+                                           "labels_dir": os.path.relpath(segmentation.labels_dir, destination.parent)}})
