@@ -14,16 +14,17 @@ car 128,0,128 -> obstacle; door 128,128,0; pavement 128,128,128 and road 128,64,
 sky 0,128,128; vegetation 0,128,0; window 0,0,128. Any other colour (JPEG-style noise or
 anti-aliasing, if present) becomes unlabeled.
 
-Held-out split used for the shipped model `facade-deeplab`: an image listed in `test.txt` is
-held out (never trained or tuned on) when `heldout(stem)` is true, a fixed hash of its file stem
-(about 22 % of test.txt). `--subset heldout` writes only those.
+Held-out split used for the shipped model `facade-deeplab`: the test.txt images listed under
+"heldout" in models/facade-deeplab.splits.json (136 of 645, pinned; never trained or tuned on),
+`heldout(stem)`. `--subset heldout` writes only those.
 """
 from __future__ import annotations
 
 import argparse
-import hashlib
+import json
 import shutil
 import sys
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -45,12 +46,20 @@ COLOUR_MAP: dict[tuple[int, int, int], int] = {
     (0, 0, 128): CLASS_ID["window"],
 }
 
-HELDOUT_PERCENT = 22  # share of test.txt held out (by hash of the stem)
+# The shipped model's pinned splits (stems): heldout, validation, recipe_validation.
+SPLITS_FILE = Path(__file__).resolve().parents[1] / "models" / "facade-deeplab.splits.json"
+
+
+@lru_cache(maxsize=1)
+def pinned_splits() -> dict[str, frozenset[str]]:
+    splits = json.loads(SPLITS_FILE.read_text())
+    return {name: frozenset(stems) for name, stems in splits.items() if isinstance(stems, list)}
 
 
 def heldout(stem: str) -> bool:
-    """True for the test.txt images held out from training and tuning of `facade-deeplab`."""
-    return int(hashlib.sha1(stem.encode()).hexdigest()[:8], 16) % 100 < HELDOUT_PERCENT
+    """True for the test.txt images held out from training and tuning of `facade-deeplab`
+    (the pinned list in models/facade-deeplab.splits.json)."""
+    return stem in pinned_splits()["heldout"]
 
 
 def colour_to_ids(rgb: np.ndarray) -> np.ndarray:

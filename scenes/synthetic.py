@@ -408,7 +408,6 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
     scene = {
         "seed": config.seed, "n_views": config.n_views, "width": config.width, "height": config.height,
         "bbox_min": bmin.tolist(), "bbox_max": bmax.tolist(),
-        "size": float(np.linalg.norm(bmax - bmin)),
         "classes": {CLASS_NAMES[c]: round(float(counts[c] / counts.sum()), 6) for c in range(NUM_CLASSES)},
         "units": "metre", "up": [0.0, 0.0, 1.0], "ground_z": 0.0,
         "facade": {"plane_y": 0.0, "x_range": [-FACADE_X, FACADE_X], "wall_top_z": WALL_TOP,

@@ -36,7 +36,8 @@ from data.classes import CLASS_ID
 from data.io import read_json, write_json, write_png, write_table
 from data.ply import ply_rgb, ply_xyz
 from tasks.base import Stage, stage_record
-from tasks.evaluate import REPORT, Evaluate, GroundTruth, nearest_distances, read_report, render_points, similarity
+from scoring.clouds import nearest_distances
+from tasks.evaluate import REPORT, Evaluate, GroundTruth, read_report, render_points, similarity
 from tasks.features import METHODS
 from tasks.label_transfer import TransferParams, TransferredLabels, visible_points
 from tasks.match import read_pairs

@@ -10,14 +10,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 from luigi.util import inherits
 
 from data.cameras import CameraSet
-from data.classes import NUM_CLASSES, UNLABELED, colourise
+from data.classes import NUM_CLASSES, colourise
 from data.dataset import Dataset
 from data.io import read_json, write_json, write_png
 from data.ply import ply_rgb, ply_xyz, read_ply
+from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, inside_box, label_accuracy,
+                            object_size, scores_at_taus)
 from tasks import registry
 from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import score_against_labels, segmentation_report, write_confusion
@@ -27,54 +28,7 @@ from tasks.mvs import DenseResult
 from tasks.segment import SegmentedImages
 from tasks.sfm import SparseModel, pose_errors
 
-# Distances are scored at tau = 1 % of the scene's size (its box diagonal).
-TAU_FRACTION = 0.01
 REPORT = "report.json"
-
-
-def nearest_distances(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance from each query point to its nearest reference point, and that point's index."""
-    if len(reference) == 0 or len(query) == 0:
-        return np.full(len(query), np.inf), np.full(len(query), -1, dtype=np.int64)
-    tree = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(reference.astype(np.float32)))
-    tree.knn_index()
-    indices, sq_dist = tree.knn_search(o3d.core.Tensor(query.astype(np.float32)), 1)
-    return np.sqrt(sq_dist.numpy()[:, 0].astype(np.float64)), indices.numpy()[:, 0].astype(np.int64)
-
-
-def cloud_scores(points: np.ndarray, truth: np.ndarray, tau: float, scored: np.ndarray | None = None) -> dict:
-    """Accuracy (share of points within tau of the truth), completeness (share of the truth within
-    tau of the points) and their harmonic mean, the F-score of the Tanks-and-Temples protocol.
-    `scored` (bool per point) limits accuracy to the evaluation volume; completeness uses all."""
-    if len(points) == 0:
-        return {"accuracy": 0.0, "completeness": 0.0, "fscore": 0.0, "tau": tau}
-    scored_points = points if scored is None else points[scored]
-    to_truth, _ = nearest_distances(scored_points, truth)
-    to_points, _ = nearest_distances(truth, points)
-    accuracy = float(np.mean(to_truth <= tau)) if len(scored_points) else 0.0
-    completeness = float(np.mean(to_points <= tau))
-    fscore = 2 * accuracy * completeness / (accuracy + completeness) if accuracy + completeness else 0.0
-    return {"accuracy": accuracy, "completeness": completeness, "fscore": fscore, "tau": tau}
-
-
-def label_accuracy(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, truth_labels: np.ndarray,
-                   tau: float) -> float | None:
-    """Share of labelled points whose label is that of the nearest ground-truth point; points
-    farther than tau from any ground truth (nothing to compare with) are left out."""
-    labelled = labels != UNLABELED
-    if not labelled.any() or len(truth) == 0:
-        return None
-    distance, nearest = nearest_distances(points[labelled], truth)
-    near = distance <= tau
-    if not near.any():
-        return None
-    return float(np.mean(labels[labelled][near] == truth_labels[nearest[near]]))
-
-
-def inside_box(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> np.ndarray:
-    """Which points lie in the scene's box grown by margin."""
-    lo, hi = np.asarray(bbox_min) - margin, np.asarray(bbox_max) + margin
-    return np.all((points >= lo) & (points <= hi), axis=1)
 
 
 def label_overlay(image: np.ndarray, labels: np.ndarray, alpha: float = 0.5) -> np.ndarray:
@@ -141,17 +95,23 @@ class GroundTruth:
             try:
                 self.scene = read_json(scene_file)
             except (OSError, ValueError) as err:
-                warnings.append(f"cannot read {scene_file} ({err}); the scene size comes from the points")
-        if "size" in self.scene:
-            self.size = float(self.scene["size"])
-        elif self.xyz is not None and len(self.xyz):
-            self.size = float(np.linalg.norm(self.xyz.max(0) - self.xyz.min(0)))
-        else:
-            self.size = None
+                warnings.append(f"cannot read {scene_file} ({err}); its box and units are not used")
+        self.size = object_size(self.xyz, self.labels) if self.xyz is not None else None
 
     @property
     def tau(self) -> float | None:
+        """The contract's tau: 1 % of the object's size."""
         return TAU_FRACTION * self.size if self.size else None
+
+    def taus(self) -> list[tuple[float, str]]:
+        """Every tau scored, with what it is: shares of the object's size, and fixed lengths
+        where the scene is metric (gt/scene.json "units": "metre")."""
+        if not self.size:
+            return []
+        taus = [(f * self.size, f"{100 * f:g} % of the object's size") for f in TAU_FRACTIONS]
+        if self.scene.get("units") == "metre":
+            taus += [(t, f"{t:g} m") for t in METRIC_TAUS_M]
+        return taus
 
 
 def similarity(transform):
@@ -176,7 +136,8 @@ def sfm_block(images: IngestedImages, sparse: SparseModel, truth: GroundTruth) -
 
 
 def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_truth) -> dict:
-    """Dense cloud statistics and, with ground truth, accuracy / completeness / F-score at tau.
+    """Dense cloud statistics and, with ground truth, accuracy / completeness / F-score: at the
+    contract's tau (1 % of the object's size) and at every tau of `GroundTruth.taus` (`at_tau`).
 
     Accuracy is scored on the points inside the scene's box grown by tau (the ground truth's
     extent, as benchmarks crop to their evaluation volume); `outside_scene_box_pct` says how many
@@ -186,17 +147,22 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
              "removed_by_mask_pct": mvs_stats.get("removed_by_mask_pct"),
              "rejected_by_label": mvs_stats.get("rejected_by_label"),
              "accuracy": None, "completeness": None, "fscore": None, "tau": truth.tau,
+             "object_size": truth.size, "at_tau": None,
              "outside_scene_box_pct": None, "sky_points_pct": None}
     if to_truth is None or truth.xyz is None or not truth.tau:
         return block
     aligned = to_truth(dense_xyz)
-    inside = None
+    box = None
     if "bbox_min" in truth.scene:
-        inside = inside_box(aligned, truth.scene["bbox_min"], truth.scene["bbox_max"], truth.tau)
+        box = (truth.scene["bbox_min"], truth.scene["bbox_max"])
+        inside = inside_box(aligned, *box, truth.tau)
         above_ground = aligned[:, 2] > truth.scene.get("ground_z", 0.0) + truth.tau
         block["outside_scene_box_pct"] = 100 * float(np.mean(~inside)) if len(aligned) else 0.0
         block["sky_points_pct"] = 100 * float(np.mean(~inside & above_ground)) if len(aligned) else 0.0
-    block.update(cloud_scores(aligned, truth.xyz, truth.tau, scored=inside))
+    taus = truth.taus()
+    scores = scores_at_taus(aligned, truth.xyz, [tau for tau, _ in taus], box)
+    block["at_tau"] = [{**score, "basis": basis} for score, (_, basis) in zip(scores, taus)]
+    block.update(next(score for score, (tau, _) in zip(scores, taus) if tau == truth.tau))
     return block
 
 

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from data.cameras import CameraSet
-from tasks.evaluate import cloud_scores, inside_box, label_accuracy, label_overlay, render_points
+from scoring.clouds import cloud_scores, inside_box, label_accuracy
+from tasks.evaluate import label_overlay, render_points
 
 
 def test_cloud_scores_exact():
@@ -44,3 +45,29 @@ def test_render_points_nearest_point_wins():
     assert image[0, 0].tolist() == [32, 32, 32]
     overlay = label_overlay(np.zeros((1, 1, 3), np.uint8), np.array([[4]], np.uint8), alpha=1.0)
     assert overlay[0, 0].tolist() == [255, 255, 0]
+
+
+def test_strict_tau_sees_noise_and_flattened_recesses(small_scene):
+    """On the built-in scene's ground truth: noise of 0.1 m and window and door recesses pushed
+    flat into the facade pass at 1 % of the object's size, and lose F at the strict tau."""
+    from data.classes import CLASS_ID
+    from data.io import read_json
+    from data.ply import ply_xyz, read_ply
+    from scoring.clouds import TAU_FRACTIONS, object_size, scores_at_taus
+    gt = read_ply(small_scene / "gt" / "points.ply")
+    truth, labels = ply_xyz(gt).astype(np.float64), gt["label"]
+    size = object_size(truth, labels)
+    facade = read_json(small_scene / "gt" / "scene.json")["facade"]
+    assert 20 < size < 30, "the building's diagonal, not the ground's"
+    taus = [f * size for f in TAU_FRACTIONS]
+    f_exact = [s["fscore"] for s in scores_at_taus(truth, truth, taus)]
+    assert f_exact == pytest.approx([1.0] * 3)
+    noisy = truth + np.random.default_rng(0).normal(0, 0.10, truth.shape)
+    f_noisy = [s["fscore"] for s in scores_at_taus(noisy, truth, taus)]
+    assert f_noisy[-1] > 0.9 and f_noisy[0] < 0.6, f_noisy  # measured: 0.497, 0.872, 0.994
+    flat = truth.copy()
+    recessed = np.isin(labels, [CLASS_ID["window"], CLASS_ID["door"]]) & (flat[:, 1] > facade["plane_y"])
+    assert recessed.sum() > 100
+    flat[recessed, 1] = facade["plane_y"]
+    f_flat = [s["fscore"] for s in scores_at_taus(flat, truth, taus)]
+    assert f_flat[0] < 0.96 and f_flat[-1] - f_flat[0] > 0.02, f_flat  # measured: 0.953 and 0.982

@@ -65,21 +65,38 @@ def test_converter_reports_a_missing_split(tiny_labelmefacade, tmp_path):
     assert lmf.main([str(src), str(tmp_path / "x"), "--split", "nope.txt"]) == 2
 
 
-def test_heldout_split_is_fixed():
-    assert lmf.heldout("static_street_outdoor_palma_mallorca_spain__IMG_0798") in (True, False)
-    stems = [f"img{i}" for i in range(2000)]
-    share = np.mean([lmf.heldout(s) for s in stems])
-    assert 0.17 < share < 0.27
-    assert [lmf.heldout(s) for s in stems] == [lmf.heldout(s) for s in stems]
+# The shipped model's pinned splits: (count, sha256 of the sorted stems joined by newlines)[:16].
+PINNED_SPLITS = {"heldout": (136, "ad5493a92cf7f4fb"), "validation": (20, "75dcc2986e8f06e3"),
+                 "recipe_validation": (60, "14b86073dfa76547")}
+
+
+def test_pinned_splits_are_the_shipped_ones():
+    """The held-out images are a file that ships with the model; changing it, or the function
+    that reads it, fails here (a changed split would score the model on its training images)."""
+    import hashlib
+    splits = lmf.pinned_splits()
+    for name, (count, digest) in PINNED_SPLITS.items():
+        stems = sorted(splits[name])
+        assert len(stems) == count, name
+        assert hashlib.sha256("\n".join(stems).encode()).hexdigest()[:16] == digest, name
+    assert not (splits["heldout"] & splits["validation"] or splits["heldout"] & splits["recipe_validation"]
+                or splits["validation"] & splits["recipe_validation"])
+    assert all(lmf.heldout(s) for s in splits["heldout"])
+    assert not any(lmf.heldout(s) for s in splits["validation"] | splits["recipe_validation"])
+    assert not any(lmf.heldout(f"img{i}") for i in range(2000)), "only pinned stems are held out"
 
 
 def test_heldout_part_of_labelmefacade_is_not_trained_on(shared_dir):
     from training.train_segmenter import split_labelmefacade  # numpy-only at import time
     src = shared_dir / "segmentation" / "labelmefacade"
     train, val = split_labelmefacade(src)
-    held = {s for s in lmf.read_split(src, "test.txt") if lmf.heldout(s)}
-    assert len(held) > 100
-    assert not held & set(train) and not held & set(val) and not set(train) & set(val)
+    test_stems, train_stems = lmf.read_split(src, "test.txt"), lmf.read_split(src, "train.txt")
+    held = {s for s in test_stems if lmf.heldout(s)}
+    splits = lmf.pinned_splits()
+    assert held == splits["heldout"] and splits["recipe_validation"] <= set(test_stems)
+    assert set(val) == splits["validation"] <= set(train_stems)
+    assert not (held | splits["recipe_validation"] | set(val)) & set(train)
+    assert len(train) == len(test_stems) + len(train_stems) - 136 - 60 - 20
 
 
 @pytest.mark.skipif(not HAVE_TORCH, reason="torch is a training extra (pip install .[train])")

@@ -387,7 +387,7 @@ def test_synthetic_scene_small(tmp_path_factory):
     from data.dataset import Dataset
     from data.io import read_json
     from data.ply import ply_xyz, read_ply
-    from tasks.evaluate import cloud_scores, inside_box
+    from scoring.clouds import cloud_scores, inside_box, object_size
     root = tmp_path_factory.mktemp("synthetic_mvs")
     synthetic.generate_scene(root, synthetic.SceneConfig(n_views=6, width=320, height=240))
     ds = Dataset(root)
@@ -398,8 +398,9 @@ def test_synthetic_scene_small(tmp_path_factory):
     xyz, point_index, camera_index = _triangulated_sparse(cameras, images)
     cloud = run_mvs(cameras, images, masks, labels, xyz, point_index, camera_index, MVSParams())
     scene_info = read_json(root / "gt" / "scene.json")
-    truth = ply_xyz(read_ply(root / "gt" / "points.ply"))
-    scores = cloud_scores(cloud.xyz.astype(np.float64), truth, 0.01 * scene_info["size"])
+    gt = read_ply(root / "gt" / "points.ply")
+    truth = ply_xyz(gt)
+    scores = cloud_scores(cloud.xyz.astype(np.float64), truth, 0.01 * object_size(truth, gt["label"]))
     assert scores["accuracy"] > 0.95, scores
     assert scores["fscore"] > 0.5, scores
     above = cloud.xyz[:, 2] > scene_info["bbox_max"][2]                 # sky lies above the box

@@ -16,9 +16,10 @@ classes (data.classes; class 0 "unlabeled" is never a training target), at the i
 Data: LabelMeFacade (`../shared/segmentation/labelmefacade`, colour codes mapped by
 converters.labelmefacade) and renders of the built-in synthetic scene with seeds other than 0
 (`--synthetic DIR ...`, dataset folders written by `python -m scenes.synthetic`).
-Split (fixed): validation = VAL_COUNT images of train.txt chosen with the seed; training = the
-rest of train.txt plus the test.txt images for which `converters.labelmefacade.heldout` is false;
-the held-out test.txt images are never read here.
+Split (pinned in models/facade-deeplab.splits.json, `converters.labelmefacade.pinned_splits`):
+validation (checkpoint choice, class offsets) = 20 images of train.txt; recipe_validation (choosing
+between recipes) and heldout (scored once per shipped model) = images of test.txt; training = every
+other image of train.txt and test.txt. The held-out images are never read here.
 
 torch is imported only in this module (a training extra: `pip install .[train]`); the pipeline
 runs the exported ONNX model with onnxruntime.
@@ -44,7 +45,6 @@ DEFAULT_LMF = REPO_ROOT.parent / "shared" / "segmentation" / "labelmefacade"
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
 WORK_SIDE = 512       # images are kept (and inferred) with their longest side at this size
-VAL_COUNT = 20        # validation images taken from train.txt
 SIZE_DIVISOR = 16
 
 
@@ -60,15 +60,13 @@ def _fit_long_side(image: np.ndarray, labels: np.ndarray, side: int = WORK_SIDE)
     return image, labels
 
 
-def split_labelmefacade(src: Path, seed: int = 0) -> tuple[list[str], list[str]]:
-    """(train stems, validation stems); the held-out part of test.txt is in neither."""
-    train_list = lmf.read_split(src, "train.txt")
-    test_list = lmf.read_split(src, "test.txt")
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(len(train_list))
-    val = sorted(train_list[i] for i in order[:VAL_COUNT])
-    train = sorted(train_list[i] for i in order[VAL_COUNT:]) + sorted(s for s in test_list if not lmf.heldout(s))
-    return train, val
+def split_labelmefacade(src: Path) -> tuple[list[str], list[str]]:
+    """(train stems, validation stems) from the pinned splits; recipe validation and held-out
+    images are in neither."""
+    splits = lmf.pinned_splits()
+    left_out = splits["validation"] | splits["recipe_validation"] | splits["heldout"]
+    stems = lmf.read_split(src, "train.txt") + lmf.read_split(src, "test.txt")
+    return sorted(s for s in stems if s not in left_out), sorted(splits["validation"])
 
 
 def load_labelmefacade(src: Path, stems: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -307,7 +305,7 @@ def train(args) -> int:
         log.write(line + "\n")
 
     t0 = time.perf_counter()
-    train_stems, val_stems = split_labelmefacade(args.data, args.seed)
+    train_stems, val_stems = split_labelmefacade(args.data)
     (out / "split.json").write_text(json.dumps({"train": train_stems, "validation": val_stems}, indent=1))
     facade = load_labelmefacade(args.data, train_stems)
     val = load_labelmefacade(args.data, val_stems)
@@ -422,7 +420,7 @@ def export(args) -> int:
     model, ck = load_checkpoint(args.checkpoint)
     model = model.float().eval()
     src = Path(args.data)
-    _, val_stems = split_labelmefacade(src, 0)
+    _, val_stems = split_labelmefacade(src)
     val = load_labelmefacade(src, val_stems)
     if args.calibrate:
         logits, labels = [predict_logits(model, rgb) for rgb, _ in val], [lb for _, lb in val]

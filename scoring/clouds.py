@@ -1,0 +1,93 @@
+"""Scoring point clouds against a ground-truth surface: distances, accuracy, completeness, F-score.
+
+The Tanks-and-Temples protocol: accuracy is the share of points within tau of the truth,
+completeness the share of the truth within tau of the points, F their harmonic mean. Tau is a
+share of the object's size (`object_size`: the diagonal of the box holding most of the object's
+ground-truth points, not of the ground plane around it), at several values, so that errors the
+size of a window recess show; and fixed metric values where the scene is metric.
+"""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+from data.classes import CLASS_ID, UNLABELED
+
+# The contract's `fscore`/`tau` are at 1 % of the object's size; stricter ones see recesses.
+TAU_FRACTION = 0.01
+TAU_FRACTIONS = (0.0025, 0.005, TAU_FRACTION)
+METRIC_TAUS_M = (0.02, 0.05, 0.10, 0.20)
+OBJECT_CLASSES = tuple(CLASS_ID[c] for c in ("building", "window", "door"))
+_OBJECT_PERCENTILES = (1.0, 99.0)
+
+
+def object_size(xyz: np.ndarray, labels: np.ndarray | None = None) -> float | None:
+    """Diagonal of the box holding the 1st to 99th percentile of the object's points: those
+    labelled building, window or door where labels say so, else all of them."""
+    if labels is not None:
+        on_object = np.isin(labels, OBJECT_CLASSES)
+        if on_object.sum() >= 100:
+            xyz = xyz[on_object]
+    if len(xyz) < 2:
+        return None
+    lo, hi = np.percentile(xyz, _OBJECT_PERCENTILES, axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
+def nearest_distances(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance from each query point to its nearest reference point, and that point's index."""
+    if len(reference) == 0 or len(query) == 0:
+        return np.full(len(query), np.inf), np.full(len(query), -1, dtype=np.int64)
+    tree = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(reference.astype(np.float32)))
+    tree.knn_index()
+    indices, sq_dist = tree.knn_search(o3d.core.Tensor(query.astype(np.float32)), 1)
+    return np.sqrt(sq_dist.numpy()[:, 0].astype(np.float64)), indices.numpy()[:, 0].astype(np.int64)
+
+
+def _scores(to_truth: np.ndarray, to_points: np.ndarray, tau: float) -> dict:
+    accuracy = float(np.mean(to_truth <= tau)) if len(to_truth) else 0.0
+    completeness = float(np.mean(to_points <= tau)) if len(to_points) else 0.0
+    fscore = 2 * accuracy * completeness / (accuracy + completeness) if accuracy + completeness else 0.0
+    return {"accuracy": accuracy, "completeness": completeness, "fscore": fscore, "tau": tau}
+
+
+def cloud_scores(points: np.ndarray, truth: np.ndarray, tau: float, scored: np.ndarray | None = None) -> dict:
+    """Accuracy (share of points within tau of the truth), completeness (share of the truth within
+    tau of the points) and their harmonic mean, the F-score of the Tanks-and-Temples protocol.
+    `scored` (bool per point) limits accuracy to the evaluation volume; completeness uses all."""
+    if len(points) == 0:
+        return _scores(np.zeros(0), np.full(len(truth), np.inf), tau)
+    scored_points = points if scored is None else points[scored]
+    return _scores(nearest_distances(scored_points, truth)[0], nearest_distances(truth, points)[0], tau)
+
+
+def scores_at_taus(points: np.ndarray, truth: np.ndarray, taus, box=None) -> list[dict]:
+    """`cloud_scores` at each tau from one nearest-neighbour pass each way; with `box` (min, max),
+    accuracy counts the points inside the box grown by that tau (the evaluation volume)."""
+    to_truth = nearest_distances(points, truth)[0] if len(points) else np.zeros(0)
+    to_points = nearest_distances(truth, points)[0] if len(points) else np.full(len(truth), np.inf)
+    out = []
+    for tau in taus:
+        scored = np.ones(len(points), bool) if box is None else inside_box(points, box[0], box[1], tau)
+        out.append(_scores(to_truth[scored], to_points, float(tau)))
+    return out
+
+
+def label_accuracy(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, truth_labels: np.ndarray,
+                   tau: float) -> float | None:
+    """Share of labelled points whose label is that of the nearest ground-truth point; points
+    farther than tau from any ground truth (nothing to compare with) are left out."""
+    labelled = labels != UNLABELED
+    if not labelled.any() or len(truth) == 0:
+        return None
+    distance, nearest = nearest_distances(points[labelled], truth)
+    near = distance <= tau
+    if not near.any():
+        return None
+    return float(np.mean(labels[labelled][near] == truth_labels[nearest[near]]))
+
+
+def inside_box(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> np.ndarray:
+    """Which points lie in the scene's box grown by margin."""
+    lo, hi = np.asarray(bbox_min) - margin, np.asarray(bbox_max) + margin
+    return np.all((points >= lo) & (points <= hi), axis=1)
