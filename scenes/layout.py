@@ -22,14 +22,97 @@ GROUND, OBSTACLE = CLASS_ID["ground"], CLASS_ID["obstacle"]
 (PLASTER, STONE, FRAME, GLASS, DOORWOOD, ROOF, GROUNDMAT, KERB, CAR_PAINT, CAR_GLASS, TYRE,
  METAL, SIGN, FOLIAGE, BARK) = range(15)
 
-# Scene layout constants (metres).
-FACADE_X = 10.0          # facade spans x in [-10, 10] at y = 0
-BUILDING_DEPTH = 10.0    # building spans y in [0, 10]
-WALL_TOP = 11.0
-RIDGE_Z = 14.0
-BBOX_MIN = (-15.0, -9.0, -0.1)   # region of interest: building + ground + what stands in front
-BBOX_MAX = (15.0, 11.0, 14.3)
 GT_SPACING = 0.06        # mean spacing of ground-truth points (m)
+# Seeds: training renders take seeds 1..999; 0 (the built-in default) and 1000 on are evaluation
+# seeds, never rendered for training. Every seed draws its own building (`building_plan`).
+TRAINING_SEEDS = range(1, 1000)
+
+
+def is_training_seed(seed: int) -> bool:
+    return seed in TRAINING_SEEDS
+
+
+@dataclass(frozen=True)
+class BuildingPlan:
+    """What a seed changes in the scene: the building's size, storeys, bays, openings, recesses,
+    roof, decoration and materials, where it stands, and the forecourt in front of it.
+
+    Local frame: the facade in the plane y = y0 spanning x in [x0 - half_width, x0 + half_width],
+    the building extending to y0 + depth; cameras stand in front (y < y0) looking +y."""
+    x0: float
+    y0: float
+    half_width: float
+    depth: float
+    storeys: int
+    storey_height: float
+    bays: int
+    window_width: float
+    window_height: float
+    sill_height: float
+    window_recess: float
+    door_bay: int
+    door_width: float
+    door_height: float
+    door_recess: float
+    side_door_bay: int | None
+    roof: str                  # "gable" or "flat"
+    roof_rise: float
+    pilasters: bool
+    string_courses: bool
+    plaster_rgb: tuple[float, float, float]
+    forecourt: str             # "paving", "gravel" or "lawn"
+
+    @property
+    def wall_top(self) -> float:
+        return self.storeys * self.storey_height + 0.5
+
+    @property
+    def ridge_z(self) -> float:
+        return self.wall_top + (self.roof_rise if self.roof == "gable" else 0.35)
+
+    @property
+    def bay_width(self) -> float:
+        return 2 * self.half_width / self.bays
+
+    def bay_centre(self, k: int) -> float:
+        return self.x0 - self.half_width + (k + 0.5) * self.bay_width
+
+    @property
+    def bbox(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """Region of interest: the building, the ground and what stands in front of it."""
+        return ((self.x0 - self.half_width - 5.0, -9.0, -0.1),
+                (self.x0 + self.half_width + 5.0, self.y0 + self.depth + 1.0, self.ridge_z + 0.3))
+
+
+PLASTERS = ((0.86, 0.76, 0.62), (0.80, 0.80, 0.78), (0.85, 0.68, 0.55), (0.72, 0.74, 0.66), (0.90, 0.84, 0.70))
+FORECOURTS = ("paving", "gravel", "lawn")
+
+
+def building_plan(seed: int) -> BuildingPlan:
+    """The building of a seed: every dimension drawn, so no two seeds share a surface (the facade
+    planes lie at least 0.3 m in front of or behind y = 0, at a seeded y0)."""
+    rng = np.random.default_rng([seed, 5])
+    half_width = float(rng.uniform(7.0, 12.0))
+    storey_height = float(rng.uniform(3.1, 3.8))
+    bays = int(np.clip(round(2 * half_width / rng.uniform(3.2, 4.4)), 3, 7))
+    bay_width = 2 * half_width / bays
+    door_bay = int(rng.integers(bays))
+    side = [k for k in range(bays) if abs(k - door_bay) > 1]
+    return BuildingPlan(
+        x0=float(rng.uniform(-2.0, 2.0)), y0=float(rng.choice([-1, 1]) * rng.uniform(0.3, 1.5)),
+        half_width=half_width, depth=float(rng.uniform(8.0, 12.0)),
+        storeys=int(rng.integers(2, 5)), storey_height=storey_height, bays=bays,
+        window_width=float(bay_width * rng.uniform(0.32, 0.5)),
+        window_height=float(storey_height * rng.uniform(0.42, 0.58)),
+        sill_height=float(rng.uniform(0.8, 1.1)), window_recess=float(rng.uniform(0.15, 0.4)),
+        door_bay=door_bay, door_width=float(min(bay_width * 0.55, rng.uniform(1.2, 2.0))),
+        door_height=float(min(storey_height - 0.45, rng.uniform(2.3, 3.0))),
+        door_recess=float(rng.uniform(0.2, 0.45)),
+        side_door_bay=int(rng.choice(side)) if side and rng.random() < 0.5 else None,
+        roof="gable" if rng.random() < 0.7 else "flat", roof_rise=float(rng.uniform(1.8, 4.0)),
+        pilasters=bool(rng.random() < 0.6), string_courses=bool(rng.random() < 0.7),
+        plaster_rgb=PLASTERS[int(rng.integers(len(PLASTERS)))],
+        forecourt=FORECOURTS[int(rng.integers(len(FORECOURTS)))])
 
 
 @dataclass(frozen=True)
@@ -84,15 +167,16 @@ class _Builder:
 class _WallFrame:
     """A wall in local coordinates (a along the wall, w into the wall, z up) mapped to world."""
 
-    def __init__(self, kind: str):
-        self.kind = kind
+    def __init__(self, kind: str, plan: BuildingPlan):
+        self.kind, self.plan = kind, plan
 
     def point(self, a, w, z):
-        if self.kind == "front":      # plane y = 0, inward +y
-            return (a, w, z)
-        if self.kind == "left":       # plane x = -10, inward +x
-            return (-FACADE_X + w, a, z)
-        return (FACADE_X - w, a, z)  # "right": plane x = +10, inward -x
+        plan = self.plan
+        if self.kind == "front":      # plane y = y0, inward +y, a = x
+            return (a, plan.y0 + w, z)
+        if self.kind == "left":       # plane x = x0 - half_width, inward +x, a = y
+            return (plan.x0 - plan.half_width + w, a, z)
+        return (plan.x0 + plan.half_width - w, a, z)  # "right": inward -x
 
     def box(self, b: _Builder, a0, a1, w0, w1, z0, z1, cls, mat):
         p, q = np.array(self.point(a0, w0, z0)), np.array(self.point(a1, w1, z1))
@@ -138,13 +222,13 @@ def _wall_with_openings(b: _Builder, frame: _WallFrame, a_range, z_range, openin
             frame.box(b, a0 - 0.2, a1 + 0.2, -0.08, 0.0, z1, z1 + 0.25, BUILDING, STONE)   # lintel
 
 
-def _roof_z(y: float) -> float:
-    """Height of the gable roof's underside plane (front slope for y < 5, back slope beyond)."""
-    eave_y0, eave_y1, eave_z = -0.55, BUILDING_DEPTH + 0.55, 10.95
-    ridge_y = BUILDING_DEPTH / 2
+def _roof_z(plan: BuildingPlan, y: float) -> float:
+    """Height of the gable roof's underside plane (front slope before the ridge, back slope beyond)."""
+    eave_y0, eave_y1, eave_z = plan.y0 - 0.55, plan.y0 + plan.depth + 0.55, plan.wall_top - 0.05
+    ridge_y = plan.y0 + plan.depth / 2
     if y <= ridge_y:
-        return eave_z + (y - eave_y0) * (RIDGE_Z - eave_z) / (ridge_y - eave_y0)
-    return eave_z + (eave_y1 - y) * (RIDGE_Z - eave_z) / (eave_y1 - ridge_y)
+        return eave_z + (y - eave_y0) * (plan.ridge_z - eave_z) / (ridge_y - eave_y0)
+    return eave_z + (eave_y1 - y) * (plan.ridge_z - eave_z) / (eave_y1 - ridge_y)
 
 
 def _blob(rng, centre, radii, resolution, cls, mat, b: _Builder):
@@ -160,60 +244,85 @@ def _blob(rng, centre, radii, resolution, cls, mat, b: _Builder):
     b.mesh(v, np.asarray(sphere.triangles), cls, mat)
 
 
-def build_geometry(rng) -> dict:
+def _storey_windows(plan: BuildingPlan, positions, width: float, skip=()) -> list:
+    """(a0, a1, z0, z1, depth, "window") for every storey at each position (a = along the wall)."""
+    out = []
+    for k in range(plan.storeys):
+        z0 = k * plan.storey_height + plan.sill_height
+        for i, a in enumerate(positions):
+            if (k, i) not in skip:
+                out.append((a - width / 2, a + width / 2, z0, z0 + plan.window_height, plan.window_recess, "window"))
+    return out
+
+
+def _front_openings(plan: BuildingPlan) -> list:
+    doors = {plan.door_bay: plan.door_width}
+    if plan.side_door_bay is not None:
+        doors[plan.side_door_bay] = min(plan.door_width, 0.6 * plan.bay_width) * 0.8
+    centres = [plan.bay_centre(k) for k in range(plan.bays)]
+    openings = _storey_windows(plan, centres, plan.window_width, skip={(0, k) for k in doors})
+    for k, width in doors.items():
+        height = plan.door_height if k == plan.door_bay else 0.85 * plan.door_height
+        openings.append((centres[k] - width / 2, centres[k] + width / 2, 0.0, height, plan.door_recess, "door"))
+    return openings
+
+
+def build_geometry(rng, plan: BuildingPlan) -> dict:
     b = _Builder()
-    H = WALL_TOP
-    # Front facade: 5 bays of 4 m, 3 floors; main door in the middle bay, a side door at x = -8.
-    openings = []
-    for bay in (-8.0, -4.0, 0.0, 4.0, 8.0):
-        if bay == 0.0:
-            openings.append((-0.9, 0.9, 0.0, 2.9, 0.35, "door"))
-        elif bay == -8.0:
-            openings.append((-8.55, -7.45, 0.0, 2.4, 0.3, "door"))
-        else:
-            openings.append((bay - 0.8, bay + 0.8, 1.0, 2.8, 0.25, "window"))
-        openings.append((bay - 0.75, bay + 0.75, 4.4, 6.3, 0.25, "window"))
-        openings.append((bay - 0.7, bay + 0.7, 7.9, 9.8, 0.3, "window"))
-    front = _WallFrame("front")
-    _wall_with_openings(b, front, (-FACADE_X, FACADE_X), (0.0, H), openings)
+    H, x0, y0, w = plan.wall_top, plan.x0, plan.y0, plan.half_width
+    xl, xr, y1 = x0 - w, x0 + w, y0 + plan.depth
+    # Front facade: bays of windows on every storey, a main door (and maybe a side door).
+    openings = _front_openings(plan)
+    front = _WallFrame("front", plan)
+    _wall_with_openings(b, front, (xl, xr), (0.0, H), openings)
     # Plinth (interrupted by the doors), pilasters, string courses, stepped cornice.
     doors = sorted((o[0], o[1]) for o in openings if o[5] == "door")
-    edges = [-FACADE_X - 0.08] + [e for d in doors for e in d] + [FACADE_X + 0.08]
-    for x0, x1 in zip(edges[0::2], edges[1::2]):
-        b.box((x0, -0.08, 0.0), (x1, 0.0, 0.5), BUILDING, STONE)
-    for xc in (-10.0, -6.0, -2.0, 2.0, 6.0, 10.0):
-        x0, x1 = max(xc - 0.25, -FACADE_X), min(xc + 0.25, FACADE_X)
-        b.box((x0, -0.18, 0.5), (x1, 0.0, 10.4), BUILDING, STONE)
-    for z0 in (3.5, 7.0):
-        b.box((-FACADE_X, -0.1, z0), (FACADE_X, 0.0, z0 + 0.18), BUILDING, STONE)
-    b.box((-10.3, -0.25, 10.4), (10.3, 0.0, 10.65), BUILDING, STONE)
-    b.box((-10.35, -0.45, 10.65), (10.35, 0.0, 11.0), BUILDING, STONE)
-    # Side walls with windows, back wall, gables, roof.
+    edges = [xl - 0.08] + [e for d in doors for e in d] + [xr + 0.08]
+    for a0, a1 in zip(edges[0::2], edges[1::2]):
+        b.box((a0, y0 - 0.08, 0.0), (a1, y0, 0.5), BUILDING, STONE)
+    if plan.pilasters:
+        for k in range(plan.bays + 1):
+            xc = xl + k * plan.bay_width
+            b.box((max(xc - 0.25, xl), y0 - 0.18, 0.5), (min(xc + 0.25, xr), y0, H - 0.6), BUILDING, STONE)
+    if plan.string_courses:
+        for k in range(1, plan.storeys):
+            z0 = k * plan.storey_height
+            b.box((xl, y0 - 0.1, z0), (xr, y0, z0 + 0.18), BUILDING, STONE)
+    b.box((xl - 0.3, y0 - 0.25, H - 0.6), (xr + 0.3, y0, H - 0.35), BUILDING, STONE)
+    b.box((xl - 0.35, y0 - 0.45, H - 0.35), (xr + 0.35, y0, H), BUILDING, STONE)
+    # Side walls with windows, back wall, gables or parapet, roof.
+    side_width = min(1.2, 0.25 * plan.depth)
     for kind in ("left", "right"):
-        side = _WallFrame(kind)
-        side_open = [(a - 0.6, a + 0.6, z0, z1, 0.25, "window")
-                     for a in (3.0, 7.0) for z0, z1 in ((1.0, 2.8), (4.4, 6.3), (7.9, 9.8))]
-        _wall_with_openings(b, side, (0.0, BUILDING_DEPTH), (0.0, H), side_open)
-        x = -FACADE_X if kind == "left" else FACADE_X
-        ridge_y = BUILDING_DEPTH / 2
-        gable = [(x, 0.0, H), (x, BUILDING_DEPTH, H), (x, BUILDING_DEPTH, _roof_z(BUILDING_DEPTH)),
-                 (x, ridge_y, RIDGE_Z), (x, 0.0, _roof_z(0.0))]
-        b.mesh(gable, [[0, 1, 2], [0, 2, 3], [0, 3, 4]], BUILDING, PLASTER)
-    b.quad((-FACADE_X, BUILDING_DEPTH, 0), (FACADE_X, BUILDING_DEPTH, 0), (FACADE_X, BUILDING_DEPTH, H),
-           (-FACADE_X, BUILDING_DEPTH, H), BUILDING, PLASTER)
-    rx, ey0, ey1, ez = 10.4, -0.55, BUILDING_DEPTH + 0.55, 10.95
-    b.quad((-rx, ey0, ez), (rx, ey0, ez), (rx, 5.0, RIDGE_Z), (-rx, 5.0, RIDGE_Z), BUILDING, ROOF)
-    b.quad((-rx, 5.0, RIDGE_Z), (rx, 5.0, RIDGE_Z), (rx, ey1, ez), (-rx, ey1, ez), BUILDING, ROOF)
+        side = _WallFrame(kind, plan)
+        positions = (y0 + 0.3 * plan.depth, y0 + 0.7 * plan.depth)
+        _wall_with_openings(b, side, (y0, y1), (0.0, H), _storey_windows(plan, positions, side_width))
+        x = xl if kind == "left" else xr
+        if plan.roof == "gable":
+            ridge_y = y0 + plan.depth / 2
+            gable = [(x, y0, H), (x, y1, H), (x, y1, _roof_z(plan, y1)), (x, ridge_y, plan.ridge_z),
+                     (x, y0, _roof_z(plan, y0))]
+            b.mesh(gable, [[0, 1, 2], [0, 2, 3], [0, 3, 4]], BUILDING, PLASTER)
+    b.quad((xl, y1, 0), (xr, y1, 0), (xr, y1, H), (xl, y1, H), BUILDING, PLASTER)
+    if plan.roof == "gable":
+        rx0, rx1, ey0, ey1, ez, ry = xl - 0.4, xr + 0.4, y0 - 0.55, y1 + 0.55, H - 0.05, y0 + plan.depth / 2
+        b.quad((rx0, ey0, ez), (rx1, ey0, ez), (rx1, ry, plan.ridge_z), (rx0, ry, plan.ridge_z), BUILDING, ROOF)
+        b.quad((rx0, ry, plan.ridge_z), (rx1, ry, plan.ridge_z), (rx1, ey1, ez), (rx0, ey1, ez), BUILDING, ROOF)
+    else:
+        b.quad((xl, y0, H), (xr, y0, H), (xr, y1, H), (xl, y1, H), BUILDING, ROOF)
+        for lo, hi in (((xl, y0), (xr, y0 + 0.25)), ((xl, y1 - 0.25), (xr, y1)),
+                       ((xl, y0), (xl + 0.25, y1)), ((xr - 0.25, y0), (xr, y1))):
+            b.box((lo[0], lo[1], H), (hi[0], hi[1], plan.ridge_z), BUILDING, STONE)
     # Ground: the region of interest as one piece (sampled for ground truth), the rest to 1 km.
-    gx0, gy0, gx1, gy1, far = BBOX_MIN[0], BBOX_MIN[1], BBOX_MAX[0], BBOX_MAX[1], 1000.0
+    (gx0, gy0, _), (gx1, gy1, _) = plan.bbox
+    far = 1000.0
     b.quad((gx0, gy0, 0), (gx1, gy0, 0), (gx1, gy1, 0), (gx0, gy1, 0), GROUND, GROUNDMAT)
     for lo, hi in (((-far, -far), (far, gy0)), ((-far, gy1), (far, far)),
                    ((-far, gy0), (gx0, gy1)), ((gx1, gy0), (far, gy1))):
         b.quad((lo[0], lo[1], 0), (hi[0], lo[1], 0), (hi[0], hi[1], 0), (lo[0], hi[1], 0),
                GROUND, GROUNDMAT, sample=False)
     b.box((-60.0, -7.15, 0.0), (60.0, -7.0, 0.12), GROUND, KERB)
-    # Obstacles: a car, two lamp posts, a sign, bollards.
-    cx, cy = -4.6 + rng.uniform(-1.0, 1.0), -4.3 + rng.uniform(-0.3, 0.3)
+    # Obstacles: a car, two lamp posts, a sign, bollards beside the main door.
+    cx, cy = x0 + rng.uniform(-0.6, 0.6) * w, -4.3 + rng.uniform(-0.3, 0.3)
     b.box((cx - 2.1, cy - 0.9, 0.32), (cx + 2.1, cy + 0.9, 1.05), OBSTACLE, CAR_PAINT)
     b.box((cx - 1.2, cy - 0.8, 1.05), (cx + 0.9, cy + 0.8, 1.5), OBSTACLE, CAR_GLASS)
     b.box((cx - 1.15, cy - 0.75, 1.5), (cx + 0.85, cy + 0.75, 1.55), OBSTACLE, CAR_PAINT)
@@ -223,21 +332,23 @@ def build_geometry(rng) -> dict:
     for dx in (-1.35, 1.35):
         for dy in (-0.8, 0.8):
             b.mesh(wv + (cx + dx, cy + dy, 0.33), wt, OBSTACLE, TYRE)
-    for px in (2.9 + rng.uniform(-0.4, 0.4), -8.9 + rng.uniform(-0.4, 0.4)):
+    for px in (x0 + rng.uniform(0.15, 0.45) * w, x0 - rng.uniform(0.6, 0.9) * w):
         b.box((px - 0.07, -2.67, 0.0), (px + 0.07, -2.53, 4.5), OBSTACLE, METAL)
         b.box((px - 0.12, -2.9, 4.5), (px + 0.12, -2.3, 4.65), OBSTACLE, METAL)
-    sx = 5.1 + rng.uniform(-0.4, 0.4)
+    sx = x0 + rng.uniform(-0.5, 0.5) * w
     b.box((sx - 0.04, -2.04, 0.0), (sx + 0.04, -1.96, 2.6), OBSTACLE, METAL)
     b.box((sx - 0.4, -2.1, 1.9), (sx + 0.4, -2.04, 2.5), OBSTACLE, SIGN)
-    for bx in (-1.6, 1.6):
-        b.box((bx - 0.1, -1.9, 0.0), (bx + 0.1, -1.7, 0.9), OBSTACLE, METAL)
-    # Vegetation: two trees and three bushes in front of ground-floor windows.
-    for tx, ty, r, zc in ((6.8 + rng.uniform(-0.6, 0.6), -6.0, 2.2, 4.6),
-                          (-12.3 + rng.uniform(-0.4, 0.4), -3.2, 2.0, 4.8)):
+    door_x = plan.bay_centre(plan.door_bay)
+    for bx in (door_x - plan.door_width / 2 - 0.7, door_x + plan.door_width / 2 + 0.7):
+        b.box((bx - 0.1, min(y0, 0.0) - 1.9, 0.0), (bx + 0.1, min(y0, 0.0) - 1.7, 0.9), OBSTACLE, METAL)
+    # Vegetation: two trees and bushes in front of some ground-floor windows.
+    for tx, ty, r, zc in ((x0 + rng.uniform(0.5, 0.8) * w, -6.0, 2.2, 4.6),
+                          (xl - rng.uniform(1.6, 2.6), min(y0, 0.0) - 3.2, 2.0, 4.8)):
         b.box((tx - 0.17, ty - 0.17, 0.0), (tx + 0.17, ty + 0.17, zc - 0.6 * r), VEGETATION, BARK)
         _blob(rng, (tx, ty, zc), (r, r, 0.85 * r), 14, VEGETATION, FOLIAGE, b)
-    for bx in (-4.0, 4.0, 8.0):
-        _blob(rng, (bx + rng.uniform(-0.3, 0.3), -0.95, 0.4), (0.9, 0.55, 0.65), 8,
+    windows = [plan.bay_centre(k) for k in range(plan.bays) if k not in (plan.door_bay, plan.side_door_bay)]
+    for bx in rng.permutation(windows)[:3]:
+        _blob(rng, (bx + rng.uniform(-0.3, 0.3), y0 - 0.95, 0.4), (0.9, 0.55, 0.65), 8,
               VEGETATION, FOLIAGE, b)
     verts, tris, cls, mat, sample = b.arrays()
     v0, v1, v2 = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
@@ -245,7 +356,7 @@ def build_geometry(rng) -> dict:
     area2 = np.linalg.norm(cross, axis=1)
     keep = area2 > 1e-12
     normals = cross[keep] / area2[keep, None]
-    return {"verts": verts, "tris": tris[keep], "cls": cls[keep], "mat": mat[keep],
+    return {"verts": verts, "tris": tris[keep], "cls": cls[keep], "mat": mat[keep], "plan": plan,
             "sample": sample[keep], "normals": normals.astype(np.float32), "areas": area2[keep] / 2,
             "car_colour": rng.choice([[0.55, 0.08, 0.07], [0.1, 0.2, 0.5], [0.75, 0.75, 0.72],
                                       [0.15, 0.35, 0.2]])}
@@ -265,7 +376,7 @@ def _look_rotation(heading, pitch, roll):
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ R
 
 
-def camera_path(config: SceneConfig, rng) -> dict:
+def camera_path(config: SceneConfig, plan: BuildingPlan, rng) -> dict:
     W, H, n = config.width, config.height, config.n_views
     f = W * rng.uniform(0.92, 0.96)
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
@@ -273,22 +384,24 @@ def camera_path(config: SceneConfig, rng) -> dict:
     # An arc in front of the facade, walked from one end to the other: the distance changes
     # slowly along it (near at one end, far at the other) so that neighbours move mostly
     # sideways (good for rectified stereo) while the whole set spans ~18-26 m.
-    near, far = rng.uniform(17.5, 19.0), rng.uniform(25.0, 27.0)
+    scale = max(plan.half_width / 10.0, plan.ridge_z / 14.0)
+    near, far = scale * rng.uniform(17.5, 19.0), scale * rng.uniform(25.0, 27.0)
+    sweep = rng.uniform(55.0, 75.0)
     if rng.random() < 0.5:
         near, far = far, near
     phase_h = rng.uniform(0, 2 * np.pi)
     s = np.linspace(0.0, 1.0, n) if n > 1 else np.array([0.5])
     Rs, ts, Cs = [], [], []
     for i in range(n):
-        yaw = np.radians(-35 + 70 * s[i] + rng.uniform(-0.5, 0.5))
+        yaw = np.radians(-sweep / 2 + sweep * s[i] + rng.uniform(-0.5, 0.5))
         dist = near + (far - near) * s[i] + rng.uniform(-0.1, 0.1)
         height = 2.75 + 1.15 * np.sin(2 * np.pi * 0.8 * s[i] + phase_h) + rng.uniform(-0.1, 0.1)
-        C = np.array([dist * np.sin(yaw), -dist * np.cos(yaw), height])
-        target = np.array([rng.uniform(-0.8, 0.8), 0.0])
+        C = np.array([plan.x0 + dist * np.sin(yaw), plan.y0 - dist * np.cos(yaw), height])
+        target = np.array([plan.x0 + rng.uniform(-0.8, 0.8), plan.y0])
         heading = np.arctan2(target[0] - C[0], target[1] - C[1])
         # Pitch: the ridge (top of the building) a few degrees below the image's top edge,
         # but keep the foot of the facade in view where the field of view allows.
-        ridge = np.array([target[0], BUILDING_DEPTH / 2, RIDGE_Z])
+        ridge = np.array([target[0], plan.y0 + plan.depth / 2, plan.ridge_z])
         ridge_elev = np.arctan2(ridge[2] - C[2], np.linalg.norm(ridge[:2] - C[:2]))
         base_elev = np.arctan2(-C[2], np.linalg.norm(target - C[:2]))
         pitch = ridge_elev + np.radians(rng.uniform(4.0, 7.0)) - half_vfov

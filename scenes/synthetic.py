@@ -10,9 +10,12 @@ writes a dataset folder as the contract fixes it:
     gt/points.ply             surface points seen by >= 2 views, with `label` (and `views`)
     gt/scene.json             seed, sizes, region-of-interest box, class pixel fractions
 
-World frame (metres): z up, ground plane z = 0, the front facade in the plane y = 0 spanning
-x in [-10, 10], the building extending to y = +10; cameras stand in front (y < 0) looking +y.
-Rays that miss all geometry see the sky, a function of ray direction only (at infinity).
+World frame (metres): z up, ground plane z = 0, cameras in front of the facade (y < y0) looking
++y. The seed draws the building (`scenes.layout.building_plan`: its size and place, storeys, bays,
+window and door sizes, recess depths, roof, decoration, plaster colour and forecourt), the
+obstacles, the vegetation, the textures, the clouds and the camera path, so scenes of two seeds
+share no building surface. Rays that miss all geometry see the sky, a function of ray direction
+only (at infinity).
 
 Every surface colour is a solid procedural texture of world position (planar patterns and
 three-plane noise on seeded tiles) times Lambert shading with a fixed sun, sun shadows and
@@ -21,6 +24,7 @@ ambient light, so a point looks the same from every view. Output is deterministi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -34,9 +38,9 @@ from data.io import atomic_path, write_json, write_label_map, write_png
 from data.ply import write_ply
 
 from scenes.layout import (  # noqa: F401 (SceneConfig is part of this module's interface)
-    BARK, BBOX_MAX, BBOX_MIN, BUILDING_DEPTH, CAR_GLASS, CAR_PAINT, DOORWOOD, FACADE_X, FOLIAGE, FRAME, GLASS,
-    GROUNDMAT, GT_SPACING, KERB, METAL, PLASTER, RIDGE_Z, ROOF, SIGN, SKY, STONE, TYRE, WALL_TOP, SceneConfig,
-    build_geometry, camera_path, quat_to_matrix, quaternion)
+    BARK, CAR_GLASS, CAR_PAINT, DOORWOOD, FOLIAGE, FRAME, GLASS, GROUNDMAT, GT_SPACING, KERB, METAL, PLASTER,
+    ROOF, SIGN, SKY, STONE, TYRE, SceneConfig, building_plan, build_geometry, camera_path, quat_to_matrix,
+    quaternion)
 
 SUN = np.array([-0.45, -0.65, 0.62]) / np.linalg.norm([-0.45, -0.65, 0.62])  # towards the sun
 SUN_RGB = np.array([1.0, 0.96, 0.88]) * 0.85
@@ -145,7 +149,7 @@ class _Shader:
         if m == PLASTER:
             streak = self.look(1, a * 60 + self.offsets[3, 0], b * 2.5 + self.offsets[3, 1])
             v = 1 + 0.15 * fine + 0.10 * coarse + 0.05 * streak
-            return col([0.86, 0.76, 0.62]) * v[:, None] + 0.03 * coarse[:, None] * col([1.0, 0.6, 0.0])
+            return col(self.g["plan"].plaster_rgb) * v[:, None] + 0.03 * coarse[:, None] * col([1.0, 0.6, 0.0])
         if m == STONE:
             row, c, _, joint = self.blocks(a + 0.37 * axis, b, 0.6, 0.3, 0.012)
             tone = 0.85 + 0.3 * _hash01(row, c, 11)
@@ -201,14 +205,22 @@ class _Shader:
         fade = np.clip((90.0 - np.hypot(x, y)) / 50.0, 0.0, 1.0)    # no fine detail far away
         fine = fine * fade
         rgb = np.empty((len(p), 3))
-        paved = (y > -7.0) & (np.abs(x) < 18.0) & (y < 12.0)
+        plan = self.g["plan"]
+        (bx0, _, _), (bx1, by1, _) = plan.bbox
+        forecourt = (y > -7.0) & (x > bx0 - 3.0) & (x < bx1 + 3.0) & (y < by1 + 1.0)
         road = y <= -7.0
-        lawn = ~paved & ~road
-        row, c, _, joint = self.blocks(x, y, 0.5, 0.5, 0.01)
-        joint = 1 - (1 - joint) * fade
-        tone = 0.85 + 0.25 * _hash01(row, c, 37)
-        v = tone * (1 + 0.12 * fine + 0.05 * coarse) * (0.6 + 0.4 * joint)
-        rgb[paved] = np.array([0.62, 0.60, 0.56]) * v[paved, None]
+        lawn = ~forecourt & ~road
+        if plan.forecourt == "paving":
+            row, c, _, joint = self.blocks(x, y, 0.5, 0.5, 0.01)
+            joint = 1 - (1 - joint) * fade
+            tone = 0.85 + 0.25 * _hash01(row, c, 37)
+            v = tone * (1 + 0.12 * fine + 0.05 * coarse) * (0.6 + 0.4 * joint)
+            rgb[forecourt] = np.array([0.62, 0.60, 0.56]) * v[forecourt, None]
+        elif plan.forecourt == "gravel":
+            v = 1 + 0.45 * fine + 0.12 * coarse
+            rgb[forecourt] = np.array([0.66, 0.60, 0.50]) * v[forecourt, None]
+        else:
+            lawn |= forecourt
         va = 1 + 0.25 * fine + 0.1 * coarse
         asphalt = np.array([0.30, 0.30, 0.31]) * va[:, None]
         dash = (np.abs(y + 13.0) < 0.1) & (np.mod(x, 6.0) < 3.0)
@@ -312,7 +324,8 @@ def _gt_points(shader: _Shader, cams: dict, width: int, height: int, rng):
     s1 = np.sqrt(r1)
     p = ((1 - s1)[:, None] * verts[tv[:, 0]] + (s1 * (1 - r2))[:, None] * verts[tv[:, 1]]
          + (s1 * r2)[:, None] * verts[tv[:, 2]])
-    inside = np.all((p >= BBOX_MIN) & (p <= BBOX_MAX), axis=1)
+    bmin, bmax = g["plan"].bbox
+    inside = np.all((p >= bmin) & (p <= bmax), axis=1)
     p, tri = p[inside], tri[inside]
     views = np.zeros(len(p), np.int64)
     first = np.full(len(p), -1, np.int64)
@@ -344,7 +357,7 @@ def _gt_points(shader: _Shader, cams: dict, width: int, height: int, rng):
 def raycasting_scene(seed: int = 0) -> tuple[o3d.t.geometry.RaycastingScene, np.ndarray]:
     """The scene of a seed for exact depth/visibility queries, and each triangle's class id
     (index it with the `primitive_ids` of a hit). The geometry depends on the seed only."""
-    g = build_geometry(np.random.default_rng([seed, 2]))
+    g = build_geometry(np.random.default_rng([seed, 2]), building_plan(seed))
     return _raycaster(g), g["cls"]
 
 
@@ -381,9 +394,10 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
     out_dir = Path(out_dir)
     if config.n_views < 2 or config.width < 16 or config.height < 16:
         raise ValueError(f"synthetic scene needs >= 2 views of at least 16x16 pixels, got {config}")
-    geometry = build_geometry(np.random.default_rng([config.seed, 2]))
+    plan = building_plan(config.seed)
+    geometry = build_geometry(np.random.default_rng([config.seed, 2]), plan)
     shader = _Shader(geometry, np.random.default_rng([config.seed, 1]))
-    cams = camera_path(config, np.random.default_rng([config.seed, 3]))
+    cams = camera_path(config, plan, np.random.default_rng([config.seed, 3]))
     # Pose as pycolmap will read it back (quaternion round trip), so renders and gt agree exactly.
     cams["R"] = np.array([quat_to_matrix(quaternion(R)) for R in cams["R"]])
     cams["t"] = -np.einsum("nij,nj->ni", cams["R"], cams["C"])
@@ -403,15 +417,16 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
     xyz, rgb, labels, views = _gt_points(shader, cams, config.width, config.height,
                                          np.random.default_rng([config.seed, 7]))
     write_ply(out_dir / "gt" / "points.ply", xyz, rgb, labels=labels, views=views.astype(np.uint16))
-    bmin, bmax = np.array(BBOX_MIN), np.array(BBOX_MAX)
+    bmin, bmax = (np.array(corner) for corner in plan.bbox)
     dist = np.linalg.norm(cams["C"][:, :2], axis=1)
     scene = {
         "seed": config.seed, "n_views": config.n_views, "width": config.width, "height": config.height,
         "bbox_min": bmin.tolist(), "bbox_max": bmax.tolist(),
         "classes": {CLASS_NAMES[c]: round(float(counts[c] / counts.sum()), 6) for c in range(NUM_CLASSES)},
         "units": "metre", "up": [0.0, 0.0, 1.0], "ground_z": 0.0,
-        "facade": {"plane_y": 0.0, "x_range": [-FACADE_X, FACADE_X], "wall_top_z": WALL_TOP,
-                   "ridge_z": RIDGE_Z, "depth": BUILDING_DEPTH},
+        "facade": {"plane_y": plan.y0, "x_range": [plan.x0 - plan.half_width, plan.x0 + plan.half_width],
+                   "wall_top_z": plan.wall_top, "ridge_z": plan.ridge_z, "depth": plan.depth},
+        "plan": {**dataclasses.asdict(plan), "plaster_rgb": list(plan.plaster_rgb)},
         "sky": "rays that miss all geometry (at infinity), label sky",
         "sun_direction": SUN.tolist(),
         "focal_px": float(K[0, 0]),
