@@ -72,7 +72,8 @@ class Dataset:
     @cached_property
     def image_paths(self) -> list[Path]:
         if not self.root.is_dir():
-            raise InputError(f"dataset folder {self.root} does not exist; pass --dataset PATH of a "
+            what = "is a file, not a folder" if self.root.exists() else "does not exist"
+            raise InputError(f"dataset folder {self.root} {what}; pass --dataset PATH of a "
                              "folder that holds images/")
         if not self.images_dir.is_dir():
             raise InputError(f"dataset {self.root} has no images/ folder: put the photos in "
@@ -129,7 +130,12 @@ class Dataset:
         path = self.camera_path
         if not path.is_file():
             return None
-        return parse_camera_line(path.read_text(), source=str(path))
+        try:
+            text = path.read_text(encoding="utf-8-sig")  # a byte-order mark is fine
+        except (OSError, UnicodeDecodeError) as err:
+            raise InputError(f"cannot read {path} ({err}): write it as plain text, one line such as "
+                             "'PINHOLE 3072 2048 fx fy cx cy'") from None
+        return parse_camera_line(text, source=str(path))
 
     @property
     def gt_sparse_dir(self) -> Path:

@@ -25,8 +25,12 @@ class MachineFault(RuntimeError):
     """The machine, not the input: a full disk or an unwritable output, named with what to do."""
 
 
+class ReportedFailure(RuntimeError):
+    """An outcome already reported in full elsewhere (a batch's summary names each failed dataset)."""
+
+
 # Errors whose message is the whole story: logged in one line, never with a traceback.
-USER_FACING_ERRORS = (InputError, MachineFault)
+USER_FACING_ERRORS = (InputError, MachineFault, ReportedFailure)
 
 
 @contextlib.contextmanager

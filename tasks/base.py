@@ -11,6 +11,7 @@ parameters of the stages they require (`luigi.util.inherits`) so that `clone()` 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import logging
 import time
 from pathlib import Path
@@ -19,7 +20,7 @@ import luigi
 
 from data.dataset import Dataset
 from data.io import USER_FACING_ERRORS, InputError, read_json, write_json
-from tasks.cache import build_folder, code_version, config_digest, library_versions, tree_digest, writing_into
+from tasks.cache import build_folder, code_version, config_digest, files_digest, library_versions, writing_into
 from tasks.params import shared_parameter
 
 log = logging.getLogger("semantic_photogrammetry")
@@ -28,6 +29,17 @@ log = logging.getLogger("semantic_photogrammetry")
 UNHASHED_PARAMS = frozenset({"output_root", "dataset"})
 STAGE_RECORD = "stage.json"
 CLAIM_FILE = "dataset.json"
+
+
+def record_failure(run_dir: Path, stage: str, message: str, exception: BaseException) -> None:
+    """failure.json beside the dataset's results, which the nightly batch reports; not in a
+    folder that belongs to another dataset, and never a second error when the disk is full."""
+    if isinstance(exception, RunDirTaken):
+        return
+    try:
+        write_json(Path(run_dir) / "failure.json", {"stage": stage, "error": message})
+    except OSError as err:
+        log.error("%s: could not record the failure in %s (%s)", stage, run_dir, err.strerror)
 
 
 def is_stage_folder(path: Path) -> bool:
@@ -51,19 +63,30 @@ def run_dir_owner(run_dir: Path) -> Path | None:
         return None
 
 
+class RunDirTaken(InputError):
+    """OUTPUT/<dataset name>/ belongs to another dataset of the same folder name."""
+
+
 def claim_run_dir(run_dir: Path, dataset_root: Path) -> None:
-    """Make OUTPUT/<dataset name>/ this dataset's: record its absolute path there on first use,
-    and refuse another dataset of the same folder name while the first one still exists."""
-    owner = run_dir_owner(run_dir)
-    if owner is not None:
-        if owner == dataset_root:
-            return
-        if owner.is_dir():
-            raise InputError(f"{run_dir} holds the results of dataset {owner}, and {dataset_root} has the same "
-                             f"folder name: pass another --output for {dataset_root}, or rename one of the folders")
-        log.info("dataset %s has moved to %s: %s is now its results folder", owner, dataset_root, run_dir)
+    """Make OUTPUT/<dataset name>/ this dataset's: record its absolute path there on first use
+    (under a lock, so two datasets of one name cannot both take it), and refuse another dataset
+    of the same folder name while the first one still exists."""
+    if run_dir_owner(run_dir) == dataset_root:
+        return
     with writing_into(run_dir):
-        write_json(Path(run_dir) / CLAIM_FILE, {"dataset": str(dataset_root)})
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        with open(Path(run_dir) / f".{CLAIM_FILE}.lock", "a+") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            owner = run_dir_owner(run_dir)
+            if owner == dataset_root:
+                return
+            if owner is not None and owner.is_dir():
+                raise RunDirTaken(f"{run_dir} holds the results of dataset {owner}, and {dataset_root} has the "
+                                  f"same folder name: pass another --output for {dataset_root}, or rename one of "
+                                  "the folders")
+            if owner is not None:
+                log.info("dataset %s has moved to %s: %s is now its results folder", owner, dataset_root, run_dir)
+            write_json(Path(run_dir) / CLAIM_FILE, {"dataset": str(dataset_root)})
 
 
 class Stage(luigi.Task):
@@ -96,8 +119,11 @@ class Stage(luigi.Task):
         return Path(self.output_root) / self.dataset_root().name
 
     def dataset_inputs(self) -> list[Path]:
-        """The dataset files and folders this stage reads; their contents are in its id."""
+        """The dataset files and folders this stage reads; their names and contents are in its id."""
         return []
+
+    def digest_cache(self) -> Path:
+        return Path(self.output_root) / ".cache" / "digests"
 
     def settings(self):
         """The settings dataclass this stage computes with, or None; hashed in full into the id."""
@@ -108,10 +134,9 @@ class Stage(luigi.Task):
         for name in UNHASHED_PARAMS:
             params.pop(name, None)
         params["requires"] = sorted(Path(t.path).name for t in luigi.task.flatten(self.input()))
-        root = self.dataset_root()
-        cache_dir = Path(self.output_root) / ".cache" / "digests"
-        params["dataset_files"] = {path.relative_to(root).as_posix(): tree_digest(path, cache_dir)
-                                   for path in self.dataset_inputs()}
+        inputs = [path for path in self.dataset_inputs() if path.exists()]
+        if inputs:
+            params["dataset_files"] = files_digest(self.dataset_root(), inputs, self.digest_cache())
         settings = self.settings()
         if settings is not None:
             params["settings"] = {type(settings).__name__: dataclasses.asdict(settings)}
@@ -151,10 +176,7 @@ class Stage(luigi.Task):
         """Record the error beside the dataset's results (the nightly batch reports it); a user's
         mistake or a fault of the machine is its message alone, anything else keeps its traceback."""
         message = f"{self.stage}: {exception}"
-        try:
-            write_json(self.run_dir() / "failure.json", {"stage": self.stage, "error": message})
-        except OSError as err:
-            log.error("%s: could not record the failure in %s (%s)", self.stage, self.run_dir(), err.strerror)
+        record_failure(self.run_dir(), self.stage, message, exception)
         if isinstance(exception, USER_FACING_ERRORS):
             return message
         return super().on_failure(exception)

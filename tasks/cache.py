@@ -88,21 +88,40 @@ def file_digest(path: os.PathLike, cache_dir: Path | None = None) -> str:
     return digest
 
 
+def _files_below(folder: Path) -> list[Path]:
+    """Every file under folder, following symbolic links to folders (each real folder once)."""
+    files, seen = [], set()
+    for root, dirs, names in os.walk(folder, followlinks=True):
+        real = os.path.realpath(root)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        files += [Path(root) / name for name in names]
+    return sorted(f for f in files if f.is_file())
+
+
 def tree_digest(path: os.PathLike, cache_dir: Path | None = None) -> str | None:
-    """Digest of a file, or of a folder's relative file names and contents (recursively); None
-    when nothing is there. Unreadable files count by their name, so a check can name them."""
+    """Digest of a file, or of a folder's relative file names and contents (recursively, through
+    symbolic links); None when nothing is there. Unreadable files count by their name, so that a
+    check can name them."""
     path = Path(path)
     if path.is_file():
         return file_digest(path, cache_dir)
     if not path.is_dir():
         return None
+    return files_digest(path, _files_below(path), cache_dir)
+
+
+def files_digest(root: Path, files, cache_dir: Path | None = None) -> str:
+    """Digest of some files' names (relative to root) and contents, or of folders' (`tree_digest`)."""
     h = hashlib.sha256()
-    for file in sorted(p for p in path.rglob("*") if p.is_file()):
+    for file in sorted(Path(f) for f in files):
         try:
-            digest = file_digest(file, cache_dir)
+            digest = tree_digest(file, cache_dir) if file.is_dir() else file_digest(file, cache_dir)
         except OSError as err:
             digest = f"unreadable: {err.strerror}"
-        h.update(f"{file.relative_to(path).as_posix()}\0{digest}\n".encode())
+        h.update(f"{file.relative_to(root).as_posix()}\0{digest}\n".encode())
     return h.hexdigest()
 
 
@@ -159,23 +178,25 @@ def library_versions() -> dict[str, str | None]:
 
 
 # ------------------------------------------------------------------------------ whole folders
-FAULT_ERRNOS = {errno.ENOSPC: "the disk is full: free space there or pass --output on another disk",
-                errno.EDQUOT: "the disk quota is exceeded: free space there or pass --output elsewhere",
-                errno.EROFS: "the file system is read-only: pass --output PATH of a writable folder",
-                errno.EACCES: "permission denied: make it writable or pass --output PATH of a writable folder",
-                errno.EPERM: "permission denied: make it writable or pass --output PATH of a writable folder"}
+FAULT_ERRNOS = {errno.ENOSPC: "cannot write {}: the disk is full: free space there or pass --output on another disk",
+                errno.EDQUOT: "cannot write {}: the disk quota is exceeded: free space or pass --output elsewhere",
+                errno.EROFS: "cannot write {}: the file system is read-only: pass --output PATH of a writable folder",
+                errno.EACCES: "permission denied on {}: give this user access to it (for the output, or pass "
+                              "--output PATH of a writable folder)",
+                errno.EPERM: "permission denied on {}: give this user access to it (for the output, or pass "
+                             "--output PATH of a writable folder)"}
 
 
 def machine_fault(err: BaseException, where: Path) -> MachineFault | None:
-    """The one-line MachineFault for a full disk or an unwritable output, else None. COLMAP's
-    SQLite reports a full disk in its message, not its errno."""
+    """The one-line MachineFault for a full disk or a file this user may not read or write, else
+    None. COLMAP's SQLite reports a full disk in its message, not its errno."""
     if isinstance(err, OSError) and err.errno in FAULT_ERRNOS:
-        return MachineFault(f"cannot write {err.filename or where}: {FAULT_ERRNOS[err.errno]}")
+        return MachineFault(FAULT_ERRNOS[err.errno].format(err.filename or where))
     text = str(err).lower()
     if "disk is full" in text or "no space left" in text:
-        return MachineFault(f"cannot write in {where}: {FAULT_ERRNOS[errno.ENOSPC]}")
+        return MachineFault(FAULT_ERRNOS[errno.ENOSPC].format(where))
     if "readonly database" in text or "read-only file system" in text:
-        return MachineFault(f"cannot write in {where}: {FAULT_ERRNOS[errno.EROFS]}")
+        return MachineFault(FAULT_ERRNOS[errno.EROFS].format(where))
     return None
 
 

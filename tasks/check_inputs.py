@@ -20,13 +20,19 @@ from tasks.segment import GT_SEGMENTER, ModelConfig
 MIN_IMAGES = 2
 
 
-def _reduced_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) of an image decoded at 1/8 scale (fast for JPEG), or None if it does not decode."""
-    image = cv2.imread(str(path), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+def _decoded_size(path: Path, exact: bool) -> tuple[int, int] | None:
+    """(width, height) of an image as the pipeline reads it (EXIF orientation applied), or None
+    if it does not decode. Not exact: decoded at 1/8 scale (fast for JPEG), sizes rounded up."""
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if exact else cv2.IMREAD_REDUCED_GRAYSCALE_8)
     return None if image is None else (image.shape[1], image.shape[0])
 
 
-def _check_images(dataset: Dataset, problems: list[str]) -> dict[str, tuple[int, int]]:
+def _eighth(size: tuple[int, int]) -> tuple[int, int]:
+    return -(-size[0] // 8), -(-size[1] // 8)
+
+
+def _check_images(dataset: Dataset, problems: list[str], exact: bool) -> dict[str, tuple[int, int]]:
+    """Problems with the photos; returns each sound photo's decoded size (exact, or at 1/8)."""
     try:
         paths = dataset.image_paths
     except InputError as err:
@@ -37,8 +43,11 @@ def _check_images(dataset: Dataset, problems: list[str]) -> dict[str, tuple[int,
                         f"{MIN_IMAGES} overlapping photos; add more")
     sizes = {}
     for path in paths:
-        problem = image_file_problem(path)
-        size = None if problem else _reduced_size(path)
+        try:
+            problem = image_file_problem(path)
+        except OSError as err:
+            problem = f"it cannot be read ({err.strerror})"
+        size = None if problem else _decoded_size(path, exact)
         if problem or size is None:
             problems.append(f"image {path} cannot be used: {problem or 'it does not decode as an image'}; "
                             f"replace it or remove it from {dataset.images_dir}")
@@ -47,12 +56,28 @@ def _check_images(dataset: Dataset, problems: list[str]) -> dict[str, tuple[int,
     return sizes
 
 
-def _check_labels(dataset: Dataset, sizes: dict[str, tuple[int, int]], into: list[str]) -> None:
+def _check_camera(dataset: Dataset, sizes: dict[str, tuple[int, int]], exact: bool, problems: list[str]) -> None:
+    try:
+        intrinsics = dataset.intrinsics
+    except InputError as err:
+        problems.append(str(err))
+        return
+    if intrinsics is None:
+        return
+    expected = (intrinsics.width, intrinsics.height)
+    odd = [name for name, size in sizes.items() if size != (expected if exact else _eighth(expected))]
+    if odd:
+        problems.append(f"{dataset.camera_path} is for {expected[0]}x{expected[1]} images but "
+                        f"{len(odd)} of {len(sizes)} photos have another size (e.g. {dataset.image_path(odd[0]).name}): "
+                        "fix camera.txt, or remove it to let SfM estimate the calibration")
+
+
+def _check_labels(dataset: Dataset, sizes: dict[str, tuple[int, int]], exact: bool, into: list[str]) -> None:
     missing = [name for name in sizes if not dataset.label_path(name).is_file()]
     if missing:
         into.append(f"{len(missing)} of {len(sizes)} images have no label map in {dataset.labels_dir} "
                     f"(e.g. {dataset.label_path(missing[0]).name})")
-    for name, (width8, height8) in sizes.items():
+    for name, size in sizes.items():
         path = dataset.label_path(name)
         if name in missing:
             continue
@@ -61,8 +86,9 @@ def _check_labels(dataset: Dataset, sizes: dict[str, tuple[int, int]], into: lis
         except InputError as err:
             into.append(str(err))
             continue
-        if (-(-labels.shape[1] // 8), -(-labels.shape[0] // 8)) != (width8, height8):
-            into.append(f"label map {path} is {labels.shape[1]}x{labels.shape[0]}, not the size of image "
+        label_size = (labels.shape[1], labels.shape[0])
+        if (label_size if exact else _eighth(label_size)) != size:
+            into.append(f"label map {path} is {label_size[0]}x{label_size[1]}, not the size of image "
                         f"{dataset.image_path(name).name}: labels must match their image's size")
 
 
@@ -81,31 +107,33 @@ def _check_ground_truth(dataset: Dataset, warnings: list[str]) -> None:
             warnings.append(f"cannot read the ground-truth points {dataset.gt_points_path} ({err})")
 
 
-def check_dataset(dataset: Dataset, segmenter: str) -> tuple[list[str], list[str]]:
-    """(problems, warnings) of a dataset for a run with this segmenter; each names its file."""
+def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False) -> tuple[list[str], list[str]]:
+    """(problems, warnings) of a dataset for a run with this segmenter; each names its file.
+    `needs_labels`: the run scores a segmenter, so labels/ is required and checked as for gt."""
     problems, warnings = [], []
     if not dataset.root.is_dir():
-        return [f"dataset folder {dataset.root} does not exist; pass --dataset PATH of a folder that holds images/"], []
-    sizes = _check_images(dataset, problems)
-    if dataset.camera_path.is_file():
-        try:
-            dataset.intrinsics
-        except InputError as err:
-            problems.append(str(err))
-    if segmenter == GT_SEGMENTER:
-        if not dataset.has_labels:
-            problems.append(f"--segmenter gt needs ground-truth label maps in {dataset.labels_dir}; that folder "
-                            "does not exist: pass a model instead, e.g. --segmenter facade-deeplab")
-        else:
-            _check_labels(dataset, sizes, problems)
-    else:
+        what = "is a file, not a folder" if dataset.root.exists() else "does not exist"
+        return [f"dataset folder {dataset.root} {what}; pass --dataset PATH of a folder that holds images/"], []
+    exact = dataset.has_labels  # label maps must match their photo's size to the pixel
+    sizes = _check_images(dataset, problems, exact)
+    _check_camera(dataset, sizes, exact, problems)
+    if segmenter != GT_SEGMENTER:
         try:
             ModelConfig.load(segmenter)
         except InputError as err:
             problems.append(f"--segmenter {segmenter}: {err}")
+    if segmenter == GT_SEGMENTER or needs_labels:
+        if not dataset.has_labels:
+            why = "--segmenter gt needs" if segmenter == GT_SEGMENTER else "scoring a segmenter needs"
+            problems.append(f"{why} ground-truth label maps in {dataset.labels_dir}; that folder does not exist"
+                            + (": pass a model instead, e.g. --segmenter facade-deeplab"
+                               if segmenter == GT_SEGMENTER else ""))
+        else:
+            _check_labels(dataset, sizes, exact, problems)
+    else:
         if dataset.has_labels:
             label_warnings: list[str] = []
-            _check_labels(dataset, sizes, label_warnings)
+            _check_labels(dataset, sizes, exact, label_warnings)
             warnings += [f"{w}; it is left out of the segmentation scores" for w in label_warnings]
     _check_ground_truth(dataset, warnings)
     return problems, warnings

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import luigi
 from luigi.configuration.cfg_parser import LuigiConfigParser
+from luigi.parameter import _no_value
 
 from data.classes import CLASS_NAMES
 from data.io import InputError
@@ -40,12 +41,16 @@ def _checked_class(param_cls):
         def parse(self, x):
             try:
                 return super().parse(x)
+            except ParameterError:
+                raise
             except (ValueError, TypeError, KeyError) as err:
                 raise self._fail(x, f"cannot be read ({err.__class__.__name__}: {err})") from None
 
         def normalize(self, x):
             try:
                 value = super().normalize(x)
+            except ParameterError:
+                raise
             except (ValueError, TypeError) as err:
                 raise self._fail(x, f"cannot be read ({err})") from None
             problem = self.check(value) if self.check else None
@@ -53,11 +58,27 @@ def _checked_class(param_cls):
                 raise self._fail(value, problem)
             return value
 
+        def _value_iterator(self, task_name, param_name):
+            """Luigi's order (command line, the task's own luigi.cfg section), then luigi.cfg's
+            [pipeline] section, which sets a parameter for every task that takes it, then the code's
+            default. A bad value in luigi.cfg names the file's section, when the task is created."""
+            *given, default = super()._value_iterator(task_name, param_name)
+            yield from given
+            yield self._pipeline_value(param_name), None
+            yield default
+
+        def _pipeline_value(self, name: str):
+            raw = luigi.configuration.get_config().get("pipeline", name, None)
+            if raw is None:
+                return _no_value
+            try:
+                return self.normalize(self.parse(raw))
+            except ParameterError as err:
+                why = str(err).split(": ", 1)[1]
+                raise ParameterError(f"luigi.cfg [pipeline] {name} = {raw}: {why}") from None
+
     Checked.__name__ = Checked.__qualname__ = f"Checked{param_cls.__name__}"
     return Checked
-
-
-_CHECKED = {}
 
 
 PROJECT_CONFIG = Path(__file__).resolve().parents[1] / "luigi.cfg"
@@ -72,24 +93,32 @@ def load_project_config() -> None:
 
 
 load_project_config()
+_CHECKED = {}
+NO_DEFAULT = _no_value
 
 
 def checked(param_cls, name: str, default, check=None, example: str = "", **kwargs):
-    """A parameter whose values `check(value) -> problem or None` vets; its default can be
-    overridden in Luigi's per-task sections of luigi.cfg."""
+    """A parameter whose values `check(value) -> problem or None` vets. luigi.cfg's [pipeline]
+    section, or the task's own section, may set it; `default` (NO_DEFAULT: none) comes last."""
     cls = _CHECKED.setdefault(param_cls, _checked_class(param_cls))
-    return cls(default=default, flag=name.replace("_", "-"), check=check, example=example, **kwargs)
+    if default is not NO_DEFAULT:
+        kwargs["default"] = default
+    return cls(flag=name.replace("_", "-"), check=check, example=example, **kwargs)
 
 
 def shared_parameter(param_cls, name: str, **kwargs) -> luigi.Parameter:
-    """A parameter that many stages share, its default read from luigi.cfg's [pipeline] section
-    when the stages are imported (the one place it is written)."""
-    value = luigi.configuration.get_config().get("pipeline", name, None)
-    if value is None:
-        raise RuntimeError(f"{PROJECT_CONFIG} has no '{name}' in its [pipeline] section; restore it from git")
-    param = checked(param_cls, name, None, **kwargs)
-    param._default = param.normalize(param.parse(value))
-    return param
+    """A parameter that many stages share: its default is luigi.cfg's [pipeline] value, the one
+    place it is written (the code holds none)."""
+    return checked(param_cls, name, NO_DEFAULT, **kwargs)
+
+
+def unknown_pipeline_keys(task_classes) -> list[str]:
+    """The keys of luigi.cfg's [pipeline] section that no task takes (a typo is otherwise silent)."""
+    config = luigi.configuration.get_config()
+    if not config.has_section("pipeline"):
+        return []
+    known = {name for cls in task_classes for name, _ in cls.get_params()}
+    return sorted(set(config.options("pipeline")) - known)
 
 
 def at_least(low):

@@ -93,7 +93,7 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
         best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
     registered = set() if best is None else {best.images[i].name for i in best.reg_image_ids()}
     if len(registered) < min_registered:
-        _raise_not_registered(names, registered, pair_ids, inliers, id_to_name, database_path)
+        _raise_not_registered(names, registered, pair_ids, inliers, id_to_name)
     missing = [n for n in names if n not in registered]
     if missing:
         log.warning("SfM: %d of %d images did not register: %s", len(missing), len(names),
@@ -102,7 +102,7 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
     return best
 
 
-def _raise_not_registered(names, registered, pair_ids, inliers, id_to_name, database_path):
+def _raise_not_registered(names, registered, pair_ids, inliers, id_to_name):
     import pycolmap
     verified = {n: 0 for n in names}
     for pair_id, count in zip(pair_ids, inliers):
@@ -113,7 +113,7 @@ def _raise_not_registered(names, registered, pair_ids, inliers, id_to_name, data
     failed = [_stem(n) for n in names if n not in registered]
     detail = f" ({', '.join(lonely)} share no verified matches with any other image)" if lonely else ""
     raise InputError(
-        f"SfM registered {len(registered)} of {len(names)} images (database {database_path}); "
+        f"SfM registered {len(registered)} of {len(names)} images; "
         f"not registered: {', '.join(failed)}{detail}. Make sure the photos show the same scene with "
         "plenty of overlap (neighbouring views sharing well over half of their content, taken from "
         "different positions rather than by rotating on the spot), remove unrelated photos, try a "

@@ -13,6 +13,7 @@ import pytest
 from data.cameras import parse_camera_line
 from data.dataset import Dataset
 from data.io import InputError, image_file_problem, read_json, read_label_map, write_png
+from tasks.base import RunDirTaken, claim_run_dir
 from tasks.check_inputs import check_dataset
 from tasks.params import ParameterError
 
@@ -182,9 +183,12 @@ def test_same_named_datasets_do_not_share_results(small_scene, tmp_path):
     assert run(FullPipeline(dataset=str(first), output=str(output), segmenter="gt", max_image_size=320))
     report_before = (output / "site" / "report.json").read_text()
     assert not run(FullPipeline(dataset=str(second), output=str(output), segmenter="gt", max_image_size=320))
-    error = read_json(output / "site" / "failure.json")["error"]
-    assert str(first.resolve()) in error and str(second.resolve()) in error and "--output" in error
     assert (output / "site" / "report.json").read_text() == report_before
+    assert not (output / "site" / "failure.json").exists(), "nothing written into the other dataset's folder"
+    with pytest.raises(RunDirTaken) as refused:
+        claim_run_dir(output / "site", second.resolve())
+    assert str(first.resolve()) in str(refused.value) and str(second.resolve()) in str(refused.value)
+    assert "--output" in str(refused.value)
     shutil.rmtree(first)  # the first dataset is gone (moved or deleted): the second may take the name
     assert run(FullPipeline(dataset=str(second), output=str(output), segmenter="gt", max_image_size=320))
     assert read_json(output / "site" / "report.json")["dataset_path"] == str(second.resolve())
@@ -206,3 +210,42 @@ def test_batch_takes_pipeline_parameters_and_any_letter_case(small_scene, tmp_pa
     assert rows["loose"]["status"] == "failed" and "no images/ folder" in rows["loose"]["error"]
     report = read_json(output / rows["upper"]["report"])
     assert report["segmenter"] == "gt" and report["segmentation"]["accuracy"] == pytest.approx(1.0)
+
+
+def test_front_door_knows_sizes_to_the_pixel_and_the_calibration(small_scene, tmp_path):
+    dataset = _copy(small_scene, tmp_path / "site")
+    labels = cv2.imread(str(dataset / "labels" / "view_001.png"), cv2.IMREAD_UNCHANGED)
+    write_png(dataset / "labels" / "view_001.png", labels[:, :315])
+    (dataset / "camera.txt").write_text("\ufeffPINHOLE 3072 2048 2760 2760 1536 1024\n")
+    problems, _ = check_dataset(Dataset(dataset), "gt")
+    assert any("view_001.png is 315x240" in p for p in problems), problems
+    assert any("camera.txt is for 3072x2048 images but 6 of 6 photos" in p for p in problems), problems
+    (dataset / "camera.txt").write_bytes(b"PINHOLE \xff\xfe 320 240\n")
+    assert any("write it as plain text" in p for p in check_dataset(Dataset(dataset), "gt")[0])
+
+
+def test_digests_follow_symlinks_and_ignore_stray_files(small_scene, tmp_path):
+    from tasks.ingest import Ingest
+    from workflow import Evaluate
+    dataset = _copy(small_scene, tmp_path / "site")
+    elsewhere = tmp_path / "gt_elsewhere"
+    shutil.move(dataset / "gt", elsewhere)
+    (dataset / "gt").symlink_to(elsewhere)
+    evaluate = Evaluate(dataset=str(dataset), output_root=str(tmp_path / "out"), segmenter="gt")
+    before = evaluate.config_id()
+    images = (elsewhere / "sparse" / "images.txt").read_text()
+    (elsewhere / "sparse" / "images.txt").write_text(images.replace("0.0", "0.1", 1))
+    assert evaluate.config_id() != before, "a changed file behind a symlink reruns Evaluate"
+    ingest = Ingest(dataset=str(dataset), output_root=str(tmp_path / "out"))
+    ingest_id = ingest.config_id()
+    (dataset / "images" / ".DS_Store").write_bytes(b"finder")
+    (dataset / "images" / "notes.txt").write_text("shot on a cloudy day")
+    assert ingest.config_id() == ingest_id, "files that are not photos do not rerun anything"
+
+
+def test_scoring_a_segmenter_needs_labels(small_scene, tmp_path):
+    dataset = _copy(small_scene, tmp_path / "site")
+    shutil.rmtree(dataset / "labels")
+    assert check_dataset(Dataset(dataset), "facade-deeplab")[0] == []
+    problems, _ = check_dataset(Dataset(dataset), "facade-deeplab", needs_labels=True)
+    assert any("scoring a segmenter needs ground-truth label maps" in p for p in problems), problems

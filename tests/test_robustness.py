@@ -209,3 +209,31 @@ def test_exit_status_from_another_folder(tmp_path):
     result = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert result.returncode == 30, result.stderr  # luigi.cfg [retcode] task_failed
     assert "does not exist" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_output_inside_the_dataset_folder(dataset, tmp_path):
+    """The front door's key covers the files the stages read, not the output written beside them."""
+    inner = tmp_path / "site"
+    shutil.copytree(dataset, inner)
+    code, log = finish(pipeline_args(inner, inner / "out", "--local-scheduler"), tmp_path / "log.txt", timeout=300)
+    assert code == 0, log
+    assert len(list((inner / "out" / "site" / ".checks").iterdir())) == 1
+
+
+def test_luigi_cfg_values_are_checked_and_reach_every_task(dataset, tmp_path):
+    """[pipeline] sets any parameter for every task (here MVS's, through FullPipeline); a bad
+    value there is one line naming the section; an unknown key is a warning."""
+    config = tmp_path / "night.cfg"
+    config.write_text("[pipeline]\nmax_image_size = -5\nmvs_neighbour = 3\n")
+    env = {**os.environ, "LUIGI_CONFIG_PATH": str(config)}
+    result = subprocess.run(pipeline_args(dataset, tmp_path / "out", "--local-scheduler")[:6] + ["--local-scheduler"],
+                            cwd=REPO_ROOT, capture_output=True, text=True, timeout=120, env=env)
+    assert result.returncode != 0 and "Traceback" not in result.stderr, result.stderr
+    assert "luigi.cfg [pipeline] max_image_size = -5: must be positive" in result.stderr
+    assert "[pipeline] mvs_neighbour is not a parameter of any task" in result.stderr
+    config.write_text("[pipeline]\nmvs_neighbours = 3\n")
+    probe = ("import workflow; t = workflow.FullPipeline(); "
+             "print(t.mvs_neighbours, t.stage_task().requires()['mvs'].mvs_neighbours)")
+    result = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=120, env=env)
+    assert result.stdout.split() == ["3", "3"], result.stderr

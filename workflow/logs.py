@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import logging
 
+import luigi
+
 from data.io import USER_FACING_ERRORS
 
 
@@ -29,9 +31,13 @@ class CleanErrors(logging.Filter):
         if record.exc_info and record.exc_info[1] is not None:
             error = user_facing(record.exc_info[1])
             if error is not None:
-                prefix = record.getMessage()
-                if prefix.startswith("Uncaught exception"):
+                task = next((arg for arg in record.args or () if isinstance(arg, luigi.Task)), None)
+                if task is not None:  # the task's family, not its twenty parameters
+                    prefix = f"{task.get_task_family()} failed"
+                elif record.getMessage().startswith("Uncaught exception"):
                     prefix = "cannot start"
+                else:
+                    prefix = record.getMessage()
                 record.msg, record.args = "%s: %s", (prefix, error)
                 record.exc_info = record.exc_text = None
         return True

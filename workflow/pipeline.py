@@ -13,14 +13,14 @@ from luigi.parameter import ParameterVisibility
 import pyarrow as pa
 
 from data.dataset import IMAGE_EXTENSIONS, Dataset, find_child
-from data.io import read_json, write_json, write_table
+from data.io import InputError, ReportedFailure, read_json, write_json, write_table
 from tasks.compare import Comparison, publish_comparison
 from tasks.evaluate import Evaluate, publish_report
 from tasks.evaluate_segmentation import publish_segmentation_report
 from tasks.ingest import IngestedImages
 from tasks.params import output_parameter
 from tasks.segment import Segment
-from workflow.entry import PublishingEntry, entry_task
+from workflow.entry import CheckInputs, PublishingEntry, entry_task
 
 log = logging.getLogger("semantic_photogrammetry")
 
@@ -62,6 +62,9 @@ class EvaluateSegmentation(PublishingEntry):
 
     stage_class = Segment
     index_name = "segmentation_report.json"
+
+    def requires(self):
+        return self.clone(CheckInputs, output_root=self.output, needs_labels=True)
 
     def index_id(self) -> str:
         """Segment's id and the labels it is scored against (Segment reads them only for gt)."""
@@ -120,7 +123,8 @@ def survey_folders(root: Path) -> tuple[list[Path], dict[str, str]]:
     """The dataset folders under a survey root (an images/ folder in any letter case), and the
     folders that hold photos but no images/ folder, each with what to do."""
     if not root.is_dir():
-        raise FileNotFoundError(f"survey root {root} does not exist: pass --survey-root PATH")
+        raise InputError(f"survey root {root} is not a folder: pass --survey-root PATH of the folder that holds "
+                         "the dataset folders")
     datasets, misplaced = [], {}
     for folder in sorted(d for d in root.iterdir() if d.is_dir() and not d.name.startswith(".")):
         if Dataset(folder).images_dir.is_dir():
@@ -131,8 +135,8 @@ def survey_folders(root: Path) -> tuple[list[Path], dict[str, str]]:
         else:
             log.info("batch: %s has no images/ folder; not a dataset, left out", folder)
     if not datasets and not misplaced:
-        raise FileNotFoundError(f"no dataset folders under {root}: each needs an images/ folder "
-                                f"with photos ({', '.join(sorted(IMAGE_EXTENSIONS))})")
+        raise InputError(f"no dataset folders under {root}: each needs an images/ folder "
+                         f"with photos ({', '.join(sorted(IMAGE_EXTENSIONS))})")
     return datasets, misplaced
 
 
@@ -154,19 +158,30 @@ class BatchPipeline(luigi.Task):
         return survey_folders(Path(self.survey_root).expanduser().resolve())
 
     def requires(self):
-        return [self.clone(DatasetRun, dataset=str(d), output_root=self.output) for d in self.folders()[0]]
+        try:
+            datasets = self.folders()[0]
+        except InputError:
+            return []  # run() says what is wrong, in one line
+        return [self.clone(DatasetRun, dataset=str(d), output_root=self.output) for d in datasets]
 
     def summary_path(self) -> Path:
         return Path(self.output) / "summary.json"
 
     def complete(self) -> bool:
+        """The summary lists exactly today's datasets, and every one of them is done."""
         path = self.summary_path()
-        if not path.is_file() or self.folders()[1]:
+        try:
+            datasets, misplaced = self.folders()
+        except InputError:
             return False
-        return all(task.pipeline_task().complete() for task in self.requires())
+        if not path.is_file() or misplaced:
+            return False
+        listed = {row["name"] for row in read_json(path)["datasets"]}
+        return listed == {d.name for d in datasets} and all(t.pipeline_task().complete() for t in self.requires())
 
     def run(self):
         rows = []
+        self.folders()  # a missing or empty survey root stops here, named
         for run in self.requires():
             pipeline = run.pipeline_task()
             name = Path(run.dataset).name
@@ -185,5 +200,5 @@ class BatchPipeline(luigi.Task):
                     {k: [r[k] for r in rows] for k in SUMMARY_SCHEMA.names}, SUMMARY_SCHEMA)
         failed = [r["name"] for r in rows if r["status"] == "failed"]
         if failed:
-            raise RuntimeError(f"{len(failed)} of {len(rows)} datasets failed ({', '.join(failed)}): "
-                               f"see {self.summary_path()}")
+            raise ReportedFailure(f"{len(failed)} of {len(rows)} datasets failed ({', '.join(failed)}): "
+                                  f"see {self.summary_path()}")
