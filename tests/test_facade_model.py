@@ -160,3 +160,11 @@ def test_soft_dice_loss_scores_as_f1_and_ignores_void():
     miss[0, 1, 0, 2:] = 60
     expected = 1 - (5 + 1 / 3 + 5 / 7) / 7
     assert soft_dice_loss(miss, labels).item() == pytest.approx(expected, abs=1e-3)
+
+
+def test_training_refuses_a_render_of_an_evaluation_seed(tmp_path):
+    from training.train_segmenter import load_dataset_folder  # numpy-only at import time
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "gt" / "scene.json").write_text('{"seed": 0}')
+    with pytest.raises(SystemExit, match="evaluation seed 0"):
+        load_dataset_folder(tmp_path)

@@ -34,7 +34,8 @@ def stage_dirs(run_dir: Path) -> dict[str, list[str]]:
 def first_run(tmp_path_factory, small_scene_config):
     from workflow import FullPipeline
     output = tmp_path_factory.mktemp("output")
-    task = FullPipeline(output=str(output), max_image_size=480, segmenter="gt")
+    task = FullPipeline(output=str(output), max_image_size=480)  # the shipped model, as users run it
+    assert task.segmenter == "facade-deeplab"
     assert run(task), "FullPipeline failed on the built-in scene"
     return output, task
 
@@ -47,16 +48,21 @@ def test_end_to_end_report(first_run):
         assert key in report
     for key, path in report["artefacts"].items():
         assert (run_dir / path).exists(), f"artefact {key} missing: {path}"
+    # Thresholds: the figures measured on this scene (8 views, 480x360, seed 0) less a stated margin.
     assert report["sfm"]["registered"] == report["sfm"]["images"] == 8
-    assert report["sfm"]["rotation_error_deg_median"] < 0.5
-    assert report["sfm"]["position_error_median"] < 0.01 * report["scene_size"]
-    assert report["segmentation"]["accuracy"] == pytest.approx(1.0)  # segmenter gt scores itself exactly
-    assert report["matching"]["good_matches_constrained"] > 0 and report["matching"]["inlier_ratio_constrained"] > 0.5
-    assert report["mvs"]["dense_points"] > 10_000
-    assert report["mvs"]["removed_by_mask_pct"] > 0  # the sky is masked
-    assert report["mvs"]["fscore"] > 0.4
+    assert report["sfm"]["rotation_error_deg_median"] < 0.15                      # measured 0.050
+    assert report["sfm"]["position_error_median"] < 0.001 * report["scene_size"]  # measured 0.00018 x
+    assert 0.85 < report["segmentation"]["accuracy"] < 0.99                       # measured 0.901
+    assert report["matching"]["good_matches_constrained"] > 9000                  # measured 13,180
+    assert report["matching"]["inlier_ratio_constrained"] > 0.98                  # measured 0.9965
+    assert report["mvs"]["dense_points"] > 120_000                                # measured 177,501
+    assert 3 < report["mvs"]["removed_by_mask_pct"] < 10                          # measured 5.9: the sky
+    assert report["mvs"]["fscore"] > 0.65                                         # measured 0.708 at 1 %
+    at_tau = {score["basis"]: score["fscore"] for score in report["mvs"]["at_tau"]}
+    assert at_tau["0.25 % of the object's size"] > 0.45                         # measured 0.531
+    assert at_tau["0.25 % of the object's size"] < at_tau["1 % of the object's size"] - 0.1
     dense = report["label_transfer"]["dense"]
-    assert dense["accuracy"] > 0.9 and dense["ambiguous_pct"] < 5
+    assert dense["accuracy"] > 0.91 and dense["ambiguous_pct"] < 0.1             # measured 0.937, 0.002
     cloud = read_ply(run_dir / report["artefacts"]["dense_labeled_ply"])
     assert {"x", "y", "z", "red", "green", "blue", "label", "votes"} <= set(cloud)
     assert cloud["label"].dtype == np.uint8 and cloud["votes"].dtype == np.uint16
@@ -69,9 +75,9 @@ def test_rerun_is_cached_and_changed_mask_reruns_only_downstream(first_run):
     run_dir = task.stage_task().run_dir()
     before = stage_dirs(run_dir)
     assert all(len(v) == 1 for v in before.values())
-    assert FullPipeline(output=str(output), max_image_size=480, segmenter="gt").complete()
+    assert FullPipeline(output=str(output), max_image_size=480).complete()
 
-    assert run(FullPipeline(output=str(output), max_image_size=480, segmenter="gt", mask_classes=["sky", "obstacle"]))
+    assert run(FullPipeline(output=str(output), max_image_size=480, mask_classes=["sky", "obstacle"]))
     after = stage_dirs(run_dir)
     for stage in STAGES:
         expected = 2 if stage in ("mask", "mvs", "transfer", "evaluate") else 1
@@ -113,10 +119,11 @@ def test_evaluate_segmentation_entry_scores_a_segmenter(first_run):
     from workflow import EvaluateSegmentation
     output, pipeline = first_run
     dataset = pipeline.stage_task().dataset_root()
-    task = EvaluateSegmentation(dataset=str(dataset), output=str(output), max_image_size=480, segmenter="gt")
+    task = EvaluateSegmentation(dataset=str(dataset), output=str(output), max_image_size=480)
     assert run(task) and task.complete()
     report = read_json(output / dataset.name / "segmentation_report.json")
-    assert report["segmentation"]["accuracy"] == pytest.approx(1.0)
+    full_run = read_json(pipeline.stage_task().run_dir() / "report.json")
+    assert report["segmentation"]["accuracy"] == pytest.approx(full_run["segmentation"]["accuracy"])
     assert set(report["segmentation"]["per_class"]) >= {"building", "window", "door", "sky"}
     for artefact in report["artefacts"].values():
         assert (output / dataset.name / artefact).exists()

@@ -160,3 +160,38 @@ def test_deterministic_per_seed_and_cli(tmp_path):
 def test_rejects_bad_config(tmp_path):
     with pytest.raises(ValueError):
         generate_scene(tmp_path / "x", SceneConfig(n_views=1))
+
+
+def _building_points(seed: int, n: int = 20000) -> np.ndarray:
+    """Points spread by area over the building's own surfaces (building, window, door) of a seed."""
+    from scenes.layout import build_geometry, building_plan
+    g = build_geometry(np.random.default_rng([seed, 2]), building_plan(seed))
+    on_building = np.isin(g["cls"], [CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["door"]])
+    tris, areas = g["tris"][on_building], g["areas"][on_building]
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(tris), n, p=areas / areas.sum())
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    v = g["verts"][tris[pick]]
+    return (1 - r1)[:, None] * v[:, 0] + (r1 * (1 - r2))[:, None] * v[:, 1] + (r1 * r2)[:, None] * v[:, 2]
+
+
+def test_evaluation_seed_shares_no_building_surface_with_training_seeds():
+    """The built-in scene (an evaluation seed) against the training seeds 1-3 and against the one
+    building every seed had before the generator drew it (facade y = 0, x in [-10, 10], walls to
+    y = 10, up to z = 14): the share of its building surface lying on theirs (within 1 cm)."""
+    import open3d as o3d
+    from scenes.layout import is_training_seed
+    assert not is_training_seed(SceneConfig().seed) and all(is_training_seed(s) for s in (1, 2, 3))
+    points = _building_points(SceneConfig().seed)
+    query = o3d.core.Tensor(points.astype(np.float32))
+    for seed in (1, 2, 3):
+        raycaster, classes = raycasting_scene(seed)
+        closest = raycaster.compute_closest_points(query)
+        distance = np.linalg.norm(closest["points"].numpy() - points, axis=1)
+        on_theirs = np.isin(classes[closest["primitive_ids"].numpy()],
+                            [CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["door"]])
+        assert np.mean(on_theirs & (distance < 0.01)) < 0.005, seed  # measured 0.13-0.16 %: where planes cross
+    x, y, z = points.T
+    old_building = (((np.abs(y) < 0.01) & (np.abs(x) <= 10)) | ((np.abs(np.abs(x) - 10) < 0.01) & (y >= 0) & (y <= 10))
+                    | ((np.abs(y - 10) < 0.01) & (np.abs(x) <= 10))) & (z <= 14)
+    assert old_building.mean() < 0.005  # measured 0.11 %
