@@ -150,5 +150,10 @@ class Dataset:
         return cameras
 
     @property
+    def gt_scene_path(self) -> Path:
+        """gt/scene.json: what a synthetic scene knows of itself (seed, box, units, the building)."""
+        return self.gt_dir / "scene.json"
+
+    @property
     def gt_points_path(self) -> Path:
         return self.gt_dir / "points.ply"

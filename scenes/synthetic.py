@@ -33,6 +33,7 @@ import numpy as np
 import open3d as o3d
 
 from data.cameras import Intrinsics
+from data.dataset import Dataset
 from data.classes import CLASS_NAMES, NUM_CLASSES
 from data.io import atomic_path, write_json, write_label_map, write_png
 from data.ply import write_ply
@@ -434,7 +435,7 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
         "camera_height_m": [float(cams["C"][:, 2].min()), float(cams["C"][:, 2].max())],
         "gt_points": int(len(xyz)), "gt_spacing_m": GT_SPACING,
     }
-    write_json(out_dir / "gt" / "scene.json", scene)
+    write_json(Dataset(out_dir).gt_scene_path, scene)
     return scene
 
 

@@ -29,6 +29,7 @@ log = logging.getLogger("semantic_photogrammetry")
 UNHASHED_PARAMS = frozenset({"output_root", "dataset"})
 STAGE_RECORD = "stage.json"
 CLAIM_FILE = "dataset.json"
+FAILURE_FILE = "failure.json"   # beside a dataset's results: the last failure, for the nightly batch
 
 
 def record_failure(run_dir: Path, stage: str, message: str, exception: BaseException) -> None:
@@ -37,7 +38,7 @@ def record_failure(run_dir: Path, stage: str, message: str, exception: BaseExcep
     if isinstance(exception, RunDirTaken):
         return
     try:
-        write_json(Path(run_dir) / "failure.json", {"stage": stage, "error": message})
+        write_json(Path(run_dir) / FAILURE_FILE, {"stage": stage, "error": message})
     except OSError as err:
         log.error("%s: could not record the failure in %s (%s)", stage, run_dir, err.strerror)
 

@@ -69,7 +69,7 @@ def sky_border_distance(labels: np.ndarray, sky_id: int = SKY) -> np.ndarray | N
     return cv2.distanceTransform((~border).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
 
 
-def sky_border_counts(points: np.ndarray, cameras: CameraSet, label_maps, k_px: float = 3.0,
+def sky_border_counts(points: np.ndarray, cameras: CameraSet, label_maps, k_px: float,
                       sky_id: int = SKY, params: TransferParams = TransferParams()) -> dict:
     """Which points lie within k_px of a sky border, and which on sky, in some view that sees them
     (LabelTransfer's z-buffered visibility, `params`).

@@ -21,7 +21,7 @@ from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, inside_b
                             object_size, scores_at_taus)
 from tasks import registry
 from tasks.base import Stage, log, stage_record
-from tasks.evaluate_segmentation import score_against_labels, segmentation_report, write_confusion
+from tasks.evaluate_segmentation import CONFUSION_PNG, score_against_labels, segmentation_report, write_confusion
 from tasks.ingest import IngestedImages
 from tasks.label_transfer import TransferredLabels
 from tasks.mvs import DenseResult
@@ -90,7 +90,7 @@ class GroundTruth:
             warnings.append(f"{dataset.gt_points_path} has labels outside the class table "
                             f"(0..{NUM_CLASSES - 1}); label accuracies are null")
             self.labels = None
-        scene_file = dataset.gt_dir / "scene.json"
+        scene_file = dataset.gt_scene_path
         if scene_file.is_file():
             try:
                 self.scene = read_json(scene_file)
@@ -246,7 +246,7 @@ class Evaluate(Stage):
                      for key, inner in cls.publishes.items()}
         artefacts.update(write_pictures(images, segmentation, sparse.cameras, dense, out_dir))
         if confusion is not None:
-            artefacts["confusion_png"] = out_dir / "pictures" / "confusion.png"
+            artefacts["confusion_png"] = out_dir / "pictures" / CONFUSION_PNG
         report["artefacts"] = {key: os.path.relpath(path, out_dir) for key, path in artefacts.items()}
         report["timings_s"]["evaluate"] = time.perf_counter() - started
         write_json(out_dir / REPORT, report)

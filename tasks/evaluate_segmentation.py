@@ -56,12 +56,15 @@ def segmentation_report(confusion: np.ndarray | None) -> dict:
     return {**segmentation_scores(confusion), "confusion": confusion.tolist()}
 
 
+CONFUSION_TABLE, CONFUSION_PNG = "confusion.parquet", "confusion.png"
+
+
 def write_confusion(confusion: np.ndarray, out_dir: Path, title: str = "") -> None:
     """The confusion matrix as Parquet (one row per true class) and as a picture."""
     columns = {"truth": list(CLASS_NAMES)}
     columns.update({f"pred_{name}": confusion[:, i] for i, name in enumerate(CLASS_NAMES)})
-    write_table(out_dir / "confusion.parquet", columns)
-    save_confusion_png(confusion, out_dir / "confusion.png", title=title)
+    write_table(out_dir / CONFUSION_TABLE, columns)
+    save_confusion_png(confusion, out_dir / CONFUSION_PNG, title=title)
 
 
 def publish_segmentation_report(dataset: Dataset, images: IngestedImages, segment_dir: Path, segmenter: str,
@@ -82,6 +85,6 @@ def publish_segmentation_report(dataset: Dataset, images: IngestedImages, segmen
                              "config_id": index_id, "segment": segment_dir.name,
                              "images": len(images.names), "segmentation": segmentation_report(confusion),
                              "warnings": warnings,
-                             "artefacts": {"confusion_png": f"{scores_dir}/confusion.png",
-                                           "confusion_table": f"{scores_dir}/confusion.parquet",
+                             "artefacts": {"confusion_png": f"{scores_dir}/{CONFUSION_PNG}",
+                                           "confusion_table": f"{scores_dir}/{CONFUSION_TABLE}",
                                            "labels_dir": os.path.relpath(segmentation.labels_dir, destination.parent)}})

@@ -270,7 +270,10 @@ def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, 
 
 
 # ----------------------------------------------------------------------------- pairs
-def select_pairs(names: list[str], mode: str = "exhaustive", window: int = 10,
+SEQUENTIAL_WINDOW = 10  # neighbours per image for sequential pairing
+
+
+def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUENTIAL_WINDOW,
                  exhaustive_max: int = 50) -> list[tuple[str, str]]:
     """Image pairs to match, in the order of `names`.
 
@@ -517,7 +520,7 @@ class ConstrainedMatch(Stage):
                                        example="0.65", description="Lowe ratio test threshold")
     pairing = shared_parameter(luigi.ChoiceParameter, "pairing", choices=["exhaustive", "sequential", "auto"],
                                example="auto", description="image pairs: all, a sliding window, or all up to 50 images")
-    pairing_window = checked(luigi.IntParameter, "pairing_window", 10, at_least(1), "10",
+    pairing_window = checked(luigi.IntParameter, "pairing_window", SEQUENTIAL_WINDOW, at_least(1), "10",
                              description="neighbours per image for sequential pairing")
     ratio_scope = checked(luigi.ChoiceParameter, "ratio_scope", "all", choices=RATIO_SCOPES, example="all",
                                         description="constrained matching's ratio test among all keypoints (the "

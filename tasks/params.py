@@ -29,8 +29,9 @@ class ParameterError(InputError):
 
 def _checked_class(param_cls):
     class Checked(param_cls):
-        def __init__(self, *args, flag: str, check=None, example: str = "", **kwargs):
-            self.flag, self.check, self.example = flag, check, example
+        def __init__(self, *args, name: str, check=None, example: str = "", **kwargs):
+            self.config_name, self.flag = name, name.replace("_", "-")
+            self.check, self.example = check, example
             super().__init__(*args, **kwargs)
 
         def _fail(self, value, why: str):
@@ -64,7 +65,7 @@ def _checked_class(param_cls):
             default. A bad value in luigi.cfg names the file's section, when the task is created."""
             *given, default = super()._value_iterator(task_name, param_name)
             yield from given
-            yield self._pipeline_value(param_name), None
+            yield self._pipeline_value(self.config_name), None
             yield default
 
         def _pipeline_value(self, name: str):
@@ -103,7 +104,7 @@ def checked(param_cls, name: str, default, check=None, example: str = "", **kwar
     cls = _CHECKED.setdefault(param_cls, _checked_class(param_cls))
     if default is not NO_DEFAULT:
         kwargs["default"] = default
-    return cls(flag=name.replace("_", "-"), check=check, example=example, **kwargs)
+    return cls(name=name, check=check, example=example, **kwargs)
 
 
 def shared_parameter(param_cls, name: str, **kwargs) -> luigi.Parameter:

@@ -67,7 +67,7 @@ def test_near_sky_border_counts_a_point_once_over_views():
     counts = sky_border_counts(points, two, [sky_top_half(), no_sky], k_px=3)
     assert counts["near_border_count"] == 8 and counts["per_view"].tolist() == [8, 0]
     with pytest.raises(ValueError, match="label map"):
-        sky_border_counts(points, camera, [np.zeros((10, 10), np.uint8)])
+        sky_border_counts(points, camera, [np.zeros((10, 10), np.uint8)], k_px=3)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,8 @@ from tasks.base import Stage
 from tasks.ingest import Ingest, IngestedImages
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-LAYERS = {"data": 0, "scenes": 1, "scoring": 1, "tasks": 2, "workflow": 3, "training": 3, "bench": 4}
+LAYERS = {"data": 0, "scenes": 1, "scoring": 1, "converters": 1, "tasks": 2, "workflow": 3, "training": 3,
+          "bench": 4}
 # Modules split elsewhere (issue: dense geometry splits tasks/mvs.py by phase).
 LONG_MODULES_PENDING = {"tasks/mvs.py"}
 
@@ -99,3 +100,14 @@ def test_no_module_over_700_lines():
     long = {str(path.relative_to(REPO_ROOT)): n for path in project_modules().values()
             if (n := len(path.read_text().splitlines())) > 700}
     assert set(long) <= LONG_MODULES_PENDING, long
+
+
+def test_every_stage_runs_on_its_own_with_luigi_cfg_defaults(tmp_path):
+    """`luigi --module workflow SfM --dataset X` builds a stage from the dataset alone: every
+    parameter, `output_root` included, has a default from luigi.cfg or the code."""
+    from tasks import registry
+    from workflow import Evaluate
+    for cls in (*registry.PIPELINE_STAGES, Evaluate):
+        task = cls(dataset=str(tmp_path))
+        assert task.output_root == "output", cls.__name__
+        assert task.requires() is not None

@@ -39,6 +39,7 @@ import numpy as np
 from data.classes import CLASS_NAMES, NUM_CLASSES, SCORED_CLASSES, UNLABELED
 from data.io import read_label_map, read_rgb
 from converters import labelmefacade as lmf
+from data.dataset import Dataset
 from scenes.layout import TRAINING_SEEDS, is_training_seed
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -83,7 +84,7 @@ def load_dataset_folder(folder: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     """A contract dataset folder (images/, labels/ with class ids), e.g. a synthetic render; a
     render of an evaluation seed is refused (those scenes score models, they never train them)."""
     folder = Path(folder)
-    scene = folder / "gt" / "scene.json"
+    scene = Dataset(folder).gt_scene_path
     if scene.is_file():
         seed = json.loads(scene.read_text()).get("seed")
         if seed is not None and not is_training_seed(int(seed)):

@@ -15,7 +15,7 @@ from luigi.util import inherits
 
 from data.dataset import Dataset
 from data.io import USER_FACING_ERRORS, InputError, read_json, write_json
-from tasks.base import Stage, claim_run_dir, record_failure, run_dir_owner
+from tasks.base import FAILURE_FILE, Stage, claim_run_dir, record_failure, run_dir_owner
 from tasks.cache import config_digest, files_digest, writing_into
 from tasks.check_inputs import check_dataset
 from tasks.evaluate import Evaluate
@@ -125,7 +125,7 @@ class PublishingEntry(luigi.Task):
         yield stage  # scheduled only now that the inputs passed
         with writing_into(self.index_path().parent):
             self.publish(Path(stage.output().path), self.index_path())
-        failure = self.index_path().with_name("failure.json")
+        failure = self.index_path().with_name(FAILURE_FILE)
         failure.unlink(missing_ok=True)
 
     def publish(self, stage_dir: Path, destination: Path) -> None:

@@ -14,8 +14,9 @@ import pyarrow as pa
 
 from data.dataset import IMAGE_EXTENSIONS, Dataset, find_child
 from data.io import InputError, ReportedFailure, read_json, write_json, write_table
-from tasks.compare import Comparison, publish_comparison
-from tasks.evaluate import Evaluate, publish_report
+from tasks.base import FAILURE_FILE
+from tasks.compare import COMPARISON_INDEX, Comparison, publish_comparison
+from tasks.evaluate import REPORT, Evaluate, publish_report
 from tasks.evaluate_segmentation import publish_segmentation_report
 from tasks.ingest import IngestedImages
 from tasks.params import output_parameter
@@ -34,7 +35,7 @@ class FullPipeline(PublishingEntry):
     """Every stage for one dataset; publishes OUTPUT/<dataset name>/report.json."""
 
     stage_class = Evaluate
-    index_name = "report.json"
+    index_name = REPORT  # the contract publishes Evaluate's report under its own name
 
     def publish(self, stage_dir: Path, destination: Path) -> None:
         publish_report(stage_dir, destination, self.stage_task().dataset_root())
@@ -47,7 +48,7 @@ class CompareSemantics(PublishingEntry):
     OUTPUT/<dataset name>/comparison.json beside report.json."""
 
     stage_class = Comparison
-    index_name = "comparison.json"
+    index_name = COMPARISON_INDEX
 
     def publish(self, stage_dir: Path, destination: Path) -> None:
         publish_comparison(stage_dir, destination)
@@ -115,7 +116,7 @@ class DatasetRun(luigi.Task):
 
 
 def _failure_message(task: FullPipeline) -> str | None:
-    path = task.index_path().with_name("failure.json")
+    path = task.index_path().with_name(FAILURE_FILE)
     return read_json(path)["error"] if path.is_file() else None
 
 
