@@ -1,9 +1,11 @@
 """The built-in scene's layout: the building, the ground, what stands in front, and the camera path.
 
-World frame (metres): z up, ground plane z = 0, the front facade in the plane y = 0 spanning
-x in [-10, 10], the building extending to y = +10; cameras stand in front (y < 0) looking +y.
-`build_geometry(rng)` returns a triangle soup with a class, a material and a ground-truth sampling
-flag per triangle; `camera_path(config, rng)` the views. `scenes.synthetic` shades and renders them.
+World frame (metres): z up, ground plane z = 0. A seed's `BuildingPlan` places the facade in its
+local frame at y = y0 spanning x0 +- half_width, the building extending to y0 + depth, cameras in
+front (y < y0) looking +y; an evaluation seed's building, street furniture and cameras are then
+turned by yaw_deg about (x0, y0). `build_geometry(rng, plan)` returns a triangle soup with a class,
+a material and a ground-truth sampling flag per triangle; `camera_path(config, plan, rng)` the
+views. `scenes.synthetic` shades and renders them.
 """
 from __future__ import annotations
 
@@ -61,6 +63,7 @@ class BuildingPlan:
     string_courses: bool
     plaster_rgb: tuple[float, float, float]
     forecourt: str             # "paving", "gravel" or "lawn"
+    yaw_deg: float             # the building and its street furniture turned about (x0, y0); 0 for training seeds
 
     @property
     def wall_top(self) -> float:
@@ -77,11 +80,23 @@ class BuildingPlan:
     def bay_centre(self, k: int) -> float:
         return self.x0 - self.half_width + (k + 0.5) * self.bay_width
 
+    def to_world(self, points: np.ndarray) -> np.ndarray:
+        """Local-frame points (facade at y = y0) turned by yaw_deg about (x0, y0)."""
+        c, s = np.cos(np.radians(self.yaw_deg)), np.sin(np.radians(self.yaw_deg))
+        points = np.array(points, dtype=np.float64, copy=True)
+        dx, dy = points[..., 0] - self.x0, points[..., 1] - self.y0
+        points[..., 0], points[..., 1] = self.x0 + c * dx - s * dy, self.y0 + s * dx + c * dy
+        return points
+
     @property
     def bbox(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        """Region of interest: the building, the ground and what stands in front of it."""
-        return ((self.x0 - self.half_width - 5.0, -9.0, -0.1),
-                (self.x0 + self.half_width + 5.0, self.y0 + self.depth + 1.0, self.ridge_z + 0.3))
+        """Region of interest (world frame, axis-aligned): the building, the ground and what
+        stands in front of it."""
+        lo = (self.x0 - self.half_width - 5.0, -9.0, -0.1)
+        hi = (self.x0 + self.half_width + 5.0, self.y0 + self.depth + 1.0, self.ridge_z + 0.3)
+        corners = self.to_world(np.array([(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                          for z in (lo[2], hi[2])]))
+        return tuple(map(float, corners.min(0))), tuple(map(float, corners.max(0)))
 
 
 PLASTERS = ((0.86, 0.76, 0.62), (0.80, 0.80, 0.78), (0.85, 0.68, 0.55), (0.72, 0.74, 0.66), (0.90, 0.84, 0.70))
@@ -89,11 +104,13 @@ FORECOURTS = ("paving", "gravel", "lawn")
 
 
 def building_plan(seed: int) -> BuildingPlan:
-    """The building of a seed: every dimension drawn, so no two seeds share a surface (the facade
-    planes lie at least 0.3 m in front of or behind y = 0, at a seeded y0)."""
+    """The building of a seed, every dimension drawn. An evaluation seed's building is also turned
+    by 4-10 degrees, so none of its walls is parallel to, let alone on, a training seed's."""
     rng = np.random.default_rng([seed, 5])
     half_width = float(rng.uniform(7.0, 12.0))
     storey_height = float(rng.uniform(3.1, 3.8))
+    sill_height = float(rng.uniform(0.8, 1.1))
+    yaw = float(rng.choice([-1, 1]) * rng.uniform(4.0, 10.0))  # drawn for every seed: same stream
     bays = int(np.clip(round(2 * half_width / rng.uniform(3.2, 4.4)), 3, 7))
     bay_width = 2 * half_width / bays
     door_bay = int(rng.integers(bays))
@@ -103,8 +120,8 @@ def building_plan(seed: int) -> BuildingPlan:
         half_width=half_width, depth=float(rng.uniform(8.0, 12.0)),
         storeys=int(rng.integers(2, 5)), storey_height=storey_height, bays=bays,
         window_width=float(bay_width * rng.uniform(0.32, 0.5)),
-        window_height=float(storey_height * rng.uniform(0.42, 0.58)),
-        sill_height=float(rng.uniform(0.8, 1.1)), window_recess=float(rng.uniform(0.15, 0.4)),
+        window_height=float(min(storey_height * rng.uniform(0.42, 0.58), storey_height - sill_height - 0.3)),
+        sill_height=sill_height, window_recess=float(rng.uniform(0.15, 0.4)),
         door_bay=door_bay, door_width=float(min(bay_width * 0.55, rng.uniform(1.2, 2.0))),
         door_height=float(min(storey_height - 0.45, rng.uniform(2.3, 3.0))),
         door_recess=float(rng.uniform(0.2, 0.45)),
@@ -112,7 +129,8 @@ def building_plan(seed: int) -> BuildingPlan:
         roof="gable" if rng.random() < 0.7 else "flat", roof_rise=float(rng.uniform(1.8, 4.0)),
         pilasters=bool(rng.random() < 0.6), string_courses=bool(rng.random() < 0.7),
         plaster_rgb=PLASTERS[int(rng.integers(len(PLASTERS)))],
-        forecourt=FORECOURTS[int(rng.integers(len(FORECOURTS)))])
+        forecourt=FORECOURTS[int(rng.integers(len(FORECOURTS)))],
+        yaw_deg=0.0 if is_training_seed(seed) else yaw)
 
 
 @dataclass(frozen=True)
@@ -129,7 +147,8 @@ class SceneConfig:
 class _Builder:
     """Triangle soup with per-triangle class, material and 'sample for ground truth' flag."""
 
-    def __init__(self):
+    def __init__(self, to_world=None):
+        self.to_world = to_world  # applied to every mesh added while set (not to the ground)
         self.verts: list[np.ndarray] = []
         self.tris: list[np.ndarray] = []
         self.cls: list[np.ndarray] = []
@@ -139,6 +158,8 @@ class _Builder:
 
     def mesh(self, verts, tris, cls: int, mat: int, sample: bool = True):
         verts = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
+        if self.to_world is not None:
+            verts = self.to_world(verts)
         tris = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
         self.verts.append(verts)
         self.tris.append(tris + self.n)
@@ -268,7 +289,8 @@ def _front_openings(plan: BuildingPlan) -> list:
 
 
 def build_geometry(rng, plan: BuildingPlan) -> dict:
-    b = _Builder()
+    """Everything but the ground is built in the plan's local frame and turned into the world."""
+    b = _Builder(plan.to_world)
     H, x0, y0, w = plan.wall_top, plan.x0, plan.y0, plan.half_width
     xl, xr, y1 = x0 - w, x0 + w, y0 + plan.depth
     # Front facade: bays of windows on every storey, a main door (and maybe a side door).
@@ -313,6 +335,7 @@ def build_geometry(rng, plan: BuildingPlan) -> dict:
                        ((xl, y0), (xl + 0.25, y1)), ((xr - 0.25, y0), (xr, y1))):
             b.box((lo[0], lo[1], H), (hi[0], hi[1], plan.ridge_z), BUILDING, STONE)
     # Ground: the region of interest as one piece (sampled for ground truth), the rest to 1 km.
+    b.to_world = None
     (gx0, gy0, _), (gx1, gy1, _) = plan.bbox
     far = 1000.0
     b.quad((gx0, gy0, 0), (gx1, gy0, 0), (gx1, gy1, 0), (gx0, gy1, 0), GROUND, GROUNDMAT)
@@ -321,8 +344,10 @@ def build_geometry(rng, plan: BuildingPlan) -> dict:
         b.quad((lo[0], lo[1], 0), (hi[0], lo[1], 0), (hi[0], hi[1], 0), (lo[0], hi[1], 0),
                GROUND, GROUNDMAT, sample=False)
     b.box((-60.0, -7.15, 0.0), (60.0, -7.0, 0.12), GROUND, KERB)
-    # Obstacles: a car, two lamp posts, a sign, bollards beside the main door.
-    cx, cy = x0 + rng.uniform(-0.6, 0.6) * w, -4.3 + rng.uniform(-0.3, 0.3)
+    # Street furniture in bands before the facade (bushes, bollards, sign, posts, car, trees), so
+    # that no two pieces intersect; turned with the building.
+    b.to_world = plan.to_world
+    cx, cy = x0 + rng.uniform(-0.6, 0.6) * w, y0 - 4.0 + rng.uniform(-0.2, 0.2)
     b.box((cx - 2.1, cy - 0.9, 0.32), (cx + 2.1, cy + 0.9, 1.05), OBSTACLE, CAR_PAINT)
     b.box((cx - 1.2, cy - 0.8, 1.05), (cx + 0.9, cy + 0.8, 1.5), OBSTACLE, CAR_GLASS)
     b.box((cx - 1.15, cy - 0.75, 1.5), (cx + 0.85, cy + 0.75, 1.55), OBSTACLE, CAR_PAINT)
@@ -333,17 +358,17 @@ def build_geometry(rng, plan: BuildingPlan) -> dict:
         for dy in (-0.8, 0.8):
             b.mesh(wv + (cx + dx, cy + dy, 0.33), wt, OBSTACLE, TYRE)
     for px in (x0 + rng.uniform(0.15, 0.45) * w, x0 - rng.uniform(0.6, 0.9) * w):
-        b.box((px - 0.07, -2.67, 0.0), (px + 0.07, -2.53, 4.5), OBSTACLE, METAL)
-        b.box((px - 0.12, -2.9, 4.5), (px + 0.12, -2.3, 4.65), OBSTACLE, METAL)
+        b.box((px - 0.07, y0 - 2.67, 0.0), (px + 0.07, y0 - 2.53, 4.5), OBSTACLE, METAL)
+        b.box((px - 0.12, y0 - 2.9, 4.5), (px + 0.12, y0 - 2.3, 4.65), OBSTACLE, METAL)
     sx = x0 + rng.uniform(-0.5, 0.5) * w
-    b.box((sx - 0.04, -2.04, 0.0), (sx + 0.04, -1.96, 2.6), OBSTACLE, METAL)
-    b.box((sx - 0.4, -2.1, 1.9), (sx + 0.4, -2.04, 2.5), OBSTACLE, SIGN)
+    b.box((sx - 0.04, y0 - 2.04, 0.0), (sx + 0.04, y0 - 1.96, 2.6), OBSTACLE, METAL)
+    b.box((sx - 0.4, y0 - 2.1, 1.9), (sx + 0.4, y0 - 2.04, 2.5), OBSTACLE, SIGN)
     door_x = plan.bay_centre(plan.door_bay)
     for bx in (door_x - plan.door_width / 2 - 0.7, door_x + plan.door_width / 2 + 0.7):
-        b.box((bx - 0.1, min(y0, 0.0) - 1.9, 0.0), (bx + 0.1, min(y0, 0.0) - 1.7, 0.9), OBSTACLE, METAL)
-    # Vegetation: two trees and bushes in front of some ground-floor windows.
-    for tx, ty, r, zc in ((x0 + rng.uniform(0.5, 0.8) * w, -6.0, 2.2, 4.6),
-                          (xl - rng.uniform(1.6, 2.6), min(y0, 0.0) - 3.2, 2.0, 4.8)):
+        b.box((bx - 0.1, y0 - 1.9, 0.0), (bx + 0.1, y0 - 1.7, 0.9), OBSTACLE, METAL)
+    # Vegetation: a tree beside each end of the facade, bushes before some ground-floor windows.
+    for tx, r, zc in ((xr + rng.uniform(1.2, 2.6), 2.2, 4.6), (xl - rng.uniform(1.2, 2.6), 2.0, 4.8)):
+        ty = y0 - rng.uniform(2.6, 3.6)
         b.box((tx - 0.17, ty - 0.17, 0.0), (tx + 0.17, ty + 0.17, zc - 0.6 * r), VEGETATION, BARK)
         _blob(rng, (tx, ty, zc), (r, r, 0.85 * r), 14, VEGETATION, FOLIAGE, b)
     windows = [plan.bay_centre(k) for k in range(plan.bays) if k not in (plan.door_bay, plan.side_door_bay)]
@@ -401,13 +426,18 @@ def camera_path(config: SceneConfig, plan: BuildingPlan, rng) -> dict:
         heading = np.arctan2(target[0] - C[0], target[1] - C[1])
         # Pitch: the ridge (top of the building) a few degrees below the image's top edge,
         # but keep the foot of the facade in view where the field of view allows.
-        ridge = np.array([target[0], plan.y0 + plan.depth / 2, plan.ridge_z])
-        ridge_elev = np.arctan2(ridge[2] - C[2], np.linalg.norm(ridge[:2] - C[:2]))
+        tops = (np.array([target[0], plan.y0 + plan.depth / 2, plan.ridge_z]),   # ridge or parapet
+                np.array([target[0], plan.y0 - 0.45, plan.wall_top + 0.35]))    # front cornice
+        ridge_elev = max(np.arctan2(top[2] - C[2], np.linalg.norm(top[:2] - C[:2])) for top in tops)
         base_elev = np.arctan2(-C[2], np.linalg.norm(target - C[:2]))
         pitch = ridge_elev + np.radians(rng.uniform(4.0, 7.0)) - half_vfov
         low = base_elev - np.radians(1.5) + half_vfov        # pitch that keeps the facade foot
         pitch = min(pitch, max(low, ridge_elev + np.radians(2.0) - half_vfov))
         R = _look_rotation(heading, pitch, np.radians(rng.uniform(-1.0, 1.0)))
+        # into the world, turned with the building: x_cam = R (X_local - C) = R Rz^T (X_world - C_world)
+        c, s_ = np.cos(np.radians(plan.yaw_deg)), np.sin(np.radians(plan.yaw_deg))
+        R = R @ np.array([[c, s_, 0.0], [-s_, c, 0.0], [0.0, 0.0, 1.0]])
+        C = plan.to_world(C)
         Rs.append(R)
         ts.append(-R @ C)
         Cs.append(C)
@@ -440,8 +470,3 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-# --------------------------------------------------------------------------------------------
-# Textures and shading
-# --------------------------------------------------------------------------------------------

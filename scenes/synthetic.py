@@ -419,14 +419,16 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
                                          np.random.default_rng([config.seed, 7]))
     write_ply(out_dir / "gt" / "points.ply", xyz, rgb, labels=labels, views=views.astype(np.uint16))
     bmin, bmax = (np.array(corner) for corner in plan.bbox)
-    dist = np.linalg.norm(cams["C"][:, :2], axis=1)
+    dist = np.linalg.norm(cams["C"][:, :2] - [plan.x0, plan.y0], axis=1)  # from the facade's centre
     scene = {
         "seed": config.seed, "n_views": config.n_views, "width": config.width, "height": config.height,
         "bbox_min": bmin.tolist(), "bbox_max": bmax.tolist(),
         "classes": {CLASS_NAMES[c]: round(float(counts[c] / counts.sum()), 6) for c in range(NUM_CLASSES)},
         "units": "metre", "up": [0.0, 0.0, 1.0], "ground_z": 0.0,
         "facade": {"plane_y": plan.y0, "x_range": [plan.x0 - plan.half_width, plan.x0 + plan.half_width],
-                   "wall_top_z": plan.wall_top, "ridge_z": plan.ridge_z, "depth": plan.depth},
+                   "wall_top_z": plan.wall_top, "ridge_z": plan.ridge_z, "depth": plan.depth,
+                   "frame": "local: world = turned by yaw_deg about (x0, y0)", "yaw_deg": plan.yaw_deg,
+                   "pivot": [plan.x0, plan.y0]},
         "plan": {**dataclasses.asdict(plan), "plaster_rgb": list(plan.plaster_rgb)},
         "sky": "rays that miss all geometry (at infinity), label sky",
         "sun_direction": SUN.tolist(),

@@ -87,9 +87,9 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
         assert (run_dir / index["artefacts"][key]).is_file(), key
     runs = {r["semantic"]: r for r in index["runs"]}
     assert set(runs) == {False, True}
-    # measured: 5,371 against 3,565 near a sky border, 387 against 32 of them off the true surface
-    assert runs[False]["near_sky_border_points"] > 1.3 * runs[True]["near_sky_border_points"]
-    assert runs[False]["near_sky_border_off_surface"] > 5 * runs[True]["near_sky_border_off_surface"]
+    # measured: 4,281 against 1,975 near a sky border, 906 against 200 of them off the true surface
+    assert runs[False]["near_sky_border_points"] > 1.5 * runs[True]["near_sky_border_points"]
+    assert runs[False]["near_sky_border_off_surface"] > 3 * runs[True]["near_sky_border_off_surface"]
     assert runs[False]["removed_by_mask"] == 0 < runs[True]["removed_by_mask"]
     assert runs[True]["registered"] == runs[True]["images"] == 6
     pairs = read_table(run_dir / index["artefacts"]["pairs_table"])

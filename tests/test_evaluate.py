@@ -64,10 +64,16 @@ def test_strict_tau_sees_noise_and_flattened_recesses(small_scene):
     assert f_exact == pytest.approx([1.0] * 3)
     noisy = truth + np.random.default_rng(0).normal(0, 0.10, truth.shape)
     f_noisy = [s["fscore"] for s in scores_at_taus(noisy, truth, taus)]
-    assert f_noisy[-1] > 0.9 and f_noisy[0] < 0.6, f_noisy  # measured: 0.497, 0.872, 0.994
-    flat = truth.copy()
-    recessed = np.isin(labels, [CLASS_ID["window"], CLASS_ID["door"]]) & (flat[:, 1] > facade["plane_y"])
+    assert f_noisy[-1] > 0.9 and f_noisy[0] < 0.5, f_noisy  # measured: 0.371, 0.806, 0.981
+    # into the facade's own frame (the building is turned by yaw_deg about the pivot), flatten, back
+    yaw, (px, py) = np.radians(facade["yaw_deg"]), facade["pivot"]
+    turn = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    local = truth.copy()
+    local[:, :2] = (truth[:, :2] - [px, py]) @ turn + [px, py]
+    recessed = np.isin(labels, [CLASS_ID["window"], CLASS_ID["door"]]) & (local[:, 1] > facade["plane_y"])
     assert recessed.sum() > 100
-    flat[recessed, 1] = facade["plane_y"]
+    local[recessed, 1] = facade["plane_y"]
+    flat = local.copy()
+    flat[:, :2] = (local[:, :2] - [px, py]) @ turn.T + [px, py]
     f_flat = [s["fscore"] for s in scores_at_taus(flat, truth, taus)]
-    assert f_flat[0] < 0.96 and f_flat[-1] - f_flat[0] > 0.02, f_flat  # measured: 0.953 and 0.982
+    assert f_flat[0] < 0.965 and f_flat[-1] - f_flat[0] > 0.015, f_flat  # measured: 0.951 and 0.976

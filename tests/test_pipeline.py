@@ -50,19 +50,19 @@ def test_end_to_end_report(first_run):
         assert (run_dir / path).exists(), f"artefact {key} missing: {path}"
     # Thresholds: the figures measured on this scene (8 views, 480x360, seed 0) less a stated margin.
     assert report["sfm"]["registered"] == report["sfm"]["images"] == 8
-    assert report["sfm"]["rotation_error_deg_median"] < 0.15                      # measured 0.050
-    assert report["sfm"]["position_error_median"] < 0.001 * report["scene_size"]  # measured 0.00018 x
-    assert 0.85 < report["segmentation"]["accuracy"] < 0.99                       # measured 0.901
-    assert report["matching"]["good_matches_constrained"] > 9000                  # measured 13,180
-    assert report["matching"]["inlier_ratio_constrained"] > 0.98                  # measured 0.9965
-    assert report["mvs"]["dense_points"] > 120_000                                # measured 177,501
-    assert 3 < report["mvs"]["removed_by_mask_pct"] < 10                          # measured 5.9: the sky
-    assert report["mvs"]["fscore"] > 0.65                                         # measured 0.708 at 1 %
+    assert report["sfm"]["rotation_error_deg_median"] < 0.6                       # measured 0.374
+    assert report["sfm"]["position_error_median"] < 0.0015 * report["scene_size"]  # measured 0.00046 x
+    assert 0.88 < report["segmentation"]["accuracy"] < 0.99                       # measured 0.934
+    assert report["matching"]["good_matches_constrained"] > 9000                  # measured 12,314
+    assert report["matching"]["inlier_ratio_constrained"] > 0.98                  # measured 0.995
+    assert report["mvs"]["dense_points"] > 140_000                                # measured 191,019
+    assert 4 < report["mvs"]["removed_by_mask_pct"] < 12                          # measured 8.0: the sky
+    assert report["mvs"]["fscore"] > 0.62                                         # measured 0.690 at 1 %
     at_tau = {score["basis"]: score["fscore"] for score in report["mvs"]["at_tau"]}
-    assert at_tau["0.25 % of the object's size"] > 0.45                         # measured 0.531
-    assert at_tau["0.25 % of the object's size"] < at_tau["1 % of the object's size"] - 0.1
+    assert at_tau["0.25 % of the object's size"] > 0.2                          # measured 0.294
+    assert at_tau["0.25 % of the object's size"] < at_tau["1 % of the object's size"] - 0.2
     dense = report["label_transfer"]["dense"]
-    assert dense["accuracy"] > 0.91 and dense["ambiguous_pct"] < 0.1             # measured 0.937, 0.002
+    assert dense["accuracy"] > 0.93 and dense["ambiguous_pct"] < 0.1             # measured 0.961, 0.001
     cloud = read_ply(run_dir / report["artefacts"]["dense_labeled_ply"])
     assert {"x", "y", "z", "red", "green", "blue", "label", "votes"} <= set(cloud)
     assert cloud["label"].dtype == np.uint8 and cloud["votes"].dtype == np.uint16

@@ -162,36 +162,78 @@ def test_rejects_bad_config(tmp_path):
         generate_scene(tmp_path / "x", SceneConfig(n_views=1))
 
 
-def _building_points(seed: int, n: int = 20000) -> np.ndarray:
-    """Points spread by area over the building's own surfaces (building, window, door) of a seed."""
+def _building_points(seed: int, n: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Points spread by area over the building's own surfaces (building, window, door) of a
+    seed, with their surface normals."""
     from scenes.layout import build_geometry, building_plan
     g = build_geometry(np.random.default_rng([seed, 2]), building_plan(seed))
     on_building = np.isin(g["cls"], [CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["door"]])
-    tris, areas = g["tris"][on_building], g["areas"][on_building]
+    tris, areas, normals = g["tris"][on_building], g["areas"][on_building], g["normals"][on_building]
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(tris), n, p=areas / areas.sum())
     r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
     v = g["verts"][tris[pick]]
-    return (1 - r1)[:, None] * v[:, 0] + (r1 * (1 - r2))[:, None] * v[:, 1] + (r1 * r2)[:, None] * v[:, 2]
+    points = (1 - r1)[:, None] * v[:, 0] + (r1 * (1 - r2))[:, None] * v[:, 1] + (r1 * r2)[:, None] * v[:, 2]
+    return points, normals[pick]
 
 
 def test_evaluation_seed_shares_no_building_surface_with_training_seeds():
-    """The built-in scene (an evaluation seed) against the training seeds 1-3 and against the one
+    """The built-in scene (an evaluation seed) against training seeds 1-30 and against the one
     building every seed had before the generator drew it (facade y = 0, x in [-10, 10], walls to
-    y = 10, up to z = 14): the share of its building surface lying on theirs (within 1 cm)."""
+    y = 10, up to z = 14): the share of its building surface lying on theirs (within 1 cm). Its
+    walls are turned 4-10 degrees against every training seed's, so walls only cross: a point
+    counts as shared where it lies within 1 cm of their building and faces the same way (1 degree)."""
     import open3d as o3d
-    from scenes.layout import is_training_seed
-    assert not is_training_seed(SceneConfig().seed) and all(is_training_seed(s) for s in (1, 2, 3))
-    points = _building_points(SceneConfig().seed)
+    from scenes.layout import building_plan, is_training_seed
+    seed = SceneConfig().seed
+    assert not is_training_seed(seed) and all(is_training_seed(s) for s in (1, 2, 3, 999))
+    assert abs(building_plan(seed).yaw_deg) >= 4 and all(building_plan(s).yaw_deg == 0 for s in range(1, 31))
+    points, normals = _building_points(seed)
     query = o3d.core.Tensor(points.astype(np.float32))
-    for seed in (1, 2, 3):
-        raycaster, classes = raycasting_scene(seed)
+    worst = 0.0
+    for training_seed in range(1, 31):
+        raycaster, classes = raycasting_scene(training_seed)
         closest = raycaster.compute_closest_points(query)
         distance = np.linalg.norm(closest["points"].numpy() - points, axis=1)
+        parallel = np.abs(np.sum(closest["primitive_normals"].numpy() * normals, axis=1)) > np.cos(np.radians(1))
         on_theirs = np.isin(classes[closest["primitive_ids"].numpy()],
                             [CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["door"]])
-        assert np.mean(on_theirs & (distance < 0.01)) < 0.005, seed  # measured 0.13-0.16 %: where planes cross
+        worst = max(worst, np.mean(on_theirs & parallel & (distance < 0.01)))
+    assert worst < 0.003, worst  # measured: at most 0.075 % (seed 25: plinth and step tops)
     x, y, z = points.T
-    old_building = (((np.abs(y) < 0.01) & (np.abs(x) <= 10)) | ((np.abs(np.abs(x) - 10) < 0.01) & (y >= 0) & (y <= 10))
-                    | ((np.abs(y - 10) < 0.01) & (np.abs(x) <= 10))) & (z <= 14)
-    assert old_building.mean() < 0.005  # measured 0.11 %
+    facing_y, facing_x = np.abs(normals[:, 1]) > np.cos(np.radians(1)), np.abs(normals[:, 0]) > np.cos(np.radians(1))
+    old_building = ((((np.abs(y) < 0.01) | (np.abs(y - 10) < 0.01)) & (np.abs(x) <= 10) & facing_y)
+                    | ((np.abs(np.abs(x) - 10) < 0.01) & (y >= 0) & (y <= 10) & facing_x)) & (z <= 14)
+    assert old_building.mean() < 0.003, old_building.mean()  # measured: 0
+
+
+def _view_labels(seed: int, width: int = 128, height: int = 96, views: int = 12) -> list[np.ndarray]:
+    """Class ids seen through each view of a seed's camera path, one ray per pixel (no shading)."""
+    import open3d as o3d
+    from scenes.layout import building_plan, camera_path
+    raycaster, classes = raycasting_scene(seed)
+    cams = camera_path(SceneConfig(seed, views, width, height), building_plan(seed),
+                       np.random.default_rng([seed, 3]))
+    K = cams["K"]
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
+    out = []
+    for R, C in zip(cams["R"], cams["C"]):
+        d = rays_cam @ R  # camera to world: R^T d
+        hit = raycaster.cast_rays(o3d.core.Tensor(np.hstack([np.broadcast_to(C, d.shape), d]).astype(np.float32)))
+        t, prim = hit["t_hit"].numpy(), hit["primitive_ids"].numpy()
+        labels = np.full(len(t), CLASS_ID["sky"], np.uint8)
+        labels[np.isfinite(t)] = classes[prim[np.isfinite(t)]]
+        out.append(labels.reshape(height, width))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 5, 7, 11, 17, 290, 1000, 1001, 1004, 1045, 1088])
+def test_every_view_of_a_seed_shows_its_building(seed):
+    """The camera path frames the building: a good share of every view, its top inside the
+    image, no tree or bush in the way (seeds the review found blocked or cut included)."""
+    on_building = [CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["door"]]
+    for i, labels in enumerate(_view_labels(seed)):
+        assert np.isin(labels, on_building).mean() > 0.2, (seed, i)
+        assert (labels == CLASS_ID["vegetation"]).mean() < 0.3, (seed, i)
+        assert np.isin(labels[0], on_building).mean() < 0.5, (seed, i, "the top is cut off")
