@@ -14,7 +14,7 @@ normalised as (rgb / 255 - mean) / std (MEAN, STD below); its output is NCHW log
 classes (data.classes; class 0 "unlabeled" is never a training target), at the input's size.
 
 Data: LabelMeFacade (`../shared/segmentation/labelmefacade`, colour codes mapped by
-converters.labelmefacade) and renders of the built-in synthetic scene with seeds other than 0
+converters.labelmefacade) and renders of the built-in synthetic scene with training seeds (1-999; `scenes.layout.TRAINING_SEEDS`)
 (`--synthetic DIR ...`, dataset folders written by `python -m scenes.synthetic`).
 Split (pinned in models/facade-deeplab.splits.json, `converters.labelmefacade.pinned_splits`):
 validation (checkpoint choice, class offsets) = 20 images of train.txt; recipe_validation (choosing
@@ -476,7 +476,7 @@ def main(argv=None) -> int:
     t = sub.add_parser("train", help="train (or --resume) a model; checkpoints last.pt and best.pt in --out")
     t.add_argument("--data", type=Path, default=DEFAULT_LMF, help="LabelMeFacade folder (default ../shared/...)")
     t.add_argument("--synthetic", type=Path, nargs="*", default=[],
-                   help="synthetic dataset folders (python -m scenes.synthetic DIR --seed N, N != 0)")
+                   help="synthetic dataset folders (python -m scenes.synthetic DIR --seed N, N in 1-999)")
     t.add_argument("--out", type=Path, required=True, help="run folder (train.log, split.json, *.pt)")
     t.add_argument("--minutes", type=float, default=40.0, help="training-time budget (LR schedule ends there)")
     t.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: time only)")
