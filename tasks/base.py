@@ -96,6 +96,9 @@ class Stage(luigi.Task):
     stage: str = ""
     # report key -> path inside the stage's folder, for report.json's artefacts
     publishes: dict[str, str] = {}
+    # parameters the stages it requires also take, that this stage reads itself all the same
+    # (tests/test_cache.py finds every `self.<parameter>` a stage reads in its source)
+    reads_upstream_params: tuple[str, ...] = ()
 
     dataset = shared_parameter(luigi.Parameter, "dataset",
                                description="dataset folder; empty: the built-in synthetic scene")
@@ -130,10 +133,16 @@ class Stage(luigi.Task):
         """The settings dataclass this stage computes with, or None; hashed in full into the id."""
         return None
 
+    def hashed_param_names(self) -> set[str]:
+        """Its own parameters (those no required stage takes: the others reach its id through
+        that stage's id, as gokart does), and the upstream ones it reads itself."""
+        upstream = {name for task in luigi.task.flatten(self.requires()) for name, _ in task.get_params()}
+        own = {name for name, _ in self.get_params() if name not in upstream}
+        return (own | set(self.reads_upstream_params)) - UNHASHED_PARAMS
+
     def config_params(self) -> dict:
-        params = self.to_str_params(only_significant=True)
-        for name in UNHASHED_PARAMS:
-            params.pop(name, None)
+        hashed = self.hashed_param_names()
+        params = {k: v for k, v in self.to_str_params(only_significant=True).items() if k in hashed}
         params["requires"] = sorted(Path(t.path).name for t in luigi.task.flatten(self.input()))
         inputs = [path for path in self.dataset_inputs() if path.exists()]
         if inputs:

@@ -303,7 +303,6 @@ def markdown(dataset: str, runs: list[dict], matching: dict, k_px: float) -> str
 
 
 # ----------------------------------------------------------------------------- the Luigi tasks
-RUN_INDEPENDENT = ("semantic", "feature_type")   # Comparison sets both itself
 COMPARISON_INDEX = "comparison.json"
 
 
@@ -331,12 +330,6 @@ class Comparison(Stage):
 
     def dataset_inputs(self) -> list[Path]:
         return [self.dataset_reader().gt_dir]
-
-    def config_params(self) -> dict:
-        params = super().config_params()
-        for name in RUN_INDEPENDENT:
-            params.pop(name, None)
-        return params
 
     def build(self, out_dir: Path) -> dict:
         runs = {(ft, sem): run_dirs(self.evaluate_task(ft, sem)) for ft in self.feature_types for sem in (False, True)}

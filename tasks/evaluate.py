@@ -199,6 +199,7 @@ def write_pictures(images: IngestedImages, segmentation: SegmentedImages, camera
 class Evaluate(Stage):
     """report.json: every stage's figures, against ground truth wherever the dataset has it."""
     stage = "evaluate"
+    reads_upstream_params = ("segmenter", "semantic")  # named in the report
 
     def requires(self):
         return {cls.stage: self.clone(cls) for cls in registry.PIPELINE_STAGES}

@@ -72,6 +72,11 @@ class Mask(Stage):
     def requires(self):
         return {"segment": self.clone(Segment)}
 
+    def hashed_param_names(self) -> set[str]:
+        """The baseline (--semantic false) masks nothing, whatever the mask classes say."""
+        names = super().hashed_param_names()
+        return names if self.semantic else names - {"mask_classes", "mask_dilation"}
+
     def build(self, out_dir: Path) -> dict:
         masked_ids = class_ids(self.mask_classes) if self.semantic else []
         segmentation = SegmentedImages(self.input_dir("segment"))

@@ -1007,6 +1007,7 @@ class MVS(Stage):
     """A dense point cloud on the CPU: masked, label-checked, fused."""
     stage = "mvs"
     publishes = {"dense_ply": DENSE_PLY}
+    reads_upstream_params = ("semantic",)
     mvs_neighbours = checked(luigi.IntParameter, "mvs_neighbours", MVSParams.n_neighbours, at_least(1), "2",
                              description="neighbour views per depth map")
     mvs_image_size = checked(luigi.IntParameter, "mvs_image_size", MVSParams.max_image_size, at_least(0), "1024",

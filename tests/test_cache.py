@@ -176,3 +176,28 @@ def test_incomplete_stage_folder_is_not_done_and_is_replaced(tmp_path):
     with build_folder(target, is_stage_folder) as tmp:
         (tmp / "stage.json").write_text("{}")
     assert is_stage_folder(target) and not (target / "labels").exists()
+
+
+def test_every_parameter_a_stage_reads_reaches_its_id(tmp_path):
+    """A stage hashes its own parameters and the upstream ones it declares it reads; any other
+    `self.<parameter>` in its source would be a read that its id does not see."""
+    import inspect
+    import re
+
+    from tasks import registry
+    from workflow import Comparison, Evaluate
+    for cls in (*registry.PIPELINE_STAGES, Evaluate, Comparison):
+        task = cls(dataset=str(tmp_path), output_root=str(tmp_path / "out"))
+        reads = set(re.findall(r"self\.([a-z_]+)\b", inspect.getsource(cls))) & set(task.get_param_names())
+        missing = reads - task.hashed_param_names() - {"dataset", "output_root"}
+        assert not missing, f"{cls.__name__} reads {sorted(missing)} without hashing them"
+
+
+def test_baseline_ignores_mask_classes(tmp_path):
+    from tasks.mvs import MVS
+    dataset = _dataset(tmp_path / "ds")
+    ids = {MVS(dataset=str(dataset), output_root=str(tmp_path / "out"), semantic=False, mask_classes=classes).config_id()
+           for classes in (["sky"], ["sky", "obstacle"])}
+    assert len(ids) == 1, "--semantic false masks nothing: the mask classes change no result"
+    assert len({MVS(dataset=str(dataset), output_root=str(tmp_path / "out"), mask_classes=classes).config_id()
+                for classes in (["sky"], ["sky", "obstacle"])}) == 2
