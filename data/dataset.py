@@ -91,6 +91,14 @@ class Dataset:
             stems[path.stem] = path
         return paths
 
+    def photo_inputs(self) -> list[Path]:
+        """What a cache id covers of images/: its photos (not other files there), or the folder
+        itself when it cannot be listed as photos (the front door says why)."""
+        try:
+            return self.image_paths
+        except InputError:
+            return [self.images_dir]
+
     @property
     def image_names(self) -> list[str]:
         return [p.stem for p in self.image_paths]

@@ -32,15 +32,18 @@ CLAIM_FILE = "dataset.json"
 FAILURE_FILE = "failure.json"   # beside a dataset's results: the last failure, for the nightly batch
 
 
-def record_failure(run_dir: Path, stage: str, message: str, exception: BaseException) -> None:
-    """failure.json beside the dataset's results, which the nightly batch reports; not in a
-    folder that belongs to another dataset, and never a second error when the disk is full."""
-    if isinstance(exception, RunDirTaken):
-        return
-    try:
-        write_json(Path(run_dir) / FAILURE_FILE, {"stage": stage, "error": message})
-    except OSError as err:
-        log.error("%s: could not record the failure in %s (%s)", stage, run_dir, err.strerror)
+def record_failure(run_dir: Path, stage: str, exception: BaseException) -> str | None:
+    """failure.json beside the dataset's results, which the nightly batch reports (not in a
+    folder that belongs to another dataset, and never a second error when the disk is full).
+    Returns Luigi's explanation for a user's mistake or a fault of the machine (its message
+    alone), None for anything else (a bug: Luigi keeps the traceback)."""
+    message = f"{stage}: {exception}"
+    if not isinstance(exception, RunDirTaken):
+        try:
+            write_json(Path(run_dir) / FAILURE_FILE, {"stage": stage, "error": message})
+        except OSError as err:
+            log.error("%s: could not record the failure in %s (%s)", stage, run_dir, err.strerror)
+    return message if isinstance(exception, USER_FACING_ERRORS) else None
 
 
 def is_stage_folder(path: Path) -> bool:
@@ -154,19 +157,20 @@ class Stage(luigi.Task):
         params["libraries"] = library_versions()
         return params
 
-    def config_id(self) -> str:
+    def config_id(self, params: dict | None = None) -> str:
         """Recomputed on each call (file digests are cached by their stat), so a dataset changed
-        between two builds in one process gets new ids."""
-        return config_digest({"stage": self.stage, "params": self.config_params()})
+        between two builds in one process gets new ids; `params`: config_params already taken."""
+        return config_digest({"stage": self.stage, "params": self.config_params() if params is None else params})
 
-    def output(self) -> StageTarget:
-        return StageTarget(str(self.run_dir() / f"{self.stage}-{self.config_id()}"))
+    def output(self, params: dict | None = None) -> StageTarget:
+        return StageTarget(str(self.run_dir() / f"{self.stage}-{self.config_id(params)}"))
 
     def input_dir(self, key: str) -> Path:
         return Path(self.input()[key].path)
 
     def run(self):
-        target = Path(self.output().path)
+        params = self.config_params()  # once: the folder's id and its stage.json say the same
+        target = Path(self.output(params).path)
         started = time.perf_counter()
         quiet_colmap()
         claim_run_dir(self.run_dir(), self.dataset_root())
@@ -177,19 +181,14 @@ class Stage(luigi.Task):
             log.info("%s: %s -> %s", self.stage, self.dataset_root().name, target)
             summary = self.build(out_dir) or {}
             seconds = time.perf_counter() - started
-            write_json(out_dir / STAGE_RECORD, {"stage": self.stage, "config_id": target.name.rsplit("-", 1)[1],
-                                                 "params": self.config_params(),
-                                                 "seconds": seconds, "summary": summary})
+            write_json(out_dir / STAGE_RECORD, {"stage": self.stage, "config_id": self.config_id(params),
+                                                 "params": params, "seconds": seconds, "summary": summary})
         log.info("%s: done in %.1f s", self.stage, seconds)
 
     def on_failure(self, exception):
         """Record the error beside the dataset's results (the nightly batch reports it); a user's
         mistake or a fault of the machine is its message alone, anything else keeps its traceback."""
-        message = f"{self.stage}: {exception}"
-        record_failure(self.run_dir(), self.stage, message, exception)
-        if isinstance(exception, USER_FACING_ERRORS):
-            return message
-        return super().on_failure(exception)
+        return record_failure(self.run_dir(), self.stage, exception) or super().on_failure(exception)
 
     def build(self, out_dir: Path) -> dict | None:
         """Write the stage's results into out_dir; return a small summary for stage.json."""

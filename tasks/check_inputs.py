@@ -14,7 +14,7 @@ import cv2
 from data.classes import NUM_CLASSES
 from data.dataset import Dataset
 from data.io import InputError, image_file_problem, read_label_map
-from data.ply import read_ply
+from tasks.evaluate import GroundTruth
 from tasks.segment import GT_SEGMENTER, ModelConfig
 
 MIN_IMAGES = 2
@@ -92,21 +92,6 @@ def _check_labels(dataset: Dataset, sizes: dict[str, tuple[int, int]], exact: bo
                         f"{dataset.image_path(name).name}: labels must match their image's size")
 
 
-def _check_ground_truth(dataset: Dataset, warnings: list[str]) -> None:
-    if dataset.gt_sparse_dir.is_dir():
-        try:
-            dataset.gt_cameras()
-        except Exception as err:  # any reader's error
-            warnings.append(f"cannot read the ground-truth cameras in {dataset.gt_sparse_dir} ({err})")
-    if dataset.gt_points_path.is_file():
-        try:
-            points = read_ply(dataset.gt_points_path)
-            if "label" not in points:
-                warnings.append(f"{dataset.gt_points_path} has no 'label' vertex property: label accuracy is null")
-        except Exception as err:
-            warnings.append(f"cannot read the ground-truth points {dataset.gt_points_path} ({err})")
-
-
 def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False) -> tuple[list[str], list[str]]:
     """(problems, warnings) of a dataset for a run with this segmenter; each names its file.
     `needs_labels`: the run scores a segmenter, so labels/ is required and checked as for gt."""
@@ -135,5 +120,5 @@ def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False) 
             label_warnings: list[str] = []
             _check_labels(dataset, sizes, exact, label_warnings)
             warnings += [f"{w}; it is left out of the segmentation scores" for w in label_warnings]
-    _check_ground_truth(dataset, warnings)
+    GroundTruth(dataset, warnings)  # what Evaluate will not be able to score, said now
     return problems, warnings

@@ -83,6 +83,8 @@ class GroundTruth:
             try:
                 points = read_ply(dataset.gt_points_path)
                 self.xyz, self.labels = ply_xyz(points), points.get("label")
+                if self.labels is None:
+                    warnings.append(f"{dataset.gt_points_path} has no 'label' vertex property: label accuracy is null")
             except Exception as err:
                 warnings.append(f"cannot read the ground-truth points {dataset.gt_points_path} ({err}); "
                                 "dense and label scores are null")

@@ -96,11 +96,7 @@ class Ingest(Stage):
     def dataset_inputs(self) -> list[Path]:
         """The photos Ingest takes (not other files in images/) and camera.txt."""
         dataset = self.dataset_reader()
-        try:
-            photos = dataset.image_paths
-        except InputError:  # the front door names the problem
-            photos = [dataset.images_dir]
-        return [*photos, dataset.camera_path]
+        return [*dataset.photo_inputs(), dataset.camera_path]
 
     def build(self, out_dir: Path) -> dict:
         rows = ingest_images(self.dataset_reader(), self.max_image_size, out_dir, self.progress)

@@ -14,7 +14,7 @@ import luigi
 from luigi.util import inherits
 
 from data.dataset import Dataset
-from data.io import USER_FACING_ERRORS, InputError, read_json, write_json
+from data.io import InputError, read_json, write_json
 from tasks.base import FAILURE_FILE, Stage, claim_run_dir, record_failure, run_dir_owner
 from tasks.cache import config_digest, files_digest, writing_into
 from tasks.check_inputs import check_dataset
@@ -50,11 +50,8 @@ class CheckInputs(luigi.Task):
         contents = None
         if self.dataset:
             dataset = Dataset(stage.dataset_root())
-            try:
-                photos = dataset.image_paths
-            except InputError:
-                photos = [dataset.images_dir]
-            inputs = [p for p in (*photos, dataset.camera_path, dataset.labels_dir, dataset.gt_dir) if p.exists()]
+            inputs = [p for p in (*dataset.photo_inputs(), dataset.camera_path, dataset.labels_dir, dataset.gt_dir)
+                      if p.exists()]
             contents = files_digest(dataset.root, inputs, stage.digest_cache())
         key = config_digest({"params": self.to_str_params(only_significant=True),
                              "root": str(stage.dataset_root()), "contents": contents})
@@ -79,9 +76,7 @@ class CheckInputs(luigi.Task):
             write_json(self.output().path, {"dataset": str(stage.dataset_root()), "warnings": warnings})
 
     def on_failure(self, exception):
-        message = f"inputs: {exception}"
-        record_failure(self.dataset_stage().run_dir(), "inputs", message, exception)
-        return message if isinstance(exception, USER_FACING_ERRORS) else super().on_failure(exception)
+        return record_failure(self.dataset_stage().run_dir(), "inputs", exception) or super().on_failure(exception)
 
 
 class PublishingEntry(luigi.Task):

@@ -15,6 +15,7 @@ import pyarrow as pa
 from data.dataset import IMAGE_EXTENSIONS, Dataset, find_child
 from data.io import InputError, ReportedFailure, read_json, write_json, write_table
 from tasks.base import FAILURE_FILE
+from tasks.cache import config_digest, tree_digest
 from tasks.compare import COMPARISON_INDEX, Comparison, publish_comparison
 from tasks.evaluate import REPORT, Evaluate, publish_report
 from tasks.evaluate_segmentation import publish_segmentation_report
@@ -69,10 +70,9 @@ class EvaluateSegmentation(PublishingEntry):
 
     def index_id(self) -> str:
         """Segment's id and the labels it is scored against (Segment reads them only for gt)."""
-        from tasks.cache import config_digest, tree_digest
         segment = self.stage_task()
         return config_digest({"segment": segment.config_id(),
-                              "labels": tree_digest(segment.dataset_reader().labels_dir)})
+                              "labels": tree_digest(segment.dataset_reader().labels_dir, segment.digest_cache())})
 
     def publish(self, segment_dir: Path, destination: Path) -> None:
         segment = self.stage_task()
