@@ -108,6 +108,10 @@ class Stage(luigi.Task):
     output_root = shared_parameter(luigi.Parameter, "output",
                                    description="folder that receives OUTPUT/<dataset name>/...")
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.scene_task()  # a bad --BuiltinScene-* value stops the run here, in one line
+
     def scene_task(self):
         """The built-in scene's task when no dataset is given (the one place that decides it)."""
         if self.dataset:

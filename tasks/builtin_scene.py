@@ -42,7 +42,10 @@ class BuiltinScene(luigi.Task):
 
     def is_current(self, folder: Path) -> bool:
         marker = Path(folder) / MARKER
-        return marker.is_file() and read_json(marker).get("generator_id") == self.generator_id()
+        try:
+            return read_json(marker).get("generator_id") == self.generator_id()
+        except (OSError, ValueError, AttributeError):  # missing or damaged: render the scene again
+            return False
 
     def output(self):
         return luigi.LocalTarget(str(self.dataset_root()))

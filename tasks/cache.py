@@ -69,7 +69,7 @@ def file_digest(path: os.PathLike, cache_dir: Path | None = None) -> str:
     entry = None
     if cache_dir is not None:
         entry = Path(cache_dir) / hashlib.sha1(key[0].encode()).hexdigest()
-        with contextlib.suppress(OSError, ValueError):
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):  # a damaged entry is a miss
             stored = json.loads(entry.read_text())
             if tuple(stored["key"]) == key:
                 _memory[key] = stored["digest"]

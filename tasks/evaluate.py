@@ -96,8 +96,15 @@ class GroundTruth:
         if scene_file.is_file():
             try:
                 self.scene = read_json(scene_file)
-            except (OSError, ValueError) as err:
+                if not isinstance(self.scene, dict):
+                    raise ValueError("it must hold a JSON object")
+                if "bbox_min" in self.scene:
+                    box = np.array([self.scene["bbox_min"], self.scene["bbox_max"]], dtype=np.float64)
+                    if box.shape != (2, 3):
+                        raise ValueError("bbox_min and bbox_max must be three numbers each")
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
                 warnings.append(f"cannot read {scene_file} ({err}); its box and units are not used")
+                self.scene = {}
         self.size = object_size(self.xyz, self.labels) if self.xyz is not None else None
 
     @property

@@ -249,3 +249,31 @@ def test_scoring_a_segmenter_needs_labels(small_scene, tmp_path):
     assert check_dataset(Dataset(dataset), "facade-deeplab")[0] == []
     problems, _ = check_dataset(Dataset(dataset), "facade-deeplab", needs_labels=True)
     assert any("scoring a segmenter needs ground-truth label maps" in p for p in problems), problems
+
+
+@pytest.mark.parametrize("text", ['{"bbox_min": "x", "bbox_max": [1, 2, 3]}', "[1]", "", '{"bbox_min": [0, 0], "bbox_max": [1, 1]}'])
+def test_damaged_scene_json_is_a_warning(small_scene, tmp_path, text):
+    from tasks.evaluate import GroundTruth
+    dataset = _copy(small_scene, tmp_path / "site")
+    (dataset / "gt" / "scene.json").write_text(text)
+    warnings: list[str] = []
+    truth = GroundTruth(Dataset(dataset), warnings)
+    assert truth.scene == {} and any("scene.json" in w for w in warnings)
+    assert truth.taus(), "the object's size still comes from the points"
+
+
+def test_damaged_cache_files_are_misses(tmp_path):
+    from tasks import cache
+    from tasks.builtin_scene import BuiltinScene
+    (tmp_path / "f").write_bytes(b"abc")
+    digest = cache.file_digest(tmp_path / "f", tmp_path / "digests")
+    for damaged in ('{"no": "key"}', "[1, 2]", "not json"):
+        cache._memory.clear()
+        for entry in (tmp_path / "digests").iterdir():
+            entry.write_text(damaged)
+        assert cache.file_digest(tmp_path / "f", tmp_path / "digests") == digest
+    scene = BuiltinScene(output_root=str(tmp_path / "out"))
+    scene.dataset_root().mkdir(parents=True)
+    for damaged in ("garbage", "[]"):
+        (scene.dataset_root() / ".builtin_scene.json").write_text(damaged)
+        assert not scene.complete(), "a damaged marker renders the scene again"

@@ -181,6 +181,7 @@ def test_full_or_read_only_output_says_so_in_one_line(dataset, tmp_path, options
     (["--max-image-size", "0"], "--max-image-size 0: must be positive"),
     (["--ratio-threshold", "2"], "--ratio-threshold 2.0: must lie in (0, 1]"),
     (["--semantic", "maybe"], "--semantic 'maybe': cannot be read"),
+    (["--dataset", "", "--BuiltinScene-views", "1"], "--BuiltinScene-views 1: must be at least 2"),
 ])
 def test_mistyped_parameter_is_one_line_before_any_work(dataset, tmp_path, args, words):
     output = tmp_path / "out"

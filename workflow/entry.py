@@ -91,6 +91,10 @@ class PublishingEntry(luigi.Task):
 
     output = output_parameter()
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.stage_task()  # its parameters (the built-in scene's too) are checked now, not in complete()
+
     def stage_task(self) -> Stage:
         return self.clone(self.stage_class, output_root=self.output)
 
