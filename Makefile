@@ -10,7 +10,8 @@ setup:
 run: setup
 	$(VENV)/bin/luigi --module workflow FullPipeline --local-scheduler $(ARGS)
 
-test: setup
+test:
+	VENV=$(VENV) WITH_BROWSER=1 scripts/setup.sh
 	$(VENV)/bin/python -m pytest -q $(ARGS)
 
 bench: setup

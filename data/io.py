@@ -52,6 +52,12 @@ def write_json(path, obj) -> None:
         tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
 
 
+def write_text(path, text: str) -> None:
+    """A UTF-8 text file, replaced whole (a reader never sees half of it)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
 def read_json(path):
     return json.loads(Path(path).read_text())
 

@@ -1,16 +1,36 @@
 #!/usr/bin/env bash
 # Install what the project needs on a Debian machine with Python 3.11: the system library that
-# Open3D loads (libusb-1.0-0), a virtual environment and the Python packages. Safe to rerun.
+# Open3D loads (libusb-1.0-0), the report's 3D viewer (built with npm), a virtual environment and
+# the Python packages; Chromium too with WITH_BROWSER=1 (the tests). Safe to rerun.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv="${VENV:-.venv}"
 
+sudo_cmd=""
+[ "$(id -u)" -eq 0 ] || sudo_cmd="sudo"
+apt_install() {
+    $sudo_cmd apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq "$@"
+}
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     echo "installing libusb-1.0-0 (Open3D needs it)"
-    sudo_cmd=""
-    [ "$(id -u)" -eq 0 ] || sudo_cmd="sudo"
-    $sudo_cmd apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq libusb-1.0-0 libgomp1
+    apt_install libusb-1.0-0 libgomp1
+fi
+# Chromium only where the browser tests run (make test sets WITH_BROWSER=1)
+if [ "${WITH_BROWSER:-0}" = 1 ] && ! command -v chromium >/dev/null; then
+    echo "installing chromium (the report's browser tests need it)"
+    apt_install chromium
+fi
+
+# report.html's 3D viewer: three.js and viewer/src bundled into one script (viewer/dist/viewer.js)
+bundle=viewer/dist/viewer.js
+if command -v npm >/dev/null; then
+    if [ ! -f "$bundle" ] || [ -n "$(find viewer/src viewer/package.json viewer/package-lock.json -newer "$bundle")" ]; then
+        echo "building the report's 3D viewer (npm)"
+        (cd viewer && npm ci --no-audit --no-fund --loglevel=error && npm run --silent build)
+    fi
+else
+    echo "npm not found: report.html will have no 3D viewer (install Node.js and npm, then rerun make setup)"
 fi
 
 stamp="$venv/.installed"

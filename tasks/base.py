@@ -22,6 +22,7 @@ from data.dataset import Dataset
 from data.io import USER_FACING_ERRORS, InputError, read_json, write_json
 from tasks.cache import build_folder, code_version, config_digest, files_digest, library_versions, writing_into
 from tasks.params import shared_parameter
+from tasks.progress import Progress, terminal
 
 log = logging.getLogger("semantic_photogrammetry")
 
@@ -198,12 +199,15 @@ class Stage(luigi.Task):
         """Write the stage's results into out_dir; return a small summary for stage.json."""
         raise NotImplementedError
 
-    def progress(self, done: int, total: int, message: str = "") -> None:
-        """Report progress in the log and to the Luigi scheduler's UI."""
-        percent = 100.0 * done / max(total, 1)
-        log.info("%s: %d/%d %s", self.stage, done, total, message)
-        self.set_progress_percentage(percent)
-        self.set_status_message(f"{done}/{total} {message}")
+    def step(self, what: str) -> Progress:
+        """The progress of one step of `build` (`what`: "images segmented"), the callback its core
+        takes: a live line or log lines, and the percentage and ETA in luigid's UI."""
+        return Progress(self.stage, what, scheduler=self.tell_scheduler, live=terminal())
+
+    def tell_scheduler(self, percentage: float, message: str) -> None:
+        if self.set_progress_percentage is not None:  # None unless a Luigi worker runs the task
+            self.set_progress_percentage(percentage)
+            self.set_status_message(message)
 
 
 def quiet_colmap() -> None:

@@ -40,7 +40,7 @@ log = logging.getLogger("semantic_photogrammetry")
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # Libraries whose version can change a stage's numbers.
-RESULT_LIBRARIES = ("numpy", "opencv-python-headless", "pycolmap", "open3d", "onnxruntime", "pyarrow")
+RESULT_LIBRARIES = ("numpy", "opencv-python-headless", "pycolmap", "open3d", "onnxruntime", "pyarrow", "laspy", "lazrs")
 ID_LENGTH = 12
 _CHUNK = 1 << 20
 

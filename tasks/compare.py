@@ -43,6 +43,7 @@ from tasks.label_transfer import TransferParams, TransferredLabels, visible_poin
 from tasks.match import read_pairs
 from tasks.mvs import DenseResult
 from tasks.params import at_least, checked
+from tasks.pictures import put_text, side_by_side
 from tasks.segment import SegmentedImages
 from tasks.sfm import SparseModel, pose_errors
 
@@ -105,10 +106,6 @@ def sky_border_counts(points: np.ndarray, cameras: CameraSet, label_maps, k_px: 
             "visible_count": int(seen.sum()), "points": n, "per_view": per_view}
 
 
-def _text(canvas, text, org, scale=0.5, colour=(230, 230, 230), thickness=1):
-    cv2.putText(canvas, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thickness, cv2.LINE_AA)
-
-
 def match_bar_chart(before: np.ndarray, after: np.ndarray, title: str, labels=("unconstrained", "constrained"),
                     height: int = 420, max_width: int = 1600) -> np.ndarray:
     """RGB bar chart: per pair, good matches before (grey) and after (blue) the label constraint."""
@@ -124,35 +121,19 @@ def match_bar_chart(before: np.ndarray, after: np.ndarray, title: str, labels=("
     for tick in np.linspace(0, peak, 5):
         y = int(height - bottom - plot_h * tick / peak)
         cv2.line(canvas, (left, y), (width - right, y), (225, 225, 225), 1)
-        _text(canvas, f"{tick:.0f}", (5, y + 4), 0.4, (60, 60, 60))
+        put_text(canvas, f"{tick:.0f}", (5, y + 4), 0.4, (60, 60, 60))
     for k in range(n):
         x = left + k * (2 * bar + max(1, bar // 2))
         for j, (value, colour) in enumerate(((before[k], grey), (after[k], blue))):
             y = int(height - bottom - plot_h * value / peak)
             cv2.rectangle(canvas, (x + j * bar, y), (x + (j + 1) * bar - 1, height - bottom), colour, -1)
     cv2.line(canvas, (left, height - bottom), (width - right, height - bottom), (0, 0, 0), 1)
-    _text(canvas, title, (left, 20), 0.55, (0, 0, 0))
+    put_text(canvas, title, (left, 20), 0.55, (0, 0, 0))
     cv2.rectangle(canvas, (left, 30), (left + 12, 40), grey, -1)
-    _text(canvas, labels[0], (left + 16, 40), 0.45, (0, 0, 0))
+    put_text(canvas, labels[0], (left + 16, 40), 0.45, (0, 0, 0))
     cv2.rectangle(canvas, (left + 150, 30), (left + 162, 40), blue, -1)
-    _text(canvas, labels[1], (left + 166, 40), 0.45, (0, 0, 0))
-    _text(canvas, f"image pairs ({n}), in pairs.parquet order", (left, height - 12), 0.45, (0, 0, 0))
-    return canvas
-
-
-def side_by_side(panels: list[tuple[np.ndarray, str]], gap: int = 8) -> np.ndarray:
-    """RGB pictures of one height placed side by side, each with its caption on a dark band."""
-    band = 28
-    height = max(p.shape[0] for p, _ in panels) + band
-    width = sum(p.shape[1] for p, _ in panels) + gap * (len(panels) - 1)
-    canvas = np.full((height, width, 3), 255, np.uint8)
-    x = 0
-    for picture, caption in panels:
-        h, w = picture.shape[:2]
-        canvas[:band, x:x + w] = 20
-        _text(canvas, caption, (x + 6, 19), 0.5)
-        canvas[band:band + h, x:x + w] = picture
-        x += w + gap
+    put_text(canvas, labels[1], (left + 166, 40), 0.45, (0, 0, 0))
+    put_text(canvas, f"image pairs ({n}), in pairs.parquet order", (left, height - 12), 0.45, (0, 0, 0))
     return canvas
 
 
@@ -406,9 +387,14 @@ def compare_runs(dataset: str, runs: dict[tuple[str, bool], dict[str, Path]], tr
             "matching": matching, "runs": figures_of, "artefacts": artefacts}
 
 
+def read_comparison(comparison_dir: Path) -> dict:
+    """A Comparison folder's index (paths relative to that folder)."""
+    return read_json(Path(comparison_dir) / COMPARISON_INDEX)
+
+
 def publish_comparison(comparison_dir: Path, destination: Path) -> None:
     """Copy a Comparison folder's comparison.json to destination, paths relative to there."""
-    index = read_json(Path(comparison_dir) / COMPARISON_INDEX)
+    index = read_comparison(comparison_dir)
     rel = lambda p: os.path.relpath(Path(comparison_dir) / p, destination.parent)
     index["artefacts"] = {key: rel(path) for key, path in index["artefacts"].items()}
     for run in index["runs"]:

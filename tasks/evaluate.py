@@ -22,9 +22,12 @@ from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, inside_b
 from tasks import registry
 from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import CONFUSION_PNG, score_against_labels, segmentation_report, write_confusion
+from tasks.features import read_features
 from tasks.ingest import IngestedImages
 from tasks.label_transfer import TransferredLabels
+from tasks.match import keypoint_labels, read_matches, read_pairs
 from tasks.mvs import DenseResult
+from tasks.pictures import matches_picture
 from tasks.segment import SegmentedImages
 from tasks.sfm import SparseModel, pose_errors
 
@@ -204,6 +207,26 @@ def write_pictures(images: IngestedImages, segmentation: SegmentedImages, camera
     return pictures
 
 
+def write_matches_picture(images: IngestedImages, segmentation: SegmentedImages, match_dir: Path,
+                          features_dir: Path, out_dir: Path) -> dict:
+    """The matches picture (`tasks.pictures.matches_picture`) of the pair where the label
+    constraint removes the most good matches (the most matches where it removes none); none when
+    no pair has a match."""
+    pairs = read_pairs(match_dir)
+    if len(pairs["image1"]) == 0 or pairs["good_unconstrained"].max() == 0:
+        return {}
+    removed = pairs["good_unconstrained"] - pairs["good_constrained"]
+    best = int(np.argmax(removed if removed.max() > 0 else pairs["good_unconstrained"]))
+    pair = (str(pairs["image1"][best]), str(pairs["image2"][best]))
+    keypoints = [read_features(features_dir, name)[0] for name in pair]
+    picture = matches_picture(images.read(pair[0]), images.read(pair[1]), *keypoints,
+                              read_matches(match_dir, "unconstrained", pair), read_matches(match_dir, "constrained", pair),
+                              keypoint_labels(keypoints[0], segmentation.labels(pair[0])), pair)
+    path = out_dir / "pictures" / "matches.png"
+    write_png(path, picture)
+    return {"matches_png": path}
+
+
 @inherits(*registry.PIPELINE_STAGES)
 class Evaluate(Stage):
     """report.json: every stage's figures, against ground truth wherever the dataset has it."""
@@ -255,6 +278,7 @@ class Evaluate(Stage):
         artefacts = {key: dirs[cls.stage] / inner for cls in registry.PIPELINE_STAGES
                      for key, inner in cls.publishes.items()}
         artefacts.update(write_pictures(images, segmentation, sparse.cameras, dense, out_dir))
+        artefacts.update(write_matches_picture(images, segmentation, dirs["match"], dirs["features"], out_dir))
         if confusion is not None:
             artefacts["confusion_png"] = out_dir / "pictures" / CONFUSION_PNG
         report["artefacts"] = {key: os.path.relpath(path, out_dir) for key, path in artefacts.items()}
@@ -268,11 +292,15 @@ def read_report(evaluate_dir: Path) -> dict:
     return read_json(Path(evaluate_dir) / REPORT)
 
 
-def publish_report(evaluate_dir: Path, destination: Path, dataset_root: Path) -> None:
+def publish_report(evaluate_dir: Path, destination: Path, dataset_root: Path, config_id: str,
+                   more_artefacts: dict[str, Path]) -> None:
     """Copy an Evaluate folder's report.json to destination, its paths made relative to there,
-    with the dataset's absolute path (the folder's contents, not its place, identify the run)."""
+    with the dataset's absolute path (the folder's contents, not its place, identify the run), the
+    id of the run's last stage, and the artefacts of stages after Evaluate (absolute paths)."""
     report = read_report(evaluate_dir)
     report["dataset_path"] = str(dataset_root)
-    report["artefacts"] = {key: os.path.relpath(Path(evaluate_dir) / path, destination.parent)
-                           for key, path in report["artefacts"].items()}
+    report["config_id"] = config_id
+    artefacts = {key: Path(evaluate_dir) / path for key, path in report["artefacts"].items()}
+    report["artefacts"] = {key: os.path.relpath(path, destination.parent)
+                           for key, path in {**artefacts, **more_artefacts}.items()}
     write_json(destination, report)

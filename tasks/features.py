@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import tempfile
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -28,8 +28,9 @@ import pyarrow as pa
 from luigi.util import inherits
 
 from data.io import InputError, read_rgb, read_table, write_table
-from tasks.base import Stage
+from tasks.base import Stage, log
 from tasks.params import at_least, shared_parameter
+from tasks.progress import table_rows, watch
 from tasks.ingest import Ingest, IngestedImages
 
 METHODS = ("sift", "orb")
@@ -108,8 +109,10 @@ def extract_features(rgb: np.ndarray, method: str = "sift",
 
 
 def extract_many(load: Callable[[str], np.ndarray], names: Iterable[str], method: str = "sift",
-                 max_features: int = COLMAP_SIFT_BUDGET, num_threads: int = 2) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """`extract_features` over many images from a loader; returns {name: (keypoints, descriptors)}.
+                 max_features: int = COLMAP_SIFT_BUDGET, num_threads: int = 2,
+                 progress=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """`extract_features` over many images from a loader; returns {name: (keypoints, descriptors)}
+    in the order of `names`; `progress(done, total, name)` as each image finishes.
 
     `load(name)` returns the RGB image of `name`, called inside the worker so that only
     `num_threads` images are in memory at once. ORB runs in parallel threads (OpenCV releases the
@@ -117,14 +120,25 @@ def extract_many(load: Callable[[str], np.ndarray], names: Iterable[str], method
     runs COLMAP's own multi-threaded extractor.
     """
     names = list(names)
+    out = {}
 
     def work(name):
-        return name, extract_features(load(name), method=method, max_features=max_features)
+        return extract_features(load(name), method=method, max_features=max_features)
+
+    def finished(name, features):
+        out[name] = features
+        if progress:
+            progress(len(out), len(names), name)
 
     if num_threads <= 1 or len(names) <= 1 or method.lower() == "sift":
-        return dict(work(n) for n in names)
-    with ThreadPoolExecutor(max_workers=num_threads) as pool:
-        return dict(pool.map(work, names))
+        for name in names:
+            finished(name, work(name))
+    else:
+        with ThreadPoolExecutor(max_workers=num_threads) as pool:
+            jobs = {pool.submit(work, name): name for name in names}
+            for job in as_completed(jobs):
+                finished(jobs[job], job.result())
+    return {name: out[name] for name in names}
 
 
 def affine_to_keypoints(affine: np.ndarray) -> np.ndarray:
@@ -140,13 +154,14 @@ def affine_to_keypoints(affine: np.ndarray) -> np.ndarray:
 
 
 def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_features: int = COLMAP_SIFT_BUDGET,
-                   num_threads: int = -1) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+                   num_threads: int = -1, progress=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Features of image files under `image_dir`, keyed by file stem (the image name).
 
     SIFT runs `pycolmap.extract_features` (COLMAP's multi-threaded CPU extractor, the same
     features as `extract_features` gives per image) into a scratch database and reads them back;
     ORB runs `extract_features` in threads. Same conventions and `max_features` cap as
-    `extract_features`.
+    `extract_features`. `progress(done, total, message)` as images finish (for SIFT, as COLMAP
+    writes them into its database).
     """
     image_dir = Path(image_dir)
     files = list(files)
@@ -159,7 +174,8 @@ def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_fe
     if method.lower() != "sift":
         threads = num_threads if num_threads > 0 else 2
         by_stem = dict(zip(stems, files))
-        return extract_many(lambda s: read_rgb(image_dir / by_stem[s]), stems, method, max_features, threads)
+        return extract_many(lambda s: read_rgb(image_dir / by_stem[s]), stems, method, max_features, threads,
+                            progress)
     import pycolmap
     options = pycolmap.FeatureExtractionOptions()
     options.num_threads = int(num_threads)
@@ -167,9 +183,16 @@ def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_fe
     out = {}
     with tempfile.TemporaryDirectory(prefix="features-") as tmp:
         database = Path(tmp) / "features.db"
-        pycolmap.extract_features(str(database), str(image_dir), image_names=files,
-                                  camera_mode=pycolmap.CameraMode.PER_IMAGE, extraction_options=options,
-                                  device=pycolmap.Device.cpu)
+
+        def extract():
+            pycolmap.extract_features(str(database), str(image_dir), image_names=files,
+                                      camera_mode=pycolmap.CameraMode.PER_IMAGE, extraction_options=options,
+                                      device=pycolmap.Device.cpu)
+
+        if progress:
+            watch(extract, lambda: table_rows(database, "keypoints"), len(files), progress)
+        else:
+            extract()
         with pycolmap.Database.open(str(database)) as db:
             for stem, f in zip(stems, files):
                 image = db.read_image_with_name(f)
@@ -218,11 +241,11 @@ class Features(Stage):
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
-        self.progress(0, len(images.names), f"{self.feature_type} features")
-        features = extract_folder(images.images_dir, [images.path(n).name for n in images.names],
-                                  self.feature_type, self.max_features)
+        with self.step(f"images with {self.feature_type} features") as progress:
+            features = extract_folder(images.images_dir, [images.path(n).name for n in images.names],
+                                      self.feature_type, self.max_features, progress=progress)
         for name, (keypoints, descriptors) in features.items():
             write_features(out_dir / "keypoints" / f"{name}.parquet", keypoints, descriptors)
         counts = [len(keypoints) for keypoints, _ in features.values()]
-        self.progress(len(counts), len(images.names), f"{int(np.mean(counts))} keypoints per image")
+        log.info("%s: %d keypoints per image", self.stage, np.mean(counts))
         return {"images": len(counts), "mean_keypoints": float(np.mean(counts))}

@@ -99,6 +99,7 @@ class Ingest(Stage):
         return [*dataset.photo_inputs(), dataset.camera_path]
 
     def build(self, out_dir: Path) -> dict:
-        rows = ingest_images(self.dataset_reader(), self.max_image_size, out_dir, self.progress)
+        with self.step("images ingested") as progress:
+            rows = ingest_images(self.dataset_reader(), self.max_image_size, out_dir, progress)
         write_table(out_dir / IMAGES_TABLE, rows, IMAGES_SCHEMA)
         return {"images": len(rows["name"])}

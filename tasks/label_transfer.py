@@ -56,8 +56,9 @@ from luigi.util import inherits
 from data.cameras import CameraSet, project_chunk
 from data.classes import NUM_CLASSES, UNLABELED
 from data.io import read_table, write_table
+from data.las import LAZ_AVAILABLE, LasCloud, read_las, write_las
 from data.ply import ply_rgb, ply_xyz, read_ply, write_ply
-from tasks.base import Stage
+from tasks.base import Stage, log
 from tasks.params import at_least, checked
 from tasks.mvs import MVS, DenseResult
 from tasks.segment import Segment, SegmentedImages
@@ -186,8 +187,9 @@ def _votes_u16(votes: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- dense: z-buffer
 
 def transfer_labels(points, cameras: CameraSet, label_maps, confidences=None,
-                    params: TransferParams = TransferParams()) -> TransferResult:
-    """Label every point by a z-buffered vote of all cameras (no visibility lists needed).
+                    params: TransferParams = TransferParams(), progress=None) -> TransferResult:
+    """Label every point by a z-buffered vote of all cameras (no visibility lists needed);
+    `progress(done, total, message)` after each camera that sees a point.
 
     points (N, 3) world coordinates; label_maps[i] uint8 (height_i, width_i) for camera i;
     confidences[i] float32 in [0, 1] of the same shape, or None. Memory: a (C, N) float64 vote
@@ -223,6 +225,8 @@ def transfer_labels(points, cameras: CameraSet, label_maps, confidences=None,
         gathered = flat_sums.take(flat)
         gathered += weight
         flat_sums.put(flat, gathered)
+        if progress:
+            progress(i + 1, len(cameras), cameras.names[i])
     return _tally(sums, votes)
 
 
@@ -413,6 +417,7 @@ def transfer_labels_loop(points, cameras: CameraSet, label_maps, confidences=Non
 # --- the Luigi task -------------------------------------------------------------------------
 
 KINDS = ("sparse", "dense")
+LAS_KINDS = ("dense",)  # the contract's LAS is of the dense cloud
 
 
 def _labeled_ply(kind: str) -> str:
@@ -423,9 +428,17 @@ def _labels_table(kind: str) -> str:
     return f"{kind}_labels.parquet"
 
 
+def _labeled_las(kind: str) -> str:
+    return f"{kind}_labeled.las"
+
+
+def _labeled_laz(kind: str) -> str:
+    return f"{kind}_labeled.laz"
+
+
 class TransferredLabels:
     """Read access to a LabelTransfer folder: per kind ("sparse", "dense"), the labelled cloud and
-    its per-point table (label, votes, agreement, ambiguous)."""
+    its per-point table (label, votes, agreement, ambiguous); for `LAS_KINDS` the same as LAS."""
 
     def __init__(self, transfer_dir: Path):
         self.dir = Path(transfer_dir)
@@ -439,17 +452,34 @@ class TransferredLabels:
     def labels(self, kind: str) -> np.ndarray:
         return read_table(self.dir / _labels_table(kind)).column("label").to_numpy()
 
+    def las_path(self, kind: str) -> Path:
+        """The LAS (a `.laz` of the same lies beside it where a LAZ backend was installed)."""
+        return self.dir / _labeled_las(kind)
+
+    def las(self, kind: str) -> LasCloud:
+        return read_las(self.las_path(kind))
+
 
 POINT_LABELS_SCHEMA = pa.schema([("label", pa.uint8()), ("votes", pa.uint16()),
                                  ("agreement", pa.float32()), ("ambiguous", pa.bool_())])
+# The table's columns as LAS extra bytes: their descriptions (at most 32 characters).
+POINT_LABEL_DESCRIPTIONS = {"votes": "views that voted", "agreement": "winner's share of vote weight",
+                            "ambiguous": "1: top two tied, left unlabeled"}
 
 
 def write_result(out_dir: Path, kind: str, xyz, rgb, result: TransferResult) -> None:
-    """The labelled PLY of the contract and the per-point table beside it."""
+    """The labelled PLY of the contract and the per-point table beside it; for `LAS_KINDS` also the
+    PLY's points (float32, as it stores them) as LAS, and as LAZ where a LAZ backend is installed,
+    with the table's columns as extra bytes."""
+    columns = {"label": result.labels, "votes": result.votes, "agreement": result.agreement,
+               "ambiguous": result.ambiguous}
     write_ply(out_dir / _labeled_ply(kind), xyz, rgb, labels=result.labels, votes=result.votes)
-    write_table(out_dir / _labels_table(kind),
-                {"label": result.labels, "votes": result.votes, "agreement": result.agreement,
-                 "ambiguous": result.ambiguous}, POINT_LABELS_SCHEMA)
+    write_table(out_dir / _labels_table(kind), columns, POINT_LABELS_SCHEMA)
+    if kind in LAS_KINDS:
+        extra = {name: values for name, values in columns.items() if name != "label"}
+        for name in [_labeled_las(kind)] + ([_labeled_laz(kind)] if LAZ_AVAILABLE else []):
+            write_las(out_dir / name, np.asarray(xyz, np.float32), rgb, result.labels, extra,
+                      POINT_LABEL_DESCRIPTIONS)
 
 
 def summary(result: TransferResult) -> dict:
@@ -461,9 +491,13 @@ def summary(result: TransferResult) -> dict:
 
 @inherits(MVS)
 class LabelTransfer(Stage):
-    """Labels for every sparse point (from its track) and dense point (z-buffered votes)."""
+    """Labels for every sparse point (from its track) and dense point (z-buffered votes).
+
+    Publishes the labelled PLYs and the dense LAS; the dense LAZ written beside the LAS where a LAZ
+    backend is installed is not published, since every published artefact must exist."""
     stage = "transfer"
-    publishes = {f"{kind}_labeled_ply": _labeled_ply(kind) for kind in KINDS}
+    publishes = {**{f"{kind}_labeled_ply": _labeled_ply(kind) for kind in KINDS},
+                 **{f"{kind}_labeled_las": _labeled_las(kind) for kind in LAS_KINDS}}
     depth_tolerance = checked(luigi.FloatParameter, "depth_tolerance", TransferParams.depth_tolerance, at_least(0),
                               "0.01", description="relative z-buffer depth tolerance")
     splat_radius = checked(luigi.IntParameter, "splat_radius", TransferParams.splat_radius, at_least(0), "1",
@@ -487,10 +521,11 @@ class LabelTransfer(Stage):
                                              sparse.track_camera_index, sparse.track_xy, label_maps,
                                              confidences, params, cameras=cameras)
         write_result(out_dir, "sparse", sparse.points_xyz, sparse.points_rgb, sparse_result)
-        self.progress(1, 2, f"sparse: {len(sparse_result)} points")
+        log.info("%s: sparse: %d points labelled", self.stage, len(sparse_result))
 
         dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
-        dense_result = transfer_labels(ply_xyz(dense), cameras, label_maps, confidences, params)
+        with self.step("views voted on the dense points") as progress:
+            dense_result = transfer_labels(ply_xyz(dense), cameras, label_maps, confidences, params, progress)
         write_result(out_dir, "dense", ply_xyz(dense), ply_rgb(dense), dense_result)
-        self.progress(2, 2, f"dense: {len(dense_result)} points")
+        log.info("%s: dense: %d points labelled", self.stage, len(dense_result))
         return {"sparse": summary(sparse_result), "dense": summary(dense_result)}

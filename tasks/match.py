@@ -19,12 +19,14 @@ from typing import Iterable, Mapping
 import luigi
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 from luigi.util import inherits
 
 from data.cameras import Intrinsics
 from data.io import InputError, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import at_least, checked, fraction, shared_parameter
+from tasks.progress import table_rows, watch
 from tasks.features import Features, read_features
 from tasks.gemm import RowDistances
 from tasks.ingest import Ingest, IngestedImages
@@ -251,12 +253,11 @@ def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, 
     ({name: (N,) labels}).
 
     Pairs run one after another: the GEMM already uses every core.
-    `progress(done, total, message)` is called every tenth of the pairs.
+    `progress(done, total, message)` is called after each pair.
     """
     kinds = MATCH_KINDS if labels is not None else ("unconstrained",)
     out = {kind: {} for kind in kinds}
     pairs = list(pairs)
-    every = max(1, len(pairs) // 10)
     for k, (a, b) in enumerate(pairs):
         la = lb = None
         if labels is not None:
@@ -264,7 +265,7 @@ def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, 
         for kind, matches in match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb,
                                         metric=metric, cross_check=cross_check, ratio_scope=ratio_scope).items():
             out[kind][(a, b)] = matches
-        if progress and ((k + 1) % every == 0 or k + 1 == len(pairs)):
+        if progress:
             progress(k + 1, len(pairs), f"{a}-{b}: " + ", ".join(f"{len(out[kind][(a, b)])} {kind}" for kind in kinds))
     return out
 
@@ -411,8 +412,9 @@ def _config_name(config) -> str:
 def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np.ndarray],
                    matches: Mapping[tuple[str, str], np.ndarray], intrinsics: Intrinsics | None = None,
                    num_threads: int = -1, seed: int | None = 0, two_view_options=None,
-                   descriptors: Mapping[str, np.ndarray] | None = None) -> dict[str, list]:
-    """Write the database (see `write_database`) and run COLMAP's geometric verification on it.
+                   descriptors: Mapping[str, np.ndarray] | None = None, progress=None) -> dict[str, list]:
+    """Write the database (see `write_database`) and run COLMAP's geometric verification on it;
+    `progress(done, total, message)` as COLMAP writes the pairs' two-view geometries.
 
     Returns a per-pair table as columns: image1, image2 (names, in the order of `matches`),
     matches (tentative), inliers (verified), config (COLMAP's two-view configuration name, e.g.
@@ -423,8 +425,15 @@ def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np
     verifier = pycolmap.GeometricVerifierOptions()
     verifier.num_threads = int(num_threads)
     options = two_view_options or two_view_geometry_options(seed)
-    pycolmap.geometric_verification(str(database_path), verifier_options=verifier,
-                                    two_view_geometry_options=options)
+
+    def verify():
+        pycolmap.geometric_verification(str(database_path), verifier_options=verifier,
+                                        two_view_geometry_options=options)
+
+    if progress:
+        watch(verify, lambda: table_rows(database_path, "two_view_geometries"), len(matches), progress)
+    else:
+        verify()
     with pycolmap.Database.open(str(database_path)) as db:
         pair_ids, geometries = db.read_two_view_geometries()
     by_pair = {}
@@ -459,6 +468,17 @@ def matches_table(matches: Mapping[tuple[str, str], np.ndarray]) -> dict:
     return {"image1": np.repeat([a for a, _ in pairs], counts).tolist(),
             "image2": np.repeat([b for _, b in pairs], counts).tolist(),
             "idx1": stacked[:, 0], "idx2": stacked[:, 1]}
+
+
+def matches_path(match_dir: Path, kind: str) -> Path:
+    return Path(match_dir) / f"matches_{kind}.parquet"
+
+
+def read_matches(match_dir: Path, kind: str, pair: tuple[str, str]) -> np.ndarray:
+    """The good matches (ratio test) of one kind and one pair, as (M, 2) keypoint indices."""
+    table = read_table(matches_path(match_dir, kind))
+    rows = table.filter(pc.and_(pc.equal(table["image1"], pair[0]), pc.equal(table["image2"], pair[1])))
+    return np.stack([rows.column("idx1").to_numpy(), rows.column("idx2").to_numpy()], axis=1).astype(np.int64)
 
 
 def pair_table(verified: Mapping[str, dict]) -> dict:
@@ -541,13 +561,15 @@ class ConstrainedMatch(Stage):
         image_rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1],
                        "file": images.path(n).name} for n in names]
         log.info("match: constrained and unconstrained matching of %d pairs", len(pairs))
-        matches = match_all(descriptors, pairs, self.ratio_threshold, labels, ratio_scope=self.ratio_scope,
-                            progress=self.progress)
+        with self.step("pairs matched") as progress:
+            matches = match_all(descriptors, pairs, self.ratio_threshold, labels, ratio_scope=self.ratio_scope,
+                                progress=progress)
         verified = {}
         for kind in MATCH_KINDS:
-            write_table(out_dir / f"matches_{kind}.parquet", matches_table(matches[kind]), MATCHES_SCHEMA)
-            verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints, matches[kind],
-                                            images.intrinsics)
+            write_table(matches_path(out_dir, kind), matches_table(matches[kind]), MATCHES_SCHEMA)
+            with self.step(f"pairs verified, {kind} matches") as progress:
+                verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints, matches[kind],
+                                                images.intrinsics, progress=progress)
         rows = pair_table(verified)
         write_table(out_dir / PAIRS_TABLE, rows)
         return matching_summary(rows)

@@ -897,8 +897,8 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
 
     images: RGB uint8 per camera (same order as `cameras`); masks: bool (True = excluded) or
     None; labels: uint8 class ids or None; sparse points with their tracks as parallel arrays
-    (point_index, camera_index). `progress(i, n, message)` is called after each depth map and
-    before fusion.
+    (point_index, camera_index). `progress(done, n + 1, message)` is called after each of the n
+    depth maps, as fusion starts, and after it: fusion counts as the last item.
 
     stats (cloud.stats): dense_points; valid_depth_estimates (per-pair depth estimates at
     reference pixels, disparity computed on the whole image, summed over views and pairs);
@@ -1033,11 +1033,12 @@ class MVS(Stage):
         masks = MaskSet(self.input_dir("mask"))
         params = self.settings()
         use_labels = params.label_check
-        cloud = run_mvs(sparse.cameras, [images.read(n) for n in names],
-                        [masks.mask(n) for n in names],
-                        [segmentation.labels(n) for n in names] if use_labels else None,
-                        sparse.points_xyz, sparse.track_point_index, sparse.track_camera_index,
-                        params, progress=self.progress)
+        with self.step("depth maps + fusion") as progress:
+            cloud = run_mvs(sparse.cameras, [images.read(n) for n in names],
+                            [masks.mask(n) for n in names],
+                            [segmentation.labels(n) for n in names] if use_labels else None,
+                            sparse.points_xyz, sparse.track_point_index, sparse.track_camera_index,
+                            params, progress=progress)
         write_ply(out_dir / DENSE_PLY, cloud.xyz, cloud.rgb, normals=cloud.normals)
         write_json(out_dir / MVS_STATS, cloud.stats)
         return {"dense_points": len(cloud), "removed_by_mask_pct": cloud.stats.get("removed_by_mask_pct")}

@@ -559,6 +559,7 @@ class Segment(Stage):
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
-        rows = segment_images(images, self.dataset_reader(), self.segmenter, out_dir, self.progress)
+        with self.step("images segmented") as progress:
+            rows = segment_images(images, self.dataset_reader(), self.segmenter, out_dir, progress)
         write_table(out_dir / SEGMENT_TABLE, rows, SEGMENT_SCHEMA)
         return {"images": len(rows["name"]), "seconds_per_image": float(np.mean(rows["seconds"]))}

@@ -55,7 +55,7 @@ def mapping_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: i
 
 def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = False,
                 seed: int | None = 0, num_threads: int = 1, min_registered: int = 2,
-                options=None):
+                options=None, progress=None):
     """Incremental mapping; returns the largest pycolmap.Reconstruction (also written to out_dir).
 
     When the database's cameras carry a known calibration (prior focal flag, as `verify_matches`
@@ -65,7 +65,8 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
     the images that did not register. `options` (IncrementalPipelineOptions) overrides all that.
     One thread by default: multi-threaded bundle adjustment sums in an order that depends on
     timing, so two runs of the same inputs would differ in the last digits and, through MVS, in
-    the dense point count; a cached result must equal a fresh one.
+    the dense point count; a cached result must equal a fresh one. `progress(done, total, message)`
+    as images register (counted over every model COLMAP starts), and with the chosen model's count.
     """
     import pycolmap
     database_path, out_dir = Path(database_path), Path(out_dir)
@@ -84,14 +85,26 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
     work = out_dir / ".models"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir()
+    so_far = 0
+
+    def registering(images: int):
+        nonlocal so_far
+        so_far += images
+        if progress:  # the step ends with the chosen model's count
+            progress(min(so_far, len(names) - 1), len(names), "")
+
     try:
-        models = pycolmap.incremental_mapping(str(database_path), str(image_dir), str(work), options)
+        models = pycolmap.incremental_mapping(str(database_path), str(image_dir), str(work), options,
+                                              initial_image_pair_callback=lambda: registering(2),
+                                              next_image_callback=lambda: registering(1))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     best = None
     if models:
         best = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
     registered = set() if best is None else {best.images[i].name for i in best.reg_image_ids()}
+    if progress:
+        progress(len(registered), len(names), f"{best.num_points3D() if best else 0} points")
     if len(registered) < min_registered:
         _raise_not_registered(names, registered, pair_ids, inliers, id_to_name)
     missing = [n for n in names if n not in registered]
@@ -403,15 +416,14 @@ class SfM(Stage):
         kind = "constrained" if self.semantic else "unconstrained"
         database = out_dir / "database.db"
         shutil.copyfile(database_path(self.input_dir("match"), kind), database)
-        self.progress(0, 1, f"incremental mapping on {kind} matches")
-        reconstruction = reconstruct(database, images.images_dir, out_dir / MODEL_DIR,
-                                     refine_intrinsics=self.refine_intrinsics)
+        with self.step(f"images registered on {kind} matches") as progress:
+            reconstruction = reconstruct(database, images.images_dir, out_dir / MODEL_DIR,
+                                         refine_intrinsics=self.refine_intrinsics, progress=progress)
         database.unlink()
         tables = reconstruction_tables(reconstruction, [images.path(n).name for n in images.names])
         for name, columns in tables.items():
             write_table(out_dir / f"{name}.parquet", columns)
         write_sparse_ply(reconstruction, out_dir / SPARSE_PLY)
         registered = reconstruction.num_reg_images()
-        self.progress(1, 1, f"{registered}/{len(images.names)} images registered")
         return {"matches": kind, "images": len(images.names), "registered": registered,
                 "points3d": reconstruction.num_points3D()}

@@ -58,3 +58,45 @@ def small_scene(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("scene") / "facade"
     generate_scene(root, SceneConfig(n_views=6, width=320, height=240))
     return root
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+# headless, no GPU: WebGL on SwiftShader; nothing that reaches for the network
+CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+@pytest.fixture(scope="session")
+def browser():
+    """Debian's Chromium driven by Playwright (`make test` installs both); skips when absent."""
+    if not CHROMIUM.is_file():
+        pytest.skip(f"{CHROMIUM} is absent: `make test` installs Debian's chromium")
+    playwright_api = pytest.importorskip("playwright.sync_api")
+    with playwright_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        yield browser
+        browser.close()
+
+
+@pytest.fixture
+def open_page(browser):
+    """`open_page(path)` loads a local file in a fresh page; returns (page, problems), where
+    problems collects console errors, uncaught exceptions and any request that would leave the
+    machine (a self-contained page makes none), as they happen."""
+    contexts = []
+
+    def load(path: Path):
+        context = browser.new_context(viewport={"width": 1280, "height": 900})
+        contexts.append(context)
+        page = context.new_page()
+        problems = []
+        page.on("console", lambda message: problems.append(message.text) if message.type == "error" else None)
+        page.on("pageerror", lambda error: problems.append(str(error)))
+        page.on("request", lambda request: None if request.url.startswith(("file:", "data:", "blob:"))
+                else problems.append(f"request to {request.url}"))
+        page.goto(Path(path).resolve().as_uri())
+        return page, problems
+
+    yield load
+    for context in contexts:
+        context.close()

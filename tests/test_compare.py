@@ -106,3 +106,9 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
     for stage in ("mask", "sfm", "mvs", "transfer", "evaluate"):
         assert len(list(run_dir.glob(f"{stage}-*"))) == 2, stage
     assert CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt", feature_types=["sift"]).complete()
+    # the run's report.html shows the comparison: its table and both of its pictures
+    report = read_json(run_dir / "report.json")
+    assert report["semantic"] is True and report["artefacts"]["report_html"] == "report.html"
+    page = (run_dir / "report.html").read_text()
+    assert "Semantics against the no-semantics baseline" in page and "sift baseline" in page
+    assert page.count('alt="matches_sift_png"') == 1 and page.count('alt="dense_sift_png"') == 1

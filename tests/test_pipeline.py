@@ -6,11 +6,15 @@ import json
 import shutil
 from pathlib import Path
 
+import laspy
+import cv2
 import luigi
 import numpy as np
 import pytest
 
+from data.classes import CLASS_ID, PALETTE
 from data.io import read_json, write_png
+from data.las import LAS_CODE_OF_ID
 from data.ply import read_ply
 
 STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "evaluate")
@@ -66,7 +70,49 @@ def test_end_to_end_report(first_run):
     cloud = read_ply(run_dir / report["artefacts"]["dense_labeled_ply"])
     assert {"x", "y", "z", "red", "green", "blue", "label", "votes"} <= set(cloud)
     assert cloud["label"].dtype == np.uint8 and cloud["votes"].dtype == np.uint16
+    las = laspy.read(run_dir / report["artefacts"]["dense_labeled_las"])
+    assert las.header.point_count == len(cloud["label"])
+    np.testing.assert_array_equal(las.classification, LAS_CODE_OF_ID[cloud["label"]])
+    np.testing.assert_array_equal(las["votes"], cloud["votes"])
     assert set(report["timings_s"]) >= set(STAGES)
+
+
+def viewer_pixels(page) -> np.ndarray:
+    """The viewer's canvas as it is drawn now, RGB."""
+    png = page.locator(".viewer-canvas canvas").screenshot()
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def near(pixels: np.ndarray, colour, tolerance: int = 40) -> int:
+    return int(np.sum(np.all(np.abs(pixels.astype(int) - colour) <= tolerance, axis=2)))
+
+
+def test_report_html_draws_the_labelled_cloud_in_a_browser(first_run, open_page):
+    output, task = first_run
+    run_dir = task.stage_task().run_dir()
+    report = read_json(run_dir / "report.json")
+    page_path = run_dir / report["artefacts"]["report_html"]
+    assert page_path == run_dir / "report.html" and page_path.stat().st_size < 15e6
+    page, problems = open_page(page_path)
+    page.wait_for_selector(".viewer[data-ready=true]", timeout=60_000)
+    drawn = viewer_pixels(page)
+    background = near(drawn, (32, 32, 32), 3)
+    building = near(drawn, PALETTE[CLASS_ID["building"]])
+    assert background < 0.9 * drawn[..., 0].size and building > 0.02 * drawn[..., 0].size, "the cloud is drawn"
+    page.uncheck("#class-building")
+    hidden = viewer_pixels(page)
+    assert near(hidden, PALETTE[CLASS_ID["building"]]) < 0.05 * building, "the building class is hidden"
+    assert near(hidden, PALETTE[CLASS_ID["window"]]) > 0.5 * near(drawn, PALETTE[CLASS_ID["window"]]), "windows stay"
+    page.check("#class-building")
+    page.select_option("#colour-by", "rgb")
+    photo = viewer_pixels(page)
+    assert near(photo, PALETTE[CLASS_ID["building"]]) < 0.05 * building, "photo colours replace the labels"
+    assert near(photo, (32, 32, 32), 3) < 0.9 * drawn[..., 0].size
+    page.fill("#point-size", "6")
+    page.dispatch_event("#point-size", "input")
+    assert near(viewer_pixels(page), (32, 32, 32), 3) < near(photo, (32, 32, 32), 3), "bigger points cover more"
+    assert page.locator("figure img").count() >= len([p for p in report["artefacts"].values() if p.endswith(".png")])
+    assert not problems, problems
 
 
 def test_rerun_is_cached_and_changed_mask_reruns_only_downstream(first_run):
@@ -112,6 +158,9 @@ def test_batch_reports_failed_dataset_and_runs_the_others(tmp_path, first_run):
     assert rows["synthetic"]["status"] == "ok" and rows["synthetic"]["report"] == "synthetic/report.json"
     assert rows["empty"]["status"] == "failed" and "holds no images" in rows["empty"]["error"]
     assert (batch_output / "summary.parquet").is_file()
+    page = (batch_output / "summary.html").read_text()
+    assert '<a href="synthetic/report.html">synthetic</a>' in page and (batch_output / "synthetic/report.html").is_file()
+    assert "holds no images" in page and "1 failed" in page
     json.dumps(summary)
 
 

@@ -17,7 +17,7 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 LUIGI = str(Path(sys.executable).with_name("luigi"))
-STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "evaluate")
+STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "evaluate", "report")
 # What differs between two runs of the same inputs: the clock, and where the dataset lies.
 RUN_SPECIFIC = ("timings_s", "dataset_path")
 
@@ -107,14 +107,15 @@ def test_two_runs_at_once_on_one_output(dataset, reference, tmp_path):
     run_dir = output / dataset.name
     folders = {stage: sorted(p.name for p in run_dir.glob(f"{stage}-*")) for stage in STAGES}
     for stage in STAGES:
-        expected = 2 if stage in ("mask", "mvs", "transfer", "evaluate") else 1
+        expected = 2 if stage in ("mask", "mvs", "transfer", "evaluate", "report") else 1
         assert len(folders[stage]) == expected, folders
         assert all((run_dir / name / "stage.json").is_file() for name in folders[stage])
-    reports = {r["config_id"]: r for r in (json.loads((run_dir / name / "report.json").read_text())
-                                           for name in folders["evaluate"])}
-    same = reports.pop(reference["config_id"])  # its artefact paths are relative to its own folder
-    assert comparable({**same, "artefacts": None}) == comparable({**reference, "artefacts": None})
-    (masked,) = reports.values()
+    # Evaluate's own reports: artefact paths relative to their folder, named by Evaluate's id
+    # (the published one by the Report's)
+    local = lambda report: comparable({**report, "artefacts": None, "config_id": None})
+    reports = [json.loads((run_dir / name / "report.json").read_text()) for name in folders["evaluate"]]
+    (same,) = [r for r in reports if local(r) == local(reference)]
+    (masked,) = [r for r in reports if r is not same]
     assert masked["mvs"]["removed_by_mask_pct"] > reference["mvs"]["removed_by_mask_pct"]
     assert not list(run_dir.glob(".*.tmp-*"))
 
@@ -234,7 +235,7 @@ def test_luigi_cfg_values_are_checked_and_reach_every_task(dataset, tmp_path):
     assert "[pipeline] mvs_neighbour is not a parameter of any task" in result.stderr
     config.write_text("[pipeline]\nmvs_neighbours = 3\n")
     probe = ("import workflow; t = workflow.FullPipeline(); "
-             "print(t.mvs_neighbours, t.stage_task().requires()['mvs'].mvs_neighbours)")
+             "print(t.mvs_neighbours, t.stage_task().requires()['evaluate'].requires()['mvs'].mvs_neighbours)")
     result = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True,
                             timeout=120, env=env)
     assert result.stdout.split() == ["3", "3"], result.stderr

@@ -11,6 +11,7 @@ from tasks.builtin_scene import BuiltinScene
 from tasks.compare import Comparison
 from tasks.evaluate import Evaluate
 from tasks.params import unknown_pipeline_keys
+from tasks.report import Report
 from tasks.registry import PIPELINE_STAGES
 from workflow.entry import CheckInputs
 from workflow.logs import install_logging
@@ -23,5 +24,5 @@ for _key in unknown_pipeline_keys([BatchPipeline, CompareSemantics, EvaluateSegm
         "luigi.cfg [pipeline] %s is not a parameter of any task: it has no effect (a typo?)", _key)
 
 __all__ = ["BatchPipeline", "BuiltinScene", "CheckInputs", "CompareSemantics", "Comparison", "DatasetRun",
-           "Evaluate", "EvaluateSegmentation", "FullPipeline"]
+           "Evaluate", "EvaluateSegmentation", "FullPipeline", "Report"]
 __all__ += [stage.__name__ for stage in PIPELINE_STAGES]

@@ -18,7 +18,7 @@ from data.io import InputError, read_json, write_json
 from tasks.base import FAILURE_FILE, Stage, claim_run_dir, record_failure, run_dir_owner
 from tasks.cache import config_digest, files_digest, writing_into
 from tasks.check_inputs import check_dataset
-from tasks.evaluate import Evaluate
+from tasks.report import Report
 from tasks.params import output_parameter
 
 log = logging.getLogger("semantic_photogrammetry")
@@ -32,7 +32,7 @@ def entry_task(cls):
     return cls
 
 
-@inherits(Evaluate)
+@inherits(Report)
 class CheckInputs(luigi.Task):
     """The front door for one dataset and one set of parameters; done when a check of exactly
     these contents and parameters passed (OUTPUT/<dataset>/.checks/<id>.json, with its warnings)."""
@@ -83,7 +83,7 @@ class PublishingEntry(luigi.Task):
     """An entry task around one stage: it publishes an index file (`index_name`) of that stage's
     results at OUTPUT/<dataset name>/, and is complete when the index there carries `index_id()`
     (the stage's current config id). Subclasses set `stage_class` and `index_name`, decorate
-    themselves with `entry_task` and `inherits(Evaluate)` (every entry takes every pipeline
+    themselves with `entry_task` and `inherits(Report)` (every entry takes every pipeline
     parameter), and implement `publish(stage_dir, destination)`."""
 
     stage_class: type = Stage

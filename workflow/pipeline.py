@@ -13,14 +13,16 @@ from luigi.parameter import ParameterVisibility
 import pyarrow as pa
 
 from data.dataset import IMAGE_EXTENSIONS, Dataset, find_child
-from data.io import InputError, ReportedFailure, read_json, write_json, write_table
+from data.io import InputError, ReportedFailure, read_json, write_json, write_table, write_text
 from tasks.base import FAILURE_FILE
-from tasks.cache import config_digest, tree_digest
+from tasks.cache import config_digest, tree_digest, writing_into
 from tasks.compare import COMPARISON_INDEX, Comparison, publish_comparison
-from tasks.evaluate import REPORT, Evaluate, publish_report
+from tasks.evaluate import REPORT, publish_report
 from tasks.evaluate_segmentation import publish_segmentation_report
 from tasks.ingest import IngestedImages
 from tasks.params import output_parameter
+from tasks.report import REPORT_HTML, ComparisonReport, Report, report_page_path
+from tasks.report.page import summary_page
 from tasks.segment import Segment
 from workflow.entry import CheckInputs, PublishingEntry, entry_task
 
@@ -31,32 +33,60 @@ SUMMARY_SCHEMA = pa.schema([("name", pa.string()), ("status", pa.string()),
 
 
 @entry_task
-@luigi.util.inherits(Evaluate)
+@luigi.util.inherits(Report)
 class FullPipeline(PublishingEntry):
-    """Every stage for one dataset; publishes OUTPUT/<dataset name>/report.json."""
+    """Every stage for one dataset; publishes OUTPUT/<dataset name>/report.json and report.html."""
 
-    stage_class = Evaluate
+    stage_class = Report
     index_name = REPORT  # the contract publishes Evaluate's report under its own name
 
-    def publish(self, stage_dir: Path, destination: Path) -> None:
-        publish_report(stage_dir, destination, self.stage_task().dataset_root())
+    def publish(self, report_dir: Path, destination: Path) -> None:
+        publish_report_and_page(self.stage_task(), destination)
+
+
+def publish_report_and_page(report: Report, destination: Path) -> None:
+    """report.json (Evaluate's, named by the Report stage's id) and report.html at destination."""
+    page = destination.with_name(REPORT_HTML)
+    write_text(page, report_page_path(Path(report.output().path)).read_text(encoding="utf-8"))
+    publish_report(Path(report.input()["evaluate"].path), destination, report.dataset_root(),
+                   report.config_id(), {"report_html": page})
 
 
 @entry_task
-@luigi.util.inherits(Comparison)
+@luigi.util.inherits(ComparisonReport)
 class CompareSemantics(PublishingEntry):
     """Semantic run and no-semantics baseline (per feature type), compared; publishes
-    OUTPUT/<dataset name>/comparison.json beside report.json."""
+    OUTPUT/<dataset name>/comparison.json, and the run of these parameters as FullPipeline
+    publishes it (report.json, report.html), the page with the comparison in it."""
 
     stage_class = Comparison
     index_name = COMPARISON_INDEX
+
+    def report_task(self) -> ComparisonReport:
+        return self.clone(ComparisonReport, output_root=self.output)
+
+    def complete(self) -> bool:
+        """comparison.json and report.json (with report.html, comparison included) both current."""
+        report = self.index_path().with_name(REPORT)
+        try:
+            current = read_json(report).get("config_id") == self.report_task().config_id()
+        except (OSError, ValueError):
+            current = False
+        return current and super().complete()
+
+    def run(self):
+        yield from super().run()
+        report = self.report_task()
+        yield report
+        with writing_into(self.index_path().parent):
+            publish_report_and_page(report, self.index_path().with_name(REPORT))
 
     def publish(self, stage_dir: Path, destination: Path) -> None:
         publish_comparison(stage_dir, destination)
 
 
 @entry_task
-@luigi.util.inherits(Evaluate)
+@luigi.util.inherits(Report)
 class EvaluateSegmentation(PublishingEntry):
     """Score a segmenter on a dataset with labels/: OUTPUT/<dataset>/segmentation_report.json,
     with the confusion matrix beside it (Parquet and PNG). It takes every pipeline parameter and
@@ -81,7 +111,7 @@ class EvaluateSegmentation(PublishingEntry):
                                     self.index_id(), destination)
 
 
-@luigi.util.inherits(Evaluate)
+@luigi.util.inherits(Report)
 class DatasetRun(luigi.Task):
     """FullPipeline for one dataset of a batch, run so that its failure is recorded, not raised:
     one bad dataset must not stop the others. Done when the dataset's pipeline is complete, or
@@ -141,7 +171,7 @@ def survey_folders(root: Path) -> tuple[list[Path], dict[str, str]]:
     return datasets, misplaced
 
 
-@luigi.util.inherits(Evaluate)
+@luigi.util.inherits(Report)
 class BatchPipeline(luigi.Task):
     """FullPipeline for every dataset folder under survey_root, with the same pipeline parameters;
     OUTPUT/summary.json and .parquet.
@@ -180,6 +210,20 @@ class BatchPipeline(luigi.Task):
         listed = {row["name"] for row in read_json(path)["datasets"]}
         return listed == {d.name for d in datasets} and all(t.pipeline_task().complete() for t in self.requires())
 
+    def write_summary_page(self, rows: list[dict]) -> None:
+        """summary.html beside summary.json: each dataset's key figures, linked to its report.html."""
+        root = Path(self.output)
+        reports, page_rows = {}, []
+        for row in rows:
+            page_row = dict(row)
+            if row["report"]:
+                reports[row["name"]] = read_json(root / row["report"])
+                page = (root / row["report"]).with_name(REPORT_HTML)
+                page_row["report_html"] = str(page.relative_to(root)) if page.is_file() else None
+            page_rows.append(page_row)
+        with writing_into(root):
+            write_text(self.summary_path().with_suffix(".html"), summary_page(page_rows, reports))
+
     def run(self):
         rows = []
         self.folders()  # a missing or empty survey root stops here, named
@@ -199,6 +243,7 @@ class BatchPipeline(luigi.Task):
         write_json(self.summary_path(), {"datasets": rows})
         write_table(self.summary_path().with_suffix(".parquet"),
                     {k: [r[k] for r in rows] for k in SUMMARY_SCHEMA.names}, SUMMARY_SCHEMA)
+        self.write_summary_page(rows)
         failed = [r["name"] for r in rows if r["status"] == "failed"]
         if failed:
             raise ReportedFailure(f"{len(failed)} of {len(rows)} datasets failed ({', '.join(failed)}): "

@@ -1,0 +1,112 @@
+"""Report: report.html after Evaluate, the page a person opens.
+
+One self-contained file (no network at view time): report.json's tables, Evaluate's pictures
+and an interactive 3D viewer of the labelled dense cloud, whose script (three.js and
+viewer/src/main.js, bundled by `make setup` into viewer/dist/viewer.js) is inlined. The bundle's
+digest is part of the stage's settings, so a rebuilt viewer rewrites the pages.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import luigi
+from luigi.util import inherits
+
+from data.io import write_text
+from data.ply import ply_rgb, ply_xyz
+from tasks.base import Stage, log
+from tasks.compare import ROWS, Comparison, read_comparison
+from tasks.evaluate import Evaluate, read_report
+from tasks.label_transfer import LabelTransfer, TransferredLabels
+from tasks.params import at_least, checked
+from tasks.report.page import comparison_section, picture_uri, report_page
+from tasks.report.viewer_data import viewer_payload
+from tasks.sfm import SfM, SparseModel
+
+REPORT_HTML = "report.html"
+VIEWER_BUNDLE = Path(__file__).resolve().parents[2] / "viewer" / "dist" / "viewer.js"
+
+
+@dataclass(frozen=True)
+class ReportSettings:
+    viewer_bundle_sha256: str | None  # None: the viewer is not built, the page says so
+
+
+def viewer_bundle() -> str | None:
+    """The viewer's script, or None when set-up has not built it."""
+    return VIEWER_BUNDLE.read_text(encoding="utf-8") if VIEWER_BUNDLE.is_file() else None
+
+
+def picture_paths(report: dict, folder: Path) -> dict[str, Path]:
+    """The pictures among the report's artefacts (PNG files, relative to folder), by artefact name."""
+    return {key: Path(folder) / path for key, path in report["artefacts"].items() if path.endswith(".png")}
+
+
+def comparison_html(comparison_dir: Path) -> str:
+    """The comparison section of a Comparison folder: its table and pictures."""
+    index = read_comparison(comparison_dir)
+    pictures = {key: picture_uri(Path(comparison_dir) / path) for key, path in index["artefacts"].items()
+                if path.endswith(".png")}
+    return comparison_section(index, ROWS, pictures)
+
+
+def write_report_page(evaluate_dir: Path, transfer_dir: Path, sfm_dir: Path, destination: Path,
+                      max_points: int, published_in: Path, run_id: str, comparison_dir: Path | None = None) -> dict:
+    """report.html from an Evaluate folder (figures, pictures), LabelTransfer's labelled dense cloud
+    and SfM's cameras, with a Comparison folder's section where given; its artefact links are
+    relative to `published_in`, the folder where the page is published beside report.json, and it
+    names the run by `run_id` as report.json does. Returns what the page holds."""
+    report = {**read_report(evaluate_dir), "config_id": run_id}
+    report["artefacts"] = {key: os.path.relpath(Path(evaluate_dir) / path, published_in)
+                           for key, path in report["artefacts"].items()}
+    pictures = {key: picture_uri(path) for key, path in picture_paths(report, published_in).items()}
+    script = viewer_bundle()
+    viewer = None
+    if script is None:
+        log.warning("report: the 3D viewer is not built (%s is missing): run `make setup`, which needs npm",
+                    VIEWER_BUNDLE)
+    else:
+        cloud = TransferredLabels(transfer_dir).cloud("dense")
+        viewer = viewer_payload(ply_xyz(cloud), ply_rgb(cloud), cloud["label"], SparseModel(sfm_dir).cameras,
+                                max_points)
+    page = report_page(report, pictures, viewer, script,
+                       comparison_html(comparison_dir) if comparison_dir is not None else None)
+    write_text(destination, page)
+    return {"bytes": destination.stat().st_size, "viewer_points": viewer[0]["count"] if viewer else 0,
+            "pictures": len(pictures)}
+
+
+@inherits(Evaluate)
+class Report(Stage):
+    """report.html: the report's tables and pictures, and the labelled cloud in a 3D viewer."""
+    stage = "report"
+    report_max_points = checked(luigi.IntParameter, "report_max_points", 400_000, at_least(1), "400000",
+                                description="most dense points drawn in report.html's viewer (a random subset)")
+
+    def requires(self):
+        return {"evaluate": self.clone(Evaluate), "transfer": self.clone(LabelTransfer), "sfm": self.clone(SfM)}
+
+    def settings(self) -> ReportSettings:
+        script = viewer_bundle()
+        return ReportSettings(hashlib.sha256(script.encode()).hexdigest() if script is not None else None)
+
+    def build(self, out_dir: Path) -> dict:
+        return write_report_page(self.input_dir("evaluate"), self.input_dir("transfer"), self.input_dir("sfm"),
+                                 out_dir / REPORT_HTML, self.report_max_points, self.run_dir(),
+                                 self.config_id(), self.input_dir("comparison") if "comparison" in self.input() else None)
+
+
+@inherits(Comparison, Report)
+class ComparisonReport(Report):
+    """report.html with the comparison against the no-semantics baseline (CompareSemantics)."""
+
+    def requires(self):
+        return {**super().requires(), "comparison": self.clone(Comparison)}
+
+
+def report_page_path(report_dir: Path) -> Path:
+    """A Report folder's page."""
+    return Path(report_dir) / REPORT_HTML

@@ -1,0 +1,81 @@
+"""What report.html's 3D viewer draws: the labelled dense cloud, subsampled and packed for the page.
+
+Layout of the points block (base64, little-endian), read by viewer/src/main.js: positions as
+uint16 per axis in the cloud's box (3 x N; a 40 m box gives 0.6 mm steps, far below the cloud's
+own accuracy, at a third of float32's bytes), then colours (3 x N uint8), then class ids (N uint8).
+Points are sorted by class, so each class is one contiguous range (`classes[k].start/count`).
+"""
+from __future__ import annotations
+
+import base64
+
+import numpy as np
+
+from data.cameras import CameraSet
+from data.classes import CLASS_NAMES, PALETTE
+
+FRUSTUM_SHARE = 0.04  # a camera's drawn frustum is this share of the scene's radius deep
+SUBSAMPLE_SEED = 0
+
+
+def subsample(n_points: int, max_points: int) -> np.ndarray:
+    """Indices of at most max_points of n_points, chosen at random but the same on every run."""
+    if n_points <= max_points:
+        return np.arange(n_points)
+    return np.sort(np.random.default_rng(SUBSAMPLE_SEED).choice(n_points, max_points, replace=False))
+
+
+def camera_frusta(cameras: CameraSet, depth: float) -> list[dict]:
+    """Each camera's centre and the four image corners at `depth` in front of it (world frame)."""
+    frusta = []
+    for i, name in enumerate(cameras.names):
+        w, h = float(cameras.widths[i]), float(cameras.heights[i])
+        corners = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64)
+        rays = corners @ np.linalg.inv(cameras.K[i]).T * depth            # camera frame, z = depth
+        world = (rays - cameras.t[i]) @ cameras.R[i]
+        frusta.append({"name": name, "center": cameras.centers[i].round(4).tolist(),
+                       "corners": world.round(4).tolist()})
+    return frusta
+
+
+def viewer_payload(xyz: np.ndarray, rgb: np.ndarray, labels: np.ndarray, cameras: CameraSet,
+                   max_points: int, point_size: float = 2.0) -> tuple[dict, str]:
+    """The viewer's metadata (JSON-ready) and its points block (base64): at most max_points of the
+    cloud, the cameras, and a first view from behind the middle camera, looking at the cloud."""
+    total = len(xyz)
+    keep = subsample(total, max_points)
+    order = keep[np.argsort(labels[keep], kind="stable")]
+    xyz, rgb, labels = xyz[order].astype(np.float64), rgb[order], labels[order]
+    if len(xyz):
+        lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+        target = np.median(xyz, axis=0)
+        radius = float(np.linalg.norm(np.percentile(xyz, 99, axis=0) - np.percentile(xyz, 1, axis=0))) / 2
+    else:
+        lo = hi = target = np.zeros(3)
+        radius = 1.0
+    radius = max(radius, 1e-6)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    quantised = np.rint((xyz - lo) / span * 65535).astype("<u2")
+    block = quantised.tobytes() + np.ascontiguousarray(rgb, np.uint8).tobytes() + labels.astype(np.uint8).tobytes()
+
+    # up: the cameras' mean up direction (image rows grow downwards: up is -y in each camera)
+    up = -cameras.R[:, 1, :].mean(axis=0) if len(cameras) else np.array([0.0, 0.0, 1.0])
+    up /= max(np.linalg.norm(up), 1e-12)
+    if len(cameras):
+        middle = len(cameras) // 2
+        away = cameras.centers[middle] - target
+        away = away / max(np.linalg.norm(away), 1e-12) + 0.35 * up   # from a little above the cameras
+        eye = target + away / np.linalg.norm(away) * 2.2 * radius
+    else:
+        eye = target + np.array([0.0, -2.2 * radius, 0.0])
+    classes, start = [], 0
+    for class_id in np.unique(labels):
+        count = int(np.sum(labels == class_id))
+        classes.append({"id": int(class_id), "name": CLASS_NAMES[class_id], "colour": PALETTE[class_id].tolist(),
+                        "start": start, "count": count})
+        start += count
+    meta = {"count": int(len(xyz)), "total_points": int(total),
+            "box_min": lo.tolist(), "box_max": (lo + span).tolist(), "target": target.tolist(),
+            "eye": eye.tolist(), "up": up.tolist(), "radius": radius, "point_size": point_size,
+            "classes": classes, "cameras": camera_frusta(cameras, FRUSTUM_SHARE * radius)}
+    return meta, base64.b64encode(block).decode("ascii")
