@@ -16,13 +16,16 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     echo "installing libusb-1.0-0 (Open3D needs it)"
     apt_install libusb-1.0-0 libgomp1
 fi
-# Chromium only where the browser tests run (make test sets WITH_BROWSER=1)
+# Chromium only where the browser tests run (make test sets WITH_BROWSER=1); they skip without it
 if [ "${WITH_BROWSER:-0}" = 1 ] && ! command -v chromium >/dev/null; then
     echo "installing chromium (the report's browser tests need it)"
-    apt_install chromium
+    apt_install chromium || echo "could not install chromium: the browser tests will be skipped"
 fi
-
 # report.html's 3D viewer: three.js and viewer/src bundled into one script (viewer/dist/viewer.js)
+if ! command -v npm >/dev/null; then
+    echo "installing nodejs and npm (they build the report's 3D viewer)"
+    apt_install nodejs npm || true
+fi
 bundle=viewer/dist/viewer.js
 if command -v npm >/dev/null; then
     if [ ! -f "$bundle" ] || [ -n "$(find viewer/src viewer/package.json viewer/package-lock.json -newer "$bundle")" ]; then

@@ -20,7 +20,8 @@ import luigi
 
 from data.dataset import Dataset
 from data.io import USER_FACING_ERRORS, InputError, read_json, write_json
-from tasks.cache import build_folder, code_version, config_digest, files_digest, library_versions, writing_into
+from tasks.cache import (RESULT_LIBRARIES, build_folder, code_version, config_digest, files_digest, library_versions,
+                         writing_into)
 from tasks.params import shared_parameter
 from tasks.progress import Progress, terminal
 
@@ -103,6 +104,8 @@ class Stage(luigi.Task):
     # parameters the stages it requires also take, that this stage reads itself all the same
     # (tests/test_cache.py finds every `self.<parameter>` a stage reads in its source)
     reads_upstream_params: tuple[str, ...] = ()
+    # the libraries whose versions can change its result (the cache's core set, and its own)
+    libraries: tuple[str, ...] = RESULT_LIBRARIES
 
     dataset = shared_parameter(luigi.Parameter, "dataset",
                                description="dataset folder; empty: the built-in synthetic scene")
@@ -159,7 +162,7 @@ class Stage(luigi.Task):
         if settings is not None:
             params["settings"] = {type(settings).__name__: dataclasses.asdict(settings)}
         params["code"] = code_version(type(self).__module__)
-        params["libraries"] = library_versions()
+        params["libraries"] = library_versions(self.libraries)
         return params
 
     def config_id(self, params: dict | None = None) -> str:

@@ -40,7 +40,8 @@ log = logging.getLogger("semantic_photogrammetry")
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # Libraries whose version can change a stage's numbers.
-RESULT_LIBRARIES = ("numpy", "opencv-python-headless", "pycolmap", "open3d", "onnxruntime", "pyarrow", "laspy", "lazrs")
+# The libraries whose versions are in every stage's id; a stage adds those only it uses (`Stage.libraries`).
+RESULT_LIBRARIES = ("numpy", "opencv-python-headless", "pycolmap", "open3d", "onnxruntime", "pyarrow")
 ID_LENGTH = 12
 _CHUNK = 1 << 20
 
@@ -167,9 +168,9 @@ def code_version(module: str) -> str:
 
 
 @lru_cache(maxsize=None)
-def library_versions() -> dict[str, str | None]:
+def library_versions(names: tuple[str, ...] = RESULT_LIBRARIES) -> dict[str, str | None]:
     versions = {}
-    for name in RESULT_LIBRARIES:
+    for name in names:
         try:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:

@@ -293,13 +293,14 @@ def read_report(evaluate_dir: Path) -> dict:
 
 
 def publish_report(evaluate_dir: Path, destination: Path, dataset_root: Path, config_id: str,
-                   more_artefacts: dict[str, Path]) -> None:
+                   more_artefacts: dict[str, Path], page_id: str) -> None:
     """Copy an Evaluate folder's report.json to destination, its paths made relative to there,
     with the dataset's absolute path (the folder's contents, not its place, identify the run), the
-    id of the run's last stage, and the artefacts of stages after Evaluate (absolute paths)."""
+    id of the run's last stage and of the page beside it, and the artefacts of stages after
+    Evaluate (absolute paths)."""
     report = read_report(evaluate_dir)
     report["dataset_path"] = str(dataset_root)
-    report["config_id"] = config_id
+    report["config_id"], report["page_id"] = config_id, page_id
     artefacts = {key: Path(evaluate_dir) / path for key, path in report["artefacts"].items()}
     report["artefacts"] = {key: os.path.relpath(path, destination.parent)
                            for key, path in {**artefacts, **more_artefacts}.items()}

@@ -59,6 +59,7 @@ from data.io import read_table, write_table
 from data.las import LAZ_AVAILABLE, LasCloud, read_las, write_las
 from data.ply import ply_rgb, ply_xyz, read_ply, write_ply
 from tasks.base import Stage, log
+from tasks.cache import RESULT_LIBRARIES
 from tasks.params import at_least, checked
 from tasks.mvs import MVS, DenseResult
 from tasks.segment import Segment, SegmentedImages
@@ -496,6 +497,7 @@ class LabelTransfer(Stage):
     Publishes the labelled PLYs and the dense LAS; the dense LAZ written beside the LAS where a LAZ
     backend is installed is not published, since every published artefact must exist."""
     stage = "transfer"
+    libraries = RESULT_LIBRARIES + ("laspy", "lazrs")  # the LAS, and whether a LAZ is written
     publishes = {**{f"{kind}_labeled_ply": _labeled_ply(kind) for kind in KINDS},
                  **{f"{kind}_labeled_las": _labeled_las(kind) for kind in LAS_KINDS}}
     depth_tolerance = checked(luigi.FloatParameter, "depth_tolerance", TransferParams.depth_tolerance, at_least(0),

@@ -23,6 +23,7 @@ log = logging.getLogger("semantic_photogrammetry")
 
 LOG_EVERY_S = 10.0       # without a terminal, a progress line at most this often
 SCHEDULER_EVERY_S = 1.0  # luigid's percentage and status message at most this often
+LIVE_EVERY_S = 0.1       # the live line at most this often (a thousand pairs need not draw a thousand times)
 POLL_S = 0.5             # how often `watch` counts what a silent call has done
 
 T = TypeVar("T")
@@ -67,6 +68,7 @@ class Progress:
         self.sent_at: float | None = None    # the last scheduler update, and for which count
         self.sent_count: tuple[int, int] | None = None
         self.line_width = 0                  # of the live line now on the terminal
+        self.drawn_at: float | None = None   # and when it was drawn
         self.finished = False
 
     def __call__(self, done: int, total: int, message: str = "") -> None:
@@ -75,7 +77,8 @@ class Progress:
         self.count, self.total, self.message = done, total, message
         now = self.clock()
         if self.live is not None:
-            self._draw(now)
+            if self.drawn_at is None or now - self.drawn_at >= LIVE_EVERY_S:
+                self._draw(now)
         elif 0 < done < total and (self.logged_at is None or now - self.logged_at >= self.log_every):
             self.logged_at = now  # the first item, then every `log_every`; `done()` logs the last
             log.info("%s: %s", self.stage, self.status(now))
@@ -132,7 +135,7 @@ class Progress:
         line = f"{self.stage}: {self.status(now)}"[:width].ljust(self.line_width)  # over the last one
         self.live.write("\r" + line)
         self.live.flush()
-        self.line_width = len(line)
+        self.line_width, self.drawn_at = len(line), now
 
     def _send(self, now: float) -> None:
         self.sent_at, self.sent_count = now, (self.count, self.total)

@@ -112,3 +112,13 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
     page = (run_dir / "report.html").read_text()
     assert "Semantics against the no-semantics baseline" in page and "sift baseline" in page
     assert page.count('alt="matches_sift_png"') == 1 and page.count('alt="dense_sift_png"') == 1
+    # FullPipeline of the same run takes that page as its own (it holds FullPipeline's and more)
+    from workflow import FullPipeline
+    assert FullPipeline(output=str(tmp_path), max_image_size=320, segmenter="gt").complete()
+
+
+def test_compare_semantics_refuses_a_report_run_outside_its_comparison(tmp_path):
+    from tasks.params import ParameterError
+    from workflow import CompareSemantics
+    with pytest.raises(ParameterError, match="--feature-type sift is not one of --feature-types"):
+        CompareSemantics(output=str(tmp_path), feature_types=["orb"])

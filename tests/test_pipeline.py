@@ -16,6 +16,7 @@ from data.classes import CLASS_ID, PALETTE
 from data.io import read_json, write_png
 from data.las import LAS_CODE_OF_ID
 from data.ply import read_ply
+from tasks.report import VIEWER_BUNDLE
 
 STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "evaluate")
 
@@ -93,12 +94,16 @@ def test_report_html_draws_the_labelled_cloud_in_a_browser(first_run, open_page)
     report = read_json(run_dir / "report.json")
     page_path = run_dir / report["artefacts"]["report_html"]
     assert page_path == run_dir / "report.html" and page_path.stat().st_size < 15e6
+    assert VIEWER_BUNDLE.is_file(), f"{VIEWER_BUNDLE} is missing: `make setup` builds it (it needs npm)"
     page, problems = open_page(page_path)
     page.wait_for_selector(".viewer[data-ready=true]", timeout=60_000)
     drawn = viewer_pixels(page)
     background = near(drawn, (32, 32, 32), 3)
     building = near(drawn, PALETTE[CLASS_ID["building"]])
     assert background < 0.9 * drawn[..., 0].size and building > 0.02 * drawn[..., 0].size, "the cloud is drawn"
+    frusta = near(drawn, (255, 153, 0), 30)
+    page.uncheck("#show-cameras")
+    assert frusta > 100 and near(viewer_pixels(page), (255, 153, 0), 30) < 0.1 * frusta, "the cameras are drawn"
     page.uncheck("#class-building")
     hidden = viewer_pixels(page)
     assert near(hidden, PALETTE[CLASS_ID["building"]]) < 0.05 * building, "the building class is hidden"
@@ -159,7 +164,7 @@ def test_batch_reports_failed_dataset_and_runs_the_others(tmp_path, first_run):
     assert rows["empty"]["status"] == "failed" and "holds no images" in rows["empty"]["error"]
     assert (batch_output / "summary.parquet").is_file()
     page = (batch_output / "summary.html").read_text()
-    assert '<a href="synthetic/report.html">synthetic</a>' in page and (batch_output / "synthetic/report.html").is_file()
+    assert '<a href="./synthetic/report.html">synthetic</a>' in page and (batch_output / "synthetic/report.html").is_file()
     assert "holds no images" in page and "1 failed" in page
     json.dumps(summary)
 

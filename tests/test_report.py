@@ -30,23 +30,25 @@ def decode(meta: dict, block: str):
     lo, hi = np.array(meta["box_min"]), np.array(meta["box_max"])
     xyz = lo + quantised / 65535 * (hi - lo)
     rgb = np.frombuffer(data[6 * n:9 * n], np.uint8).reshape(n, 3)
-    labels = np.frombuffer(data[9 * n:10 * n], np.uint8)
+    labels = np.zeros(n, np.uint8)
+    for info in meta["classes"]:  # each class one contiguous range
+        labels[info["start"]:info["start"] + info["count"]] = info["id"]
+    assert len(data) == 9 * n
     return xyz, rgb, labels
 
 
-def test_viewer_payload_keeps_a_subset_sorted_by_class_within_a_quantisation_step():
+def test_viewer_payload_keeps_a_subset_by_class_within_a_quantisation_step_and_drops_far_outliers():
     rng = np.random.default_rng(1)
     xyz = rng.uniform([-5, 0, 2], [5, 3, 12], (20_000, 3)).astype(np.float32)
+    xyz[:5] = [1e4, -1e4, 5e3]                                # far MVS outliers
     labels = rng.choice([1, 2, 5, 6], 20_000).astype(np.uint8)
     rgb = PALETTE[labels] // 2
     meta, block = viewer_payload(xyz, rgb, labels, one_camera(), max_points=5_000)
-    assert meta["count"] == 5_000 and meta["total_points"] == 20_000
-    assert len(base64.b64decode(block)) == 10 * 5_000
+    assert meta["count"] == 5_000 and meta["total_points"] == 20_000 and meta["outside_box"] == 5
+    assert np.all(np.array(meta["box_max"]) - meta["box_min"] < 13), "outliers do not stretch the box"
     got_xyz, got_rgb, got_labels = decode(meta, block)
-    assert np.all(np.diff(got_labels.astype(int)) >= 0), "sorted by class"
-    for info in meta["classes"]:  # each class one contiguous range, with its colour
-        part = got_labels[info["start"]:info["start"] + info["count"]]
-        assert np.all(part == info["id"]) and info["colour"] == PALETTE[info["id"]].tolist()
+    assert {info["id"] for info in meta["classes"]} == {1, 2, 5, 6}
+    assert all(info["colour"] == PALETTE[info["id"]].tolist() for info in meta["classes"])
     assert sum(c["count"] for c in meta["classes"]) == 5_000
     # every drawn point is one of the cloud's, within a quantisation step, with its own colour
     step = (np.array(meta["box_max"]) - np.array(meta["box_min"])) / 65535
@@ -104,5 +106,5 @@ def test_summary_page_links_reports_and_names_errors():
     rows = [{"name": "a", "status": "ok", "error": None, "report": "a/report.json", "report_html": "a/report.html"},
             {"name": "b", "status": "failed", "error": "inputs: b.jpg is cut short", "report": None}]
     page = summary_page(rows, {"a": {"sfm": {"registered": 5, "images": 6}, "mvs": {"dense_points": 1234}}})
-    assert '<a href="a/report.html">a</a>' in page and "5 / 6" in page and "1,234" in page
+    assert '<a href="./a/report.html">a</a>' in page and "5 / 6" in page and "1,234" in page
     assert "b.jpg is cut short" in page and "1 failed" in page

@@ -111,8 +111,8 @@ def test_two_runs_at_once_on_one_output(dataset, reference, tmp_path):
         assert len(folders[stage]) == expected, folders
         assert all((run_dir / name / "stage.json").is_file() for name in folders[stage])
     # Evaluate's own reports: artefact paths relative to their folder, named by Evaluate's id
-    # (the published one by the Report's)
-    local = lambda report: comparable({**report, "artefacts": None, "config_id": None})
+    # (the published one by the Report's, with its page's)
+    local = lambda report: comparable({**report, "artefacts": None, "config_id": None, "page_id": None})
     reports = [json.loads((run_dir / name / "report.json").read_text()) for name in folders["evaluate"]]
     (same,) = [r for r in reports if local(r) == local(reference)]
     (masked,) = [r for r in reports if r is not same]

@@ -8,6 +8,7 @@ drops the traceback and keeps that message; any other error keeps its traceback 
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 
 import luigi
@@ -54,3 +55,27 @@ def install_logging() -> None:
         ours.addHandler(handler)
         ours.setLevel(logging.INFO)
         ours.propagate = False
+
+
+class StatusRelay(logging.Handler):
+    """The stages' log lines as a task's status message in luigid: a batch runs each dataset's
+    stages in a scheduler of its own inside the worker (so that one failure is recorded, not
+    raised), which luigid cannot see; this shows where that dataset is ("mvs: 8/13 depth maps,
+    ETA 8.0 s")."""
+
+    def __init__(self, task: luigi.Task):
+        super().__init__(logging.INFO)
+        self.task = task
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if self.task.set_status_message is not None:  # None unless a Luigi worker runs the task
+            self.task.set_status_message(record.getMessage())
+
+    @contextlib.contextmanager
+    def attached(self):
+        logger = logging.getLogger("semantic_photogrammetry")
+        logger.addHandler(self)
+        try:
+            yield
+        finally:
+            logger.removeHandler(self)

@@ -20,11 +20,12 @@ from tasks.compare import COMPARISON_INDEX, Comparison, publish_comparison
 from tasks.evaluate import REPORT, publish_report
 from tasks.evaluate_segmentation import publish_segmentation_report
 from tasks.ingest import IngestedImages
-from tasks.params import output_parameter
+from tasks.params import ParameterError, output_parameter
 from tasks.report import REPORT_HTML, ComparisonReport, Report, report_page_path
 from tasks.report.page import summary_page
 from tasks.segment import Segment
 from workflow.entry import CheckInputs, PublishingEntry, entry_task
+from workflow.logs import StatusRelay
 
 log = logging.getLogger("semantic_photogrammetry")
 
@@ -41,15 +42,22 @@ class FullPipeline(PublishingEntry):
     index_name = REPORT  # the contract publishes Evaluate's report under its own name
 
     def publish(self, report_dir: Path, destination: Path) -> None:
-        publish_report_and_page(self.stage_task(), destination)
+        publish_report_and_page(self.stage_task(), self.stage_task(), destination)
+
+    def complete(self) -> bool:
+        """The report names the current run (CompareSemantics' page of the same run counts: it
+        holds this page and the comparison), and the page is there."""
+        return super().complete() and self.index_path().with_name(REPORT_HTML).is_file()
 
 
-def publish_report_and_page(report: Report, destination: Path) -> None:
-    """report.json (Evaluate's, named by the Report stage's id) and report.html at destination."""
+def publish_report_and_page(run: Report, page_stage: Report, destination: Path) -> None:
+    """report.json at destination: Evaluate's, its `config_id` the run's Report id, its `page_id`
+    the id of the stage whose report.html is published beside it (the Report itself, or a
+    ComparisonReport of the same run); the page first, so a report never names a missing page."""
     page = destination.with_name(REPORT_HTML)
-    write_text(page, report_page_path(Path(report.output().path)).read_text(encoding="utf-8"))
-    publish_report(Path(report.input()["evaluate"].path), destination, report.dataset_root(),
-                   report.config_id(), {"report_html": page})
+    write_text(page, report_page_path(Path(page_stage.output().path)).read_text(encoding="utf-8"))
+    publish_report(Path(run.input()["evaluate"].path), destination, run.dataset_root(),
+                   run.config_id(), {"report_html": page}, page_id=page_stage.config_id())
 
 
 @entry_task
@@ -57,29 +65,38 @@ def publish_report_and_page(report: Report, destination: Path) -> None:
 class CompareSemantics(PublishingEntry):
     """Semantic run and no-semantics baseline (per feature type), compared; publishes
     OUTPUT/<dataset name>/comparison.json, and the run of these parameters as FullPipeline
-    publishes it (report.json, report.html), the page with the comparison in it."""
+    publishes it (report.json), with a report.html that holds the comparison too."""
 
     stage_class = Comparison
     index_name = COMPARISON_INDEX
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.feature_type not in self.feature_types:
+            raise ParameterError(f"--feature-type {self.feature_type} is not one of --feature-types "
+                                 f"{list(self.feature_types)}: report.html shows the --feature-type run beside the "
+                                 f"comparison; pass --feature-type {self.feature_types[0]} or add "
+                                 f"{self.feature_type} to --feature-types")
 
     def report_task(self) -> ComparisonReport:
         return self.clone(ComparisonReport, output_root=self.output)
 
     def complete(self) -> bool:
-        """comparison.json and report.json (with report.html, comparison included) both current."""
-        report = self.index_path().with_name(REPORT)
+        """comparison.json current, and report.json with this comparison's page."""
         try:
-            current = read_json(report).get("config_id") == self.report_task().config_id()
+            page_id = read_json(self.index_path().with_name(REPORT)).get("page_id")
         except (OSError, ValueError):
-            current = False
-        return current and super().complete()
+            return False
+        return (page_id == self.report_task().config_id() and self.index_path().with_name(REPORT_HTML).is_file()
+                and super().complete())
 
     def run(self):
         yield from super().run()
-        report = self.report_task()
-        yield report
+        page_stage = self.report_task()
+        yield page_stage
         with writing_into(self.index_path().parent):
-            publish_report_and_page(report, self.index_path().with_name(REPORT))
+            publish_report_and_page(self.clone(Report, output_root=self.output), page_stage,
+                                    self.index_path().with_name(REPORT))
 
     def publish(self, stage_dir: Path, destination: Path) -> None:
         publish_comparison(stage_dir, destination)
@@ -136,7 +153,8 @@ class DatasetRun(luigi.Task):
         task = self.pipeline_task()
         error = None
         try:
-            result = luigi.build([task], local_scheduler=True, detailed_summary=True)
+            with StatusRelay(self).attached():
+                result = luigi.build([task], local_scheduler=True, detailed_summary=True)
             if not task.complete():
                 error = _failure_message(task) or result.summary_text
         except Exception as err:  # the batch records any failure of one dataset and goes on
@@ -205,7 +223,7 @@ class BatchPipeline(luigi.Task):
             datasets, misplaced = self.folders()
         except InputError:
             return False
-        if not path.is_file() or misplaced:
+        if not path.is_file() or not path.with_suffix(".html").is_file() or misplaced:
             return False
         listed = {row["name"] for row in read_json(path)["datasets"]}
         return listed == {d.name for d in datasets} and all(t.pipeline_task().complete() for t in self.requires())
@@ -240,10 +258,10 @@ class BatchPipeline(luigi.Task):
         for name, error in self.folders()[1].items():
             rows.append({"name": name, "status": "failed", "report": None, "error": error})
         rows.sort(key=lambda row: row["name"])
-        write_json(self.summary_path(), {"datasets": rows})
+        self.write_summary_page(rows)  # first: complete() looks for summary.json, the last written
         write_table(self.summary_path().with_suffix(".parquet"),
                     {k: [r[k] for r in rows] for k in SUMMARY_SCHEMA.names}, SUMMARY_SCHEMA)
-        self.write_summary_page(rows)
+        write_json(self.summary_path(), {"datasets": rows})
         failed = [r["name"] for r in rows if r["status"] == "failed"]
         if failed:
             raise ReportedFailure(f"{len(failed)} of {len(rows)} datasets failed ({', '.join(failed)}): "

@@ -40,6 +40,19 @@ def viewer_bundle() -> str | None:
     return VIEWER_BUNDLE.read_text(encoding="utf-8") if VIEWER_BUNDLE.is_file() else None
 
 
+def check_viewer_bundle() -> None:
+    """Say in the log when the viewer is missing, or older than its sources (the pages would show
+    the old viewer)."""
+    if not VIEWER_BUNDLE.is_file():
+        log.warning("report: the 3D viewer is not built (%s is missing): run `make setup`, which needs npm",
+                    VIEWER_BUNDLE)
+        return
+    viewer = VIEWER_BUNDLE.parents[1]
+    sources = [*viewer.joinpath("src").rglob("*.js"), viewer / "package-lock.json"]
+    if any(path.stat().st_mtime > VIEWER_BUNDLE.stat().st_mtime for path in sources if path.is_file()):
+        log.warning("report: %s is older than the viewer's sources: run `make setup` to rebuild it", VIEWER_BUNDLE)
+
+
 def picture_paths(report: dict, folder: Path) -> dict[str, Path]:
     """The pictures among the report's artefacts (PNG files, relative to folder), by artefact name."""
     return {key: Path(folder) / path for key, path in report["artefacts"].items() if path.endswith(".png")}
@@ -63,12 +76,10 @@ def write_report_page(evaluate_dir: Path, transfer_dir: Path, sfm_dir: Path, des
     report["artefacts"] = {key: os.path.relpath(Path(evaluate_dir) / path, published_in)
                            for key, path in report["artefacts"].items()}
     pictures = {key: picture_uri(path) for key, path in picture_paths(report, published_in).items()}
+    check_viewer_bundle()
     script = viewer_bundle()
     viewer = None
-    if script is None:
-        log.warning("report: the 3D viewer is not built (%s is missing): run `make setup`, which needs npm",
-                    VIEWER_BUNDLE)
-    else:
+    if script is not None:
         cloud = TransferredLabels(transfer_dir).cloud("dense")
         viewer = viewer_payload(ply_xyz(cloud), ply_rgb(cloud), cloud["label"], SparseModel(sfm_dir).cameras,
                                 max_points)

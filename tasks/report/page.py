@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import urllib.parse
 from pathlib import Path
 
 import cv2
@@ -75,6 +76,12 @@ def picture_uri(path: Path) -> str:
     if not ok:
         raise OSError(f"cannot encode the picture {path}")
     return f"data:image/{'png' if chart else 'jpeg'};base64,{base64.b64encode(data.tobytes()).decode('ascii')}"
+
+
+def link(relative_path: str) -> str:
+    """An href for a relative file path: URL-quoted (a '#' or '%' in a folder name stays a name)
+    and starting with './' (a folder called 'javascript:x' stays a folder)."""
+    return html.escape("./" + urllib.parse.quote(relative_path))
 
 
 def class_cell(name: str) -> str:
@@ -198,8 +205,9 @@ def _inline_script(script: str) -> str:
 
 
 def _json_script(value) -> str:
-    """JSON safe inside <script>: no '</' can close the element."""
-    return json.dumps(value).replace("</", "<\\/")
+    """JSON safe inside <script>: no '<' at all, so neither '</script' nor '<!--' can end or
+    change the element."""
+    return json.dumps(value).replace("<", "\\u003c")
 
 
 def report_page(report: dict, pictures: dict[str, str], viewer: tuple[dict, str] | None,
@@ -209,7 +217,7 @@ def report_page(report: dict, pictures: dict[str, str], viewer: tuple[dict, str]
     title = f"{report.get('dataset', '')}: semantic photogrammetry report"
     warnings = "".join(f'<div class="warn">{html.escape(w)}</div>' for w in report.get("warnings") or [])
     artefacts = table(["artefact", "path (relative to report.json)"],
-                      [[html.escape(k), f"<code>{html.escape(v)}</code>"]
+                      [[html.escape(k), f'<a href="{link(v)}"><code>{html.escape(v)}</code></a>']
                        for k, v in (report.get("artefacts") or {}).items()])
     sections = [
         ("3D model", viewer_section(viewer, viewer_script)),
@@ -225,7 +233,7 @@ def report_page(report: dict, pictures: dict[str, str], viewer: tuple[dict, str]
     ]
     body = "".join(f"<h2>{html.escape(name)}</h2>{content}" for name, content in sections)
     subtitle = (f"segmenter {fmt(report.get('segmenter'))} · semantic {fmt(report.get('semantic'))} · "
-                f"run {fmt(report.get('config_id'))}<br>{fmt(report.get('dataset_path'))}")
+                f"run {fmt(report.get('config_id'))}")
     return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>'
             f'<meta name="viewport" content="width=device-width"><style>{STYLE}</style></head><body>'
             f'<h1>{html.escape(title)}</h1><p class="sub">{subtitle}</p>{key_figures(report)}{warnings}{body}'
@@ -244,7 +252,7 @@ def summary_page(rows: list[dict], reports: dict[str, dict]) -> str:
         dense = (report.get("label_transfer") or {}).get("dense") or {}
         name = html.escape(row["name"])
         if row.get("report_html"):
-            name = f'<a href="{html.escape(row["report_html"])}">{name}</a>'
+            name = f'<a href="{link(row["report_html"])}">{name}</a>'
         status = row["status"] if row["status"] == "ok" else f'<span class="bad">{html.escape(row["status"])}</span>'
         registered = f"{fmt(sfm.get('registered'))} / {fmt(sfm.get('images'))}" if sfm else MISSING
         seconds = sum((report.get("timings_s") or {}).values()) if report else None

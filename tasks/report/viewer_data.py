@@ -2,8 +2,8 @@
 
 Layout of the points block (base64, little-endian), read by viewer/src/main.js: positions as
 uint16 per axis in the cloud's box (3 x N; a 40 m box gives 0.6 mm steps, far below the cloud's
-own accuracy, at a third of float32's bytes), then colours (3 x N uint8), then class ids (N uint8).
-Points are sorted by class, so each class is one contiguous range (`classes[k].start/count`).
+own accuracy, at a third of float32's bytes), then colours (3 x N uint8). Points are sorted by
+class, so each class is one contiguous range (`classes[k].start/count`): the class ids need no bytes.
 """
 from __future__ import annotations
 
@@ -14,8 +14,9 @@ import numpy as np
 from data.cameras import CameraSet
 from data.classes import CLASS_NAMES, PALETTE
 
-FRUSTUM_SHARE = 0.04  # a camera's drawn frustum is this share of the scene's radius deep
+FRUSTUM_SHARE = 0.06  # a camera's drawn frustum is this share of the scene's radius deep
 SUBSAMPLE_SEED = 0
+BOX_MARGIN = 0.05
 
 
 def subsample(n_points: int, max_points: int) -> np.ndarray:
@@ -38,25 +39,36 @@ def camera_frusta(cameras: CameraSet, depth: float) -> list[dict]:
     return frusta
 
 
+def quantisation_box(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The box the positions are quantised in: the 0.1-99.9 % range of the points, grown by
+    BOX_MARGIN of its size, so that a few far outliers of MVS do not coarsen the steps for the
+    rest (those outside are left out of the page)."""
+    lo, hi = np.percentile(xyz, (0.1, 99.9), axis=0)
+    margin = BOX_MARGIN * (hi - lo)
+    lo, hi = lo - margin, hi + margin
+    return lo, np.where(hi > lo, hi, lo + 1.0)
+
+
 def viewer_payload(xyz: np.ndarray, rgb: np.ndarray, labels: np.ndarray, cameras: CameraSet,
                    max_points: int, point_size: float = 2.0) -> tuple[dict, str]:
     """The viewer's metadata (JSON-ready) and its points block (base64): at most max_points of the
-    cloud, the cameras, and a first view from behind the middle camera, looking at the cloud."""
+    cloud inside its quantisation box, the cameras, and a first view from behind and above the
+    middle camera, looking at the cloud."""
     total = len(xyz)
-    keep = subsample(total, max_points)
+    xyz = np.asarray(xyz, np.float64)
+    lo, hi = quantisation_box(xyz) if total else (np.zeros(3), np.ones(3))
+    inside = np.flatnonzero(np.all((xyz >= lo) & (xyz <= hi), axis=1))
+    keep = inside[subsample(len(inside), max_points)]
     order = keep[np.argsort(labels[keep], kind="stable")]
-    xyz, rgb, labels = xyz[order].astype(np.float64), rgb[order], labels[order]
+    xyz, rgb, labels = xyz[order], rgb[order], labels[order]
     if len(xyz):
-        lo, hi = xyz.min(axis=0), xyz.max(axis=0)
         target = np.median(xyz, axis=0)
         radius = float(np.linalg.norm(np.percentile(xyz, 99, axis=0) - np.percentile(xyz, 1, axis=0))) / 2
     else:
-        lo = hi = target = np.zeros(3)
-        radius = 1.0
+        target, radius = (lo + hi) / 2, 1.0
     radius = max(radius, 1e-6)
-    span = np.where(hi > lo, hi - lo, 1.0)
-    quantised = np.rint((xyz - lo) / span * 65535).astype("<u2")
-    block = quantised.tobytes() + np.ascontiguousarray(rgb, np.uint8).tobytes() + labels.astype(np.uint8).tobytes()
+    quantised = np.rint((xyz - lo) / (hi - lo) * 65535).astype("<u2")
+    block = quantised.tobytes() + np.ascontiguousarray(rgb, np.uint8).tobytes()
 
     # up: the cameras' mean up direction (image rows grow downwards: up is -y in each camera)
     up = -cameras.R[:, 1, :].mean(axis=0) if len(cameras) else np.array([0.0, 0.0, 1.0])
@@ -64,8 +76,10 @@ def viewer_payload(xyz: np.ndarray, rgb: np.ndarray, labels: np.ndarray, cameras
     if len(cameras):
         middle = len(cameras) // 2
         away = cameras.centers[middle] - target
-        away = away / max(np.linalg.norm(away), 1e-12) + 0.35 * up   # from a little above the cameras
-        eye = target + away / np.linalg.norm(away) * 2.2 * radius
+        reach = float(np.max(np.linalg.norm(cameras.centers - target, axis=1)))
+        distance = max(2.2 * radius, 1.5 * reach)                         # the cameras in view too
+        away = away / max(np.linalg.norm(away), 1e-12) + 0.35 * up        # from a little above them
+        eye = target + away / np.linalg.norm(away) * distance
     else:
         eye = target + np.array([0.0, -2.2 * radius, 0.0])
     classes, start = [], 0
@@ -74,8 +88,8 @@ def viewer_payload(xyz: np.ndarray, rgb: np.ndarray, labels: np.ndarray, cameras
         classes.append({"id": int(class_id), "name": CLASS_NAMES[class_id], "colour": PALETTE[class_id].tolist(),
                         "start": start, "count": count})
         start += count
-    meta = {"count": int(len(xyz)), "total_points": int(total),
-            "box_min": lo.tolist(), "box_max": (lo + span).tolist(), "target": target.tolist(),
+    meta = {"count": int(len(xyz)), "total_points": int(total), "outside_box": int(total - len(inside)),
+            "box_min": lo.tolist(), "box_max": hi.tolist(), "target": target.tolist(),
             "eye": eye.tolist(), "up": up.tolist(), "radius": radius, "point_size": point_size,
             "classes": classes, "cameras": camera_frusta(cameras, FRUSTUM_SHARE * radius)}
     return meta, base64.b64encode(block).decode("ascii")
