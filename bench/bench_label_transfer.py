@@ -1,4 +1,5 @@
-"""Benchmark of LabelTransfer's dense method: z-buffered voting vs the plain per-point loop.
+"""Benchmark of LabelTransfer's dense methods: z-buffered voting vs the plain per-point loop, and
+the fusion of every view's class probabilities (weighted by angle and distance).
 
     .venv/bin/python bench/bench_label_transfer.py [--points 1000000 --cameras 30 --width 1024
         --height 768 --loop-points 1500 --repeats 3 --splat-radius 1 --k1 0]
@@ -29,7 +30,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from data.cameras import CameraSet  # noqa: E402
-from tasks.label_transfer import TransferParams, transfer_labels, transfer_labels_loop  # noqa: E402
+from tasks.label_transfer import (TransferParams, fuse_probabilities, transfer_labels,  # noqa: E402
+                                  transfer_labels_loop)
 
 
 def make_scene(n_points: int, n_cameras: int, width: int, height: int, k1: float, seed: int = 0):
@@ -70,6 +72,8 @@ def make_scene(n_points: int, n_cameras: int, width: int, height: int, k1: float
     eb = np.array([f[2] for f in faces])[face]
     s, t = rng.random((2, n_points, 1))
     points = origin + s * ea + t * eb
+    normals = np.cross(ea, eb)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     points += rng.normal(scale=0.005, size=points.shape)  # a little MVS-like noise
 
     focal = 0.9 * width
@@ -88,13 +92,17 @@ def make_scene(n_points: int, n_cameras: int, width: int, height: int, k1: float
     dist[:, 0] = k1
     cameras = CameraSet([f"{i:04d}" for i in range(n_cameras)], np.tile(K, (n_cameras, 1, 1)), dist,
                         np.array(poses), np.full(n_cameras, width), np.full(n_cameras, height))
-    label_maps, confidences = [], []
+    label_maps, confidences, probability_maps = [], [], []
     for _ in range(n_cameras):
         cells = rng.integers(0, 8, size=(height // 24 + 1, width // 24 + 1)).astype(np.uint8)
         label_maps.append(cv2.resize(cells, (width, height), interpolation=cv2.INTER_NEAREST))
         conf = rng.uniform(0.3, 1.0, size=(height // 48 + 1, width // 48 + 1)).astype(np.float32)
         confidences.append(cv2.resize(conf, (width, height), interpolation=cv2.INTER_LINEAR))
-    return points, cameras, label_maps, confidences
+        cells = np.round(255 * rng.dirichlet(np.ones(8), size=(height // 24 + 1) * (width // 24 + 1))).astype(np.uint8)
+        cells = cells.reshape(height // 24 + 1, width // 24 + 1, 8)
+        probability_maps.append(np.concatenate([cv2.resize(cells[..., k:k + 4], (width, height),
+                                                           interpolation=cv2.INTER_NEAREST) for k in (0, 4)], axis=2))
+    return points, normals, cameras, label_maps, confidences, probability_maps
 
 
 def peak_rss_mib() -> float:
@@ -119,7 +127,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     t0 = time.perf_counter()
-    points, cameras, label_maps, confidences = make_scene(args.points, args.cameras, args.width,
+    points, normals, cameras, label_maps, confidences, probability_maps = make_scene(args.points, args.cameras, args.width,
                                                           args.height, args.k1, args.seed)
     params = TransferParams(depth_tolerance=args.depth_tolerance, splat_radius=args.splat_radius,
                             use_confidence=not args.no_confidence, chunk_size=args.chunk_size)
@@ -143,6 +151,15 @@ def main(argv=None) -> int:
           f"per cpu-second {pairs / min(cpu_times) / 1e6:.1f} M/s)")
     print(f"  labeled {100 * np.mean(result.labels > 0):.1f} %, ambiguous {100 * result.ambiguous.mean():.2f} %, "
           f"mean votes {result.votes.mean():.1f}, mean agreement {result.agreement[result.votes > 0].mean():.3f}")
+    fusion_times = []
+    for _ in range(max(1, args.repeats)):
+        t0 = time.perf_counter()
+        fused = fuse_probabilities(points, cameras, probability_maps, normals, params)
+        fusion_times.append(time.perf_counter() - t0)
+    fusion_rate = pairs / min(fusion_times)
+    print(f"fuse_probabilities (z-buffer on, {probability_maps[0].shape[2]} classes, angle and distance weights): "
+          f"wall {', '.join(f'{t:.2f}' for t in fusion_times)} s; best {min(fusion_times):.2f} s = "
+          f"{fusion_rate / 1e6:.1f} M projections/s; labeled {100 * np.mean(fused.labels > 0):.1f} %")
     rss_after = peak_rss_mib()
 
     tracemalloc.start()
@@ -173,7 +190,8 @@ def main(argv=None) -> int:
               f"same answer as transfer_labels on that sample: {agree}")
         print(f"speed-up (vectorised best / loop): {vec_rate / loop_rate:.0f}x")
     target = 10e6
-    print(f"target >= {target / 1e6:.0f} M projections/s: {'met' if vec_rate >= target else 'NOT met'}")
+    for name, rate in (("voting", vec_rate), ("fusion", fusion_rate)):
+        print(f"target >= {target / 1e6:.0f} M projections/s, {name}: {'met' if rate >= target else 'NOT met'}")
     return 0
 
 

@@ -97,6 +97,13 @@ def ply_xyz(vertices: dict[str, np.ndarray]) -> np.ndarray:
     return np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float64)
 
 
+def ply_normals(vertices: dict) -> np.ndarray | None:
+    """(N, 3) normals of a vertex dict, or None when it has none."""
+    if not {"nx", "ny", "nz"} <= set(vertices):
+        return None
+    return np.stack([vertices["nx"], vertices["ny"], vertices["nz"]], axis=1)
+
+
 def ply_rgb(vertices: dict[str, np.ndarray]) -> np.ndarray | None:
     if "red" not in vertices:
         return None

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from data.classes import CLASS_ID, UNLABELED
+from data.classes import CLASS_ID, NUM_CLASSES, UNLABELED
 
 # The contract's `fscore`/`tau` are at 1 % of the object's size; stricter ones see recesses.
 TAU_FRACTION = 0.01
@@ -73,10 +73,11 @@ def scores_at_taus(points: np.ndarray, truth: np.ndarray, taus, box=None) -> lis
     return out
 
 
-def label_accuracy(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, truth_labels: np.ndarray,
-                   tau: float) -> float | None:
-    """Share of labelled points whose label is that of the nearest ground-truth point; points
-    farther than tau from any ground truth (nothing to compare with) are left out."""
+def label_confusion(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, truth_labels: np.ndarray,
+                    tau: float) -> np.ndarray | None:
+    """(C, C) counts of labelled points by the nearest ground-truth point's class (rows) and their
+    own (columns); points farther than tau from any ground truth (nothing to compare with) are
+    left out. None when no labelled point is near the truth."""
     labelled = labels != UNLABELED
     if not labelled.any() or len(truth) == 0:
         return None
@@ -84,7 +85,16 @@ def label_accuracy(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, tr
     near = distance <= tau
     if not near.any():
         return None
-    return float(np.mean(labels[labelled][near] == truth_labels[nearest[near]]))
+    confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    np.add.at(confusion, (truth_labels[nearest[near]].astype(np.int64), labels[labelled][near].astype(np.int64)), 1)
+    return confusion
+
+
+def label_accuracy(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, truth_labels: np.ndarray,
+                   tau: float) -> float | None:
+    """Share of labelled points whose label is that of the nearest ground-truth point (within tau)."""
+    confusion = label_confusion(points, labels, truth, truth_labels, tau)
+    return None if confusion is None else float(np.trace(confusion) / confusion.sum())
 
 
 def inside_box(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> np.ndarray:

@@ -17,7 +17,8 @@ from data.classes import NUM_CLASSES, colourise
 from data.dataset import Dataset
 from data.io import read_json, write_json, write_png
 from data.ply import ply_rgb, ply_xyz, read_ply
-from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, inside_box, label_accuracy,
+from scoring.segmentation import segmentation_scores
+from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, inside_box, label_confusion,
                             object_size, scores_at_taus)
 from tasks import registry
 from tasks.base import Stage, log, stage_record
@@ -178,13 +179,17 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
     return block
 
 
-def transfer_block(xyz: np.ndarray, transferred: TransferredLabels, kind: str, truth: GroundTruth, to_truth) -> dict:
-    """LabelTransfer's own counts for one cloud, and its label accuracy against the labelled
-    ground truth (nearest ground-truth point within tau)."""
-    block = {**stage_record(transferred.dir)["summary"][kind], "accuracy": None}
+def transfer_block(xyz: np.ndarray, transferred: TransferredLabels, kind: str, truth: GroundTruth, to_truth,
+                   column: str = "label", summary_key: str | None = None) -> dict:
+    """LabelTransfer's own counts for one cloud (`summary_key`, the kind by default) and its labels
+    (`column` of the kind's table) against the labelled ground truth: accuracy (nearest
+    ground-truth point within tau) and, with Segment's scorer, precision / recall / F1 per class."""
+    block = {**stage_record(transferred.dir)["summary"][summary_key or kind], "accuracy": None, "per_class": None}
     if to_truth is not None and truth.labels is not None and truth.tau and len(xyz):
-        labels = transferred.labels(kind)
-        block["accuracy"] = label_accuracy(to_truth(xyz), labels, truth.xyz, truth.labels, truth.tau)
+        confusion = label_confusion(to_truth(xyz), transferred.labels(kind, column), truth.xyz, truth.labels, truth.tau)
+        if confusion is not None:
+            block["accuracy"] = float(np.trace(confusion) / confusion.sum())
+            block["per_class"] = segmentation_scores(confusion)["per_class"]
     return block
 
 
@@ -271,7 +276,9 @@ class Evaluate(Stage):
             "mvs": mvs_block(dense_xyz, DenseResult(dirs["mvs"]).stats(), truth, to_truth),
             "label_transfer": {
                 "sparse": transfer_block(sparse.points_xyz, transferred, "sparse", truth, to_truth),
-                "dense": transfer_block(dense_xyz, transferred, "dense", truth, to_truth)},
+                "dense": transfer_block(dense_xyz, transferred, "dense", truth, to_truth),
+                "dense_votes": transfer_block(dense_xyz, transferred, "dense", truth, to_truth, "label_votes",
+                                              "dense_votes")},
             "timings_s": {key: stage_record(path)["seconds"] for key, path in dirs.items()},
             "warnings": warnings,
         }

@@ -57,7 +57,7 @@ from data.cameras import CameraSet, project_chunk
 from data.classes import NUM_CLASSES, UNLABELED
 from data.io import read_table, write_table
 from data.las import LAZ_AVAILABLE, LasCloud, read_las, write_las
-from data.ply import ply_rgb, ply_xyz, read_ply, write_ply
+from data.ply import ply_normals, ply_rgb, ply_xyz, read_ply, write_ply
 from tasks.base import Stage, log
 from tasks.cache import RESULT_LIBRARIES
 from tasks.params import at_least, checked
@@ -289,6 +289,72 @@ def _project_and_zbuffer(points3, cameras: CameraSet, i: int, chunk: int, ids, p
     return count, zbuf
 
 
+# --------------------------------------------------------------------------- dense: probabilities
+
+@dataclass
+class FusedLabels:
+    """Per point: the fused class probabilities (N, C) float32 (rows sum to 1; 0 where no view
+    saw it), the most probable class (0 where none saw it or the top two tie: `ambiguous`), its
+    margin over the second (p1 - p2) and the distribution's entropy (nats), views that saw it."""
+    probabilities: np.ndarray
+    labels: np.ndarray
+    margin: np.ndarray
+    entropy: np.ndarray
+    views: np.ndarray
+    ambiguous: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+def fuse_probabilities(points, cameras: CameraSet, probability_maps, normals=None,
+                       params: TransferParams = TransferParams(), progress=None) -> FusedLabels:
+    """Fuse every view's class probabilities per point, with the z-buffer of `transfer_labels`.
+
+    A view that sees a point adds its pixel's probabilities of the classes (probability_maps[i]:
+    (H, W, C) uint8, value/255; class 0, unlabeled, says nothing) weighted by how finely it sees the surface there: f_i * cos(angle between the
+    normal and the ray) / distance, its pixels per metre (1 for the angle without normals). So a
+    view that sees a surface head-on and near outweighs a grazing, far one, and a confident pixel
+    (a peaked distribution) outweighs an unsure one, where a vote would count both the same.
+    """
+    points = _check_points(points)
+    n, n_classes = len(points), NUM_CLASSES
+    sums = np.zeros((n_classes, n), np.float64)
+    views = np.zeros(n, np.int32)
+    if normals is not None:
+        normals = np.asarray(normals, np.float64)
+    centers = cameras.centers
+    for i, point_id, pixel in visible_points(points, cameras, params):
+        probabilities = np.asarray(probability_maps[i]).reshape(-1, n_classes).take(pixel, axis=0)
+        ray = points[point_id] - centers[i]
+        distance = np.linalg.norm(ray, axis=1)
+        weight = float(cameras.K[i][0, 0]) / np.maximum(distance, 1e-12)
+        if normals is not None:
+            weight *= np.abs(np.einsum("ij,ij->i", normals[point_id], ray)) / np.maximum(distance, 1e-12)
+        probabilities[:, UNLABELED] = 0  # an unlabeled pixel (a ground-truth map's void) says nothing
+        sums[:, point_id] += probabilities.T * (weight / 255.0)
+        views[point_id] += probabilities.any(axis=1)
+        if progress:
+            progress(i + 1, len(cameras), cameras.names[i])
+    return _fused(sums, views)
+
+
+def _fused(sums: np.ndarray, views: np.ndarray) -> FusedLabels:
+    """FusedLabels from class-major (C, N) weighted probability sums (class 0's row is empty)."""
+    total = sums.sum(axis=0)
+    probabilities = np.zeros(sums.shape[::-1], np.float32)
+    seen = total > 0
+    probabilities[seen] = (sums[:, seen] / total[seen]).T
+    ranked = np.sort(probabilities[:, 1:], axis=1)
+    top, second = ranked[:, -1], ranked[:, -2]
+    ambiguous = seen & (top == second)
+    labels = np.where(seen & ~ambiguous, 1 + probabilities[:, 1:].argmax(axis=1), UNLABELED).astype(np.uint8)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        entropy = -np.sum(np.where(probabilities > 0, probabilities * np.log(probabilities), 0.0), axis=1)
+    return FusedLabels(probabilities, labels, (top - second).astype(np.float32), entropy.astype(np.float32),
+                       _votes_u16(views), ambiguous)
+
+
 # --------------------------------------------------------------------------- sparse: tracks
 
 def transfer_from_tracks(n_points: int, point_index, camera_index, xy, label_maps, confidences=None,
@@ -450,8 +516,9 @@ class TransferredLabels:
     def cloud(self, kind: str) -> dict[str, np.ndarray]:
         return read_ply(self.ply_path(kind))
 
-    def labels(self, kind: str) -> np.ndarray:
-        return read_table(self.dir / _labels_table(kind)).column("label").to_numpy()
+    def labels(self, kind: str, column: str = "label") -> np.ndarray:
+        """A kind's labels: the final ones, or (dense) `column="label_votes"` from voting alone."""
+        return read_table(self.dir / _labels_table(kind)).column(column).to_numpy()
 
     def las_path(self, kind: str) -> Path:
         """The LAS (a `.laz` of the same lies beside it where a LAZ backend was installed)."""
@@ -463,36 +530,54 @@ class TransferredLabels:
 
 POINT_LABELS_SCHEMA = pa.schema([("label", pa.uint8()), ("votes", pa.uint16()),
                                  ("agreement", pa.float32()), ("ambiguous", pa.bool_())])
+# the dense table: the fused labels, and the labels of voting alone beside them
+DENSE_LABELS_SCHEMA = pa.schema([("label", pa.uint8()), ("votes", pa.uint16()), ("agreement", pa.float32()),
+                                 ("ambiguous", pa.bool_()), ("margin", pa.float32()), ("entropy", pa.float32()),
+                                 ("label_votes", pa.uint8()), ("ambiguous_votes", pa.bool_())])
 # The table's columns as LAS extra bytes: their descriptions (at most 32 characters).
-POINT_LABEL_DESCRIPTIONS = {"votes": "views that voted", "agreement": "winner's share of vote weight",
-                            "ambiguous": "1: top two tied, left unlabeled"}
+POINT_LABEL_DESCRIPTIONS = {"votes": "views that saw the point", "agreement": "winner's share (probability)",
+                            "ambiguous": "1: top two tied, left unlabeled", "margin": "top minus second probability",
+                            "entropy": "entropy of the fused classes", "label_votes": "class id from voting alone",
+                            "ambiguous_votes": "1: voting alone tied"}
 
 
-def write_result(out_dir: Path, kind: str, xyz, rgb, result: TransferResult) -> None:
-    """The labelled PLY of the contract and the per-point table beside it; for `LAS_KINDS` also the
-    PLY's points (float32, as it stores them) as LAS, and as LAZ where a LAZ backend is installed,
-    with the table's columns as extra bytes."""
-    columns = {"label": result.labels, "votes": result.votes, "agreement": result.agreement,
-               "ambiguous": result.ambiguous}
-    write_ply(out_dir / _labeled_ply(kind), xyz, rgb, labels=result.labels, votes=result.votes)
-    write_table(out_dir / _labels_table(kind), columns, POINT_LABELS_SCHEMA)
+def vote_columns(result: TransferResult) -> dict:
+    return {"label": result.labels, "votes": result.votes, "agreement": result.agreement,
+            "ambiguous": result.ambiguous}
+
+
+def fused_columns(fused: FusedLabels, voted: TransferResult) -> dict:
+    """The dense table: fused labels (agreement = the winner's fused probability) and the votes'."""
+    return {"label": fused.labels, "votes": fused.views,
+            "agreement": fused.probabilities.max(axis=1) if len(fused) else np.zeros(0, np.float32),
+            "ambiguous": fused.ambiguous, "margin": fused.margin, "entropy": fused.entropy,
+            "label_votes": voted.labels, "ambiguous_votes": voted.ambiguous}
+
+
+def write_result(out_dir: Path, kind: str, xyz, rgb, columns: dict) -> None:
+    """The labelled PLY of the contract (`columns["label"]`, `["votes"]`) and the per-point table
+    beside it; for `LAS_KINDS` also the PLY's points (float32, as it stores them) as LAS, and as
+    LAZ where a LAZ backend is installed, with the table's other columns as extra bytes."""
+    write_ply(out_dir / _labeled_ply(kind), xyz, rgb, labels=columns["label"], votes=columns["votes"])
+    write_table(out_dir / _labels_table(kind), columns, DENSE_LABELS_SCHEMA if kind == "dense" else POINT_LABELS_SCHEMA)
     if kind in LAS_KINDS:
         extra = {name: values for name, values in columns.items() if name != "label"}
         for name in [_labeled_las(kind)] + ([_labeled_laz(kind)] if LAZ_AVAILABLE else []):
-            write_las(out_dir / name, np.asarray(xyz, np.float32), rgb, result.labels, extra,
+            write_las(out_dir / name, np.asarray(xyz, np.float32), rgb, columns["label"], extra,
                       POINT_LABEL_DESCRIPTIONS)
 
 
-def summary(result: TransferResult) -> dict:
-    n = len(result)
+def summary(labels: np.ndarray, ambiguous: np.ndarray) -> dict:
+    n = len(labels)
     return {"points": n,
-            "labeled_pct": 100 * float(np.mean(result.labels != UNLABELED)) if n else None,
-            "ambiguous_pct": 100 * float(np.mean(result.ambiguous)) if n else None}
+            "labeled_pct": 100 * float(np.mean(labels != UNLABELED)) if n else None,
+            "ambiguous_pct": 100 * float(np.mean(ambiguous)) if n else None}
 
 
 @inherits(MVS)
 class LabelTransfer(Stage):
-    """Labels for every sparse point (from its track) and dense point (z-buffered votes).
+    """Labels for every sparse point (from its track) and dense point (z-buffered views' class
+    probabilities fused; voting alone kept beside them for comparison).
 
     Publishes the labelled PLYs and the dense LAS; the dense LAZ written beside the LAS where a LAZ
     backend is installed is not published, since every published artefact must exist."""
@@ -522,12 +607,18 @@ class LabelTransfer(Stage):
         sparse_result = transfer_from_tracks(len(sparse.points_xyz), sparse.track_point_index,
                                              sparse.track_camera_index, sparse.track_xy, label_maps,
                                              confidences, params, cameras=cameras)
-        write_result(out_dir, "sparse", sparse.points_xyz, sparse.points_rgb, sparse_result)
+        write_result(out_dir, "sparse", sparse.points_xyz, sparse.points_rgb, vote_columns(sparse_result))
         log.info("%s: sparse: %d points labelled", self.stage, len(sparse_result))
 
         dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
+        xyz = ply_xyz(dense)
         with self.step("views voted on the dense points") as progress:
-            dense_result = transfer_labels(ply_xyz(dense), cameras, label_maps, confidences, params, progress)
-        write_result(out_dir, "dense", ply_xyz(dense), ply_rgb(dense), dense_result)
-        log.info("%s: dense: %d points labelled", self.stage, len(dense_result))
-        return {"sparse": summary(sparse_result), "dense": summary(dense_result)}
+            voted = transfer_labels(xyz, cameras, label_maps, confidences, params, progress)
+        with self.step("views' probabilities fused on the dense points") as progress:
+            fused = fuse_probabilities(xyz, cameras, [segmentation.probabilities(name) for name in cameras.names],
+                                       ply_normals(dense), params, progress)
+        write_result(out_dir, "dense", xyz, ply_rgb(dense), fused_columns(fused, voted))
+        log.info("%s: dense: %d points labelled", self.stage, len(fused))
+        return {"sparse": summary(sparse_result.labels, sparse_result.ambiguous),
+                "dense": summary(fused.labels, fused.ambiguous),
+                "dense_votes": summary(voted.labels, voted.ambiguous)}

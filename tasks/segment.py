@@ -242,13 +242,20 @@ def _ramp(length: int, overlap: int) -> np.ndarray:
     return np.clip(np.minimum(i, length - i) / ramp, 1e-3, 1.0)
 
 
-def _softmax_labels(class_logits: np.ndarray, class_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(labels, confidence) from (h, w, K) logits of our classes `class_ids`."""
-    best = class_logits.argmax(axis=2)
-    top = np.take_along_axis(class_logits, best[..., None], axis=2)
-    total = np.exp(class_logits - top).sum(axis=2)  # >= 1
-    confidence = (1.0 / total).astype(np.float32)
-    return class_ids[best].astype(np.uint8), np.clip(confidence, 0.0, 1.0)
+def _softmax(class_logits: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
+    """(h, w, NUM_CLASSES) float32 probabilities in our class table from (h, w, K) logits of our
+    classes `class_ids` (0 for the classes this model cannot produce)."""
+    top = class_logits.max(axis=2, keepdims=True)
+    exp = np.exp(class_logits - top)
+    probabilities = np.zeros(class_logits.shape[:2] + (NUM_CLASSES,), np.float32)
+    probabilities[..., class_ids] = exp / exp.sum(axis=2, keepdims=True)
+    return probabilities
+
+
+def labels_and_confidence(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The most probable class (uint8) and its probability (float32) per pixel."""
+    labels = probabilities.argmax(axis=2).astype(np.uint8)
+    return labels, np.take_along_axis(probabilities, labels[..., None].astype(np.intp), axis=2)[..., 0]
 
 
 class OnnxSegmenter:
@@ -336,12 +343,20 @@ class OnnxSegmenter:
     # -- prediction ---------------------------------------------------------------------------
     def predict(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(labels uint8 HxW in our class ids, confidence float32 HxW in [0, 1]) for an RGB image."""
-        return self.predict_batch([rgb])[0]
+        return labels_and_confidence(self.probabilities(rgb))
 
     def predict_batch(self, images: Iterable[np.ndarray], batch_size: int = 4
                       ) -> list[tuple[np.ndarray, np.ndarray]]:
-        """`predict` for several images; whole-image inputs of one size run as batches where the
-        model's batch dimension allows it (tiles and any-size inputs run one by one)."""
+        """`predict` for several images (see `probabilities_batch`)."""
+        return [labels_and_confidence(p) for p in self.probabilities_batch(images, batch_size)]
+
+    def probabilities(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W, NUM_CLASSES) float32: each class's probability per pixel, in our class table."""
+        return self.probabilities_batch([rgb])[0]
+
+    def probabilities_batch(self, images: Iterable[np.ndarray], batch_size: int = 4) -> list[np.ndarray]:
+        """`probabilities` for several images; whole-image inputs of one size run as batches where
+        the model's batch dimension allows it (tiles and any-size inputs run one by one)."""
         images = [self._check_image(im) for im in images]
         if self.config.resize_mode == "tile":
             return [self._predict_tiled(im) for im in images]
@@ -354,7 +369,7 @@ class OnnxSegmenter:
             for k, (_, valid) in enumerate(chunk):
                 im = images[start + k]
                 class_logits = self._class_logits(logits[k], chunk[k][0].shape[:2], valid, im.shape[:2])
-                results[start + k] = _softmax_labels(class_logits, self.class_ids)
+                results[start + k] = _softmax(class_logits, self.class_ids)
         return results
 
     @staticmethod
@@ -444,7 +459,7 @@ class OnnxSegmenter:
             return class_logits
         return _resize_channels(class_logits, image_hw)
 
-    def _predict_tiled(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _predict_tiled(self, rgb: np.ndarray) -> np.ndarray:
         th, tw = self.input_size
         h, w = rgb.shape[:2]
         overlap = self.config.tile_overlap
@@ -463,7 +478,7 @@ class OnnxSegmenter:
                 weight = (_ramp(th, overlap)[:piece.shape[0], None] * _ramp(tw, overlap)[None, :piece.shape[1]])
                 accum[y:y + th, x:x + tw] += tile * weight[..., None]
                 weight_sum[y:y + th, x:x + tw] += weight[..., None]
-        return _softmax_labels(accum / weight_sum, self.class_ids)
+        return _softmax(accum / weight_sum, self.class_ids)
 
 
 def _resize_channels(array: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
@@ -479,6 +494,26 @@ def _resize_channels(array: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
 
 GT_SEGMENTER = "gt"
 LABELS_DIR, CONFIDENCE_DIR, SEGMENT_TABLE = "labels", "confidence", "segment.parquet"
+PROBABILITIES_DIR = "probabilities"
+CHANNELS_PER_PNG = 4
+
+
+def _probability_files(folder: Path, name: str) -> list[Path]:
+    return [Path(folder) / f"{name}.{k // CHANNELS_PER_PNG}.png" for k in range(0, NUM_CLASSES, CHANNELS_PER_PNG)]
+
+
+def write_probabilities(folder: Path, name: str, probabilities: np.ndarray) -> None:
+    """Each class's probability per pixel, quantised to 1/255 (the fusion of many views needs no
+    more), four classes per lossless PNG: <name>.0.png holds classes 0-3, <name>.1.png 4-7."""
+    quantised = np.round(np.clip(probabilities, 0, 1) * 255).astype(np.uint8)
+    for k, path in enumerate(_probability_files(folder, name)):
+        write_png(path, np.ascontiguousarray(quantised[..., k * CHANNELS_PER_PNG:(k + 1) * CHANNELS_PER_PNG]))
+
+
+def read_probabilities(folder: Path, name: str) -> np.ndarray:
+    """(H, W, NUM_CLASSES) uint8: `write_probabilities`' maps (value/255 = probability)."""
+    parts = [cv2.imread(str(path), cv2.IMREAD_UNCHANGED) for path in _probability_files(folder, name)]
+    return np.concatenate([p if p.ndim == 3 else p[..., None] for p in parts], axis=2)[..., :NUM_CLASSES]
 SEGMENT_SCHEMA = pa.schema([
     ("name", pa.string()), ("seconds", pa.float32()), ("mean_confidence", pa.float32()),
     ("class_fractions", pa.list_(pa.float32(), NUM_CLASSES)),
@@ -487,8 +522,9 @@ SEGMENT_SCHEMA = pa.schema([
 
 def segment_images(images: IngestedImages, dataset: Dataset, segmenter: str, out_dir: Path,
                    progress=None) -> dict:
-    """Label every ingested image: labels/<name>.png, confidence/<name>.png (value/255) and the
-    segment table's columns. `segmenter` "gt" takes the dataset's labels/ (confidence 1)."""
+    """Label every ingested image: labels/<name>.png, confidence/<name>.png (value/255), each
+    class's probability (`write_probabilities`) and the segment table's columns. `segmenter` "gt"
+    takes the dataset's labels/ (confidence 1; the probabilities are those labels, one-hot)."""
     if segmenter == GT_SEGMENTER:
         if not dataset.has_labels:
             raise InputError(f"--segmenter gt needs ground-truth label maps in {dataset.labels_dir}; "
@@ -504,7 +540,9 @@ def segment_images(images: IngestedImages, dataset: Dataset, segmenter: str, out
             labels = dataset.read_labels(name, images.original_size(name), images.size(name))
             confidence = np.ones(labels.shape, np.float32)
         else:
-            labels, confidence = model.predict(images.read(name))
+            probabilities = model.probabilities(images.read(name))
+            labels, confidence = labels_and_confidence(probabilities)
+            write_probabilities(out_dir / PROBABILITIES_DIR, name, probabilities)
         write_label_map(out_dir / LABELS_DIR / f"{name}.png", labels)
         write_png(out_dir / CONFIDENCE_DIR / f"{name}.png", np.round(confidence * 255).astype(np.uint8))
         rows["name"].append(name)
@@ -532,6 +570,17 @@ class SegmentedImages:
 
     def confidence(self, name: str) -> np.ndarray:
         return cv2.imread(str(self.dir / CONFIDENCE_DIR / f"{name}.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255
+
+    def probabilities(self, name: str) -> np.ndarray:
+        """(H, W, NUM_CLASSES) uint8, value/255 = the class's probability; for ground-truth label
+        maps (no probabilities stored) the labels one-hot."""
+        folder = self.dir / PROBABILITIES_DIR
+        if folder.is_dir():
+            return read_probabilities(folder, name)
+        labels = self.labels(name)
+        one_hot = np.zeros(labels.shape + (NUM_CLASSES,), np.uint8)
+        np.put_along_axis(one_hot, labels[..., None].astype(np.intp), 255, axis=2)
+        return one_hot
 
 
 def segmenter_fingerprint(segmenter: str) -> str:

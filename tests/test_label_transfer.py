@@ -258,3 +258,47 @@ def test_empty_inputs_and_bad_inputs():
         transfer_from_tracks(1, [0], [1], np.zeros((1, 2)), [const_map(1)])
     with pytest.raises(ValueError):
         TransferParams(splat_radius=-1)
+
+
+def prob_map(probabilities: dict, width=W, height=H) -> np.ndarray:
+    """A constant (H, W, C) uint8 probability map, value/255, from {class id: probability}."""
+    out = np.zeros((height, width, 8), np.uint8)
+    for class_id, p in probabilities.items():
+        out[..., class_id] = round(255 * p)
+    return out
+
+
+def rotation_y(degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    return np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])
+
+
+def test_fusion_trusts_the_view_that_sees_the_surface_head_on_and_near():
+    from tasks.label_transfer import fuse_probabilities
+    point, normal = np.array([[0.0, 0, 2]]), np.array([[0.0, 0, -1]])   # a wall facing camera 0
+    grazing = rotation_y(70)                                             # camera 1: 70 degrees off, farther
+    centre = np.array([-4 * np.sin(np.radians(70)), 0, 2 - 4 * np.cos(np.radians(70))])
+    cams = cameras_at([IDENTITY, np.hstack([grazing, (-grazing @ centre)[:, None]])])
+    assert np.all(cams.project(1, point)[1] > 0)
+    maps = [prob_map({1: 0.6, 2: 0.4}), prob_map({2: 0.6, 1: 0.4})]   # as confident, opposite
+    votes = transfer_labels(point, cams, [m.argmax(2).astype(np.uint8) for m in maps],
+                            [m.max(2) / 255.0 for m in maps])
+    assert votes.ambiguous.tolist() == [True], "a vote weighted by confidence cannot tell them apart"
+    fused = fuse_probabilities(point, cams, maps, normal)
+    assert fused.labels.tolist() == [1] and fused.views.tolist() == [2] and not fused.ambiguous[0]
+    # weights f cos / distance: 4 * 1 / 2 = 2 and 4 * cos 70 / 4 = 0.342
+    w0, w1 = 2.0, np.cos(np.radians(70))
+    expected = np.array([0.6 * w0 + 0.4 * w1, 0.4 * w0 + 0.6 * w1]) / (w0 + w1)
+    np.testing.assert_allclose(fused.probabilities[0, 1:3], expected, atol=2e-3)
+    np.testing.assert_allclose(fused.margin, expected[0] - expected[1], atol=4e-3)
+    # without normals only the distance weighs: still the near view
+    assert fuse_probabilities(point, cams, maps).labels.tolist() == [1]
+
+
+def test_fusion_ignores_unlabelled_pixels_and_leaves_unseen_points_empty():
+    from tasks.label_transfer import fuse_probabilities
+    points = np.array([[0.0, 0, 2], [0, 0, -2]])                        # the second is behind the camera
+    fused = fuse_probabilities(points, cameras_at([IDENTITY, IDENTITY]), [prob_map({0: 1.0}), prob_map({5: 1.0})])
+    assert fused.labels.tolist() == [5, 0] and fused.views.tolist() == [1, 0]
+    assert fused.probabilities[0, 5] == pytest.approx(1.0) and fused.entropy[0] == pytest.approx(0, abs=1e-6)
+    assert not fused.probabilities[1].any() and not fused.ambiguous[1]

@@ -104,17 +104,18 @@ def test_ids_outside_the_class_table_are_refused(tmp_path):
 
 
 def test_label_transfer_writes_its_dense_ply_as_las(tmp_path):
-    from tasks.label_transfer import LabelTransfer, TransferredLabels, TransferResult, write_result
+    from tasks.label_transfer import LabelTransfer, TransferredLabels, TransferResult, vote_columns, write_result
     xyz, rgb, labels, extra = labelled_cloud(n=300)
     result = TransferResult(labels, extra["votes"], extra["agreement"], extra["ambiguous"])
-    write_result(tmp_path, "dense", xyz.astype(np.float64) + 1e-4, rgb, result)  # float64 in, as MVS's
-    write_result(tmp_path, "sparse", xyz, rgb, result)
+    dense = {**vote_columns(result), "margin": extra["agreement"] / 2, "entropy": extra["agreement"] * 3,
+             "label_votes": labels[::-1].copy(), "ambiguous_votes": extra["ambiguous"][::-1].copy()}
+    write_result(tmp_path, "dense", xyz.astype(np.float64) + 1e-4, rgb, dense)  # float64 in, as MVS's
+    write_result(tmp_path, "sparse", xyz, rgb, vote_columns(result))
     transferred = TransferredLabels(tmp_path)
     assert transferred.las_path("dense") == tmp_path / LabelTransfer.publishes["dense_labeled_las"]
     ply = transferred.cloud("dense")
     las = laspy.read(transferred.las_path("dense"))
-    assert_same_points(las, ply_xyz(ply), rgb, ply["label"],
-                       {"votes": ply["votes"], "agreement": result.agreement, "ambiguous": result.ambiguous})
+    assert_same_points(las, ply_xyz(ply), rgb, ply["label"], {k: v for k, v in dense.items() if k != "label"})
     assert transferred.las_path("dense").with_suffix(".laz").is_file() == LAZ_AVAILABLE
     assert not transferred.las_path("sparse").exists(), "the contract's LAS is of the dense cloud only"
     np.testing.assert_array_equal(transferred.las("dense").labels, transferred.labels("dense"))

@@ -160,6 +160,9 @@ def test_corrupt_onnx_file(tmp_path):
 
 def test_probabilities_of_model_classes_are_summed_per_class_of_ours(tiny):
     segmenter = OnnxSegmenter(ModelConfig.load(tiny[0]), threads=1)
+    probabilities = segmenter.probabilities(np.zeros((10, 12, 3), np.uint8))
+    np.testing.assert_allclose(probabilities[..., BUILDING], 0.6, atol=1e-5)
+    np.testing.assert_allclose(probabilities.sum(axis=2), 1.0, atol=1e-5)
     labels, confidence = segmenter.predict(np.zeros((10, 12, 3), np.uint8))
     assert labels.shape == (10, 12) and labels.dtype == np.uint8 and confidence.dtype == np.float32
     assert (labels == BUILDING).all()  # 0.3 + 0.3 beats the single 0.4 of "sky"
@@ -284,4 +287,10 @@ def test_segment_stage_defaults_to_the_shipped_model_on_photos_without_labels(tm
     out = SegmentedImages(task.output().path)
     labels, confidence = out.labels("a"), out.confidence("a")
     assert labels.shape == confidence.shape == (48, 64) and labels.max() <= 7
+    # every class's probability is kept (to 1/255): its most probable class is the label
+    probabilities = out.probabilities("a")
+    assert probabilities.shape == (48, 64, 8) and probabilities.dtype == np.uint8
+    assert np.all(np.abs(probabilities.astype(int).sum(axis=2) - 255) <= 4)
+    top = np.take_along_axis(probabilities, labels[..., None].astype(int), axis=2)[..., 0]
+    assert np.all(top >= probabilities.max(axis=2) - 1) and np.all(np.abs(top / 255 - confidence) <= 1 / 255)
     assert read_json(f"{task.output().path}/stage.json")["params"]["segmenter"] != "gt"

@@ -155,7 +155,13 @@ def transfer_section(transfer: dict) -> str:
     rows = [[kind] + [fmt(block.get(k), 2 if k.endswith("pct") else 3) for k in
                       ("points", "labeled_pct", "ambiguous_pct", "accuracy")]
             for kind, block in transfer.items()]
-    return table(["cloud", "points", "labelled %", "ambiguous %", "label accuracy"], rows)
+    out = table(["cloud", "points", "labelled %", "ambiguous %", "label accuracy"], rows)
+    scored = {kind: block["per_class"] for kind, block in transfer.items() if block.get("per_class")}
+    if scored:
+        names = list(next(iter(scored.values())))
+        out += table(["class (F1)"] + list(scored), [[class_cell(name)] + [fmt((per.get(name) or {}).get("f1"))
+                                                                       for per in scored.values()] for name in names])
+    return out
 
 
 def timings_section(timings: dict) -> str:
