@@ -245,3 +245,24 @@ def project_chunk(points3: np.ndarray, projection) -> tuple[np.ndarray, np.ndarr
     v *= K[1, 1]
     v += K[1, 2]
     return u, v, depth
+
+
+def pixel_rays(cameras: CameraSet, i: int, uv: np.ndarray) -> np.ndarray:
+    """Normalised undistorted rays (N, 3) with z = 1 for COLMAP pixel coordinates uv (N, 2)."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if cameras.is_distorted(i):
+        pts = cv2.undistortPoints(uv.reshape(-1, 1, 2) - 0.5, cameras.K_opencv(i), cameras.dist[i],
+                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10))
+        xy = pts.reshape(-1, 2)
+    else:
+        K = cameras.K[i]
+        xy = np.empty_like(uv)
+        xy[:, 0] = (uv[:, 0] - K[0, 2]) / K[0, 0]
+        xy[:, 1] = (uv[:, 1] - K[1, 2]) / K[1, 1]
+    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+
+
+def image_rays(cameras: CameraSet, i: int, height: int, width: int) -> np.ndarray:
+    """Rays (H, W, 3), z = 1, through every pixel centre of camera i."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    return pixel_rays(cameras, i, np.stack([u.ravel(), v.ravel()], 1)).reshape(height, width, 3)

@@ -1,4 +1,5 @@
-"""Point clouds as binary little-endian PLY, with the contract's `label` and `votes` properties.
+"""Point clouds and labelled meshes as binary little-endian PLY, with the contract's `label` and
+`votes` properties.
 
 Written with numpy structured arrays (one write, no per-point loop); read back for any PLY
 whose vertex properties are scalars (ours, Open3D's, CloudCompare's binary output).
@@ -19,9 +20,8 @@ _NUMPY_TO_PLY = {"f4": "float", "f8": "double", "u1": "uchar", "i1": "char",
                  "u2": "ushort", "i2": "short", "u4": "uint", "i4": "int"}
 
 
-def write_ply(path, xyz: np.ndarray, rgb: np.ndarray | None = None, normals: np.ndarray | None = None,
-              labels: np.ndarray | None = None, votes: np.ndarray | None = None, **extra) -> None:
-    """Write points with optional colours, normals, labels (uchar) and votes (uint16)."""
+def _vertex_element(xyz, rgb=None, normals=None, labels=None, votes=None, **extra) -> tuple[list[str], np.ndarray]:
+    """The vertex element's header lines and its records."""
     n = len(xyz)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if normals is not None:
@@ -46,13 +46,53 @@ def write_ply(path, xyz: np.ndarray, rgb: np.ndarray | None = None, normals: np.
         vertices["votes"] = np.minimum(votes, np.iinfo(np.uint16).max)
     for name, values in extra.items():
         vertices[name] = values
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header = [f"element vertex {n}"]
     for name, dtype in fields:
         header.append(f"property {_NUMPY_TO_PLY[np.dtype(dtype).str[1:]]} {name}")
-    header.append("end_header")
+    return header, vertices
+
+
+def _write(path, header: list[str], *blocks: np.ndarray) -> None:
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(vertices.tobytes())
+        f.write(("\n".join(["ply", "format binary_little_endian 1.0", *header, "end_header"]) + "\n").encode("ascii"))
+        for block in blocks:
+            f.write(block.tobytes())
+
+
+def write_ply(path, xyz: np.ndarray, rgb: np.ndarray | None = None, normals: np.ndarray | None = None,
+              labels: np.ndarray | None = None, votes: np.ndarray | None = None, **extra) -> None:
+    """Write points with optional colours, normals, labels (uchar) and votes (uint16)."""
+    header, vertices = _vertex_element(xyz, rgb, normals, labels, votes, **extra)
+    _write(path, header, vertices)
+
+
+FACE_DTYPE = np.dtype([("count", "u1"), ("vertex_indices", "<i4", (3,)), ("label", "u1")])
+
+
+def write_mesh_ply(path, xyz: np.ndarray, rgb: np.ndarray, labels: np.ndarray, triangles: np.ndarray,
+                   face_labels: np.ndarray) -> None:
+    """A labelled triangle mesh, the contract's `labeled_mesh_ply`: vertex x y z red green blue
+    label, face vertex_indices (list uchar int) and label (uchar)."""
+    header, vertices = _vertex_element(xyz, rgb, labels=labels)
+    faces = np.empty(len(triangles), FACE_DTYPE)
+    faces["count"], faces["vertex_indices"], faces["label"] = 3, triangles, face_labels
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "property uchar label"]
+    _write(path, header, vertices, faces)
+
+
+def read_mesh_ply(path) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """`write_mesh_ply`'s file: the vertex properties, the (F, 3) triangles and the face labels."""
+    vertices = read_ply(path)
+    header_end = b"end_header\n"
+    data = open(path, "rb").read()
+    start = data.index(header_end) + len(header_end)
+    header = data[:start].decode("ascii")
+    n_faces = int(next(line.split()[2] for line in header.splitlines() if line.startswith("element face")))
+    vertex_bytes = sum(np.dtype(v.dtype).itemsize for v in vertices.values()) * len(vertices["x"])
+    faces = np.frombuffer(data, FACE_DTYPE, count=n_faces, offset=start + vertex_bytes)
+    if n_faces and not np.all(faces["count"] == 3):
+        raise ValueError(f"{path}: faces must be triangles")
+    return vertices, faces["vertex_indices"].astype(np.int64), faces["label"].copy()
 
 
 def read_ply(path) -> dict[str, np.ndarray]:

@@ -13,11 +13,11 @@ import numpy as np
 from luigi.util import inherits
 
 from data.cameras import CameraSet
-from data.classes import NUM_CLASSES, colourise
+from data.classes import NUM_CLASSES, UNLABELED, colourise
 from data.dataset import Dataset
-from data.io import read_json, write_json, write_png
+from data.io import InputError, read_json, write_json, write_png
 from data.ply import ply_rgb, ply_xyz, read_ply
-from scoring.segmentation import segmentation_scores
+from scoring.segmentation import confusion_matrix, segmentation_scores
 from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, inside_box, label_confusion,
                             object_size, scores_at_taus)
 from tasks import registry
@@ -27,6 +27,7 @@ from tasks.features import read_features
 from tasks.ingest import IngestedImages
 from tasks.label_transfer import TransferredLabels
 from tasks.match import keypoint_labels, read_matches, read_pairs
+from tasks.mesh import MeshResult
 from tasks.mvs import DenseResult
 from tasks.pictures import matches_picture
 from tasks.segment import SegmentedImages
@@ -193,9 +194,51 @@ def transfer_block(xyz: np.ndarray, transferred: TransferredLabels, kind: str, t
     return block
 
 
+def mesh_block(mesh: MeshResult, truth: GroundTruth, to_truth) -> dict:
+    """LabeledMesh's counts, and its face labels against the labelled ground truth: each face's
+    centroid scored as a point, with the same scorer as the clouds."""
+    block = {**stage_record(mesh.dir)["summary"], "face_accuracy": None, "per_class": None}
+    vertices, triangles, face_labels = mesh.mesh()
+    if to_truth is not None and truth.labels is not None and truth.tau and len(triangles):
+        centroids = ply_xyz(vertices)[triangles].mean(axis=1)
+        confusion = label_confusion(to_truth(centroids), face_labels, truth.xyz, truth.labels, truth.tau)
+        if confusion is not None:
+            block["face_accuracy"] = float(np.trace(confusion) / confusion.sum())
+            block["per_class"] = segmentation_scores(confusion)["per_class"]
+    return block
+
+
+def rendered_block(dataset: Dataset, images: IngestedImages, segmentation: SegmentedImages,
+                   mesh: MeshResult) -> dict | None:
+    """The labelled mesh rendered back into every view against labels/: pixel accuracy where the
+    mesh covers the image, beside the segmenter's own on the same pixels (None without labels/;
+    maps that cannot be read are already named by the segmentation scores)."""
+    if not dataset.has_labels:
+        return None
+    rendered = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    segmenter = np.zeros_like(rendered)
+    covered = labelled = 0
+    for name in images.names:
+        try:
+            truth = dataset.read_labels(name, images.original_size(name), images.size(name))
+        except (InputError, OSError):
+            continue
+        seen = mesh.rendered_labels(name)
+        hit = (seen != UNLABELED) & (truth != UNLABELED)
+        rendered += confusion_matrix(seen[hit], truth[hit])
+        segmenter += confusion_matrix(segmentation.labels(name)[hit], truth[hit])
+        covered, labelled = covered + int(hit.sum()), labelled + int((truth != UNLABELED).sum())
+    if not covered:
+        return None
+    scores = segmentation_scores(rendered)
+    return {"pixel_accuracy": scores["accuracy"], "segmenter_pixel_accuracy": segmentation_scores(segmenter)["accuracy"],
+            "covered_pct": 100 * covered / labelled, "f1": scores["f1"], "per_class": scores["per_class"]}
+
+
 def write_pictures(images: IngestedImages, segmentation: SegmentedImages, cameras: CameraSet,
-                   dense: dict, out_dir: Path) -> dict:
-    """Label overlays for a few images, and the labelled dense cloud rendered from a camera."""
+                   dense: dict, mesh: MeshResult, out_dir: Path) -> dict:
+    """Label overlays for a few images, the labelled dense cloud rendered from a camera, and the
+    labelled mesh seen from it (its labels rendered back, over the photo)."""
     pictures = {}
     step = max(1, len(images.names) // OVERLAY_IMAGES)
     for name in images.names[::step][:OVERLAY_IMAGES]:
@@ -209,6 +252,10 @@ def write_pictures(images: IngestedImages, segmentation: SegmentedImages, camera
             path = out_dir / "pictures" / f"render_{key}.png"
             write_png(path, render_points(xyz, colours, cameras, view))
             pictures[f"render_{key}"] = path
+        name = cameras.names[view]
+        path = out_dir / "pictures" / "render_mesh_labels.png"
+        write_png(path, label_overlay(images.read(name), mesh.rendered_labels(name), alpha=0.7))
+        pictures["render_mesh_labels"] = path
     return pictures
 
 
@@ -253,6 +300,7 @@ class Evaluate(Stage):
         segmentation = SegmentedImages(dirs["segment"])
         sparse = SparseModel(dirs["sfm"])
         transferred = TransferredLabels(dirs["transfer"])
+        mesh = MeshResult(dirs["mesh"])
         dense = transferred.cloud("dense")
         dense_xyz = ply_xyz(dense)
         warnings: list[str] = []
@@ -279,12 +327,14 @@ class Evaluate(Stage):
                 "dense": transfer_block(dense_xyz, transferred, "dense", truth, to_truth),
                 "dense_votes": transfer_block(dense_xyz, transferred, "dense", truth, to_truth, "label_votes",
                                               "dense_votes")},
+            "mesh": mesh_block(mesh, truth, to_truth),
+            "rendered_labels": rendered_block(dataset, images, segmentation, mesh),
             "timings_s": {key: stage_record(path)["seconds"] for key, path in dirs.items()},
             "warnings": warnings,
         }
         artefacts = {key: dirs[cls.stage] / inner for cls in registry.PIPELINE_STAGES
                      for key, inner in cls.publishes.items()}
-        artefacts.update(write_pictures(images, segmentation, sparse.cameras, dense, out_dir))
+        artefacts.update(write_pictures(images, segmentation, sparse.cameras, dense, mesh, out_dir))
         artefacts.update(write_matches_picture(images, segmentation, dirs["match"], dirs["features"], out_dir))
         if confusion is not None:
             artefacts["confusion_png"] = out_dir / "pictures" / CONFUSION_PNG

@@ -45,7 +45,7 @@ import luigi
 import numpy as np
 from luigi.util import inherits
 
-from data.cameras import CameraSet
+from data.cameras import CameraSet, image_rays, pixel_rays
 from data.classes import UNLABELED
 from data.io import read_json, write_json
 from data.ply import write_ply
@@ -142,27 +142,6 @@ def _tracks_by_camera(point_index, camera_index, n_cameras) -> list[np.ndarray]:
     point_index = np.asarray(point_index, dtype=np.int64)
     camera_index = np.asarray(camera_index, dtype=np.int64)
     return [np.unique(point_index[camera_index == c]) for c in range(n_cameras)]
-
-
-def _pixel_rays(cameras: CameraSet, i: int, uv: np.ndarray) -> np.ndarray:
-    """Normalised undistorted rays (N, 3) with z = 1 for COLMAP pixel coordinates uv (N, 2)."""
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    if cameras.is_distorted(i):
-        pts = cv2.undistortPoints(uv.reshape(-1, 1, 2) - 0.5, cameras.K_opencv(i), cameras.dist[i],
-                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10))
-        xy = pts.reshape(-1, 2)
-    else:
-        K = cameras.K[i]
-        xy = np.empty_like(uv)
-        xy[:, 0] = (uv[:, 0] - K[0, 2]) / K[0, 0]
-        xy[:, 1] = (uv[:, 1] - K[1, 2]) / K[1, 1]
-    return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
-
-
-def _image_rays(cameras: CameraSet, i: int, height: int, width: int) -> np.ndarray:
-    """Rays (H, W, 3), z = 1, through every pixel centre of camera i."""
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    return _pixel_rays(cameras, i, np.stack([u.ravel(), v.ravel()], 1)).reshape(height, width, 3)
 
 
 def _border_uv(width: int, height: int, n: int = 16) -> np.ndarray:
@@ -338,7 +317,7 @@ def _pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
     # Disparity range D = f B / z_rect: from the sparse points the reference sees (percentiles,
     # widened by depth_margin), else from the depth range at sample rays over the image.
     gu, gv = np.meshgrid(np.linspace(0, W, 7), np.linspace(0, H, 7))
-    q = _pixel_rays(cameras, i, np.stack([gu.ravel(), gv.ravel()], 1)) @ R1.T
+    q = pixel_rays(cameras, i, np.stack([gu.ravel(), gv.ravel()], 1)) @ R1.T
     if np.any(q[:, 2] <= 1e-6):
         info["skipped"] = "reference image reaches behind the rectified camera"
         return None, info
@@ -368,7 +347,7 @@ def _pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
     pad = num + params.block_size                       # SGBM leaves the first num columns invalid
 
     # Rectified canvas of the reference image.
-    border = _pixel_rays(cameras, i, _border_uv(W, H)) @ R1.T
+    border = pixel_rays(cameras, i, _border_uv(W, H)) @ R1.T
     if np.any(border[:, 2] <= 1e-6):
         info["skipped"] = "reference border behind the rectified camera"
         return None, info
@@ -544,7 +523,7 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
     if depth_range_i is None and (points is None or len(points) < 10):
         raise ValueError(f"compute_depth_map: camera {cameras.names[i]} needs depth_range_i or sparse="
                          "(xyz, point_index, camera_index) with points it sees")
-    rays = _image_rays(cameras, i, H, W)
+    rays = image_rays(cameras, i, H, W)
     stats = {"pairs": 0, "valid": 0, "removed_by_mask": 0, "removed_by_mask_reference": 0,
              "removed_by_mask_neighbour": 0, "rejected_outside": 0, "rejected_by_label": 0,
              "rejected_by_range": 0,
@@ -655,7 +634,7 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
     world = []
     world_n = []
     for k in range(n):
-        Xc = _image_rays(cameras, k, Hs[k], Ws[k]) * depths[k][..., None]
+        Xc = image_rays(cameras, k, Hs[k], Ws[k]) * depths[k][..., None]
         world.append(((Xc - t[k]) @ R[k]).astype(np.float32))
         world_n.append((normals[k] @ R[k]).astype(np.float32) if normals is not None else None)
     used = [np.zeros(d.shape, dtype=bool) for d in depths]

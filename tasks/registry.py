@@ -9,6 +9,7 @@ from tasks.ingest import Ingest
 from tasks.label_transfer import LabelTransfer
 from tasks.mask import Mask
 from tasks.match import ConstrainedMatch
+from tasks.mesh import LabeledMesh
 from tasks.mvs import MVS
 from tasks.segment import Segment
 from tasks.sfm import SfM
@@ -22,4 +23,5 @@ PIPELINE_STAGES = (
     SfM,
     MVS,
     LabelTransfer,
+    LabeledMesh,
 )

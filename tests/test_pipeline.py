@@ -10,15 +10,16 @@ import laspy
 import cv2
 import luigi
 import numpy as np
+import open3d as o3d
 import pytest
 
 from data.classes import CLASS_ID, PALETTE
 from data.io import read_json, write_png
 from data.las import LAS_CODE_OF_ID
-from data.ply import read_ply
+from data.ply import read_mesh_ply, read_ply
 from tasks.report import VIEWER_BUNDLE
 
-STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "evaluate")
+STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "mesh", "evaluate")
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +77,16 @@ def test_end_to_end_report(first_run):
     np.testing.assert_array_equal(las.classification, LAS_CODE_OF_ID[cloud["label"]])
     np.testing.assert_array_equal(las["votes"], cloud["votes"])
     assert set(report["timings_s"]) >= set(STAGES)
+    # the labelled mesh, and its labels rendered back into the views
+    assert report["label_transfer"]["dense"]["accuracy"] > report["label_transfer"]["dense_votes"]["accuracy"]  # measured 0.9618, 0.9608
+    assert report["mesh"]["face_accuracy"] > 0.92 and report["mesh"]["faces"] > 100_000              # measured 0.949, 387,213
+    rendered = report["rendered_labels"]
+    assert rendered["pixel_accuracy"] > rendered["segmenter_pixel_accuracy"]                       # measured 0.947, 0.941
+    assert 40 < rendered["covered_pct"] < 80                                                          # measured 57: sky is not covered
+    mesh = o3d.io.read_triangle_mesh(str(run_dir / report["artefacts"]["labeled_mesh_ply"]))
+    vertices, triangles, face_labels = read_mesh_ply(run_dir / report["artefacts"]["labeled_mesh_ply"])
+    assert len(mesh.triangles) == len(triangles) == report["mesh"]["faces"] and len(mesh.vertices) == len(vertices["x"])
+    assert set(np.unique(face_labels)) >= {1, 2, 5, 6, 7} and vertices["label"].dtype == np.uint8
 
 
 def viewer_pixels(page) -> np.ndarray:
@@ -131,7 +142,7 @@ def test_rerun_is_cached_and_changed_mask_reruns_only_downstream(first_run):
     assert run(FullPipeline(output=str(output), max_image_size=480, mask_classes=["sky", "obstacle"]))
     after = stage_dirs(run_dir)
     for stage in STAGES:
-        expected = 2 if stage in ("mask", "mvs", "transfer", "evaluate") else 1
+        expected = 2 if stage in ("mask", "mvs", "transfer", "mesh", "evaluate") else 1
         assert len(after[stage]) == expected, f"{stage}: {after[stage]}"
     report = read_json(run_dir / "report.json")
     assert report["config_id"] != read_json(next(run_dir.glob(f"{before['evaluate'][0]}/report.json")))["config_id"]

@@ -1,0 +1,182 @@
+"""LabeledMesh stage, pure core: a labelled triangle mesh of the dense surface, and its labels seen
+from every camera.
+
+1. Surface (`labelled_mesh`): Open3D's screened Poisson reconstruction of the dense cloud (with
+   MVS's normals) at octree depth `depth`, trimmed to where points are: a vertex farther than
+   `trim_cells` octree cells from every dense point is surface Poisson invented to close the
+   shape (sky, the back of the building), and goes with its faces.
+2. Labels, as the Semantic photogrammetry paper puts them on its mesh ("each pixel label is
+   projected to the mesh nodes and interpolated to the faces"): each vertex takes the votes of its
+   `neighbours` nearest dense points, each weighted by that point's agreement (the winner's fused
+   probability); its label is the class with the most weight. A face sums its three vertices'
+   votes: the class they give together (a vertex's own weights, not just its label, so a face
+   between a sure building vertex and two unsure window ones is building).
+3. Labels rendered back (`render_labels`): each camera's rays through its pixel centres hit the
+   mesh (Open3D's ray casting: the nearest face, a z-buffer by construction); a pixel takes that
+   face's label, 0 where no face is hit. The maps agree across views because they come from one
+   model.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import luigi
+import numpy as np
+import open3d as o3d
+from luigi.util import inherits
+
+from data.cameras import CameraSet, image_rays
+from data.classes import NUM_CLASSES, UNLABELED
+from data.io import read_label_map, write_label_map
+from data.ply import ply_normals, ply_rgb, ply_xyz, read_mesh_ply, read_ply, write_mesh_ply
+from scoring.clouds import nearest_distances
+from tasks.base import Stage, log
+from tasks.label_transfer import LabelTransfer, TransferredLabels
+from tasks.mvs import MVS, DenseResult
+from tasks.params import at_least, checked
+from tasks.sfm import SfM, SparseModel
+
+
+@dataclass(frozen=True)
+class MeshParams:
+    """depth: Poisson octree depth (9: cells of 1/512 of the cloud's extent; 8 halves the time);
+    trim_cells: a vertex farther than this many cells from the cloud is removed; neighbours: dense
+    points that vote for a vertex's label."""
+    depth: int = 9
+    trim_cells: float = 1.5
+    neighbours: int = 8
+
+
+@dataclass
+class LabelledMesh:
+    vertices: np.ndarray        # (V, 3) float64
+    rgb: np.ndarray             # (V, 3) uint8
+    vertex_labels: np.ndarray   # (V,) uint8
+    triangles: np.ndarray       # (F, 3) int64
+    face_labels: np.ndarray     # (F,) uint8
+    stats: dict
+
+
+def _knn(reference: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
+    """Indices (Q, k) of each query point's k nearest reference points."""
+    search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(reference.astype(np.float32)))
+    search.knn_index()
+    indices, _ = search.knn_search(o3d.core.Tensor(query.astype(np.float32)), k)
+    return indices.numpy().astype(np.int64)
+
+
+def _winner(weights: np.ndarray) -> np.ndarray:
+    """The class with the most weight per row of (R, C) weights; 0 where a row has none."""
+    labels = weights[:, 1:].argmax(axis=1) + 1
+    return np.where(weights[:, 1:].max(axis=1) > 0, labels, UNLABELED).astype(np.uint8)
+
+
+def labelled_mesh(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, labels: np.ndarray,
+                  agreement: np.ndarray, params: MeshParams = MeshParams()) -> LabelledMesh:
+    """The trimmed Poisson surface of a labelled cloud, its vertices and faces labelled (module
+    docstring). Raises ValueError without normals or with too few points for a surface."""
+    if normals is None:
+        raise ValueError("the dense cloud has no normals: Poisson reconstruction needs them")
+    if len(xyz) < 100:
+        raise ValueError(f"{len(xyz)} dense points are too few for a surface")
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, np.float64)))
+    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    cloud.colors = o3d.utility.Vector3dVector(np.asarray(rgb, np.float64) / 255.0)
+    # one thread: Poisson's parallel solve sums in an order that depends on timing, and a rerun
+    # must give the same mesh (as SfM's bundle adjustment)
+    mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=params.depth, n_threads=1)
+    vertices = np.asarray(mesh.vertices)
+    extent = float(np.max(np.ptp(np.asarray(xyz), axis=0)))
+    cell = extent / 2 ** params.depth
+    distance, _ = nearest_distances(vertices, np.asarray(xyz))
+    invented = distance > params.trim_cells * cell
+    mesh.remove_vertices_by_mask(invented)
+    mesh.remove_unreferenced_vertices()
+    vertices = np.asarray(mesh.vertices)
+    triangles = np.asarray(mesh.triangles).astype(np.int64)
+    colours = np.clip(np.rint(np.asarray(mesh.vertex_colors) * 255), 0, 255).astype(np.uint8)
+
+    nearest = _knn(np.asarray(xyz), vertices, params.neighbours)
+    votes = np.zeros((len(vertices), NUM_CLASSES))
+    for column in range(nearest.shape[1]):
+        point = nearest[:, column]
+        np.add.at(votes, (np.arange(len(vertices)), labels[point].astype(np.int64)), agreement[point])
+    votes[:, UNLABELED] = 0
+    vertex_labels = _winner(votes)
+    face_labels = _winner(votes[triangles].sum(axis=1)) if len(triangles) else np.zeros(0, np.uint8)
+    stats = {"vertices": int(len(vertices)), "faces": int(len(triangles)), "poisson_cell": cell,
+             "trimmed_vertices": int(invented.sum()),
+             "labeled_faces_pct": 100 * float(np.mean(face_labels != UNLABELED)) if len(face_labels) else None}
+    return LabelledMesh(vertices, colours, vertex_labels, triangles, face_labels, stats)
+
+
+def render_labels(vertices: np.ndarray, triangles: np.ndarray, face_labels: np.ndarray,
+                  cameras: CameraSet, i: int) -> np.ndarray:
+    """Camera i's label map of the mesh: the label of the nearest face each pixel's ray hits, 0
+    where none is hit (pixel centres, COLMAP's convention, through the camera's distortion)."""
+    height, width = int(cameras.heights[i]), int(cameras.widths[i])
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
+    directions = image_rays(cameras, i, height, width).reshape(-1, 3) @ cameras.R[i]   # camera -> world
+    origins = np.broadcast_to(cameras.centers[i], directions.shape)
+    rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy().astype(np.int64)
+    missed = hit == o3d.t.geometry.RaycastingScene.INVALID_ID
+    labels = np.where(missed, UNLABELED, face_labels[np.where(missed, 0, hit)] if len(face_labels) else UNLABELED)
+    return labels.astype(np.uint8).reshape(height, width)
+
+
+# --- the Luigi task -------------------------------------------------------------------------
+MESH_PLY, RENDERED_DIR = "labeled_mesh.ply", "rendered_labels"
+
+
+class MeshResult:
+    """Read access to a LabeledMesh folder: the mesh, and its labels seen from every camera."""
+
+    def __init__(self, mesh_dir: Path):
+        self.dir = Path(mesh_dir)
+
+    @property
+    def ply_path(self) -> Path:
+        return self.dir / MESH_PLY
+
+    def mesh(self) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """Vertex properties, (F, 3) triangles, face labels."""
+        return read_mesh_ply(self.ply_path)
+
+    def rendered_labels(self, name: str) -> np.ndarray:
+        return read_label_map(self.dir / RENDERED_DIR / f"{name}.png")
+
+
+@inherits(LabelTransfer)
+class LabeledMesh(Stage):
+    """A triangle mesh of the dense surface, its vertices and faces labelled; its labels rendered
+    back into every view."""
+    stage = "mesh"
+    publishes = {"labeled_mesh_ply": MESH_PLY, "rendered_labels_dir": RENDERED_DIR}
+    mesh_depth = checked(luigi.IntParameter, "mesh_depth", MeshParams.depth, at_least(5), "9",
+                         description="Poisson octree depth of the labelled mesh (one more: 4 x the faces)")
+
+    def requires(self):
+        return {"mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer), "sfm": self.clone(SfM)}
+
+    def settings(self) -> MeshParams:
+        return MeshParams(depth=self.mesh_depth)
+
+    def build(self, out_dir: Path) -> dict:
+        dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
+        transferred = TransferredLabels(self.input_dir("transfer"))
+        mesh = labelled_mesh(ply_xyz(dense), ply_rgb(dense), ply_normals(dense), transferred.labels("dense"),
+                             transferred.labels("dense", "agreement"), self.settings())
+        write_mesh_ply(out_dir / MESH_PLY, mesh.vertices, mesh.rgb, mesh.vertex_labels, mesh.triangles,
+                       mesh.face_labels)
+        log.info("%s: %d vertices, %d faces (%d invented vertices trimmed)", self.stage, mesh.stats["vertices"],
+                 mesh.stats["faces"], mesh.stats["trimmed_vertices"])
+        cameras = SparseModel(self.input_dir("sfm")).cameras
+        with self.step("views rendered") as progress:
+            for i, name in enumerate(cameras.names):
+                write_label_map(out_dir / RENDERED_DIR / f"{name}.png",
+                                render_labels(mesh.vertices, mesh.triangles, mesh.face_labels, cameras, i))
+                progress(i + 1, len(cameras), name)
+        return mesh.stats
