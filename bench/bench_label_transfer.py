@@ -1,5 +1,5 @@
 """Benchmark of LabelTransfer's dense methods: z-buffered voting vs the plain per-point loop, and
-the fusion of every view's class probabilities (weighted by angle and distance).
+the fusion of every view's class probabilities.
 
     .venv/bin/python bench/bench_label_transfer.py [--points 1000000 --cameras 30 --width 1024
         --height 768 --loop-points 1500 --repeats 3 --splat-radius 1 --k1 0]
@@ -72,8 +72,6 @@ def make_scene(n_points: int, n_cameras: int, width: int, height: int, k1: float
     eb = np.array([f[2] for f in faces])[face]
     s, t = rng.random((2, n_points, 1))
     points = origin + s * ea + t * eb
-    normals = np.cross(ea, eb)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     points += rng.normal(scale=0.005, size=points.shape)  # a little MVS-like noise
 
     focal = 0.9 * width
@@ -102,7 +100,7 @@ def make_scene(n_points: int, n_cameras: int, width: int, height: int, k1: float
         cells = cells.reshape(height // 24 + 1, width // 24 + 1, 8)
         probability_maps.append(np.concatenate([cv2.resize(cells[..., k:k + 4], (width, height),
                                                            interpolation=cv2.INTER_NEAREST) for k in (0, 4)], axis=2))
-    return points, normals, cameras, label_maps, confidences, probability_maps
+    return points, cameras, label_maps, confidences, probability_maps
 
 
 def peak_rss_mib() -> float:
@@ -127,7 +125,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     t0 = time.perf_counter()
-    points, normals, cameras, label_maps, confidences, probability_maps = make_scene(args.points, args.cameras, args.width,
+    points, cameras, label_maps, confidences, probability_maps = make_scene(args.points, args.cameras, args.width,
                                                           args.height, args.k1, args.seed)
     params = TransferParams(depth_tolerance=args.depth_tolerance, splat_radius=args.splat_radius,
                             use_confidence=not args.no_confidence, chunk_size=args.chunk_size)
@@ -154,10 +152,10 @@ def main(argv=None) -> int:
     fusion_times = []
     for _ in range(max(1, args.repeats)):
         t0 = time.perf_counter()
-        fused = fuse_probabilities(points, cameras, probability_maps, normals, params)
+        fused = fuse_probabilities(points, cameras, probability_maps, params)
         fusion_times.append(time.perf_counter() - t0)
     fusion_rate = pairs / min(fusion_times)
-    print(f"fuse_probabilities (z-buffer on, {probability_maps[0].shape[2]} classes, angle and distance weights): "
+    print(f"fuse_probabilities (z-buffer on, {probability_maps[0].shape[2]} classes, classes summed): "
           f"wall {', '.join(f'{t:.2f}' for t in fusion_times)} s; best {min(fusion_times):.2f} s = "
           f"{fusion_rate / 1e6:.1f} M projections/s; labeled {100 * np.mean(fused.labels > 0):.1f} %")
     rss_after = peak_rss_mib()

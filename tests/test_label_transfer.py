@@ -268,31 +268,21 @@ def prob_map(probabilities: dict, width=W, height=H) -> np.ndarray:
     return out
 
 
-def rotation_y(degrees: float) -> np.ndarray:
-    a = np.radians(degrees)
-    return np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])
-
-
-def test_fusion_trusts_the_view_that_sees_the_surface_head_on_and_near():
+def test_fusion_counts_what_each_view_thought_second():
     from tasks.label_transfer import fuse_probabilities
-    point, normal = np.array([[0.0, 0, 2]]), np.array([[0.0, 0, -1]])   # a wall facing camera 0
-    grazing = rotation_y(70)                                             # camera 1: 70 degrees off, farther
-    centre = np.array([-4 * np.sin(np.radians(70)), 0, 2 - 4 * np.cos(np.radians(70))])
-    cams = cameras_at([IDENTITY, np.hstack([grazing, (-grazing @ centre)[:, None]])])
-    assert np.all(cams.project(1, point)[1] > 0)
-    maps = [prob_map({1: 0.6, 2: 0.4}), prob_map({2: 0.6, 1: 0.4})]   # as confident, opposite
+    point = np.array([[0.0, 0, 2]])
+    cams = cameras_at([IDENTITY] * 3)
+    maps = [prob_map({1: 0.51, 2: 0.49}), prob_map({1: 0.51, 2: 0.49}), prob_map({2: 0.9, 1: 0.1})]
     votes = transfer_labels(point, cams, [m.argmax(2).astype(np.uint8) for m in maps],
                             [m.max(2) / 255.0 for m in maps])
-    assert votes.ambiguous.tolist() == [True], "a vote weighted by confidence cannot tell them apart"
-    fused = fuse_probabilities(point, cams, maps, normal)
-    assert fused.labels.tolist() == [1] and fused.views.tolist() == [2] and not fused.ambiguous[0]
-    # weights f cos / distance: 4 * 1 / 2 = 2 and 4 * cos 70 / 4 = 0.342
-    w0, w1 = 2.0, np.cos(np.radians(70))
-    expected = np.array([0.6 * w0 + 0.4 * w1, 0.4 * w0 + 0.6 * w1]) / (w0 + w1)
-    np.testing.assert_allclose(fused.probabilities[0, 1:3], expected, atol=2e-3)
-    np.testing.assert_allclose(fused.margin, expected[0] - expected[1], atol=4e-3)
-    # without normals only the distance weighs: still the near view
-    assert fuse_probabilities(point, cams, maps).labels.tolist() == [1]
+    assert votes.labels.tolist() == [1], "two votes of 0.51 beat one of 0.9"
+    fused = fuse_probabilities(point, cams, maps)
+    assert fused.labels.tolist() == [2] and fused.views.tolist() == [3] and not fused.ambiguous[0]
+    np.testing.assert_allclose(fused.probabilities[0, 1:3], [1.12 / 3, 1.88 / 3], atol=2e-3)
+    np.testing.assert_allclose(fused.margin, 0.76 / 3, atol=3e-3)
+    # one-hot maps (ground-truth labels) fuse as votes do
+    hot = [prob_map({1: 1.0}), prob_map({1: 1.0}), prob_map({2: 1.0})]
+    assert fuse_probabilities(point, cams, hot).labels.tolist() == [1]
 
 
 def test_fusion_ignores_unlabelled_pixels_and_leaves_unseen_points_empty():

@@ -1,0 +1,60 @@
+"""Label maps 30 % wrong in random blobs, with windows grown in every view (by 2 px at the test's
+320 px, 6 px at 960): the geometry must not pay for them, and the 3D labels must outvote the
+random part."""
+from __future__ import annotations
+
+import luigi
+import numpy as np
+import pytest
+
+from data.io import read_json, read_label_map
+from scenes.corruption import corrupt_dataset, corrupt_labels
+
+
+def test_corruption_paints_a_third_of_the_map_wrong_and_grows_windows():
+    labels = np.full((120, 160), 1, np.uint8)
+    labels[40:60, 50:70] = 2                                    # one window
+    labels[:20] = 4                                             # sky
+    blobs = corrupt_labels(labels, np.random.default_rng(0), window_growth_px=0)
+    assert 0.3 <= np.mean(blobs != labels) < 0.4
+    grown = corrupt_labels(labels, np.random.default_rng(0), blob_share=0.0)
+    expected = labels.copy()
+    expected[34:66, 44:76] = 2                                  # 6 px on every side (a square kernel)
+    assert np.array_equal(grown, expected)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The built-in scene at 12 views (each surface point seen by several, as in a survey), clean
+    and corrupted, both through the pipeline with their label maps as the segmenter."""
+    from scenes.synthetic import SceneConfig, generate_scene
+    from workflow import FullPipeline
+    root = tmp_path_factory.mktemp("noisy")
+    clean = root / "clean"
+    generate_scene(clean, SceneConfig(n_views=12, width=320, height=240))
+    corrupted = corrupt_dataset(clean, root / "corrupted", seed=1, window_growth_px=2)  # 6 px at 960 px
+    share = np.mean([np.mean(read_label_map(p) != read_label_map(clean / "labels" / p.name))
+                     for p in sorted((corrupted / "labels").glob("*.png"))])
+    reports = {}
+    for name, dataset in (("clean", clean), ("corrupted", corrupted)):
+        task = FullPipeline(dataset=str(dataset), output=str(root / "out"), segmenter="gt", max_image_size=320)
+        assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+        reports[name] = read_json(root / "out" / dataset.name / "report.json")
+    return reports, share
+
+
+def test_noisy_labels_cost_no_surface(runs):
+    reports, share = runs
+    assert share > 0.3
+    clean, noisy = reports["clean"]["mvs"], reports["corrupted"]["mvs"]
+    assert noisy["completeness"] >= 0.95 * clean["completeness"]          # measured 0.963 x (0.463, 0.481)
+    # sky under a wrong blob is not masked: a little noise against the sky
+    assert noisy["accuracy"] > 0.97                                       # measured 0.976 (clean 0.986)
+
+
+def test_noisy_labels_are_outvoted_in_3d(runs):
+    reports, share = runs
+    dense = reports["corrupted"]["label_transfer"]["dense"]
+    # the blobs differ from view to view and are outvoted; the grown windows are in every view
+    assert dense["accuracy"] > 0.88 and dense["accuracy"] > 1 - share + 0.15  # measured 0.903 (clean 0.960)
+    assert reports["corrupted"]["mesh"]["face_accuracy"] > 0.87              # measured 0.898 (clean 0.960)
