@@ -128,6 +128,14 @@ def test_report_html_draws_the_labelled_cloud_in_a_browser(first_run, open_page)
     page.dispatch_event("#point-size", "input")
     assert near(viewer_pixels(page), (32, 32, 32), 3) < near(photo, (32, 32, 32), 3), "bigger points cover more"
     assert page.locator("figure img").count() >= len([p for p in report["artefacts"].values() if p.endswith(".png")])
+    # the labelled mesh: lit faces in their class colours, and the classes toggle there too
+    page.select_option("#colour-by", "label")
+    page.select_option("#show", "mesh")
+    shaded = viewer_pixels(page).astype(int)
+    bluish = lambda p: int(np.sum((p[..., 2] > 80) & (p[..., 0] < 40) & (p[..., 1] < 40)))
+    assert bluish(shaded) > 0.02 * shaded[..., 0].size, "the building's faces are drawn"
+    page.uncheck("#class-building")
+    assert bluish(viewer_pixels(page).astype(int)) < 0.05 * bluish(shaded)
     assert not problems, problems
 
 

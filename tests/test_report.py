@@ -12,7 +12,7 @@ from data.cameras import CameraSet
 from data.classes import CLASS_ID, PALETTE
 from tasks.pictures import matches_picture
 from tasks.report.page import MISSING, report_page, summary_page
-from tasks.report.viewer_data import camera_frusta, viewer_payload
+from tasks.report.viewer_data import camera_frusta, mesh_payload, viewer_payload
 
 
 def one_camera(width=640, height=480, focal=500.0) -> CameraSet:
@@ -97,9 +97,10 @@ def test_report_page_shows_missing_figures_as_such_and_escapes_names():
     assert "&lt;odd&gt;" in page and "not scored" in page
     assert re.search(rf"dense F-score<b>{MISSING}</b>", page), "a null figure is n/a, not zero"
     assert "make setup" in page, "a page without the viewer says how to get it"
-    meta = {"count": 1, "total_points": 1, "cameras": [], "classes": []}
-    page = report_page(report, {}, (meta, ""), "console.log('</script>')")
-    assert json.dumps(meta) in page and page.count("</script>") == 3, "the inlined script cannot end early"
+    meta = {"count": 1, "total_points": 1, "cameras": [], "classes": [],
+            "mesh": {"faces": 0, "total_faces": 0, "vertices": 0, "classes": []}}
+    page = report_page(report, {}, (meta, "", ""), "console.log('</script>')")
+    assert json.dumps(meta) in page and page.count("</script>") == 4, "the inlined script cannot end early"
 
 
 def test_summary_page_links_reports_and_names_errors():
@@ -108,3 +109,26 @@ def test_summary_page_links_reports_and_names_errors():
     page = summary_page(rows, {"a": {"sfm": {"registered": 5, "images": 6}, "mvs": {"dense_points": 1234}}})
     assert '<a href="./a/report.html">a</a>' in page and "5 / 6" in page and "1,234" in page
     assert "b.jpg is cut short" in page and "1 failed" in page
+
+
+def test_mesh_payload_keeps_each_class_apart_and_decimates_to_the_budget():
+    # a 60 x 60 grid of two triangles per cell, left half building, right half window
+    n = 60
+    u, v = np.meshgrid(np.arange(n + 1), np.arange(n + 1))
+    vertices = np.stack([u.ravel() / n, v.ravel() / n, np.zeros(u.size)], axis=1)
+    a = (v[:-1, :-1] * (n + 1) + u[:-1, :-1]).ravel()
+    triangles = np.concatenate([np.stack([a, a + 1, a + n + 2], 1), np.stack([a, a + n + 2, a + n + 1], 1)])
+    face_labels = np.where(vertices[triangles].mean(axis=1)[:, 0] < 0.5, 1, 2).astype(np.uint8)
+    rgb = np.full((len(vertices), 3), 90, np.uint8)
+    meta, block = mesh_payload(vertices, rgb, triangles, face_labels, ([0, 0, -1], [1, 1, 1]), max_faces=2000)
+    assert meta["total_faces"] == 2 * n * n and 1000 <= meta["faces"] <= 2000
+    assert [c["id"] for c in meta["classes"]] == [1, 2]
+    data = base64.b64decode(block)
+    assert len(data) == 12 * meta["faces"] + 9 * meta["vertices"]
+    indices = np.frombuffer(data[:12 * meta["faces"]], "<u4")
+    positions = np.frombuffer(data[12 * meta["faces"]:12 * meta["faces"] + 6 * meta["vertices"]], "<u2").reshape(-1, 3)
+    for info in meta["classes"]:  # every class's faces index its own vertices, on its own side
+        own = indices[info["index_start"]:info["index_start"] + info["index_count"]]
+        assert own.max() < info["vertex_count"]
+        x = positions[info["vertex_start"]:info["vertex_start"] + info["vertex_count"]][own, 0] / 65535
+        assert (x.mean() < 0.5) == (info["id"] == 1)

@@ -21,9 +21,10 @@ from tasks.base import Stage, log
 from tasks.compare import ROWS, Comparison, read_comparison
 from tasks.evaluate import Evaluate, read_report
 from tasks.label_transfer import LabelTransfer, TransferredLabels
+from tasks.mesh import LabeledMesh, MeshResult
 from tasks.params import at_least, checked
 from tasks.report.page import comparison_section, picture_uri, report_page
-from tasks.report.viewer_data import viewer_payload
+from tasks.report.viewer_data import mesh_payload, viewer_payload
 from tasks.sfm import SfM, SparseModel
 
 REPORT_HTML = "report.html"
@@ -66,10 +67,11 @@ def comparison_html(comparison_dir: Path) -> str:
     return comparison_section(index, ROWS, pictures)
 
 
-def write_report_page(evaluate_dir: Path, transfer_dir: Path, sfm_dir: Path, destination: Path,
-                      max_points: int, published_in: Path, run_id: str, comparison_dir: Path | None = None) -> dict:
-    """report.html from an Evaluate folder (figures, pictures), LabelTransfer's labelled dense cloud
-    and SfM's cameras, with a Comparison folder's section where given; its artefact links are
+def write_report_page(evaluate_dir: Path, transfer_dir: Path, mesh_dir: Path, sfm_dir: Path, destination: Path,
+                      max_points: int, max_faces: int, published_in: Path, run_id: str,
+                      comparison_dir: Path | None = None) -> dict:
+    """report.html from an Evaluate folder (figures, pictures), LabelTransfer's labelled dense cloud,
+    LabeledMesh's mesh and SfM's cameras, with a Comparison folder's section where given; its artefact links are
     relative to `published_in`, the folder where the page is published beside report.json, and it
     names the run by `run_id` as report.json does. Returns what the page holds."""
     report = {**read_report(evaluate_dir), "config_id": run_id}
@@ -81,13 +83,17 @@ def write_report_page(evaluate_dir: Path, transfer_dir: Path, sfm_dir: Path, des
     viewer = None
     if script is not None:
         cloud = TransferredLabels(transfer_dir).cloud("dense")
-        viewer = viewer_payload(ply_xyz(cloud), ply_rgb(cloud), cloud["label"], SparseModel(sfm_dir).cameras,
-                                max_points)
+        meta, points = viewer_payload(ply_xyz(cloud), ply_rgb(cloud), cloud["label"], SparseModel(sfm_dir).cameras,
+                                      max_points)
+        vertices, triangles, face_labels = MeshResult(mesh_dir).mesh()
+        meta["mesh"], mesh_block = mesh_payload(ply_xyz(vertices), ply_rgb(vertices), triangles, face_labels,
+                                                (meta["box_min"], meta["box_max"]), max_faces)
+        viewer = (meta, points, mesh_block)
     page = report_page(report, pictures, viewer, script,
                        comparison_html(comparison_dir) if comparison_dir is not None else None)
     write_text(destination, page)
     return {"bytes": destination.stat().st_size, "viewer_points": viewer[0]["count"] if viewer else 0,
-            "pictures": len(pictures)}
+            "viewer_faces": viewer[0]["mesh"]["faces"] if viewer else 0, "pictures": len(pictures)}
 
 
 @inherits(Evaluate)
@@ -96,17 +102,21 @@ class Report(Stage):
     stage = "report"
     report_max_points = checked(luigi.IntParameter, "report_max_points", 400_000, at_least(1), "400000",
                                 description="most dense points drawn in report.html's viewer (a random subset)")
+    report_max_faces = checked(luigi.IntParameter, "report_max_faces", 120_000, at_least(1), "120000",
+                               description="about the most mesh faces in report.html's viewer (decimated)")
 
     def requires(self):
-        return {"evaluate": self.clone(Evaluate), "transfer": self.clone(LabelTransfer), "sfm": self.clone(SfM)}
+        return {"evaluate": self.clone(Evaluate), "transfer": self.clone(LabelTransfer),
+                "mesh": self.clone(LabeledMesh), "sfm": self.clone(SfM)}
 
     def settings(self) -> ReportSettings:
         script = viewer_bundle()
         return ReportSettings(hashlib.sha256(script.encode()).hexdigest() if script is not None else None)
 
     def build(self, out_dir: Path) -> dict:
-        return write_report_page(self.input_dir("evaluate"), self.input_dir("transfer"), self.input_dir("sfm"),
-                                 out_dir / REPORT_HTML, self.report_max_points, self.run_dir(),
+        return write_report_page(self.input_dir("evaluate"), self.input_dir("transfer"), self.input_dir("mesh"),
+                                 self.input_dir("sfm"), out_dir / REPORT_HTML, self.report_max_points,
+                                 self.report_max_faces, self.run_dir(),
                                  self.config_id(), self.input_dir("comparison") if "comparison" in self.input() else None)
 
 

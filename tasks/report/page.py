@@ -191,17 +191,21 @@ def pictures_section(pictures: dict[str, str]) -> str:
                    "</figcaption></figure>" for name, uri in pictures.items())
 
 
-def viewer_section(viewer: tuple[dict, str] | None, viewer_script: str | None) -> str:
+def viewer_section(viewer: tuple[dict, str, str] | None, viewer_script: str | None) -> str:
+    """The viewer: its metadata, the points block and the mesh block (`viewer_data`), its script."""
     if viewer is None or viewer_script is None:
         return ("<p>The 3D viewer is not built (it needs npm at set-up: run <code>make setup</code>); "
                 "the labelled cloud is in the artefacts below.</p>")
-    meta, points = viewer
+    meta, points, mesh = viewer
     shown = (f"{fmt(meta['count'])} of {fmt(meta['total_points'])} points"
              if meta["count"] < meta["total_points"] else f"{fmt(meta['count'])} points")
-    return (f"<p>{shown}, {len(meta['cameras'])} cameras. Drag to orbit, right-drag to pan, wheel to zoom.</p>"
+    faces = f"the mesh at {fmt(meta['mesh']['faces'])} of its {fmt(meta['mesh']['total_faces'])} faces"
+    return (f"<p>{shown}, {faces}, {len(meta['cameras'])} cameras. Drag to orbit, right-drag to pan, "
+            "wheel to zoom.</p>"
             '<div class="viewer"><div class="viewer-canvas"></div><div class="viewer-controls"></div></div>'
             f'<script type="application/json" id="viewer-meta">{_json_script(meta)}</script>'
             f'<script type="application/octet-stream" id="viewer-points">{points}</script>'
+            f'<script type="application/octet-stream" id="viewer-mesh">{mesh}</script>'
             f"<script>{_inline_script(viewer_script)}</script>")
 
 
@@ -216,7 +220,7 @@ def _json_script(value) -> str:
     return json.dumps(value).replace("<", "\\u003c")
 
 
-def report_page(report: dict, pictures: dict[str, str], viewer: tuple[dict, str] | None,
+def report_page(report: dict, pictures: dict[str, str], viewer: tuple[dict, str, str] | None,
                 viewer_script: str | None, comparison: str | None = None) -> str:
     """The whole report.html: figures from report.json, pictures as data URIs, the viewer, and the
     comparison with the baseline (`comparison_section`'s HTML) where it was run."""

@@ -93,3 +93,41 @@ def viewer_payload(xyz: np.ndarray, rgb: np.ndarray, labels: np.ndarray, cameras
             "eye": eye.tolist(), "up": up.tolist(), "radius": radius, "point_size": point_size,
             "classes": classes, "cameras": camera_frusta(cameras, FRUSTUM_SHARE * radius)}
     return meta, base64.b64encode(block).decode("ascii")
+
+
+def mesh_payload(vertices: np.ndarray, rgb: np.ndarray, triangles: np.ndarray, face_labels: np.ndarray,
+                 box: tuple[list, list], max_faces: int) -> tuple[dict, str]:
+    """The labelled mesh for the viewer, at most about max_faces faces: each class's faces apart
+    (so each class is one mesh to show or hide, and decimation cannot blur a face's label),
+    each decimated by Open3D's quadric simplification to its share of max_faces. Block layout:
+    the triangles' vertex indices (uint32, per class from 0), then positions (uint16 per axis in
+    the points' box), then colours (uint8)."""
+    import open3d as o3d
+    lo, hi = np.asarray(box[0], np.float64), np.asarray(box[1], np.float64)
+    keep_share = min(1.0, max_faces / max(len(triangles), 1))
+    indices, positions, colours, classes = [], [], [], []
+    index_start = vertex_start = 0
+    for class_id in np.unique(face_labels):
+        part = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
+                                         o3d.utility.Vector3iVector(triangles[face_labels == class_id]))
+        part.vertex_colors = o3d.utility.Vector3dVector(rgb / 255.0)
+        part.remove_unreferenced_vertices()
+        target = max(1, int(len(part.triangles) * keep_share))
+        if target < len(part.triangles):
+            part = part.simplify_quadric_decimation(target)
+        part_vertices = np.asarray(part.vertices)
+        inside = np.all((part_vertices >= lo) & (part_vertices <= hi), axis=1)
+        faces = np.asarray(part.triangles)
+        faces = faces[inside[faces].all(axis=1)]          # as for the points: nothing outside the box
+        indices.append(faces.astype("<u4").ravel())
+        positions.append(np.rint((np.clip(part_vertices, lo, hi) - lo) / (hi - lo) * 65535).astype("<u2"))
+        colours.append(np.clip(np.rint(np.asarray(part.vertex_colors) * 255), 0, 255).astype(np.uint8))
+        classes.append({"id": int(class_id), "name": CLASS_NAMES[class_id], "colour": PALETTE[class_id].tolist(),
+                        "index_start": index_start, "index_count": int(faces.size),
+                        "vertex_start": vertex_start, "vertex_count": int(len(part_vertices))})
+        index_start += faces.size
+        vertex_start += len(part_vertices)
+    block = b"".join(a.tobytes() for a in indices + positions + colours)
+    meta = {"faces": int(index_start // 3), "total_faces": int(len(triangles)), "vertices": int(vertex_start),
+            "classes": classes}
+    return meta, base64.b64encode(block).decode("ascii")
