@@ -25,9 +25,9 @@
 
 Masks (True = excluded) and labels act after matching: disparity is computed on the whole
 image, then a depth estimate is dropped when its reference pixel or its matched neighbour pixel
-is masked (counted as removed by mask), or, with `label_check` (off by default, see MVSParams),
-when the class at the reference pixel and the class at the matched neighbour pixel are both
-labelled and differ (counted as rejected by label).
+is masked (counted as removed by mask), or, with `label_check` (see MVSParams for what it buys
+and costs), when the class at the reference pixel and the class at the matched neighbour pixel
+are both labelled and differ (counted as rejected by label).
 
 Conventions: cameras are `data.cameras.CameraSet` (COLMAP pixel convention, top-left pixel
 centre at (0.5, 0.5), OpenCV distortion). Depth maps hold the z coordinate in the camera frame
@@ -104,10 +104,11 @@ class MVSParams:
     pair_depth_tol: float = 0.01         # relative depth agreement between neighbour pairs
     min_consistent_pairs: int = 2        # pairs that must agree (capped at the pairs available)
     min_tri_angle_deg: float = 1.0       # per-pixel triangulation angle floor
-    # Off by default: measured on training seed 7 with its ground-truth labels, the checks change
-    # nothing (F 0.770 with and without: the pairs' depth agreement already drops wrong matches),
-    # and with label maps 30 % wrong they cost 28 % of the completeness (0.455 against 0.650).
-    label_check: bool = False
+    # Measured on training seed 7: with the shipped model the checks keep the dense labels right
+    # (accuracy 0.915 against 0.892 without) for 1 % of completeness (0.618 against 0.625); with
+    # its ground-truth labels they change nothing (F 0.770 both); with label maps 30 % wrong they
+    # cost 28 % of the completeness (0.455 against 0.650): turn them off for noisy labels.
+    label_check: bool = True
     clip_depth_range: bool = True        # drop depths outside the view's sparse depth range
     neighbour_mask_check: bool = True    # also drop depths whose match lands in the neighbour's mask
     # fusion
@@ -115,7 +116,7 @@ class MVSParams:
     fusion_depth_tol: float = 0.01       # relative depth consistency when reprojecting
     fusion_normal_deg: float = 0.0       # max normal disagreement in fusion (0: not checked)
     min_views: int = 2                   # views (the source included) that must agree
-    fusion_label_check: bool = False     # labelled views with another class do not support a point
+    fusion_label_check: bool = True      # labelled views with another class do not support a point
     fusion_stride: int = 1               # take every k-th pixel of each depth map as a source
     fusion_max_views: int = 20           # views checked per source view (those sharing most sparse points)
     normal_window: int = 5
@@ -995,7 +996,7 @@ class MVS(Stage):
                              description="neighbour views per depth map")
     mvs_image_size = checked(luigi.IntParameter, "mvs_image_size", MVSParams.max_image_size, at_least(0), "1024",
                              description="longest image side for dense stereo (0: as ingested)")
-    mvs_label_check = checked(luigi.BoolParameter, "mvs_label_check", MVSParams.label_check, example="true",
+    mvs_label_check = checked(luigi.BoolParameter, "mvs_label_check", MVSParams.label_check, example="false",
                               parsing=luigi.BoolParameter.EXPLICIT_PARSING,
                               description="reject depths whose labels disagree between views")
 

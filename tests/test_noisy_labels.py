@@ -1,6 +1,6 @@
 """Label maps 30 % wrong in random blobs, with windows grown in every view (by 2 px at the test's
-320 px, 6 px at 960): the geometry must not pay for them, and the 3D labels must outvote the
-random part."""
+320 px, 6 px at 960): with MVS's label checks off (`--mvs-label-check false`, for labels known to
+be noisy) the geometry must not pay for them, and the 3D labels must outvote the random part."""
 from __future__ import annotations
 
 import luigi
@@ -37,7 +37,9 @@ def runs(tmp_path_factory):
                      for p in sorted((corrupted / "labels").glob("*.png"))])
     reports = {}
     for name, dataset in (("clean", clean), ("corrupted", corrupted)):
-        task = FullPipeline(dataset=str(dataset), output=str(root / "out"), segmenter="gt", max_image_size=320)
+        # label maps known to be noisy: MVS's label checks off, as the README says
+        task = FullPipeline(dataset=str(dataset), output=str(root / "out"), segmenter="gt", max_image_size=320,
+                            mvs_label_check=False)
         assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
         reports[name] = read_json(root / "out" / dataset.name / "report.json")
     return reports, share
