@@ -6,6 +6,8 @@ whose vertex properties are scalars (ours, Open3D's, CloudCompare's binary outpu
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from data.io import atomic_path
@@ -81,14 +83,22 @@ def write_mesh_ply(path, xyz: np.ndarray, rgb: np.ndarray, labels: np.ndarray, t
 
 
 def read_mesh_ply(path) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """`write_mesh_ply`'s file: the vertex properties, the (F, 3) triangles and the face labels."""
-    vertices = read_ply(path)
+    """`write_mesh_ply`'s file: the vertex properties, the (F, 3) triangles and the face labels.
+    Raises ValueError for any other layout (ASCII, other face properties, no faces)."""
+    data = Path(path).read_bytes()
     header_end = b"end_header\n"
-    data = open(path, "rb").read()
+    if header_end not in data:
+        raise ValueError(f"{path}: PLY header has no end_header")
     start = data.index(header_end) + len(header_end)
-    header = data[:start].decode("ascii")
-    n_faces = int(next(line.split()[2] for line in header.splitlines() if line.startswith("element face")))
-    vertex_bytes = sum(np.dtype(v.dtype).itemsize for v in vertices.values()) * len(vertices["x"])
+    lines = data[:start].decode("ascii").splitlines()
+    faces_at = next((k for k, line in enumerate(lines) if line.startswith("element face")), None)
+    if "format binary_little_endian 1.0" not in lines or faces_at is None or \
+            lines[faces_at + 1:faces_at + 3] != ["property list uchar int vertex_indices", "property uchar label"]:
+        raise ValueError(f"{path} is not a labelled mesh as write_mesh_ply writes it (binary little-endian, "
+                         "face vertex_indices as list uchar int, then a uchar label)")
+    vertices = read_ply(path)
+    n_faces = int(lines[faces_at].split()[2])
+    vertex_bytes = sum(v.dtype.itemsize for v in vertices.values()) * len(vertices["x"])
     faces = np.frombuffer(data, FACE_DTYPE, count=n_faces, offset=start + vertex_bytes)
     if n_faces and not np.all(faces["count"] == 3):
         raise ValueError(f"{path}: faces must be triangles")

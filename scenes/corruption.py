@@ -1,7 +1,7 @@
 """Label maps made wrong on purpose, to test that labels hold up in 3D when the 2D ones do not.
 
-`corrupt_labels`: about `blob_share` of the map painted over with random blobs, each blob one
-wrong class (a class the pixels under it do not have), and windows grown by `window_growth_px`
+`corrupt_labels`: about `blob_share` of the map's labelled pixels painted over with random blobs,
+each blob one wrong class (not the class of most pixels under it), and windows grown by `window_growth_px`
 pixels over whatever surrounds them: random errors that differ from view to view, and a systematic
 one (segmenters draw windows too big) that every view repeats.
 
@@ -33,12 +33,14 @@ def corrupt_labels(labels: np.ndarray, rng: np.random.Generator, blob_share: flo
         grown = cv2.dilate((labels == CLASS_ID["window"]).astype(np.uint8), np.ones((size, size), np.uint8)) > 0
         out[grown & (labels != UNLABELED)] = CLASS_ID["window"]
     painted = np.zeros((height, width), bool)
-    while painted.mean() < blob_share:
+    labelled = labels != UNLABELED
+    target = blob_share * labelled.sum()
+    while painted.sum() < target and (labelled & ~painted).any():
         blob = np.zeros((height, width), np.uint8)
         centre = (int(rng.integers(0, width)), int(rng.integers(0, height)))
         axes = (int(rng.integers(width // 40 + 2, width // 8 + 3)), int(rng.integers(height // 40 + 2, height // 8 + 3)))
         cv2.ellipse(blob, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
-        blob = (blob > 0) & ~painted & (labels != UNLABELED)
+        blob = (blob > 0) & ~painted & labelled
         if not blob.any():
             continue
         under = np.bincount(labels[blob], minlength=NUM_CLASSES).argmax()

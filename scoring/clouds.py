@@ -90,13 +90,6 @@ def label_confusion(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, t
     return confusion
 
 
-def label_accuracy(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, truth_labels: np.ndarray,
-                   tau: float) -> float | None:
-    """Share of labelled points whose label is that of the nearest ground-truth point (within tau)."""
-    confusion = label_confusion(points, labels, truth, truth_labels, tau)
-    return None if confusion is None else float(np.trace(confusion) / confusion.sum())
-
-
 def inside_box(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> np.ndarray:
     """Which points lie in the scene's box grown by margin."""
     lo, hi = np.asarray(bbox_min) - margin, np.asarray(bbox_max) + margin

@@ -180,39 +180,39 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
     return block
 
 
+def scored_labels(points: np.ndarray, labels: np.ndarray, truth: GroundTruth, to_truth) -> dict:
+    """Labels of 3D points against the labelled ground truth (nearest ground-truth point within
+    tau): accuracy, and precision / recall / F1 per class with Segment's scorer; None without truth."""
+    scores = {"accuracy": None, "per_class": None}
+    if to_truth is not None and truth.labels is not None and truth.tau and len(points):
+        confusion = label_confusion(to_truth(points), labels, truth.xyz, truth.labels, truth.tau)
+        if confusion is not None:
+            scores = {"accuracy": float(np.trace(confusion) / confusion.sum()),
+                      "per_class": segmentation_scores(confusion)["per_class"]}
+    return scores
+
+
 def transfer_block(xyz: np.ndarray, transferred: TransferredLabels, kind: str, truth: GroundTruth, to_truth,
                    column: str = "label", summary_key: str | None = None) -> dict:
     """LabelTransfer's own counts for one cloud (`summary_key`, the kind by default) and its labels
-    (`column` of the kind's table) against the labelled ground truth: accuracy (nearest
-    ground-truth point within tau) and, with Segment's scorer, precision / recall / F1 per class."""
-    block = {**stage_record(transferred.dir)["summary"][summary_key or kind], "accuracy": None, "per_class": None}
-    if to_truth is not None and truth.labels is not None and truth.tau and len(xyz):
-        confusion = label_confusion(to_truth(xyz), transferred.labels(kind, column), truth.xyz, truth.labels, truth.tau)
-        if confusion is not None:
-            block["accuracy"] = float(np.trace(confusion) / confusion.sum())
-            block["per_class"] = segmentation_scores(confusion)["per_class"]
-    return block
+    (`column` of the kind's table) scored (`scored_labels`)."""
+    return {**stage_record(transferred.dir)["summary"][summary_key or kind],
+            **scored_labels(xyz, transferred.column(kind, column), truth, to_truth)}
 
 
 def mesh_block(mesh: MeshResult, truth: GroundTruth, to_truth) -> dict:
-    """LabeledMesh's counts, and its face labels against the labelled ground truth: each face's
-    centroid scored as a point, with the same scorer as the clouds."""
-    block = {**stage_record(mesh.dir)["summary"], "face_accuracy": None, "per_class": None}
+    """LabeledMesh's counts, and its face labels scored, each face's centroid as a point."""
     vertices, triangles, face_labels = mesh.mesh()
-    if to_truth is not None and truth.labels is not None and truth.tau and len(triangles):
-        centroids = ply_xyz(vertices)[triangles].mean(axis=1)
-        confusion = label_confusion(to_truth(centroids), face_labels, truth.xyz, truth.labels, truth.tau)
-        if confusion is not None:
-            block["face_accuracy"] = float(np.trace(confusion) / confusion.sum())
-            block["per_class"] = segmentation_scores(confusion)["per_class"]
-    return block
+    centroids = ply_xyz(vertices)[triangles].mean(axis=1) if len(triangles) else np.zeros((0, 3))
+    scores = scored_labels(centroids, face_labels, truth, to_truth)
+    return {**stage_record(mesh.dir)["summary"], "face_accuracy": scores["accuracy"], "per_class": scores["per_class"]}
 
 
 def rendered_block(dataset: Dataset, images: IngestedImages, segmentation: SegmentedImages,
                    mesh: MeshResult) -> dict | None:
-    """The labelled mesh rendered back into every view against labels/: pixel accuracy where the
-    mesh covers the image, beside the segmenter's own on the same pixels (None without labels/;
-    maps that cannot be read are already named by the segmentation scores)."""
+    """The labelled mesh rendered back into every registered view against labels/: pixel accuracy
+    where the mesh covers the image, beside the segmenter's own on the same pixels (None without
+    labels/; maps that cannot be read are already named by the segmentation scores)."""
     if not dataset.has_labels:
         return None
     rendered = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
@@ -224,6 +224,8 @@ def rendered_block(dataset: Dataset, images: IngestedImages, segmentation: Segme
         except (InputError, OSError):
             continue
         seen = mesh.rendered_labels(name)
+        if seen is None:  # not registered
+            continue
         hit = (seen != UNLABELED) & (truth != UNLABELED)
         rendered += confusion_matrix(seen[hit], truth[hit])
         segmenter += confusion_matrix(segmentation.labels(name)[hit], truth[hit])
@@ -254,7 +256,7 @@ def write_pictures(images: IngestedImages, segmentation: SegmentedImages, camera
             pictures[f"render_{key}"] = path
         name = cameras.names[view]
         path = out_dir / "pictures" / "render_mesh_labels.png"
-        write_png(path, label_overlay(images.read(name), mesh.rendered_labels(name), alpha=0.7))
+        write_png(path, label_overlay(images.read(name), mesh.rendered_labels(name), alpha=0.7))  # registered
         pictures["render_mesh_labels"] = path
     return pictures
 

@@ -1,6 +1,8 @@
 """LabelTransfer, pure core: give 3D points the class that the images' label maps vote for.
 
-Two ways in:
+The dense points' labels come from `fuse_probabilities`: every view's class probabilities summed
+per point (the z-buffer as below); voting alone (`transfer_labels`) is kept beside them.
+Ways in for voting:
 - `transfer_labels` (dense points, no visibility lists): every point is projected into every
   camera; a view counts when the point lies in front of the camera, inside the image, and is not
   occluded according to a per-camera z-buffer. The view votes with the label under the
@@ -331,11 +333,12 @@ def fuse_probabilities(points, cameras: CameraSet, probability_maps, params: Tra
         views[point_id] += probabilities.any(axis=1)
         if progress:
             progress(i + 1, len(cameras), cameras.names[i])
-    return _fused(sums / 255.0, views)
+    sums *= 1 / 255.0
+    return _fused(sums, views)
 
 
 def _fused(sums: np.ndarray, views: np.ndarray) -> FusedLabels:
-    """FusedLabels from class-major (C, N) weighted probability sums (class 0's row is empty)."""
+    """FusedLabels from class-major (C, N) sums of probabilities (class 0's row is empty)."""
     total = sums.sum(axis=0)
     probabilities = np.zeros(sums.shape[::-1], np.float32)
     seen = total > 0
@@ -511,9 +514,12 @@ class TransferredLabels:
     def cloud(self, kind: str) -> dict[str, np.ndarray]:
         return read_ply(self.ply_path(kind))
 
-    def labels(self, kind: str, column: str = "label") -> np.ndarray:
-        """A kind's labels: the final ones, or (dense) `column="label_votes"` from voting alone."""
-        return read_table(self.dir / _labels_table(kind)).column(column).to_numpy()
+    def labels(self, kind: str) -> np.ndarray:
+        return self.column(kind, "label")
+
+    def column(self, kind: str, name: str) -> np.ndarray:
+        """One column of a kind's per-point table (`DENSE_LABELS_SCHEMA`, `POINT_LABELS_SCHEMA`)."""
+        return read_table(self.dir / _labels_table(kind)).column(name).to_numpy()
 
     def las_path(self, kind: str) -> Path:
         """The LAS (a `.laz` of the same lies beside it where a LAZ backend was installed)."""
@@ -610,8 +616,7 @@ class LabelTransfer(Stage):
         with self.step("views voted on the dense points") as progress:
             voted = transfer_labels(xyz, cameras, label_maps, confidences, params, progress)
         with self.step("views' probabilities fused on the dense points") as progress:
-            fused = fuse_probabilities(xyz, cameras, [segmentation.probabilities(name) for name in cameras.names],
-                                       params, progress)
+            fused = fuse_probabilities(xyz, cameras, segmentation.probability_maps(cameras.names), params, progress)
         write_result(out_dir, "dense", xyz, ply_rgb(dense), fused_columns(fused, voted))
         log.info("%s: dense: %d points labelled", self.stage, len(fused))
         return {"sparse": summary(sparse_result.labels, sparse_result.ambiguous),

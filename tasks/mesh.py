@@ -48,6 +48,9 @@ class MeshParams:
     neighbours: int = 8
 
 
+MIN_POINTS = 100
+
+
 @dataclass
 class LabelledMesh:
     vertices: np.ndarray        # (V, 3) float64
@@ -67,19 +70,30 @@ def _knn(reference: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
 
 
 def _winner(weights: np.ndarray) -> np.ndarray:
-    """The class with the most weight per row of (R, C) weights; 0 where a row has none."""
+    """The class with the most weight per row of (R, C) weights; 0 where a row has none or the
+    top two tie (as LabelTransfer leaves a tie unlabelled)."""
+    ranked = np.sort(weights[:, 1:], axis=1)
     labels = weights[:, 1:].argmax(axis=1) + 1
-    return np.where(weights[:, 1:].max(axis=1) > 0, labels, UNLABELED).astype(np.uint8)
+    decided = (ranked[:, -1] > 0) & (ranked[:, -1] > ranked[:, -2])
+    return np.where(decided, labels, UNLABELED).astype(np.uint8)
+
+
+def empty_mesh(reason: str) -> LabelledMesh:
+    """No surface (too few points, no normals): an empty mesh, so the run still reports."""
+    return LabelledMesh(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8),
+                        np.zeros((0, 3), np.int64), np.zeros(0, np.uint8),
+                        {"vertices": 0, "faces": 0, "poisson_cell": None, "trimmed_vertices": 0,
+                         "labeled_faces_pct": None, "skipped": reason})
 
 
 def labelled_mesh(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, labels: np.ndarray,
                   agreement: np.ndarray, params: MeshParams = MeshParams()) -> LabelledMesh:
     """The trimmed Poisson surface of a labelled cloud, its vertices and faces labelled (module
-    docstring). Raises ValueError without normals or with too few points for a surface."""
+    docstring); an empty mesh, saying why, without normals or with too few points for a surface."""
     if normals is None:
-        raise ValueError("the dense cloud has no normals: Poisson reconstruction needs them")
-    if len(xyz) < 100:
-        raise ValueError(f"{len(xyz)} dense points are too few for a surface")
+        return empty_mesh("the dense cloud has no normals: Poisson reconstruction needs them")
+    if len(xyz) < MIN_POINTS:
+        return empty_mesh(f"{len(xyz)} dense points are too few for a surface (at least {MIN_POINTS})")
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, np.float64)))
     cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
     cloud.colors = o3d.utility.Vector3dVector(np.asarray(rgb, np.float64) / 255.0)
@@ -111,20 +125,27 @@ def labelled_mesh(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, labels:
     return LabelledMesh(vertices, colours, vertex_labels, triangles, face_labels, stats)
 
 
-def render_labels(vertices: np.ndarray, triangles: np.ndarray, face_labels: np.ndarray,
-                  cameras: CameraSet, i: int) -> np.ndarray:
-    """Camera i's label map of the mesh: the label of the nearest face each pixel's ray hits, 0
-    where none is hit (pixel centres, COLMAP's convention, through the camera's distortion)."""
-    height, width = int(cameras.heights[i]), int(cameras.widths[i])
+def raycasting_scene(vertices: np.ndarray, triangles: np.ndarray) -> o3d.t.geometry.RaycastingScene:
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
+    if len(triangles):
+        scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32)))
+    return scene
+
+
+def render_labels(scene: o3d.t.geometry.RaycastingScene, face_labels: np.ndarray, cameras: CameraSet,
+                  i: int) -> np.ndarray:
+    """Camera i's label map of the mesh in `scene` (`raycasting_scene`): the label of the nearest
+    face each pixel's ray hits, 0 where none is hit (pixel centres, COLMAP's convention, through
+    the camera's distortion)."""
+    height, width = int(cameras.heights[i]), int(cameras.widths[i])
     directions = image_rays(cameras, i, height, width).reshape(-1, 3) @ cameras.R[i]   # camera -> world
     origins = np.broadcast_to(cameras.centers[i], directions.shape)
     rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
     hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy().astype(np.int64)
     missed = hit == o3d.t.geometry.RaycastingScene.INVALID_ID
-    labels = np.where(missed, UNLABELED, face_labels[np.where(missed, 0, hit)] if len(face_labels) else UNLABELED)
-    return labels.astype(np.uint8).reshape(height, width)
+    labels = np.zeros(len(hit), np.uint8)
+    labels[~missed] = face_labels[hit[~missed]]
+    return labels.reshape(height, width)
 
 
 # --- the Luigi task -------------------------------------------------------------------------
@@ -145,8 +166,10 @@ class MeshResult:
         """Vertex properties, (F, 3) triangles, face labels."""
         return read_mesh_ply(self.ply_path)
 
-    def rendered_labels(self, name: str) -> np.ndarray:
-        return read_label_map(self.dir / RENDERED_DIR / f"{name}.png")
+    def rendered_labels(self, name: str) -> np.ndarray | None:
+        """Camera `name`'s rendered label map; None for an image SfM did not register."""
+        path = self.dir / RENDERED_DIR / f"{name}.png"
+        return read_label_map(path) if path.is_file() else None
 
 
 @inherits(LabelTransfer)
@@ -168,15 +191,17 @@ class LabeledMesh(Stage):
         dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
         transferred = TransferredLabels(self.input_dir("transfer"))
         mesh = labelled_mesh(ply_xyz(dense), ply_rgb(dense), ply_normals(dense), transferred.labels("dense"),
-                             transferred.labels("dense", "agreement"), self.settings())
+                             transferred.column("dense", "agreement"), self.settings())
+        if "skipped" in mesh.stats:
+            log.warning("%s: no mesh: %s", self.stage, mesh.stats["skipped"])
         write_mesh_ply(out_dir / MESH_PLY, mesh.vertices, mesh.rgb, mesh.vertex_labels, mesh.triangles,
                        mesh.face_labels)
         log.info("%s: %d vertices, %d faces (%d invented vertices trimmed)", self.stage, mesh.stats["vertices"],
                  mesh.stats["faces"], mesh.stats["trimmed_vertices"])
         cameras = SparseModel(self.input_dir("sfm")).cameras
+        scene = raycasting_scene(mesh.vertices, mesh.triangles)
         with self.step("views rendered") as progress:
             for i, name in enumerate(cameras.names):
-                write_label_map(out_dir / RENDERED_DIR / f"{name}.png",
-                                render_labels(mesh.vertices, mesh.triangles, mesh.face_labels, cameras, i))
+                write_label_map(out_dir / RENDERED_DIR / f"{name}.png", render_labels(scene, mesh.face_labels, cameras, i))
                 progress(i + 1, len(cameras), name)
         return mesh.stats

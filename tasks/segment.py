@@ -571,6 +571,19 @@ class SegmentedImages:
     def confidence(self, name: str) -> np.ndarray:
         return cv2.imread(str(self.dir / CONFIDENCE_DIR / f"{name}.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255
 
+    def probability_maps(self, names: Sequence[str]) -> Sequence[np.ndarray]:
+        """`probabilities` of each name, read when indexed (a survey's maps need not all be in memory)."""
+        segmented = self
+
+        class Maps(Sequence):
+            def __len__(self):
+                return len(names)
+
+            def __getitem__(self, i):
+                return segmented.probabilities(names[i])
+
+        return Maps()
+
     def probabilities(self, name: str) -> np.ndarray:
         """(H, W, NUM_CLASSES) uint8, value/255 = the class's probability; for ground-truth label
         maps (no probabilities stored) the labels one-hot."""

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from data.cameras import CameraSet
-from scoring.clouds import cloud_scores, inside_box, label_accuracy
+from scoring.clouds import cloud_scores, inside_box, label_confusion
 from tasks.evaluate import label_overlay, render_points
 
 
@@ -19,13 +19,14 @@ def test_cloud_scores_exact():
     assert cropped["accuracy"] == 1.0 and cropped["completeness"] == pytest.approx(0.5)
 
 
-def test_label_accuracy_ignores_unlabelled_and_far_points():
+def test_label_scores_ignore_unlabelled_and_far_points():
     truth = np.array([[0.0, 0, 0], [1, 0, 0]])
     truth_labels = np.array([1, 2], np.uint8)
     points = np.array([[0.0, 0, 0.01], [1, 0, 0.01], [1, 0, 0.02], [5, 5, 5]])
     labels = np.array([1, 1, 0, 3], np.uint8)
-    assert label_accuracy(points, labels, truth, truth_labels, tau=0.1) == pytest.approx(0.5)
-    assert label_accuracy(points, np.zeros(4, np.uint8), truth, truth_labels, tau=0.1) is None
+    confusion = label_confusion(points, labels, truth, truth_labels, tau=0.1)
+    assert confusion.sum() == 2 and np.trace(confusion) / confusion.sum() == pytest.approx(0.5)
+    assert label_confusion(points, np.zeros(4, np.uint8), truth, truth_labels, tau=0.1) is None
 
 
 def test_inside_box():

@@ -8,7 +8,7 @@ import open3d as o3d
 from data.cameras import CameraSet
 from data.classes import CLASS_ID
 from data.ply import read_mesh_ply, write_mesh_ply
-from tasks.mesh import MeshParams, labelled_mesh, render_labels
+from tasks.mesh import MeshParams, labelled_mesh, raycasting_scene, render_labels
 
 BUILDING, WINDOW = CLASS_ID["building"], CLASS_ID["window"]
 
@@ -58,7 +58,7 @@ def test_a_face_follows_its_vertices_weights_not_just_their_labels():
 def test_labels_rendered_back_follow_the_mesh_and_leave_the_rest_unlabelled(tmp_path):
     xyz, rgb, normals, labels = wall()
     mesh = labelled_mesh(xyz, rgb, normals, labels, np.ones(len(xyz), np.float32), MeshParams(depth=7))
-    seen = render_labels(mesh.vertices, mesh.triangles, mesh.face_labels, camera(), 0)
+    seen = render_labels(raycasting_scene(mesh.vertices, mesh.triangles), mesh.face_labels, camera(), 0)
     # the wall spans x in [-2, 2] at z = 5: columns 40 -/+ 24, rows 30 -/+ 18
     assert seen.shape == (60, 80)
     assert np.all(seen[25:35, 20:36] == BUILDING) and np.all(seen[25:35, 44:60] == WINDOW)
@@ -71,3 +71,40 @@ def test_labels_rendered_back_follow_the_mesh_and_leave_the_rest_unlabelled(tmp_
     assert np.array_equal(triangles, mesh.triangles) and np.array_equal(face_labels, mesh.face_labels)
     loaded = o3d.io.read_triangle_mesh(str(path))
     assert len(loaded.triangles) == len(mesh.triangles) and len(loaded.vertices) == len(mesh.vertices)
+
+
+def test_rays_leave_a_turned_moved_distorted_camera_through_its_pixel_centres():
+    """A hit point of every pixel's ray projects back onto that pixel's centre."""
+    xyz, rgb, normals, labels = wall()
+    mesh = labelled_mesh(xyz, rgb, normals, labels, np.ones(len(xyz), np.float32), MeshParams(depth=7))
+    a = np.radians(12)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    centre = np.array([-0.6, 0.2, 0.3])
+    cams = CameraSet(["turned"], camera().K, np.array([[-0.08, 0.01, 0.0, 0.0, 0.0]]),
+                     np.hstack([R, (-R @ centre)[:, None]])[None], np.array([80]), np.array([60]))
+    scene = raycasting_scene(mesh.vertices, mesh.triangles)
+    seen = render_labels(scene, mesh.face_labels, cams, 0)
+    assert (seen == BUILDING).sum() > 300 and (seen == WINDOW).sum() > 300
+    from data.cameras import image_rays
+    directions = image_rays(cams, 0, 60, 80).reshape(-1, 3) @ cams.R[0]
+    rays = np.concatenate([np.broadcast_to(cams.centers[0], directions.shape), directions], axis=1)
+    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+    t = hit["t_hit"].numpy()
+    ok = np.isfinite(t)
+    points = cams.centers[0] + directions[ok] * t[ok, None]
+    uv, _ = cams.project(0, points)
+    u, v = np.meshgrid(np.arange(80) + 0.5, np.arange(60) + 0.5)
+    np.testing.assert_allclose(uv, np.stack([u.ravel(), v.ravel()], axis=1)[ok], atol=2e-3)
+
+
+def test_a_tie_between_classes_leaves_the_vertex_and_face_unlabelled():
+    from tasks.mesh import _winner
+    weights = np.array([[0, 2, 2, 0, 0, 0, 0, 0], [0, 3, 1, 0, 0, 0, 0, 0], [0] * 8], float)
+    assert _winner(weights).tolist() == [0, 1, 0]
+
+
+def test_too_few_points_give_an_empty_mesh_not_a_failed_run():
+    xyz, rgb, normals, labels = wall(n=50)
+    mesh = labelled_mesh(xyz, rgb, normals, labels, np.ones(50, np.float32))
+    assert mesh.stats["faces"] == 0 and "too few" in mesh.stats["skipped"]
+    assert not render_labels(raycasting_scene(mesh.vertices, mesh.triangles), mesh.face_labels, camera(), 0).any()
