@@ -2,6 +2,12 @@
 from __future__ import annotations
 
 import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import luigi
@@ -100,3 +106,29 @@ def open_page(browser):
     yield load
     for context in contexts:
         context.close()
+
+
+@pytest.fixture
+def luigid(tmp_path):
+    """A real luigid on a free loopback port (state and log in tmp_path), stopped after the test;
+    yields the port. Skips when luigid is not beside the test's Python."""
+    program = Path(sys.executable).with_name("luigid")
+    if not program.is_file():
+        pytest.skip(f"no luigid beside {sys.executable}")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen([str(program), "--address", "127.0.0.1", "--port", str(port), "--state-path",
+                               str(tmp_path / "state.pickle"), "--logdir", str(tmp_path)], cwd=tmp_path,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+                break
+            assert time.monotonic() < deadline, "luigid did not start"
+            time.sleep(0.1)
+        yield port
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(30)

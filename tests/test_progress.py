@@ -9,7 +9,6 @@ import logging
 import os
 import re
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -24,7 +23,7 @@ import pytest
 from tasks.progress import SCHEDULER_EVERY_S, Progress, duration, table_rows, watch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-LUIGI, LUIGID = (Path(sys.executable).with_name(name) for name in ("luigi", "luigid"))
+LUIGI = Path(sys.executable).with_name("luigi")
 ETA = re.compile(r"^\d+/\d+ .+, ETA \d+(\.\d)? (s|min)")
 
 
@@ -175,12 +174,6 @@ def test_a_stage_step_runs_outside_a_worker(small_scene, tmp_path, progress_log)
 
 # ------------------------------------------------------------------------------ a real luigid
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def running_tasks(port: int) -> list[dict]:
     query = json.dumps({"status": "RUNNING", "upstream_status": "", "search": ""})
     url = f"http://127.0.0.1:{port}/api/task_list?data={urllib.parse.quote(query)}"
@@ -203,34 +196,25 @@ def process(args: list[str], log: Path | None = None):
             out.close()
 
 
-@pytest.mark.skipif(not LUIGID.is_file(), reason=f"no luigid beside {sys.executable}")
-def test_luigid_shows_a_running_stage_progress_and_eta(small_scene, tmp_path):
+def test_luigid_shows_a_running_stage_progress_and_eta(small_scene, tmp_path, luigid):
     """Segment (the shipped model, one image at a time) under a real luigid on the loopback: its
     percentage and a status message with an ETA reach the scheduler while it runs."""
-    port = _free_port()
-    with process([str(LUIGID), "--address", "127.0.0.1", "--port", str(port), "--state-path",
-                  str(tmp_path / "state.pickle"), "--logdir", str(tmp_path)]):
-        deadline = time.monotonic() + 30
-        while True:
-            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+    port = luigid
+    log = tmp_path / "worker.txt"
+    args = [str(LUIGI), "--module", "workflow", "Segment", "--dataset", str(small_scene),
+            "--output-root", str(tmp_path / "out"), "--max-image-size", "320",
+            "--scheduler-host", "127.0.0.1", "--scheduler-port", str(port)]
+    seen = []
+    with process(args, log) as worker:
+        deadline = time.monotonic() + 60
+        while worker.poll() is None and time.monotonic() < deadline:
+            seen += [(t["name"], t["progress_percentage"], t["status_message"]) for t in running_tasks(port)
+                     if t["progress_percentage"] is not None]
+            if any(0 < percentage < 100 and ETA.match(message) for _, percentage, message in seen):
                 break
-            assert time.monotonic() < deadline, "luigid did not start"
-            time.sleep(0.1)
-        log = tmp_path / "worker.txt"
-        args = [str(LUIGI), "--module", "workflow", "Segment", "--dataset", str(small_scene),
-                "--output-root", str(tmp_path / "out"), "--max-image-size", "320",
-                "--scheduler-host", "127.0.0.1", "--scheduler-port", str(port)]
-        seen = []
-        with process(args, log) as worker:
-            deadline = time.monotonic() + 60
-            while worker.poll() is None and time.monotonic() < deadline:
-                seen += [(t["name"], t["progress_percentage"], t["status_message"]) for t in running_tasks(port)
-                         if t["progress_percentage"] is not None]
-                if any(0 < percentage < 100 and ETA.match(message) for _, percentage, message in seen):
-                    break
-                time.sleep(0.05)
-            worker.wait(60)
-        assert worker.returncode == 0, log.read_text()
+            time.sleep(0.05)
+        worker.wait(60)
+    assert worker.returncode == 0, log.read_text()
     shown = [(name, percentage, message) for name, percentage, message in seen
              if 0 < percentage < 100 and ETA.match(message)]
     assert shown, f"luigid never showed a running stage's progress with an ETA; it showed {seen}"

@@ -7,7 +7,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -120,36 +119,15 @@ def test_two_runs_at_once_on_one_output(dataset, reference, tmp_path):
     assert not list(run_dir.glob(".*.tmp-*"))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_luigid_with_two_workers(dataset, reference, tmp_path):
+def test_luigid_with_two_workers(dataset, reference, tmp_path, luigid):
     """The same pipeline under a real central scheduler on the loopback, two worker processes."""
-    port = _free_port()
-    luigid = subprocess.Popen([str(Path(sys.executable).with_name("luigid")), "--address", "127.0.0.1",
-                               "--port", str(port), "--state-path", str(tmp_path / "state.pickle"),
-                               "--logdir", str(tmp_path)], cwd=tmp_path, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        deadline = time.monotonic() + 30
-        while True:
-            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
-                break
-            assert time.monotonic() < deadline, "luigid did not start"
-            time.sleep(0.2)
-        output = tmp_path / "out"
-        code, log = finish(pipeline_args(dataset, output, "--scheduler-host", "127.0.0.1", "--scheduler-port",
-                                         str(port), "--workers", "2"), tmp_path / "log.txt")
-        assert code == 0, log
-        assert "local-scheduler" not in log
-        report = json.loads((output / dataset.name / "report.json").read_text())
-        assert comparable(report) == comparable(reference)
-    finally:
-        os.killpg(luigid.pid, signal.SIGTERM)
-        luigid.wait(30)
+    output = tmp_path / "out"
+    code, log = finish(pipeline_args(dataset, output, "--scheduler-host", "127.0.0.1", "--scheduler-port",
+                                     str(luigid), "--workers", "2"), tmp_path / "log.txt")
+    assert code == 0, log
+    assert "local-scheduler" not in log
+    report = json.loads((output / dataset.name / "report.json").read_text())
+    assert comparable(report) == comparable(reference)
 
 
 @contextlib.contextmanager
