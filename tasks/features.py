@@ -15,6 +15,7 @@ top-left pixel's centre is at (0.5, 0.5)), ready for `pycolmap.Database.write_ke
 """
 from __future__ import annotations
 
+import math
 import tempfile
 import threading
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -30,10 +31,11 @@ from luigi.util import inherits
 from data.io import InputError, read_rgb, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import at_least, shared_parameter
-from tasks.progress import table_rows, watch
 from tasks.ingest import Ingest, IngestedImages
 
 METHODS = ("sift", "orb")
+SIFT_CHUNK_IMAGES = 4      # images per COLMAP extraction call, at least (each call opens its database)
+SIFT_PROGRESS_STEPS = 20   # and at most this many calls per stage
 COLMAP_SIFT_BUDGET = 8192  # COLMAP's SiftExtractionOptions.max_num_features, its detection budget
 SIFT_DIM = 128
 ORB_DIM = 32
@@ -160,8 +162,8 @@ def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_fe
     SIFT runs `pycolmap.extract_features` (COLMAP's multi-threaded CPU extractor, the same
     features as `extract_features` gives per image) into a scratch database and reads them back;
     ORB runs `extract_features` in threads. Same conventions and `max_features` cap as
-    `extract_features`. `progress(done, total, message)` as images finish (for SIFT, as COLMAP
-    writes them into its database).
+    `extract_features`. `progress(done, total, message)` as images finish (for SIFT, after each
+    chunk of images COLMAP extracts in one call).
     """
     image_dir = Path(image_dir)
     files = list(files)
@@ -183,16 +185,15 @@ def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_fe
     out = {}
     with tempfile.TemporaryDirectory(prefix="features-") as tmp:
         database = Path(tmp) / "features.db"
-
-        def extract():
-            pycolmap.extract_features(str(database), str(image_dir), image_names=files,
+        # in chunks, so that progress can be told between them (COLMAP says nothing on the way)
+        chunk = max(SIFT_CHUNK_IMAGES, math.ceil(len(files) / SIFT_PROGRESS_STEPS))
+        for start in range(0, len(files), chunk):
+            pycolmap.extract_features(str(database), str(image_dir), image_names=files[start:start + chunk],
                                       camera_mode=pycolmap.CameraMode.PER_IMAGE, extraction_options=options,
                                       device=pycolmap.Device.cpu)
-
-        if progress:
-            watch(extract, lambda: table_rows(database, "keypoints"), len(files), progress)
-        else:
-            extract()
+            if progress:
+                done = min(start + chunk, len(files))
+                progress(done, len(files), stems[done - 1])
         with pycolmap.Database.open(str(database)) as db:
             for stem, f in zip(stems, files):
                 image = db.read_image_with_name(f)

@@ -26,7 +26,6 @@ from data.cameras import Intrinsics
 from data.io import InputError, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import at_least, checked, fraction, shared_parameter
-from tasks.progress import table_rows, watch
 from tasks.features import Features, read_features
 from tasks.gemm import RowDistances
 from tasks.ingest import Ingest, IngestedImages
@@ -414,7 +413,7 @@ def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np
                    num_threads: int = -1, seed: int | None = 0, two_view_options=None,
                    descriptors: Mapping[str, np.ndarray] | None = None, progress=None) -> dict[str, list]:
     """Write the database (see `write_database`) and run COLMAP's geometric verification on it;
-    `progress(done, total, message)` as COLMAP writes the pairs' two-view geometries.
+    `progress(done, total, message)` when verification ends (COLMAP's one call says nothing on the way).
 
     Returns a per-pair table as columns: image1, image2 (names, in the order of `matches`),
     matches (tentative), inliers (verified), config (COLMAP's two-view configuration name, e.g.
@@ -426,14 +425,10 @@ def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np
     verifier.num_threads = int(num_threads)
     options = two_view_options or two_view_geometry_options(seed)
 
-    def verify():
-        pycolmap.geometric_verification(str(database_path), verifier_options=verifier,
-                                        two_view_geometry_options=options)
-
+    pycolmap.geometric_verification(str(database_path), verifier_options=verifier,
+                                    two_view_geometry_options=options)
     if progress:
-        watch(verify, lambda: table_rows(database_path, "two_view_geometries"), len(matches), progress)
-    else:
-        verify()
+        progress(len(matches), len(matches), "")
     with pycolmap.Database.open(str(database_path)) as db:
         pair_ids, geometries = db.read_two_view_geometries()
     by_pair = {}

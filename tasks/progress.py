@@ -9,25 +9,17 @@ RPC, so at most every `SCHEDULER_EVERY_S`, and always for the last item.
 """
 from __future__ import annotations
 
-import contextlib
 import logging
 import shutil
-import sqlite3
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor, wait
-from pathlib import Path
-from typing import Callable, TextIO, TypeVar
+from typing import Callable, TextIO
 
 log = logging.getLogger("semantic_photogrammetry")
 
 LOG_EVERY_S = 10.0       # without a terminal, a progress line at most this often
 SCHEDULER_EVERY_S = 1.0  # luigid's percentage and status message at most this often
 LIVE_EVERY_S = 0.1       # the live line at most this often (a thousand pairs need not draw a thousand times)
-POLL_S = 0.5             # how often `watch` counts what a silent call has done
-
-T = TypeVar("T")
-
 
 def duration(seconds: float) -> str:
     """"4.2 s", "45 s", "1 min 05 s", "2 h 03 min": as a person reads an ETA."""
@@ -140,29 +132,3 @@ class Progress:
     def _send(self, now: float) -> None:
         self.sent_at, self.sent_count = now, (self.count, self.total)
         self.scheduler(round(100 * self.count / self.total, 1) if self.total else 100.0, self.status(now))
-
-
-def watch(work: Callable[[], T], count: Callable[[], int], total: int, progress, every: float = POLL_S) -> T:
-    """`work()` in a thread, with `progress` told `count()` as it grows: for a long call that
-    releases the GIL and says nothing on the way (COLMAP's feature extraction, its verification)."""
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        job = pool.submit(work)
-        reported = 0
-        while not wait([job], timeout=every).done:
-            so_far = min(count(), total - 1)  # the step ends when `work` has returned
-            if so_far > reported:
-                reported = so_far
-                progress(so_far, total, "")
-        result = job.result()
-    progress(total, total, "")
-    return result
-
-
-def table_rows(database: Path, table: str) -> int:
-    """The rows of a table of a SQLite database that another connection is writing (COLMAP's is
-    in WAL mode: a reader does not block it); 0 before the database or the table exists."""
-    try:
-        with contextlib.closing(sqlite3.connect(Path(database).resolve().as_uri() + "?mode=ro", uri=True)) as db:
-            return db.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
-    except sqlite3.Error:
-        return 0

@@ -9,10 +9,8 @@ import logging
 import os
 import re
 import signal
-import sqlite3
 import subprocess
 import sys
-import threading
 import time
 import urllib.parse
 import urllib.request
@@ -20,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from tasks.progress import SCHEDULER_EVERY_S, Progress, duration, table_rows, watch
+from tasks.progress import SCHEDULER_EVERY_S, Progress, duration
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 LUIGI = Path(sys.executable).with_name("luigi")
@@ -137,34 +135,6 @@ def test_on_a_terminal_one_live_line_rewritten_then_a_log_line(progress_log):
     assert messages(progress_log) == ["ingest: 4/4 images ingested in 4.0 s"]
 
 
-def test_watch_reports_a_silent_call_as_it_goes(tmp_path):
-    database = tmp_path / "growing.db"
-    assert table_rows(database, "keypoints") == 0 and not database.exists()  # read-only: creates nothing
-    with contextlib.closing(sqlite3.connect(database)) as db:
-        db.execute("PRAGMA journal_mode=WAL")
-        db.execute("CREATE TABLE keypoints (image_id INTEGER)")
-    release = threading.Event()
-    reported = []
-
-    def work():
-        with contextlib.closing(sqlite3.connect(database)) as db:
-            for image_id in range(3):
-                db.execute("INSERT INTO keypoints VALUES (?)", (image_id,))
-                db.commit()
-                time.sleep(0.05)
-            release.wait(5)
-        return "extracted"
-
-    def progress(done, total, message):
-        reported.append((done, total))
-        if done == 3:  # seen while `work` still runs, then let it finish
-            release.set()
-
-    assert watch(work, lambda: table_rows(database, "keypoints"), 4, progress, every=0.02) == "extracted"
-    assert reported[-1] == (4, 4) and (3, 4) in reported
-    assert [done for done, _ in reported] == sorted(done for done, _ in reported)
-
-
 def test_a_stage_step_runs_outside_a_worker(small_scene, tmp_path, progress_log):
     from tasks.ingest import Ingest
     progress = Ingest(dataset=str(small_scene), output_root=str(tmp_path)).step("images ingested")
@@ -222,7 +192,8 @@ def test_luigid_shows_a_running_stage_progress_and_eta(small_scene, tmp_path, lu
 
 
 def test_features_report_each_image_as_it_finishes(tmp_path):
-    """ORB in threads reports as each image finishes; COLMAP's SIFT as it writes its database."""
+    """ORB in threads reports as each image finishes; COLMAP's SIFT after each chunk of images (and
+    chunked extraction gives the features of one call)."""
     import cv2
     import numpy as np
 
@@ -238,3 +209,23 @@ def test_features_report_each_image_as_it_finishes(tmp_path):
         assert reported[-1] == (3, 3) and reported == sorted(reported), (method, reported)
         if method == "orb":
             assert reported == [(1, 3), (2, 3), (3, 3)]
+
+
+def test_sift_in_chunks_reports_each_chunk_and_finds_the_features_of_one_call(tmp_path, monkeypatch):
+    import cv2
+    import numpy as np
+
+    import tasks.features as features
+    rng = np.random.default_rng(1)
+    files = [f"{i}.png" for i in range(9)]
+    for name in files:
+        cv2.imwrite(str(tmp_path / name), (cv2.GaussianBlur(rng.random((120, 160)), (5, 5), 2) * 255).astype(np.uint8))
+    monkeypatch.setattr(features, "SIFT_CHUNK_IMAGES", 4)
+    reported = []
+    chunked = features.extract_folder(tmp_path, files, "sift", 300, progress=lambda *call: reported.append(call[:2]))
+    assert reported == [(4, 9), (8, 9), (9, 9)]
+    monkeypatch.setattr(features, "SIFT_CHUNK_IMAGES", 100)
+    whole = features.extract_folder(tmp_path, files, "sift", 300)
+    for name in whole:
+        np.testing.assert_array_equal(chunked[name][0], whole[name][0])
+        np.testing.assert_array_equal(chunked[name][1], whole[name][1])
