@@ -6,8 +6,6 @@ whose vertex properties are scalars (ours, Open3D's, CloudCompare's binary outpu
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from data.io import atomic_path
@@ -85,21 +83,15 @@ def write_mesh_ply(path, xyz: np.ndarray, rgb: np.ndarray, labels: np.ndarray, t
 def read_mesh_ply(path) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """`write_mesh_ply`'s file: the vertex properties, the (F, 3) triangles and the face labels.
     Raises ValueError for any other layout (ASCII, other face properties, no faces)."""
-    data = Path(path).read_bytes()
-    header_end = b"end_header\n"
-    if header_end not in data:
-        raise ValueError(f"{path}: PLY header has no end_header")
-    start = data.index(header_end) + len(header_end)
-    lines = data[:start].decode("ascii").splitlines()
-    faces_at = next((k for k, line in enumerate(lines) if line.startswith("element face")), None)
-    if "format binary_little_endian 1.0" not in lines or faces_at is None or \
-            lines[faces_at + 1:faces_at + 3] != ["property list uchar int vertex_indices", "property uchar label"]:
-        raise ValueError(f"{path} is not a labelled mesh as write_mesh_ply writes it (binary little-endian, "
-                         "face vertex_indices as list uchar int, then a uchar label)")
-    vertices = read_ply(path)
-    n_faces = int(lines[faces_at].split()[2])
-    vertex_bytes = sum(v.dtype.itemsize for v in vertices.values()) * len(vertices["x"])
-    faces = np.frombuffer(data, FACE_DTYPE, count=n_faces, offset=start + vertex_bytes)
+    with open(path, "rb") as f:
+        vertices, header = _read_vertices(f, path)
+        faces_at = next((k for k, line in enumerate(header) if line.startswith("element face")), None)
+        if "format binary_little_endian 1.0" not in header or faces_at is None or \
+                header[faces_at + 1:faces_at + 3] != ["property list uchar int vertex_indices", "property uchar label"]:
+            raise ValueError(f"{path} is not a labelled mesh as write_mesh_ply writes it (binary little-endian, "
+                             "face vertex_indices as list uchar int, then a uchar label)")
+        n_faces = int(header[faces_at].split()[2])
+        faces = np.frombuffer(f.read(FACE_DTYPE.itemsize * n_faces), FACE_DTYPE, count=n_faces)
     if n_faces and not np.all(faces["count"] == 3):
         raise ValueError(f"{path}: faces must be triangles")
     return vertices, faces["vertex_indices"].astype(np.int64), faces["label"].copy()
@@ -108,39 +100,46 @@ def read_mesh_ply(path) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
 def read_ply(path) -> dict[str, np.ndarray]:
     """Read the vertex element of a PLY as {property name: array}."""
     with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise ValueError(f"{path} is not a PLY file")
-        fmt, n_vertices, fields, in_vertex = None, 0, [], False
-        while True:
-            line = f.readline()
-            if not line:
-                raise ValueError(f"{path}: PLY header has no end_header")
-            words = line.decode("ascii").split()
-            if not words:
-                continue
-            if words[0] == "format":
-                fmt = words[1]
-            elif words[0] == "element":
-                in_vertex = words[1] == "vertex"
-                if in_vertex:
-                    n_vertices = int(words[2])
-                elif not fields:
-                    raise ValueError(f"{path}: vertex must be the first PLY element")
-            elif words[0] == "property" and in_vertex:
-                if words[1] == "list":
-                    raise ValueError(f"{path}: list properties on vertices are not supported")
-                fields.append((words[2], _PLY_TYPES[words[1]]))
-            elif words[0] == "end_header":
-                break
-        if fmt == "binary_little_endian":
-            dtype = np.dtype([(name, "<" + t) for name, t in fields])
-            vertices = np.frombuffer(f.read(dtype.itemsize * n_vertices), dtype=dtype, count=n_vertices)
-        elif fmt == "ascii":
-            dtype = np.dtype([(name, t) for name, t in fields])
-            vertices = np.loadtxt(f, dtype=dtype, max_rows=n_vertices, ndmin=1)
-        else:
-            raise ValueError(f"{path}: PLY format {fmt} is not supported")
-    return {name: np.array(vertices[name]) for name, _ in fields}
+        return _read_vertices(f, path)[0]
+
+
+def _read_vertices(f, path) -> tuple[dict[str, np.ndarray], list[str]]:
+    """The vertex element (the first) from an open PLY, and the header's lines; the file is left
+    just after the vertices."""
+    if f.readline().strip() != b"ply":
+        raise ValueError(f"{path} is not a PLY file")
+    fmt, n_vertices, fields, in_vertex, header = None, 0, [], False, ["ply"]
+    while True:
+        line = f.readline()
+        if not line:
+            raise ValueError(f"{path}: PLY header has no end_header")
+        header.append(line.decode("ascii").strip())
+        words = header[-1].split()
+        if not words:
+            continue
+        if words[0] == "format":
+            fmt = words[1]
+        elif words[0] == "element":
+            in_vertex = words[1] == "vertex"
+            if in_vertex:
+                n_vertices = int(words[2])
+            elif not fields:
+                raise ValueError(f"{path}: vertex must be the first PLY element")
+        elif words[0] == "property" and in_vertex:
+            if words[1] == "list":
+                raise ValueError(f"{path}: list properties on vertices are not supported")
+            fields.append((words[2], _PLY_TYPES[words[1]]))
+        elif words[0] == "end_header":
+            break
+    if fmt == "binary_little_endian":
+        dtype = np.dtype([(name, "<" + t) for name, t in fields])
+        vertices = np.frombuffer(f.read(dtype.itemsize * n_vertices), dtype=dtype, count=n_vertices)
+    elif fmt == "ascii":
+        dtype = np.dtype([(name, t) for name, t in fields])
+        vertices = np.loadtxt(f, dtype=dtype, max_rows=n_vertices, ndmin=1)
+    else:
+        raise ValueError(f"{path}: PLY format {fmt} is not supported")
+    return {name: np.array(vertices[name]) for name, _ in fields}, header
 
 
 def ply_xyz(vertices: dict[str, np.ndarray]) -> np.ndarray:

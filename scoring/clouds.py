@@ -34,14 +34,25 @@ def object_size(xyz: np.ndarray, labels: np.ndarray | None = None) -> float | No
     return float(np.linalg.norm(hi - lo))
 
 
+def neighbour_search(reference: np.ndarray):
+    """A k-nearest-neighbour index over (non-empty) reference points, built once for any number of
+    queries: `search(query, k)` -> distances (Q, k) float64 and indices (Q, k) int64."""
+    tree = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.asarray(reference, np.float32)))
+    tree.knn_index()
+
+    def search(query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        indices, sq_dist = tree.knn_search(o3d.core.Tensor(np.asarray(query, np.float32)), k)
+        return np.sqrt(sq_dist.numpy().astype(np.float64)), indices.numpy().astype(np.int64)
+
+    return search
+
+
 def nearest_distances(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distance from each query point to its nearest reference point, and that point's index."""
     if len(reference) == 0 or len(query) == 0:
         return np.full(len(query), np.inf), np.full(len(query), -1, dtype=np.int64)
-    tree = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(reference.astype(np.float32)))
-    tree.knn_index()
-    indices, sq_dist = tree.knn_search(o3d.core.Tensor(query.astype(np.float32)), 1)
-    return np.sqrt(sq_dist.numpy()[:, 0].astype(np.float64)), indices.numpy()[:, 0].astype(np.int64)
+    distances, indices = neighbour_search(reference)(query, 1)
+    return distances[:, 0], indices[:, 0]
 
 
 def _scores(to_truth: np.ndarray, to_points: np.ndarray, tau: float) -> dict:

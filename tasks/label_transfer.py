@@ -337,16 +337,23 @@ def fuse_probabilities(points, cameras: CameraSet, probability_maps, params: Tra
     return _fused(sums, views)
 
 
+def winning_class(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per row of (R, C) non-negative class weights: the class with the most weight (uint8; class
+    0, unlabeled, never wins), 0 where a row has none or its top two tie; and the top two weights."""
+    ranked = np.sort(weights[:, 1:], axis=1)
+    top, second = ranked[:, -1], ranked[:, -2]
+    labels = np.where((top > 0) & (top > second), 1 + weights[:, 1:].argmax(axis=1), UNLABELED)
+    return labels.astype(np.uint8), top, second
+
+
 def _fused(sums: np.ndarray, views: np.ndarray) -> FusedLabels:
     """FusedLabels from class-major (C, N) sums of probabilities (class 0's row is empty)."""
     total = sums.sum(axis=0)
     probabilities = np.zeros(sums.shape[::-1], np.float32)
     seen = total > 0
     probabilities[seen] = (sums[:, seen] / total[seen]).T
-    ranked = np.sort(probabilities[:, 1:], axis=1)
-    top, second = ranked[:, -1], ranked[:, -2]
+    labels, top, second = winning_class(probabilities)
     ambiguous = seen & (top == second)
-    labels = np.where(seen & ~ambiguous, 1 + probabilities[:, 1:].argmax(axis=1), UNLABELED).astype(np.uint8)
     with np.errstate(divide="ignore", invalid="ignore"):
         entropy = -np.sum(np.where(probabilities > 0, probabilities * np.log(probabilities), 0.0), axis=1)
     return FusedLabels(probabilities, labels, (top - second).astype(np.float32), entropy.astype(np.float32),

@@ -8,7 +8,8 @@ from every camera.
 2. Labels, as the Semantic photogrammetry paper puts them on its mesh ("each pixel label is
    projected to the mesh nodes and interpolated to the faces"): each vertex takes the votes of its
    `neighbours` nearest dense points, each weighted by that point's agreement (the winner's fused
-   probability); its label is the class with the most weight. A face sums its three vertices'
+   probability); its label is the class with the most weight (a tie leaves it unlabelled, as in
+   LabelTransfer). A face sums its three vertices'
    votes: the class they give together (a vertex's own weights, not just its label, so a face
    between a sure building vertex and two unsure window ones is building).
 3. Labels rendered back (`render_labels`): each camera's rays through its pixel centres hit the
@@ -30,9 +31,9 @@ from data.cameras import CameraSet, image_rays
 from data.classes import NUM_CLASSES, UNLABELED
 from data.io import read_label_map, write_label_map
 from data.ply import ply_normals, ply_rgb, ply_xyz, read_mesh_ply, read_ply, write_mesh_ply
-from scoring.clouds import nearest_distances
+from scoring.clouds import neighbour_search
 from tasks.base import Stage, log
-from tasks.label_transfer import LabelTransfer, TransferredLabels
+from tasks.label_transfer import LabelTransfer, TransferredLabels, winning_class
 from tasks.mvs import MVS, DenseResult
 from tasks.params import at_least, checked
 from tasks.sfm import SfM, SparseModel
@@ -61,23 +62,6 @@ class LabelledMesh:
     stats: dict
 
 
-def _knn(reference: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
-    """Indices (Q, k) of each query point's k nearest reference points."""
-    search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(reference.astype(np.float32)))
-    search.knn_index()
-    indices, _ = search.knn_search(o3d.core.Tensor(query.astype(np.float32)), k)
-    return indices.numpy().astype(np.int64)
-
-
-def _winner(weights: np.ndarray) -> np.ndarray:
-    """The class with the most weight per row of (R, C) weights; 0 where a row has none or the
-    top two tie (as LabelTransfer leaves a tie unlabelled)."""
-    ranked = np.sort(weights[:, 1:], axis=1)
-    labels = weights[:, 1:].argmax(axis=1) + 1
-    decided = (ranked[:, -1] > 0) & (ranked[:, -1] > ranked[:, -2])
-    return np.where(decided, labels, UNLABELED).astype(np.uint8)
-
-
 def empty_mesh(reason: str) -> LabelledMesh:
     """No surface (too few points, no normals): an empty mesh, so the run still reports."""
     return LabelledMesh(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0, np.uint8),
@@ -103,22 +87,22 @@ def labelled_mesh(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray, labels:
     vertices = np.asarray(mesh.vertices)
     extent = float(np.max(np.ptp(np.asarray(xyz), axis=0)))
     cell = extent / 2 ** params.depth
-    distance, _ = nearest_distances(vertices, np.asarray(xyz))
-    invented = distance > params.trim_cells * cell
+    search = neighbour_search(xyz)
+    invented = search(vertices, 1)[0][:, 0] > params.trim_cells * cell
     mesh.remove_vertices_by_mask(invented)
     mesh.remove_unreferenced_vertices()
     vertices = np.asarray(mesh.vertices)
     triangles = np.asarray(mesh.triangles).astype(np.int64)
     colours = np.clip(np.rint(np.asarray(mesh.vertex_colors) * 255), 0, 255).astype(np.uint8)
 
-    nearest = _knn(np.asarray(xyz), vertices, params.neighbours)
+    nearest = search(vertices, params.neighbours)[1]
     votes = np.zeros((len(vertices), NUM_CLASSES))
     for column in range(nearest.shape[1]):
         point = nearest[:, column]
         np.add.at(votes, (np.arange(len(vertices)), labels[point].astype(np.int64)), agreement[point])
     votes[:, UNLABELED] = 0
-    vertex_labels = _winner(votes)
-    face_labels = _winner(votes[triangles].sum(axis=1)) if len(triangles) else np.zeros(0, np.uint8)
+    vertex_labels = winning_class(votes)[0]
+    face_labels = winning_class(votes[triangles].sum(axis=1))[0] if len(triangles) else np.zeros(0, np.uint8)
     stats = {"vertices": int(len(vertices)), "faces": int(len(triangles)), "poisson_cell": cell,
              "trimmed_vertices": int(invented.sum()),
              "labeled_faces_pct": 100 * float(np.mean(face_labels != UNLABELED)) if len(face_labels) else None}

@@ -98,9 +98,9 @@ def test_rays_leave_a_turned_moved_distorted_camera_through_its_pixel_centres():
 
 
 def test_a_tie_between_classes_leaves_the_vertex_and_face_unlabelled():
-    from tasks.mesh import _winner
+    from tasks.label_transfer import winning_class
     weights = np.array([[0, 2, 2, 0, 0, 0, 0, 0], [0, 3, 1, 0, 0, 0, 0, 0], [0] * 8], float)
-    assert _winner(weights).tolist() == [0, 1, 0]
+    assert winning_class(weights)[0].tolist() == [0, 1, 0]
 
 
 def test_too_few_points_give_an_empty_mesh_not_a_failed_run():

@@ -7,7 +7,6 @@ digest is part of the stage's settings, so a rebuilt viewer rewrites the pages.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ from luigi.util import inherits
 from data.io import write_text
 from data.ply import ply_rgb, ply_xyz
 from tasks.base import Stage, log
+from tasks.cache import file_digest
 from tasks.compare import ROWS, Comparison, read_comparison
 from tasks.evaluate import Evaluate, read_report
 from tasks.label_transfer import LabelTransfer, TransferredLabels
@@ -110,8 +110,8 @@ class Report(Stage):
                 "mesh": self.clone(LabeledMesh), "sfm": self.clone(SfM)}
 
     def settings(self) -> ReportSettings:
-        script = viewer_bundle()
-        return ReportSettings(hashlib.sha256(script.encode()).hexdigest() if script is not None else None)
+        """The bundle's digest, cached by its stat as every input file's (ids are computed often)."""
+        return ReportSettings(file_digest(VIEWER_BUNDLE, self.digest_cache()) if VIEWER_BUNDLE.is_file() else None)
 
     def build(self, out_dir: Path) -> dict:
         return write_report_page(self.input_dir("evaluate"), self.input_dir("transfer"), self.input_dir("mesh"),
