@@ -209,8 +209,8 @@ class Stage(luigi.Task):
 
     def tell_scheduler(self, percentage: float, message: str) -> None:
         if self.set_progress_percentage is not None:  # None unless a Luigi worker runs the task
+            self.set_status_message(message)  # first, so no one sees a percentage without its message
             self.set_progress_percentage(percentage)
-            self.set_status_message(message)
 
 
 def quiet_colmap() -> None:

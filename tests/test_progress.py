@@ -180,13 +180,13 @@ def test_luigid_shows_a_running_stage_progress_and_eta(small_scene, tmp_path, lu
         while worker.poll() is None and time.monotonic() < deadline:
             seen += [(t["name"], t["progress_percentage"], t["status_message"]) for t in running_tasks(port)
                      if t["progress_percentage"] is not None]
-            if any(0 < percentage < 100 and ETA.match(message) for _, percentage, message in seen):
+            if any(0 < percentage < 100 and ETA.match(message or "") for _, percentage, message in seen):
                 break
             time.sleep(0.05)
         worker.wait(60)
     assert worker.returncode == 0, log.read_text()
     shown = [(name, percentage, message) for name, percentage, message in seen
-             if 0 < percentage < 100 and ETA.match(message)]
+             if 0 < percentage < 100 and ETA.match(message or "")]
     assert shown, f"luigid never showed a running stage's progress with an ETA; it showed {seen}"
     assert shown[0][0] in ("Ingest", "Segment"), shown
 
