@@ -7,7 +7,7 @@ and `test.txt` listing `images/<stem>.jpg` lines. This module maps its colours t
     OUT/images/<stem>.jpg   the photo, copied byte for byte
     OUT/labels/<stem>.png   single-channel class ids (void -> 0 "unlabeled")
 
-    python -m converters.labelmefacade SRC OUT [--split test.txt] [--subset heldout|trainable|all]
+    python -m converters.labelmefacade SRC OUT [--split test.txt] [--subset all|trainable|heldout|recipe_validation|validation]
 
 Colour map (R,G,B): various 0,0,0 -> unlabeled (void, ignored when scoring); building 128,0,0;
 car 128,0,128 -> obstacle; door 128,128,0; pavement 128,128,128 and road 128,64,0 -> ground;
@@ -16,7 +16,8 @@ anti-aliasing, if present) becomes unlabeled.
 
 Held-out split used for the shipped model `facade-deeplab`: the test.txt images listed under
 "heldout" in models/facade-deeplab.splits.json (136 of 645, pinned; never trained or tuned on),
-`heldout(stem)`. `--subset heldout` writes only those.
+`heldout(stem)`. `--subset heldout` writes only those; `--subset recipe_validation` (or `validation`)
+the images of that pinned split, to choose between recipes without looking at the held-out set.
 """
 from __future__ import annotations
 
@@ -109,21 +110,24 @@ def image_path(src: Path, stem: str) -> Path:
     raise InputError(f"LabelMeFacade image {stem} is missing in {Path(src) / 'images'}")
 
 
+SUBSETS = ("all", "trainable", "heldout", "recipe_validation", "validation")
+
+
 def convert(src: Path, out: Path, split: str | Path | None = None, subset: str = "all") -> list[str]:
     """Write the dataset folder `out` from the LabelMeFacade folder `src`; return the stems written.
 
     `split`: a split file (e.g. "test.txt"); None: every image in src/images. `subset`: "all",
-    "heldout" (only images with `heldout(stem)`) or "trainable" (the others)."""
+    "trainable" (images without `heldout(stem)`) or a pinned split's name (SUBSETS)."""
     src, out = Path(src), Path(out)
     if not (src / "images").is_dir() or not (src / "labels").is_dir():
         raise InputError(f"{src} is not a LabelMeFacade folder: it needs images/ and labels/")
-    if subset not in ("all", "heldout", "trainable"):
-        raise ValueError(f"subset must be all, heldout or trainable, got {subset!r}")
+    if subset not in SUBSETS:
+        raise ValueError(f"subset must be one of {', '.join(SUBSETS)}, got {subset!r}")
     stems = read_split(src, split) if split else all_stems(src)
-    if subset == "heldout":
-        stems = [s for s in stems if heldout(s)]
-    elif subset == "trainable":
+    if subset == "trainable":
         stems = [s for s in stems if not heldout(s)]
+    elif subset != "all":
+        stems = [s for s in stems if s in pinned_splits()[subset]]
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
     for stem in stems:
@@ -144,9 +148,9 @@ def main(argv=None) -> int:
     parser.add_argument("out", type=Path, help="dataset folder to write")
     parser.add_argument("--split", default=None, help="split file to take the images from (e.g. test.txt); "
                                                       "default: every image")
-    parser.add_argument("--subset", choices=("all", "heldout", "trainable"), default="all",
+    parser.add_argument("--subset", choices=SUBSETS, default="all",
                         help="heldout: only the images held out from facade-deeplab's training "
-                             "(use with --split test.txt)")
+                             "(use with --split test.txt); recipe_validation, validation: that pinned split")
     args = parser.parse_args(argv)
     try:
         stems = convert(args.src, args.out, args.split, args.subset)

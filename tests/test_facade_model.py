@@ -103,12 +103,47 @@ def test_heldout_part_of_labelmefacade_is_not_trained_on(shared_dir):
 def test_network_forward_shape():
     import torch
     from training.train_segmenter import build_model
-    model = build_model().eval()
-    n_params = sum(p.numel() for p in model.parameters())
-    assert 2e6 < n_params < 4.5e6
+    for output_stride in (8, 16):
+        model = build_model(output_stride).eval()
+        n_params = sum(p.numel() for p in model.parameters())
+        assert 2e6 < n_params < 2.5e6
+        with torch.no_grad():
+            out = model(torch.zeros(2, 3, 96, 128))
+        assert tuple(out.shape) == (2, NUM_CLASSES, 96, 128)
+
+
+@pytest.mark.skipif(not HAVE_TORCH, reason="torch is a training extra (pip install .[train])")
+def test_rebuilt_ade20k_network_matches_onnxruntime(shared_dir):
+    """The torch rebuild of the zoo's DeepLab-v3+ (dequantised, atrous scales folded) gives the
+    ONNX graph's logits on a real photo, at the zoo's output stride and input size."""
+    import onnxruntime as ort
+    import torch
+    from data.io import read_rgb
+    from training.mobilenet_deeplab import ADE20K_CLASSES, build_mobilenet_deeplab, load_ade20k
+    path = shared_dir / "models" / "deeplabv3-mnv2-ade20k" / "model.onnx"
+    photo = sorted((shared_dir / "segmentation" / "labelmefacade" / "images").iterdir())[0]
+    x = cv2.resize(read_rgb(photo), (513, 513)).astype(np.float32) / 127.5 - 1.0
+    expected = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+        None, {"sub_7": x[None]})[0][0].transpose(2, 0, 1)
+    model = build_mobilenet_deeplab(ADE20K_CLASSES, output_stride=8).eval()
+    load_ade20k(model, path)
     with torch.no_grad():
-        out = model(torch.zeros(2, 3, 96, 128))
-    assert tuple(out.shape) == (2, NUM_CLASSES, 96, 128)
+        got = model(torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None]).numpy()[0]
+    assert np.abs(got - expected).max() < 1e-3 * np.abs(expected).max()
+    assert (got.argmax(0) == expected.argmax(0)).mean() > 0.9999
+
+
+def test_focus_crops_centre_on_windows_and_doors():
+    from training.train_segmenter import crop_origin  # numpy-only
+    labels = np.full((400, 600), CLASS_ID["building"], np.uint8)
+    labels[350:360, 560:570] = CLASS_ID["window"]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        y, x = crop_origin(labels, 128, 1.0, rng)
+        assert 0 <= y <= 400 - 128 and 0 <= x <= 600 - 128
+        assert (labels[y:y + 128, x:x + 128] == CLASS_ID["window"]).any()
+    anywhere = [crop_origin(labels, 128, 0.0, rng) for _ in range(50)]
+    assert sum((labels[y:y + 128, x:x + 128] == CLASS_ID["window"]).any() for y, x in anywhere) < 25
 
 
 def test_shipped_model_predicts_labels():
@@ -168,3 +203,12 @@ def test_training_refuses_a_render_of_an_evaluation_seed(tmp_path):
     (tmp_path / "gt" / "scene.json").write_text('{"seed": 0}')
     with pytest.raises(SystemExit, match="evaluation seed 0"):
         load_dataset_folder(tmp_path)
+
+
+def test_export_offsets_name_a_class_and_a_number():
+    import argparse
+    from training.train_segmenter import class_offset  # numpy-only
+    assert class_offset("window=-1") == ("window", -1.0)
+    for bad in ("windows=-1", "unlabeled=2", "window=", "window"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            class_offset(bad)

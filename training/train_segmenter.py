@@ -1,17 +1,19 @@
-"""Train the project's own facade segmenter (`models/facade-deeplab`) from scratch on the CPU, and
-export it to ONNX.
+"""Fine-tune the project's facade segmenter (`models/facade-deeplab`) on the CPU from the DeepLab
+model zoo's ADE20K weights, and export it to ONNX.
 
-    python -m training.train_segmenter train --out runs/facade [--minutes 40] [--resume]
-    python -m training.train_segmenter export --checkpoint runs/facade/best.pt --out models/facade-deeplab.onnx
+    python -m training.train_segmenter train --out runs/facade [--minutes 80] [--resume]
+    python -m training.train_segmenter export --checkpoint runs/facade/last.pt --offsets window=-1 --out models/facade-deeplab.onnx
 
-Export first fits one logit offset per class on the validation images (`class_offsets`, macro F1;
-`--no-calibrate` skips it) and folds them into the classifier's bias.
+Export folds one logit offset per class into the classifier's bias: given (`--offsets`), or fitted on
+the validation images (`class_offsets`, macro F1; `--no-calibrate` skips it). The shipped model takes
+one given offset, chosen on the recipe-validation images and a training synthetic scene; the fitted
+ones lowered recipe-validation macro F1 (models/MODEL_CARD.md).
 
-The network is a compact DeepLab-v3+-style model: a ResNet-like encoder of basic residual blocks
-(output stride 16, the last stage atrous with dilation 2), an ASPP head (1x1, three atrous 3x3
-and image pooling) and a v3+ decoder that merges a stride-4 skip. Its input is NCHW float32 RGB
-normalised as (rgb / 255 - mean) / std (MEAN, STD below); its output is NCHW logits of our 8
-classes (data.classes; class 0 "unlabeled" is never a training target), at the input's size.
+The network is DeepLab-v3+ with a MobileNetV2 encoder (training.mobilenet_deeplab), every layer
+initialised from `../shared/models/deeplabv3-mnv2-ade20k/model.onnx` (`--init`) and our 8-class
+classifier from the rows of the matching ADE20K classes (HEAD_INIT). Its input is NCHW float32 RGB
+as x / 127.5 - 1 (MEAN, STD); its output is NCHW logits of our 8 classes (data.classes; class 0
+"unlabeled" is never a training target), at the input's size.
 
 Data: LabelMeFacade (`../shared/segmentation/labelmefacade`, colour codes mapped by
 converters.labelmefacade) and renders of the built-in synthetic scene with training seeds (1-999; `scenes.layout.TRAINING_SEEDS`)
@@ -36,16 +38,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from data.classes import CLASS_NAMES, NUM_CLASSES, SCORED_CLASSES, UNLABELED
+from data.classes import CLASS_ID, CLASS_NAMES, NUM_CLASSES, SCORED_CLASSES, UNLABELED
 from data.io import read_label_map, read_rgb
 from converters import labelmefacade as lmf
 from data.dataset import Dataset
 from scenes.layout import TRAINING_SEEDS, is_training_seed
+from training.mobilenet_deeplab import MEAN, STD
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_LMF = REPO_ROOT.parent / "shared" / "segmentation" / "labelmefacade"
-MEAN = (0.485, 0.456, 0.406)
-STD = (0.229, 0.224, 0.225)
+DEFAULT_INIT = REPO_ROOT.parent / "shared" / "models" / "deeplabv3-mnv2-ade20k" / "model.onnx"
+# Our classes' classifier rows start as the mean of these ADE20K classes' rows (ids as in the zoo's
+# labels.txt + 1): wall, building, house; windowpane; door; sky; tree, plant; road, sidewalk; car, person.
+HEAD_INIT = {"building": [1, 2, 26], "window": [9], "door": [15], "sky": [3], "vegetation": [5, 18],
+             "ground": [7, 12], "obstacle": [21, 13]}
+FOCUS_CLASSES = ("window", "door")   # classes that crops are centred on, `--focus-share` of the time
 WORK_SIDE = 512       # images are kept (and inferred) with their longest side at this size
 SIZE_DIVISOR = 16
 
@@ -100,8 +107,23 @@ def load_dataset_folder(folder: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def augment(image: np.ndarray, labels: np.ndarray, crop: int, rng: np.random.Generator):
-    """Random scale (0.5-1.5 of the working size), crop (padded with void), flip, colour jitter."""
+def crop_origin(labels: np.ndarray, crop: int, focus_share: float, rng: np.random.Generator) -> tuple[int, int]:
+    """Top-left corner of a crop: anywhere, or (`focus_share` of the time, where there are any)
+    centred on a pixel of one of FOCUS_CLASSES, so that small, rare windows and doors are seen
+    more often than their share of pixels."""
+    h, w = labels.shape
+    if rng.random() < focus_share:
+        present = [CLASS_ID[c] for c in FOCUS_CLASSES if (labels == CLASS_ID[c]).any()]
+        if present:
+            ys, xs = np.nonzero(labels == present[int(rng.integers(len(present)))])
+            i = int(rng.integers(len(ys)))
+            return (int(np.clip(ys[i] - crop // 2, 0, h - crop)), int(np.clip(xs[i] - crop // 2, 0, w - crop)))
+    return int(rng.integers(0, h - crop + 1)), int(rng.integers(0, w - crop + 1))
+
+
+def augment(image: np.ndarray, labels: np.ndarray, crop: int, rng: np.random.Generator, focus_share: float = 0.0):
+    """Random scale (0.5-1.5 of the working size), crop (padded with void; see crop_origin), flip,
+    colour jitter."""
     s = float(np.exp(rng.uniform(np.log(0.5), np.log(1.5))))
     h, w = labels.shape
     size = (max(8, round(w * s)), max(8, round(h * s)))
@@ -114,7 +136,7 @@ def augment(image: np.ndarray, labels: np.ndarray, crop: int, rng: np.random.Gen
         image = cv2.copyMakeBorder(image, 0, ph, 0, pw, cv2.BORDER_CONSTANT, value=mean_rgb)
         labels = cv2.copyMakeBorder(labels, 0, ph, 0, pw, cv2.BORDER_CONSTANT, value=UNLABELED)
         h, w = labels.shape
-    y, x = int(rng.integers(0, h - crop + 1)), int(rng.integers(0, w - crop + 1))
+    y, x = crop_origin(labels, crop, focus_share, rng)
     image, labels = image[y:y + crop, x:x + crop], labels[y:y + crop, x:x + crop]
     if rng.random() < 0.5:
         image, labels = image[:, ::-1], labels[:, ::-1]
@@ -145,70 +167,21 @@ def pad_to(x: np.ndarray, divisor: int = SIZE_DIVISOR) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 # The network
 # ---------------------------------------------------------------------------------------------
-def build_model(num_classes: int = NUM_CLASSES, width: tuple[int, ...] = (32, 48, 96, 160, 192)):
-    """The compact DeepLab-v3+-style network (torch.nn.Module)."""
-    import torch
-    from torch import nn
-    import torch.nn.functional as F
+def build_model(output_stride: int = 16):
+    """The network (torch.nn.Module), without weights; see training.mobilenet_deeplab."""
+    from training.mobilenet_deeplab import build_mobilenet_deeplab
+    return build_mobilenet_deeplab(NUM_CLASSES, output_stride)
 
-    def conv_bn(cin, cout, k=3, stride=1, dilation=1):
-        pad = dilation * (k // 2)
-        return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, dilation=dilation, bias=False),
-                             nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
-    class BasicBlock(nn.Module):
-        def __init__(self, cin, cout, stride=1, dilation=1):
-            super().__init__()
-            self.conv1 = nn.Conv2d(cin, cout, 3, stride, dilation, dilation=dilation, bias=False)
-            self.bn1 = nn.BatchNorm2d(cout)
-            self.conv2 = nn.Conv2d(cout, cout, 3, 1, dilation, dilation=dilation, bias=False)
-            self.bn2 = nn.BatchNorm2d(cout)
-            self.short = None
-            if stride != 1 or cin != cout:
-                self.short = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
-
-        def forward(self, x):
-            y = F.relu(self.bn1(self.conv1(x)), inplace=True)
-            y = self.bn2(self.conv2(y))
-            return F.relu(y + (x if self.short is None else self.short(x)), inplace=True)
-
-    class ASPP(nn.Module):
-        def __init__(self, cin, cout, rates=(2, 4, 6)):
-            super().__init__()
-            self.branches = nn.ModuleList([conv_bn(cin, cout, 1)] + [conv_bn(cin, cout, 3, dilation=r) for r in rates])
-            self.pool = nn.Sequential(nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
-            self.project = nn.Sequential(conv_bn(cout * (len(rates) + 2), cout, 1), nn.Dropout(0.1))
-
-        def forward(self, x):
-            feats = [b(x) for b in self.branches]
-            pooled = self.pool(x.mean(dim=(2, 3), keepdim=True))
-            feats.append(pooled.expand(-1, -1, x.shape[2], x.shape[3]))
-            return self.project(torch.cat(feats, dim=1))
-
-    class FacadeDeepLab(nn.Module):
-        def __init__(self):
-            super().__init__()
-            c0, c1, c2, c3, c4 = width
-            self.stem = nn.Sequential(conv_bn(3, c0, 3, 2), conv_bn(c0, c0))            # /2
-            self.layer1 = nn.Sequential(BasicBlock(c0, c1, 2), BasicBlock(c1, c1))       # /4
-            self.layer2 = nn.Sequential(BasicBlock(c1, c2, 2), BasicBlock(c2, c2))       # /8
-            self.layer3 = nn.Sequential(BasicBlock(c2, c3, 2), BasicBlock(c3, c3))       # /16
-            self.layer4 = nn.Sequential(BasicBlock(c3, c4, 1, 2), BasicBlock(c4, c4, 1, 2))  # /16 atrous
-            self.aspp = ASPP(c4, 128)
-            self.skip = conv_bn(c1, 32, 1)
-            self.decoder = nn.Sequential(conv_bn(128 + 32, 96), conv_bn(96, 96))
-            self.classifier = nn.Conv2d(96, num_classes, 1)
-
-        def forward(self, x):
-            size = x.shape[2:]
-            s4 = self.layer1(self.stem(x))
-            y = self.aspp(self.layer4(self.layer3(self.layer2(s4))))
-            y = F.interpolate(y, size=s4.shape[2:], mode="bilinear", align_corners=False)
-            y = self.decoder(torch.cat([y, self.skip(s4)], dim=1))
-            y = self.classifier(y)
-            return F.interpolate(y, size=size, mode="bilinear", align_corners=False)
-
-    return FacadeDeepLab()
+def pretrained_model(init: Path, output_stride: int):
+    """The network with the zoo's ADE20K weights and our classifier rows from HEAD_INIT."""
+    from training.mobilenet_deeplab import init_head_from_ade20k, load_ade20k
+    if not Path(init).is_file():
+        raise SystemExit(f"{init}: the ADE20K model to start from is missing (see ../shared/README.md); pass --init")
+    model = build_model(output_stride)
+    load_ade20k(model, init)
+    init_head_from_ade20k(model, init, {CLASS_ID[name]: ids for name, ids in HEAD_INIT.items()})
+    return model
 
 
 # ---------------------------------------------------------------------------------------------
@@ -324,10 +297,13 @@ def train(args) -> int:
     weights = class_weights(facade + synthetic, power=args.weight_power)
     say("class weights: " + ", ".join(f"{CLASS_NAMES[c]} {weights[c]:.2f}" for c in SCORED_CLASSES))
 
-    model = build_model().to(memory_format=torch.channels_last)
+    model = pretrained_model(args.init, args.output_stride).to(memory_format=torch.channels_last)
     n_params = sum(p.numel() for p in model.parameters())
-    say(f"model: {n_params / 1e6:.2f} M parameters")
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    say(f"model: {n_params / 1e6:.2f} M parameters, output stride {args.output_stride}, from {args.init}")
+    head = list(model.classifier.parameters())
+    body = [p for p in model.parameters() if all(p is not h for h in head)]
+    opt = torch.optim.AdamW([{"params": body, "lr_scale": 1.0}, {"params": head, "lr_scale": args.head_lr_scale}],
+                            lr=args.lr, weight_decay=args.weight_decay)
     state = {"step": 0, "elapsed": 0.0, "best_f1": -1.0, "history": []}
     last = out / "last.pt"
     if args.resume and last.is_file():
@@ -359,12 +335,12 @@ def train(args) -> int:
         if progress >= 1.0:
             break
         for g in opt.param_groups:
-            g["lr"] = lr_at(progress)
+            g["lr"] = lr_at(progress) * g["lr_scale"]
         xs, ys = [], []
         for _ in range(args.batch):
             pool = synthetic if synthetic and rng.random() < args.synthetic_share else facade
             im, lb = pool[int(rng.integers(len(pool)))]
-            x, y = augment(im, lb, args.crop, rng)
+            x, y = augment(im, lb, args.crop, rng, args.focus_share)
             xs.append(x)
             ys.append(y)
         x = torch.from_numpy(np.stack(xs)).contiguous(memory_format=torch.channels_last)
@@ -415,8 +391,8 @@ def train(args) -> int:
 # ---------------------------------------------------------------------------------------------
 def load_checkpoint(path: Path):
     import torch
-    model = build_model()
     ck = torch.load(path, map_location="cpu", weights_only=False)
+    model = build_model(int(ck["args"]["output_stride"]))
     model.load_state_dict(ck["model"])
     model.eval()
     return model, ck
@@ -431,7 +407,14 @@ def export(args) -> int:
     src = Path(args.data)
     _, val_stems = split_labelmefacade(src)
     val = load_labelmefacade(src, val_stems)
-    if args.calibrate:
+    if args.offsets:
+        offsets = np.zeros(NUM_CLASSES, np.float32)
+        for name, value in args.offsets:
+            offsets[CLASS_ID[name]] = value
+        with torch.no_grad():
+            model.classifier.bias += torch.from_numpy(offsets)
+        print("class offsets (given): " + ", ".join(f"{name} {value:+.2f}" for name, value in args.offsets))
+    elif args.calibrate:
         logits, labels = [predict_logits(model, rgb) for rgb, _ in val], [lb for _, lb in val]
         before = offset_scores(logits, labels, np.zeros(NUM_CLASSES, np.float32))
         offsets, after = class_offsets(logits, labels)
@@ -469,6 +452,17 @@ def export(args) -> int:
     return 0 if share >= 0.999 else 1
 
 
+def class_offset(text: str) -> tuple[str, float]:
+    """`window=-0.5` -> ("window", -0.5), for --offsets."""
+    name, _, value = text.partition("=")
+    if name not in CLASS_ID or name == CLASS_NAMES[UNLABELED]:
+        raise argparse.ArgumentTypeError(f"{name!r} is not a class: one of {', '.join(CLASS_NAMES[c] for c in SCORED_CLASSES)}")
+    try:
+        return name, float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give CLASS=VALUE, e.g. window=-0.5") from None
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.train_segmenter",
                                      description="Train the facade DeepLab segmenter on the CPU; export it to ONNX.")
@@ -478,11 +472,17 @@ def main(argv=None) -> int:
     t.add_argument("--synthetic", type=Path, nargs="*", default=[],
                    help="synthetic dataset folders (python -m scenes.synthetic DIR --seed N, N in 1-999)")
     t.add_argument("--out", type=Path, required=True, help="run folder (train.log, split.json, *.pt)")
-    t.add_argument("--minutes", type=float, default=40.0, help="training-time budget (LR schedule ends there)")
+    t.add_argument("--minutes", type=float, default=80.0, help="training-time budget (LR schedule ends there)")
     t.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: time only)")
     t.add_argument("--batch", type=int, default=6)
-    t.add_argument("--crop", type=int, default=352)
-    t.add_argument("--lr", type=float, default=2e-3)
+    t.add_argument("--crop", type=int, default=448)
+    t.add_argument("--init", type=Path, default=DEFAULT_INIT, help="the zoo's ADE20K ONNX model to start from")
+    t.add_argument("--output-stride", type=int, default=16, choices=(8, 16),
+                   help="8 as the zoo trained it; 16 halves the cost of the last blocks")
+    t.add_argument("--lr", type=float, default=3e-4, help="learning rate of the pretrained layers")
+    t.add_argument("--head-lr-scale", type=float, default=10.0, help="the classifier's rate, times --lr")
+    t.add_argument("--focus-share", type=float, default=0.3,
+                   help="share of crops centred on a window or door pixel (crop_origin)")
     t.add_argument("--weight-decay", type=float, default=1e-4)
     t.add_argument("--weight-power", type=float, default=0.5, help="class weight = frequency^-power")
     t.add_argument("--dice-weight", type=float, default=1.0,
@@ -492,7 +492,7 @@ def main(argv=None) -> int:
     t.add_argument("--log-every", type=int, default=20)
     t.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--no-bf16", dest="bf16", action="store_false", help="train in fp32")
+    t.add_argument("--bf16", action="store_true", help="bf16 autocast (slower than fp32 for this network here)")
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     e = sub.add_parser("export", help="export a checkpoint to ONNX and check it against torch")
     e.add_argument("--checkpoint", type=Path, required=True)
@@ -502,6 +502,8 @@ def main(argv=None) -> int:
     e.add_argument("--check-images", type=int, default=20)
     e.add_argument("--no-calibrate", dest="calibrate", action="store_false",
                    help="skip the per-class logit offsets fitted on the validation images")
+    e.add_argument("--offsets", type=class_offset, nargs="*", default=[], metavar="CLASS=VALUE",
+                   help="fold these logit offsets into the classifier instead of fitting any (window=-0.5)")
     args = parser.parse_args(argv)
     return train(args) if args.command == "train" else export(args)
 
