@@ -167,12 +167,13 @@ def ade20k_weights(onnx_path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def load_ade20k(model, onnx_path: Path) -> None:
-    """Copy the zoo's ADE20K weights into every convolution of `model` (151 ADE20K classes: the
-    classifier too when its shape matches, else it is left as it is)."""
+def load_ade20k(model, onnx_path: Path, weights: list[tuple[np.ndarray, np.ndarray]] | None = None) -> None:
+    """Copy the zoo's ADE20K weights (`ade20k_weights(onnx_path)` unless given) into every
+    convolution of `model` (151 ADE20K classes: the classifier too when its shape matches, else it
+    is left as it is)."""
     import torch
     layers = conv_layers(model)
-    weights = ade20k_weights(onnx_path)
+    weights = ade20k_weights(onnx_path) if weights is None else weights
     if len(weights) != len(layers):
         raise ValueError(f"{onnx_path}: {len(weights)} convolutions, the network has {len(layers)}")
     with torch.no_grad():
@@ -186,12 +187,13 @@ def load_ade20k(model, onnx_path: Path) -> None:
             layer.bias.copy_(torch.from_numpy(bias))
 
 
-def init_head_from_ade20k(model, onnx_path: Path, ade_classes_of: dict[int, list[int]]) -> None:
-    """Our classifier from the zoo's: the row of class c is the mean of the rows of its ADE20K
-    classes (`ade_classes_of[c]`); a class with none (unlabeled) gets a large negative bias."""
+def init_head_from_ade20k(model, classifier: tuple[np.ndarray, np.ndarray], ade_classes_of: dict[int, list[int]]) -> None:
+    """Our classifier from the zoo's (`classifier`: its (weight, bias), the last of
+    `ade20k_weights`): the row of class c is the mean of the rows of its ADE20K classes
+    (`ade_classes_of[c]`); a class with none (unlabeled) gets a large negative bias."""
     import torch
-    weight, bias = ade20k_weights(onnx_path)[-1]
-    weight, bias = weight[:, :, 0, 0], bias
+    weight, bias = classifier
+    weight = weight[:, :, 0, 0]
     with torch.no_grad():
         for c in range(model.classifier.out_channels):
             ade = ade_classes_of.get(c, [])

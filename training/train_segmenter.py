@@ -175,12 +175,13 @@ def build_model(output_stride: int = 16):
 
 def pretrained_model(init: Path, output_stride: int):
     """The network with the zoo's ADE20K weights and our classifier rows from HEAD_INIT."""
-    from training.mobilenet_deeplab import init_head_from_ade20k, load_ade20k
+    from training.mobilenet_deeplab import ade20k_weights, init_head_from_ade20k, load_ade20k
     if not Path(init).is_file():
         raise SystemExit(f"{init}: the ADE20K model to start from is missing (see ../shared/README.md); pass --init")
     model = build_model(output_stride)
-    load_ade20k(model, init)
-    init_head_from_ade20k(model, init, {CLASS_ID[name]: ids for name, ids in HEAD_INIT.items()})
+    weights = ade20k_weights(init)
+    load_ade20k(model, init, weights)
+    init_head_from_ade20k(model, weights[-1], {CLASS_ID[name]: ids for name, ids in HEAD_INIT.items()})
     return model
 
 
