@@ -179,8 +179,11 @@ def pretrained_model(init: Path, output_stride: int):
     if not Path(init).is_file():
         raise SystemExit(f"{init}: the ADE20K model to start from is missing (see ../shared/README.md); pass --init")
     model = build_model(output_stride)
-    weights = ade20k_weights(init)
-    load_ade20k(model, init, weights)
+    try:
+        weights = ade20k_weights(init)
+        load_ade20k(model, init, weights)
+    except Exception as error:   # an ONNX file that is not the zoo's graph, or not ONNX at all
+        raise SystemExit(f"{init}: not the zoo's DeepLab-v3+ MobileNetV2 ADE20K model ({error}); pass --init") from None
     init_head_from_ade20k(model, weights[-1], {CLASS_ID[name]: ids for name, ids in HEAD_INIT.items()})
     return model
 
@@ -302,7 +305,7 @@ def train(args) -> int:
     n_params = sum(p.numel() for p in model.parameters())
     say(f"model: {n_params / 1e6:.2f} M parameters, output stride {args.output_stride}, from {args.init}")
     head = list(model.classifier.parameters())
-    body = [p for p in model.parameters() if all(p is not h for h in head)]
+    body = [p for name, p in model.named_parameters() if not name.startswith("classifier.")]
     opt = torch.optim.AdamW([{"params": body, "lr_scale": 1.0}, {"params": head, "lr_scale": args.head_lr_scale}],
                             lr=args.lr, weight_decay=args.weight_decay)
     state = {"step": 0, "elapsed": 0.0, "best_f1": -1.0, "history": []}
@@ -392,7 +395,12 @@ def train(args) -> int:
 # ---------------------------------------------------------------------------------------------
 def load_checkpoint(path: Path):
     import torch
+    if not Path(path).is_file():
+        raise SystemExit(f"{path}: no such checkpoint (train writes RUN/last.pt and RUN/best.pt)")
     ck = torch.load(path, map_location="cpu", weights_only=False)
+    if "output_stride" not in ck.get("args", {}):
+        raise SystemExit(f"{path}: a checkpoint of another network (the model trained from scratch before "
+                         f"2026-12-15?); train a new one with this module")
     model = build_model(int(ck["args"]["output_stride"]))
     model.load_state_dict(ck["model"])
     model.eval()
@@ -408,23 +416,21 @@ def export(args) -> int:
     src = Path(args.data)
     _, val_stems = split_labelmefacade(src)
     val = load_labelmefacade(src, val_stems)
+    offsets = np.zeros(NUM_CLASSES, np.float32)
     if args.offsets:
-        offsets = np.zeros(NUM_CLASSES, np.float32)
         for name, value in args.offsets:
             offsets[CLASS_ID[name]] = value
-        with torch.no_grad():
-            model.classifier.bias += torch.from_numpy(offsets)
         print("class offsets (given): " + ", ".join(f"{name} {value:+.2f}" for name, value in args.offsets))
     elif args.calibrate:
         logits, labels = [predict_logits(model, rgb) for rgb, _ in val], [lb for _, lb in val]
-        before = offset_scores(logits, labels, np.zeros(NUM_CLASSES, np.float32))
+        before = offset_scores(logits, labels, offsets)
         offsets, after = class_offsets(logits, labels)
-        with torch.no_grad():
-            model.classifier.bias += torch.from_numpy(offsets)
         print("class offsets (validation macro F1): " + ", ".join(
             f"{CLASS_NAMES[c]} {offsets[c]:+.2f}" for c in SCORED_CLASSES)
             + f"; validation accuracy {before['accuracy']:.4f} -> {after['accuracy']:.4f}, "
               f"macro F1 {before['f1']:.4f} -> {after['f1']:.4f}")
+    with torch.no_grad():
+        model.classifier.bias += torch.from_numpy(offsets)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     dummy = torch.zeros(1, 3, 512, 512)
