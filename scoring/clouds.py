@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from data.classes import CLASS_ID, NUM_CLASSES, UNLABELED
+from data.classes import CLASS_ID, CLASS_NAMES, NUM_CLASSES, UNLABELED
 
 # The contract's `fscore`/`tau` are at 1 % of the object's size; stricter ones see recesses.
 TAU_FRACTION = 0.01
@@ -72,15 +72,37 @@ def cloud_scores(points: np.ndarray, truth: np.ndarray, tau: float, scored: np.n
     return _scores(nearest_distances(scored_points, truth)[0], nearest_distances(truth, points)[0], tau)
 
 
-def scores_at_taus(points: np.ndarray, truth: np.ndarray, taus, box=None) -> list[dict]:
+def scores_at_taus(points: np.ndarray, truth: np.ndarray, taus, box=None, truth_labels: np.ndarray | None = None
+                   ) -> list[dict]:
     """`cloud_scores` at each tau from one nearest-neighbour pass each way; with `box` (min, max),
-    accuracy counts the points inside the box grown by that tau (the evaluation volume)."""
-    to_truth = nearest_distances(points, truth)[0] if len(points) else np.zeros(0)
+    accuracy counts the points inside the box grown by that tau (the evaluation volume). With
+    `truth_labels`, each score also has `per_class` (`per_class_scores`) from the same pass."""
+    to_truth, nearest = nearest_distances(points, truth) if len(points) else (np.zeros(0), np.zeros(0, np.int64))
     to_points = nearest_distances(truth, points)[0] if len(points) else np.full(len(truth), np.inf)
     out = []
     for tau in taus:
         scored = np.ones(len(points), bool) if box is None else inside_box(points, box[0], box[1], tau)
-        out.append(_scores(to_truth[scored], to_points, float(tau)))
+        score = _scores(to_truth[scored], to_points, float(tau))
+        if truth_labels is not None:
+            score["per_class"] = per_class_scores(to_truth[scored], truth_labels[nearest[scored]], to_points,
+                                                  truth_labels, float(tau))
+        out.append(score)
+    return out
+
+
+def per_class_scores(to_truth: np.ndarray, nearest_class: np.ndarray, to_points: np.ndarray,
+                     truth_labels: np.ndarray, tau: float) -> dict:
+    """Accuracy and completeness per ground-truth class: completeness over the truth points of a
+    class, accuracy over the points whose nearest truth point has that class (so it says where
+    the wrong points sit); classes absent from the truth are left out."""
+    out = {}
+    for c in np.unique(truth_labels):
+        if c == UNLABELED or c >= NUM_CLASSES:
+            continue
+        mine = nearest_class == c
+        score = _scores(to_truth[mine], to_points[truth_labels == c], tau)
+        out[CLASS_NAMES[c]] = {**{k: score[k] for k in ("accuracy", "completeness", "fscore")},
+                               "points": int(mine.sum()), "truth_points": int((truth_labels == c).sum())}
     return out
 
 

@@ -156,12 +156,14 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
     Accuracy is scored on the points inside the scene's box grown by tau (the ground truth's
     extent, as benchmarks crop to their evaluation volume); `outside_scene_box_pct` says how many
     were left out, and `sky_points_pct` counts those above the ground (ground beyond the box is
-    real surface; anything else out there is sky or noise)."""
+    real surface; anything else out there is sky or noise). `per_class` (labelled truth only):
+    accuracy and completeness per ground-truth class at the contract's tau, so it shows which
+    surfaces the cloud covers and where its wrong points sit."""
     block = {"dense_points": int(len(dense_xyz)),
              "removed_by_mask_pct": mvs_stats.get("removed_by_mask_pct"),
              "rejected_by_label": mvs_stats.get("rejected_by_label"),
              "accuracy": None, "completeness": None, "fscore": None, "tau": truth.tau,
-             "object_size": truth.size, "at_tau": None,
+             "object_size": truth.size, "at_tau": None, "per_class": None,
              "outside_scene_box_pct": None, "sky_points_pct": None}
     if to_truth is None or truth.xyz is None or not truth.tau:
         return block
@@ -174,9 +176,12 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
         block["outside_scene_box_pct"] = 100 * float(np.mean(~inside)) if len(aligned) else 0.0
         block["sky_points_pct"] = 100 * float(np.mean(~inside & above_ground)) if len(aligned) else 0.0
     taus = truth.taus()
-    scores = scores_at_taus(aligned, truth.xyz, [tau for tau, _ in taus], box)
+    scores = scores_at_taus(aligned, truth.xyz, [tau for tau, _ in taus], box, truth.labels)
+    per_class = [score.pop("per_class", None) for score in scores]
     block["at_tau"] = [{**score, "basis": basis} for score, (_, basis) in zip(scores, taus)]
-    block.update(next(score for score, (tau, _) in zip(scores, taus) if tau == truth.tau))
+    at_contract_tau = next(k for k, (tau, _) in enumerate(taus) if tau == truth.tau)
+    block.update(scores[at_contract_tau])
+    block["per_class"] = per_class[at_contract_tau]
     return block
 
 

@@ -52,8 +52,8 @@ def test_file_digest_cache_survives_the_process_and_misses_on_change(tmp_path):
 
 
 def test_code_version_covers_imported_project_modules():
-    closure = cache._project_imports((cache.REPO_ROOT / "tasks" / "mvs.py").read_text())
-    assert {"tasks.sfm", "tasks.base", "data.cameras"} <= closure
+    closure = cache._project_imports((cache.REPO_ROOT / "tasks" / "mvs" / "__init__.py").read_text())
+    assert {"tasks.sfm", "tasks.base", "tasks.mvs.core"} <= closure
     assert code_version("tasks.mvs") != code_version("tasks.ingest")
     assert cache._module_file("data.io.write_png") is None  # a name, not a module
 
@@ -78,16 +78,27 @@ def _other_value(value):
     raise TypeError(f"add a case for {type(value).__name__}")
 
 
+def _changed_fields(settings, prefix=""):
+    """(dotted field name, settings with that one leaf field changed), nested dataclasses included."""
+    for field in dataclasses.fields(settings):
+        value = getattr(settings, field.name)
+        if dataclasses.is_dataclass(value):
+            for name, inner in _changed_fields(value, f"{prefix}{field.name}."):
+                yield name, dataclasses.replace(settings, **{field.name: inner})
+        else:
+            yield prefix + field.name, dataclasses.replace(settings, **{field.name: _other_value(value)})
+
+
 def test_every_settings_field_reaches_the_id(tmp_path, monkeypatch):
-    """A field added to a stage's settings dataclass changes that stage's id without more code."""
+    """A field added to a stage's settings dataclass (or to one nested in it, such as MVS's
+    backend settings) changes that stage's id without more code."""
     for task in _stage_tasks(tmp_path):
         settings = task.settings()
         assert dataclasses.is_dataclass(settings)
         base_id = task.config_id()
-        for field in dataclasses.fields(settings):
-            changed = dataclasses.replace(settings, **{field.name: _other_value(getattr(settings, field.name))})
+        for name, changed in _changed_fields(settings):
             monkeypatch.setattr(type(task), "settings", lambda self, changed=changed: changed)
-            assert task.config_id() != base_id, f"{type(settings).__name__}.{field.name} does not reach the id"
+            assert task.config_id() != base_id, f"{type(settings).__name__}.{name} does not reach the id"
             monkeypatch.undo()
 
 

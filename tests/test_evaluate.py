@@ -78,3 +78,18 @@ def test_strict_tau_sees_noise_and_flattened_recesses(small_scene):
     flat[:, :2] = (local[:, :2] - [px, py]) @ turn.T + [px, py]
     f_flat = [s["fscore"] for s in scores_at_taus(flat, truth, taus)]
     assert f_flat[0] < 0.965 and f_flat[-1] - f_flat[0] > 0.015, f_flat  # measured: 0.951 and 0.976
+
+
+def test_per_class_scores_exact():
+    """Completeness over each class's truth points, accuracy over the points nearest to each class."""
+    from scoring.clouds import scores_at_taus
+    truth = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
+    truth_labels = np.array([1, 1, 6, 6], np.uint8)          # building, building, ground, ground
+    points = np.array([[0.0, 0.05, 0], [2, 0.05, 0], [2.2, 0.5, 0]])  # building 1/2, ground 1/2; one bad near ground
+    (score,) = scores_at_taus(points, truth, [0.1], truth_labels=truth_labels)
+    per = score["per_class"]
+    assert set(per) == {"building", "ground"}
+    assert per["building"]["completeness"] == pytest.approx(0.5) and per["building"]["accuracy"] == 1.0
+    assert per["ground"]["completeness"] == pytest.approx(0.5) and per["ground"]["accuracy"] == pytest.approx(0.5)
+    assert per["ground"]["points"] == 2 and per["ground"]["truth_points"] == 2
+    assert score["completeness"] == pytest.approx(0.5)

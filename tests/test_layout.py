@@ -16,8 +16,6 @@ from tasks.ingest import Ingest, IngestedImages
 REPO_ROOT = Path(__file__).resolve().parents[1]
 LAYERS = {"data": 0, "scenes": 1, "scoring": 1, "converters": 1, "tasks": 2, "workflow": 3, "training": 3,
           "bench": 4}
-# Modules split elsewhere (issue: dense geometry splits tasks/mvs.py by phase).
-LONG_MODULES_PENDING = {"tasks/mvs.py"}
 
 
 @inherits(Ingest)
@@ -99,7 +97,7 @@ def test_imports_flow_one_way_without_a_circle():
 def test_no_module_over_700_lines():
     long = {str(path.relative_to(REPO_ROOT)): n for path in project_modules().values()
             if (n := len(path.read_text().splitlines())) > 700}
-    assert set(long) <= LONG_MODULES_PENDING, long
+    assert not long, long
 
 
 def test_every_stage_runs_on_its_own_with_luigi_cfg_defaults(tmp_path):

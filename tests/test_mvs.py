@@ -12,8 +12,10 @@ import pytest
 
 from data.cameras import CameraSet
 from data.classes import CLASS_ID
-from tasks.mvs import (MVSParams, compute_depth_map, depth_range, fuse_depth_maps, run_mvs,
-                       select_neighbours)
+from tasks.mvs.backends.sgbm import SGBMSettings, compute_depth_map
+from tasks.mvs.core import MVSParams, run_mvs
+from tasks.mvs.fusion import FusionSettings, fuse_depth_maps, fuse_depth_maps_colmap
+from tasks.mvs.views import ViewSelection, depth_range, select_neighbours
 
 W, H = 320, 240
 F = 300.0
@@ -162,8 +164,8 @@ def test_neighbours_prefer_wide_enough_baselines():
     xyz = np.stack([rng.uniform(-3, 3, 500), rng.uniform(-2, 2, 500), np.full(500, 10.0)], 1)
     point_index = np.tile(np.arange(500), len(centres))
     camera_index = np.repeat(np.arange(len(centres)), 500)
-    nb = select_neighbours(cameras, xyz, point_index, camera_index, n_neighbours=2,
-                           min_angle_deg=4.0, max_angle_deg=40.0, ideal_angle_deg=15.0)
+    nb = select_neighbours(cameras, xyz, point_index, camera_index,
+                           ViewSelection(n_neighbours=2, min_angle_deg=4.0, max_angle_deg=40.0, ideal_angle_deg=15.0))
     # from the centre: the 1.5 m neighbours (8.5 deg) lose to the 3 m ones (16.7 deg); the 0.2 m
     # one is below min_angle, the forward one tilts the rectification, the far one is > 40 deg
     assert sorted(nb[2]) == [0, 5]
@@ -178,8 +180,9 @@ def test_neighbours_prefer_wide_enough_baselines():
 
 def test_depth_map_lies_on_the_planes(scene):
     cams = scene["cameras"]
-    params = MVSParams()
-    nb = select_neighbours(cams, scene["xyz"], scene["point_index"], scene["camera_index"], 2)
+    params = SGBMSettings()
+    nb = select_neighbours(cams, scene["xyz"], scene["point_index"], scene["camera_index"],
+                           ViewSelection(n_neighbours=2))
     assert sorted(nb[2]) == [0, 4]
     res = compute_depth_map(2, nb[2], cams, scene["images"], [None] * 5, scene["labels"], params,
                             sparse=(scene["xyz"], scene["point_index"], scene["camera_index"]))
@@ -210,7 +213,7 @@ def test_neighbour_on_the_left_and_distortion(scene):
                                 cv2.INTER_LINEAR))
     dcams = CameraSet(cams.names, cams.K, np.repeat(dist[None], len(cams), 0), cams.cam_from_world,
                       cams.widths, cams.heights)
-    res = compute_depth_map(3, [1], dcams, images, None, None, MVSParams(), depth_range_i=(6.0, 14.0))
+    res = compute_depth_map(3, [1], dcams, images, None, None, SGBMSettings(), depth_range_i=(6.0, 14.0))
     # truth in the distorted camera: depth at the undistorted pixel of the pinhole render
     truth = cv2.remap(scene["depths"][3], pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
                       cv2.INTER_NEAREST)
@@ -259,8 +262,8 @@ def test_label_mismatch_rejects_depths(scene):
     panel_ref = scene["labels"][2] == CLASS_ID["obstacle"]
     args = (2, [0, 4], cams, scene["images"], None)
     sparse = (scene["xyz"], scene["point_index"], scene["camera_index"])
-    on = compute_depth_map(*args, labels, MVSParams(label_check=True, min_consistent_pairs=2), sparse=sparse)
-    off = compute_depth_map(*args, labels, MVSParams(label_check=False, min_consistent_pairs=2), sparse=sparse)
+    on = compute_depth_map(*args, labels, SGBMSettings(label_check=True, min_consistent_pairs=2), sparse=sparse)
+    off = compute_depth_map(*args, labels, SGBMSettings(label_check=False, min_consistent_pairs=2), sparse=sparse)
     assert on.stats["rejected_by_label"] > 0.5 * panel_ref.sum()
     assert off.stats["rejected_by_label"] == 0
     assert (off.depth[panel_ref] > 0).mean() > 0.5
@@ -270,7 +273,7 @@ def test_label_mismatch_rejects_depths(scene):
     assert (on.depth[wall_ref] > 0).mean() > 0.5
     # unlabeled pixels are never rejected
     unl = [np.zeros_like(lab) for lab in labels]
-    res = compute_depth_map(*args, unl, MVSParams(), sparse=sparse)
+    res = compute_depth_map(*args, unl, SGBMSettings(), sparse=sparse)
     assert res.stats["rejected_by_label"] == 0
 
 
@@ -280,7 +283,7 @@ def test_fusion_requires_agreeing_views(scene):
     normals = [np.zeros(d.shape + (3,), np.float32) for d in depths]
     # a bogus blob in view 1 that no other view confirms
     depths[1][10:40, 10:40] = 3.0
-    cloud = fuse_depth_maps(cams, depths, normals, scene["images"], scene["labels"], MVSParams(min_views=2))
+    cloud = fuse_depth_maps(cams, depths, normals, scene["images"], scene["labels"], FusionSettings(min_views=2))
     d = _on_planes(scene["planes"], cloud.xyz.astype(np.float64))
     assert np.all(d < 1e-3)
     # exact depths: every point lies on a plane and duplicates are merged (fewer points than pixels)
@@ -297,11 +300,11 @@ def test_sparse_camera_sets_fall_back_to_wider_pairs():
     xyz = np.stack([rng.uniform(-3, 3, 300), rng.uniform(-2, 2, 300), np.full(300, 10.0)], 1)
     point_index = np.tile(np.arange(300), 4)
     camera_index = np.repeat(np.arange(4), 300)
-    strict = select_neighbours(cameras, xyz, point_index, camera_index, 2, max_angle_deg=20.0,
-                               fallback_max_angle_deg=20.0)
+    strict = select_neighbours(cameras, xyz, point_index, camera_index,
+                               ViewSelection(n_neighbours=2, max_angle_deg=20.0, fallback_max_angle_deg=20.0))
     assert strict == [[], [], [], []]
-    nb = select_neighbours(cameras, xyz, point_index, camera_index, 2, max_angle_deg=20.0,
-                           fallback_max_angle_deg=40.0)
+    nb = select_neighbours(cameras, xyz, point_index, camera_index,
+                           ViewSelection(n_neighbours=2, max_angle_deg=20.0, fallback_max_angle_deg=40.0))
     assert sorted(nb[1]) == [0, 2]
     assert nb[0] == [1]                                   # 50 degrees to camera 2 is too wide
 
@@ -333,15 +336,14 @@ def test_run_mvs_downscales_and_checks_sizes(scene):
 
 
 def test_colmap_fusion_backend(scene, tmp_path):
-    from tasks.mvs import fuse_depth_maps_colmap
     cams = scene["cameras"]
     normals = []
     for k, d in enumerate(scene["depths"]):
         n = np.zeros(d.shape + (3,), np.float32)
         n[d > 0] = cams.R[k] @ np.array([0.0, 0.0, -1.0])    # the planes face -z in the world
         normals.append(n)
-    cloud = fuse_depth_maps_colmap(cams, scene["depths"], normals, scene["images"], scene["xyz"],
-                                   scene["point_index"], scene["camera_index"], MVSParams(), workdir=tmp_path)
+    sparse = (scene["xyz"], scene["point_index"], scene["camera_index"])
+    cloud = fuse_depth_maps_colmap(cams, scene["depths"], normals, scene["images"], sparse, workdir=tmp_path)
     assert len(cloud) > 10_000
     d = _on_planes(scene["planes"], cloud.xyz.astype(np.float64))
     assert np.mean(d < 0.01) > 0.99
@@ -407,3 +409,81 @@ def test_synthetic_scene_small(tmp_path_factory):
     assert above.mean() < 0.005
     assert np.mean(~inside_box(cloud.xyz, scene_info["bbox_min"], scene_info["bbox_max"])) < 0.02
     assert cloud.stats["removed_by_mask"] > 0
+
+
+def test_every_backend_follows_the_loader_contract():
+    """Each registered backend names itself, has frozen settings, and sets them through MVS parameters."""
+    import dataclasses
+    from tasks.mvs import MVS
+    from tasks.mvs.backends import BACKENDS, backend
+    for name in BACKENDS:
+        module = backend(name)
+        assert module.NAME == name
+        settings = module.Settings()
+        assert dataclasses.is_dataclass(settings) and module.Settings.__dataclass_params__.frozen
+        fields = {f.name for f in dataclasses.fields(settings)}
+        for param, field in module.PARAMETERS.items():
+            assert param in MVS.get_param_names() and field in fields, (name, param, field)
+    with pytest.raises(ValueError, match="unknown MVS backend 'nope': choose one of sgbm, patchmatch-cuda"):
+        backend("nope")
+
+
+def test_a_backend_plugged_in_by_name_is_fused_like_any(scene, monkeypatch):
+    """The seam: a backend module registered by name gives depth maps; fusion and stats are shared.
+    This one returns the exact depths, so every fused point lies on the planes."""
+    import sys
+    import types
+    from dataclasses import dataclass
+    from tasks.mvs import backends
+    from tasks.mvs.depth import DepthResult
+
+    @dataclass(frozen=True)
+    class ExactSettings:
+        stride: int = 1
+
+    calls = []
+
+    def depth_maps(cameras, images, masks, labels, sparse, neighbours, settings, progress=None):
+        calls.append((len(cameras), [len(nb) for nb in neighbours], settings))
+        out = []
+        for k, d in enumerate(scene["depths"]):
+            normals = np.zeros(d.shape + (3,), np.float32)
+            normals[d > 0] = (0.0, 0.0, -1.0)
+            out.append(DepthResult(d.copy(), normals, {"pairs": 1, "valid": int((d > 0).sum()), "removed_by_mask": 0,
+                                                      "rejected_by_label": 0, "depth_pixels": int((d > 0).sum()),
+                                                      "seconds": 0.0}))
+            if progress is not None:
+                progress(k + 1, len(cameras), "exact")
+        return out
+
+    module = types.ModuleType("exact_backend")
+    module.NAME, module.Settings, module.PARAMETERS = "exact", ExactSettings, {}
+    module.check, module.depth_maps = (lambda: None), depth_maps
+    monkeypatch.setitem(sys.modules, "exact_backend", module)
+    monkeypatch.setitem(backends.BACKENDS, "exact", "exact_backend")
+    progress = []
+    params = MVSParams(backend="exact", depth=ExactSettings(), max_image_size=0, views=ViewSelection(n_neighbours=2))
+    cloud = run_mvs(scene["cameras"], scene["images"], None, scene["labels"], scene["xyz"], scene["point_index"],
+                    scene["camera_index"], params, progress=lambda *a: progress.append(a))
+    assert calls == [(5, [2] * 5, ExactSettings())]
+    assert len(cloud) > 20_000 and cloud.stats["backend"] == "exact"
+    assert np.mean(_on_planes(scene["planes"], cloud.xyz.astype(np.float64)) < 0.005) > 0.999
+    assert [p[:2] for p in progress] == [(k, 6) for k in range(1, 6)] + [(5, 6), (6, 6)]
+
+
+def test_backend_choice_is_checked_before_any_work_and_only_its_settings_reach_the_id(tmp_path):
+    import pycolmap
+    from tasks.mvs import MVS
+    from tasks.params import ParameterError
+    kwargs = {"dataset": str(tmp_path), "output_root": str(tmp_path / "out"), "segmenter": "gt"}
+    with pytest.raises(ParameterError, match="--mvs-backend 'nope': unknown MVS backend"):
+        MVS(**kwargs, mvs_backend="nope")
+    if not pycolmap.has_cuda:
+        with pytest.raises(ParameterError, match="pycolmap-cuda12.*--mvs-backend sgbm"):
+            MVS(**kwargs, mvs_backend="patchmatch-cuda")
+    base = MVS(**kwargs)
+    assert base.settings().backend == "sgbm"
+    same = MVS(**kwargs, mvs_patchmatch_window_radius=7, mvs_patchmatch_iterations=3)
+    assert same.config_id() == base.config_id(), "another backend's setting changes nothing"
+    assert MVS(**kwargs, mvs_sgbm_block_size=7).config_id() != base.config_id()
+    assert MVS(**kwargs, mvs_sgbm_block_size=7).settings().depth.block_size == 7

@@ -146,6 +146,11 @@ def mvs_section(mvs: dict) -> str:
         out += table(["tau", "", "accuracy", "completeness", "F-score"],
                      [[fmt(s["tau"], 3), fmt(s.get("basis")), fmt(s["accuracy"]), fmt(s["completeness"]),
                        fmt(s["fscore"])] for s in mvs["at_tau"]])
+        if mvs.get("per_class"):
+            out += table(["class (at tau = 1 % of the object)", "truth points", "completeness", "points",
+                          "accuracy"],
+                         [[class_cell(name), fmt(s["truth_points"]), fmt(s["completeness"]), fmt(s["points"]),
+                           fmt(s["accuracy"])] for name, s in mvs["per_class"].items()])
     else:
         out += "<p>No ground-truth surface (gt/points.ply): accuracy and completeness are not scored.</p>"
     return out

@@ -1,0 +1,403 @@
+"""Depth backend "sgbm" (the default, CPU): rectified semi-global matching against each neighbour.
+
+Each (reference, neighbour) pair is rectified with a rectification built here, not
+`cv2.stereoRectify` (which can rotate by 30-50 degrees or flip the focal length when a camera
+also moves forward): one rotation for both cameras whose x axis is the baseline from the
+reference to the neighbour and whose z axis is the reference's own optical axis made
+perpendicular to it. Disparities are then always positive (a neighbour on the left gives an
+upside-down canvas instead of negative disparities), and the canvas is padded on the left by the
+number of disparities, where SGBM leaves columns invalid. The disparity window comes from the
+sparse points the reference sees (pair-specific percentiles, widened); a pair that needs more
+than `max_disparities` is rectified at a smaller focal length. `cv2.StereoSGBM` disparities are
+refined to sub-pixel by Gauss-Newton steps (SGBM's own sub-pixel values lock onto integers),
+sampled back at every original reference pixel (through the distortion model) and turned into
+depth in the reference camera: rectified depth f*B/D divided by the z component of the
+rectified ray R1*K^-1*(u, v, 1). Pair depths are kept where enough pairs agree.
+
+Masks (True = excluded) and labels act after matching: disparity is computed on the whole
+image, then a depth estimate is dropped when its reference pixel or its matched neighbour pixel
+is masked (counted as removed by mask), or, with `label_check`, when the class at the reference
+pixel and the class at the matched neighbour pixel are both labelled and differ (counted as
+rejected by label).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from data.cameras import CameraSet, image_rays, pixel_rays
+from data.classes import UNLABELED
+from tasks.mvs.depth import DepthResult, normals_from_depth
+from tasks.mvs.views import angle_deg, depth_range, rectifying_rotation, view_points
+
+NAME = "sgbm"
+
+
+@dataclass(frozen=True)
+class SGBMSettings:
+    """Settings of the "sgbm" backend (the defaults' figures are in `tasks.mvs.core.MVSParams`).
+
+    label_check, measured on training seed 7 with the former defaults: with the shipped model it
+    keeps the dense labels right (accuracy 0.915 against 0.892 without) for 1 % of completeness;
+    with ground-truth labels it changes nothing; with label maps 30 % wrong it costs 28 % of the
+    completeness: turn it off for noisy labels (`--mvs-label-check false`).
+    """
+    # SGBM
+    block_size: int = 5
+    p1_factor: int = 8                   # P1 = p1_factor * block_size**2 (per channel)
+    p2_factor: int = 32
+    uniqueness_ratio: int = 10
+    disp12_max_diff: int = 1             # left-right check, px
+    speckle_window: int = 100
+    speckle_range: int = 2
+    sgbm_mode: int = cv2.StereoSGBM_MODE_SGBM_3WAY
+    subpixel_iterations: int = 3         # Gauss-Newton refinement of SGBM's disparities (0: off)
+    subpixel_window: int = 7
+    # disparity range policy: from the sparse depth range (percentiles, widened by depth_margin),
+    # rounded up to a multiple of 16, at most max_disparities
+    depth_percentiles: tuple[float, float] = (1.0, 99.0)
+    min_sparse_angle_deg: float = 1.0    # sparse points triangulated at a smaller angle are ignored
+    depth_margin: float = 0.25
+    max_disparities: int = 256
+    min_pair_scale: float = 0.5          # a pair needing more disparities is rectified smaller, down to this
+    vertical_stretch: float = 2.0        # rectified rows per original row (>1 helps grazing ground)
+    # depth map filtering
+    pair_depth_tol: float = 0.01         # relative depth agreement between neighbour pairs
+    min_consistent_pairs: int = 2        # pairs that must agree (capped at the pairs available)
+    min_tri_angle_deg: float = 1.0       # per-pixel triangulation angle floor
+    label_check: bool = True             # drop depths whose labels differ between the two views
+    clip_depth_range: bool = True        # drop depths outside the view's sparse depth range
+    neighbour_mask_check: bool = True    # also drop depths whose match lands in the neighbour's mask
+    normal_window: int = 5
+
+
+Settings = SGBMSettings
+# MVS's Luigi parameters for this backend -> its settings
+PARAMETERS = {"mvs_sgbm_block_size": "block_size", "mvs_consistent_pairs": "min_consistent_pairs"}
+
+
+def check() -> None:
+    """OpenCV's SGBM runs anywhere."""
+
+
+def _border_uv(width: int, height: int, n: int = 16) -> np.ndarray:
+    s = np.linspace(0, 1, n)
+    top = np.stack([s * width, np.zeros(n)], 1)
+    bottom = np.stack([s * width, np.full(n, height)], 1)
+    left = np.stack([np.zeros(n), s * height], 1)
+    right = np.stack([np.full(n, width), s * height], 1)
+    return np.concatenate([top, bottom, left, right])
+
+
+def _sgbm(params: SGBMSettings, num_disparities: int, channels: int) -> cv2.StereoSGBM:
+    b = params.block_size
+    return cv2.StereoSGBM_create(
+        minDisparity=0, numDisparities=num_disparities, blockSize=b,
+        P1=params.p1_factor * channels * b * b, P2=params.p2_factor * channels * b * b,
+        disp12MaxDiff=params.disp12_max_diff, uniquenessRatio=params.uniqueness_ratio,
+        speckleWindowSize=params.speckle_window, speckleRange=params.speckle_range,
+        mode=params.sgbm_mode)
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+
+
+def _pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
+                drange: tuple[float, float] | None, points: np.ndarray | None,
+                params: SGBMSettings) -> tuple[np.ndarray | None, dict]:
+    """Depth in camera i (HxW float32, NaN = none) from the rectified pair (i, j); None if skipped."""
+    H, W = rays_i.shape[:2]
+    R_rect, tilt_i, tilt_j = rectifying_rotation(cameras, i, j)
+    R1 = R_rect @ cameras.R[i].T                       # camera i -> rectified
+    R2 = R_rect @ cameras.R[j].T
+    B = float(np.linalg.norm(cameras.centers[j] - cameras.centers[i]))
+    f = float(0.5 * (cameras.K[i][0, 0] + cameras.K[i][1, 1]))
+    info = {"neighbour": j, "tilt_deg": (tilt_i, tilt_j)}
+
+    # Disparity range D = f B / z_rect: from the sparse points the reference sees (percentiles,
+    # widened by depth_margin), else from the depth range at sample rays over the image.
+    gu, gv = np.meshgrid(np.linspace(0, W, 7), np.linspace(0, H, 7))
+    q = pixel_rays(cameras, i, np.stack([gu.ravel(), gv.ravel()], 1)) @ R1.T
+    if np.any(q[:, 2] <= 1e-6):
+        info["skipped"] = "reference image reaches behind the rectified camera"
+        return None, info
+    if points is not None and len(points) >= 10:
+        z_rect = (points - cameras.centers[i]) @ R_rect[2]
+        D = f * B / z_rect[z_rect > 0]
+        lo, hi = np.percentile(D, params.depth_percentiles)
+        D_lo, D_hi = float(lo / (1.0 + params.depth_margin)), float(hi * (1.0 + params.depth_margin))
+    else:
+        dmin, dmax = drange
+        D_lo = float(np.min(f * B / (dmax * q[:, 2])))
+        D_hi = float(np.max(f * B / (dmin * q[:, 2])))
+    info["disparity_range"] = (D_lo, D_hi)
+    # Too wide a range: rectify at a smaller focal length (down to min_pair_scale), then clamp
+    # the window around the middle of the range.
+    scale = 1.0
+    if D_hi - D_lo + 2.0 > params.max_disparities:
+        scale = max(params.min_pair_scale, (params.max_disparities - 2.0) / (D_hi - D_lo + 2.0))
+        f, D_lo, D_hi = f * scale, D_lo * scale, D_hi * scale
+        if D_hi - D_lo + 2.0 > params.max_disparities:
+            info["disparities_clamped"] = D_hi - D_lo
+            excess = D_hi - D_lo + 2.0 - params.max_disparities
+            D_lo, D_hi = D_lo + excess / 2, D_hi - excess / 2
+    info["scale"] = scale
+    num = max(16, int(math.ceil((D_hi - D_lo + 2.0) / 16.0) * 16))
+    offset = 1.0 - D_lo                                 # SGBM disparity d = D + offset, d >= 1
+    pad = num + params.block_size                       # SGBM leaves the first num columns invalid
+
+    # Rectified canvas of the reference image.
+    border = pixel_rays(cameras, i, _border_uv(W, H)) @ R1.T
+    if np.any(border[:, 2] <= 1e-6):
+        info["skipped"] = "reference border behind the rectified camera"
+        return None, info
+    fy = f * params.vertical_stretch                    # rows may be stretched: slanted ground
+    bx, by = f * border[:, 0] / border[:, 2], fy * border[:, 1] / border[:, 2]
+    # keep the canvas bounded (at most twice the image size along either axis)
+    xmin, xmax = max(bx.min(), -2.0 * W * scale), min(bx.max(), 2.0 * W * scale)
+    ymin = max(by.min(), -2.0 * H * scale * params.vertical_stretch)
+    ymax = min(by.max(), 2.0 * H * scale * params.vertical_stretch)
+
+    cx1 = -xmin + pad
+    cy = -ymin
+    cx2 = cx1 - offset
+    width = int(math.ceil(xmax - xmin)) + pad
+    height = int(math.ceil(ymax - ymin))
+    K1 = np.array([[f, 0, cx1 - 0.5], [0, fy, cy - 0.5], [0, 0, 1]])     # OpenCV pixel centres
+    K2 = np.array([[f, 0, cx2 - 0.5], [0, fy, cy - 0.5], [0, 0, 1]])
+    m1x, m1y = cv2.initUndistortRectifyMap(cameras.K_opencv(i), cameras.dist[i], R1, K1, (width, height),
+                                           cv2.CV_32FC1)
+    m2x, m2y = cv2.initUndistortRectifyMap(cameras.K_opencv(j), cameras.dist[j], R2, K2, (width, height),
+                                           cv2.CV_32FC1)
+    g1, g2 = _gray(images[i]), _gray(images[j])
+    if scale < 0.8:                                     # anti-alias before resampling smaller
+        sigma = 0.5 * math.sqrt(1.0 / scale ** 2 - 1.0)
+        g1 = cv2.GaussianBlur(g1, (0, 0), sigma)
+        g2 = cv2.GaussianBlur(g2, (0, 0), sigma)
+    left = cv2.remap(g1, m1x, m1y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    right = cv2.remap(g2, m2x, m2y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    t0 = time.perf_counter()
+    raw = _sgbm(params, num, 1).compute(left, right)
+    info["sgbm_s"] = time.perf_counter() - t0
+    info["num_disparities"] = num
+    info["canvas"] = (width, height)
+    disp = raw.astype(np.float32) / 16.0
+    disp[raw <= 0] = np.nan
+    if params.subpixel_iterations > 0:
+        t0 = time.perf_counter()
+        disp = refine_disparity(left, right, disp, params.subpixel_window, params.subpixel_iterations)
+        info["refine_s"] = time.perf_counter() - t0
+
+    # Sample at every original reference pixel.
+    q = rays_i @ R1.T                                    # (H, W, 3)
+    qz = q[..., 2]
+    ur = (f * q[..., 0] / qz + cx1 - 0.5).astype(np.float32)
+    vr = (fy * q[..., 1] / qz + cy - 0.5).astype(np.float32)
+    d_lin = cv2.remap(disp, ur, vr, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    d_near = cv2.remap(disp, ur, vr, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    d = np.where(np.abs(d_lin - d_near) <= 1.0, d_lin, d_near)   # NaN where the linear sample touched none
+    D = d - offset
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = (f * B / D) / qz
+    depth[~(D > 0) | ~(qz > 0)] = np.nan
+    # triangulation angle floor: angle at the point between the two centres
+    if params.min_tri_angle_deg > 0:
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(depth)
+            Xc = rays_i * depth[..., None]                     # in camera i
+            to_i = -Xc
+            Cj_in_i = cameras.R[i] @ (cameras.centers[j] - cameras.centers[i])
+            to_j = Cj_in_i[None, None, :] - Xc
+            ang = np.full((H, W), np.nan)
+            ang[ok] = angle_deg(to_i[ok], to_j[ok])
+            depth[ok & (ang < params.min_tri_angle_deg)] = np.nan
+    return depth.astype(np.float32), info
+
+
+def refine_disparity(left: np.ndarray, right: np.ndarray, disp: np.ndarray, window: int = 7,
+                     iterations: int = 3, highpass: int = 7) -> np.ndarray:
+    """Sub-pixel disparity by Gauss-Newton steps on the windowed squared difference.
+
+    SGBM's parabola fit locks disparities towards integers (a quarter-pixel shift is reported as
+    0.06 px, three quarters as 1.0), a bias of up to 1 % of depth at 30 px of disparity. Here,
+    with both rectified images high-passed (minus their local mean), each step moves d to
+    minimise sum_window (L(x) - R(x - d))^2. Pixels that move more than a pixel from SGBM's value
+    are dropped (NaN), as are those without gradient.
+    """
+    L = left.astype(np.float32)
+    R = right.astype(np.float32)
+    L -= cv2.blur(L, (highpass, highpass))
+    R -= cv2.blur(R, (highpass, highpass))
+    gR = np.zeros_like(R)
+    gR[:, 1:-1] = 0.5 * (R[:, 2:] - R[:, :-2])
+    H, W = L.shape
+    xs = np.broadcast_to(np.arange(W, dtype=np.float32)[None, :], (H, W))
+    ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
+    valid = np.isfinite(disp)
+    d0 = np.where(valid, disp, 0).astype(np.float32)
+    d = d0.copy()
+    k = (window, window)
+    den = None
+    for _ in range(iterations):
+        mx = xs - d
+        Rw = cv2.remap(R, mx, ys, cv2.INTER_LINEAR)
+        gw = cv2.remap(gR, mx, ys, cv2.INTER_LINEAR)
+        num = cv2.boxFilter((L - Rw) * gw, -1, k, normalize=False)
+        den = cv2.boxFilter(gw * gw, -1, k, normalize=False)
+        d -= np.clip(num / np.maximum(den, 1e-6), -0.5, 0.5)   # d(residual)/dd = +R'(x - d)
+    ok = valid & (np.abs(d - d0) <= 1.0) & (den > 1e-3)
+    return np.where(ok, d, np.nan).astype(np.float32)
+
+
+def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images, masks, labels,
+                      params: SGBMSettings = SGBMSettings(), depth_range_i: tuple[float, float] | None = None,
+                      sparse=None) -> DepthResult:
+    """Depth and normal maps of camera i from rectified SGBM against each neighbour.
+
+    Each pair's disparity range comes from the sparse points camera i sees (`sparse = (xyz,
+    point_index, camera_index)`, see `view_points`): percentiles of their rectified disparities,
+    widened by depth_margin. Without sparse points, `depth_range_i` = (dmin, dmax) is applied at
+    sample rays over the whole image (wider). Each pair's disparity is computed on the whole image
+    and converted to depth in camera i; then, per pair, estimates are dropped in this order:
+    the reference pixel is masked (removed by mask); the matched point falls outside the
+    neighbour's image; the matched neighbour pixel is masked (neighbour_mask_check; removed by
+    mask); the class at the reference pixel and the class at the matched neighbour pixel are both
+    labelled and differ (label_check); the depth lies outside the view's sparse depth range
+    (clip_depth_range). Of the remaining per-pair depths, a pixel keeps the mean of those within
+    pair_depth_tol of their median when at least min(min_consistent_pairs, pairs computed) agree.
+
+    stats: pairs; valid (per-pair depth estimates at reference pixels, before any of the drops
+    above, i.e. disparity computed on the whole image); removed_by_mask =
+    removed_by_mask_reference + removed_by_mask_neighbour; removed_by_mask_pct = 100 *
+    removed_by_mask / valid; rejected_outside; rejected_by_label; rejected_by_range;
+    rejected_by_agreement (pixels with estimates whose pairs do not agree); depth_pixels (kept);
+    masked_pixels; depth_range; seconds; pair_info (per pair: tilt, disparity window, scale,
+    SGBM seconds).
+    """
+    t0 = time.perf_counter()
+    H, W = images[i].shape[:2]
+    mask_i = masks[i] if masks is not None else None
+    label_i = labels[i] if labels is not None else None
+    points = None
+    if sparse is not None:
+        points = view_points(cameras, i, *sparse, min_angle_deg=params.min_sparse_angle_deg)
+        if depth_range_i is None and len(points):
+            _, z = cameras.project(i, points)
+            lo, hi = np.percentile(z, params.depth_percentiles)
+            depth_range_i = (float(lo / (1 + params.depth_margin)), float(hi * (1 + params.depth_margin)))
+    if depth_range_i is None and (points is None or len(points) < 10):
+        raise ValueError(f"compute_depth_map: camera {cameras.names[i]} needs depth_range_i or sparse="
+                         "(xyz, point_index, camera_index) with points it sees")
+    rays = image_rays(cameras, i, H, W)
+    stats = {"pairs": 0, "valid": 0, "removed_by_mask": 0, "removed_by_mask_reference": 0,
+             "removed_by_mask_neighbour": 0, "rejected_outside": 0, "rejected_by_label": 0,
+             "rejected_by_range": 0,
+             "rejected_by_agreement": 0,
+             "depth_pixels": 0, "masked_pixels": int(mask_i.sum()) if mask_i is not None else 0,
+             "depth_range": None if depth_range_i is None else tuple(depth_range_i), "pair_info": []}
+    estimates = []
+    for j in neighbours:
+        depth, info = _pair_depth(i, j, cameras, images, rays, depth_range_i, points, params)
+        stats["pair_info"].append(info)
+        if depth is None:
+            continue
+        stats["pairs"] += 1
+        ok = np.isfinite(depth)
+        stats["valid"] += int(ok.sum())
+        # matched pixel in the neighbour: project the 3D point
+        idx = np.flatnonzero(ok)
+        Xc = rays.reshape(-1, 3)[idx] * depth.reshape(-1)[idx, None]
+        Xw = (Xc - cameras.t[i]) @ cameras.R[i]               # R^T (Xc - t)
+        uv, z = cameras.project(j, Xw)
+        cj = np.floor(uv[:, 0]).astype(np.int64)
+        rj = np.floor(uv[:, 1]).astype(np.int64)
+        Hj, Wj = images[j].shape[:2]
+        inside = (z > 0) & (cj >= 0) & (cj < Wj) & (rj >= 0) & (rj < Hj)
+        cj, rj = np.clip(cj, 0, Wj - 1), np.clip(rj, 0, Hj - 1)
+        drop = np.zeros(len(idx), dtype=bool)
+        if mask_i is not None:
+            drop = mask_i.reshape(-1)[idx].copy()
+            stats["removed_by_mask_reference"] += int(drop.sum())
+        outside = ~inside & ~drop                            # matched outside the neighbour's image
+        stats["rejected_outside"] += int(outside.sum())
+        drop |= outside
+        if params.neighbour_mask_check and masks is not None and masks[j] is not None:
+            m_nb = masks[j][rj, cj] & ~drop
+            stats["removed_by_mask_neighbour"] += int(m_nb.sum())
+            drop |= m_nb
+        stats["removed_by_mask"] = stats["removed_by_mask_reference"] + stats["removed_by_mask_neighbour"]
+        if params.label_check and label_i is not None and labels[j] is not None:
+            li = label_i.reshape(-1)[idx]
+            lj = labels[j][rj, cj]
+            bad = (li != UNLABELED) & (lj != UNLABELED) & (li != lj) & ~drop
+            stats["rejected_by_label"] += int(bad.sum())
+            drop |= bad
+        if params.clip_depth_range and depth_range_i is not None:
+            dz = depth.reshape(-1)[idx]
+            out_of_range = ((dz < depth_range_i[0]) | (dz > depth_range_i[1])) & ~drop
+            stats["rejected_by_range"] += int(out_of_range.sum())
+            drop |= out_of_range
+        flat = depth.reshape(-1)
+        flat[idx[drop]] = np.nan
+        estimates.append(depth)
+
+    out = np.zeros((H, W), dtype=np.float32)
+    if estimates:
+        stack = np.stack(estimates)                          # (P, H, W) NaN = none
+        n_est = np.sum(np.isfinite(stack), axis=0)
+        any_est = n_est > 0
+        sub = stack[:, any_est]
+        with np.errstate(invalid="ignore"):
+            if len(estimates) == 1:
+                med = sub[0]
+            elif len(estimates) == 2:
+                med = np.nanmean(sub, axis=0)
+            else:
+                med = np.nanmedian(sub, axis=0)
+            agree = np.abs(sub - med[None]) <= params.pair_depth_tol * med[None]
+        n_agree = agree.sum(axis=0)
+        need = max(1, min(params.min_consistent_pairs, len(estimates)))
+        keep = n_agree >= need
+        mean = np.where(agree, sub, 0).sum(axis=0) / np.maximum(n_agree, 1)
+        vals = np.where(keep, mean, 0).astype(np.float32)
+        out[any_est] = vals
+        stats["rejected_by_agreement"] = int((~keep).sum())
+    if mask_i is not None:
+        out[mask_i] = 0                                      # nothing survives in masked pixels
+    stats["depth_pixels"] = int((out > 0).sum())
+    stats["removed_by_mask_pct"] = 100.0 * stats["removed_by_mask"] / max(stats["valid"], 1)
+    normals = normals_from_depth(out, rays, params.normal_window)
+    stats["seconds"] = time.perf_counter() - t0
+    return DepthResult(out, normals, stats)
+
+
+def depth_maps(cameras: CameraSet, images, masks, labels, sparse, neighbours: list[list[int]],
+               settings: SGBMSettings, progress=None) -> list[DepthResult]:
+    """The backend's entry: a depth map per camera against its neighbours (`compute_depth_map`);
+    an empty one where a camera has no neighbour or sees no well-triangulated sparse point.
+    `progress(done, total, message)` after each view."""
+    results = []
+    for i in range(len(cameras)):
+        H, W = images[i].shape[:2]
+        try:
+            drange = depth_range(cameras, i, *sparse, settings.depth_percentiles, settings.depth_margin,
+                                 settings.min_sparse_angle_deg)
+        except ValueError:
+            drange = None
+        if drange is None or not neighbours[i]:
+            res = DepthResult(np.zeros((H, W), np.float32), np.zeros((H, W, 3), np.float32),
+                              {"pairs": 0, "valid": 0, "removed_by_mask": 0, "rejected_by_label": 0,
+                               "depth_pixels": 0, "seconds": 0.0})
+        else:
+            res = compute_depth_map(i, neighbours[i], cameras, images, masks, labels, settings,
+                                    depth_range_i=drange, sparse=sparse)
+        results.append(res)
+        if progress is not None:
+            progress(i + 1, len(cameras), f"depth map {cameras.names[i]}: {res.stats['depth_pixels']} px")
+    return results
