@@ -189,8 +189,13 @@ def test_depth_map_lies_on_the_planes(scene):
     err, ok = _rel_depth_error(res.depth, scene["depths"][2])
     assert ok.mean() > 0.6, ok.mean()                      # most of the image gets a depth
     assert np.median(err) < 0.002
-    assert np.mean(err < 0.01) > 0.98
     assert res.stats["pairs"] == 2
+    # depths both pairs agree on are right; those one pair alone gave are marked for fusion
+    both = (res.partner[ok] == -1)
+    assert both.mean() > 0.8 and np.mean(err[both] < 0.01) > 0.99
+    assert np.mean(err[~both] < 0.01) > 0.8              # (the image's edges, that one neighbour sees)
+    assert set(np.unique(res.partner[ok])) <= {-1, *nb[2]} and res.stats["lone_pair_pixels"] == (~both).sum()
+    assert np.all(res.partner[res.depth == 0] == -1)
     # normals of the fronto-parallel planes face the camera
     n = res.normals[res.depth > 0]
     assert np.median(n[:, 2]) < -0.95
@@ -267,10 +272,12 @@ def test_label_mismatch_rejects_depths(scene):
     assert on.stats["rejected_by_label"] > 0.5 * panel_ref.sum()
     assert off.stats["rejected_by_label"] == 0
     assert (off.depth[panel_ref] > 0).mean() > 0.5
-    # with both pairs required, the panel loses its depths; the wall keeps them
-    assert (on.depth[panel_ref] > 0).mean() < 0.05
+    # the panel keeps only the other pair's depths, marked as that pair's alone (fusion asks one
+    # view more of them); the wall keeps depths both pairs agree on
+    kept = panel_ref & (on.depth > 0)
+    assert np.all(on.partner[kept] == 4) and (off.partner[panel_ref & (off.depth > 0)] == -1).mean() > 0.5
     wall_ref = scene["labels"][2] == CLASS_ID["building"]
-    assert (on.depth[wall_ref] > 0).mean() > 0.5
+    assert (on.depth[wall_ref] > 0).mean() > 0.5 and (on.partner[wall_ref & (on.depth > 0)] == -1).mean() > 0.5
     # unlabeled pixels are never rejected
     unl = [np.zeros_like(lab) for lab in labels]
     res = compute_depth_map(*args, unl, SGBMSettings(), sparse=sparse)
@@ -289,6 +296,25 @@ def test_fusion_requires_agreeing_views(scene):
     # exact depths: every point lies on a plane and duplicates are merged (fewer points than pixels)
     assert len(cloud) < 0.6 * sum((dd > 0).sum() for dd in scene["depths"])
     assert cloud.stats["rejected_by_views"] >= 900
+
+
+def test_fusion_does_not_count_a_lone_pair_twice(scene):
+    """Depths that one stereo pair alone gave, in both of its views, are one measurement: they do
+    not confirm each other, and a lone depth needs one more view than min_views."""
+    cams = scene["cameras"]
+    empty = np.zeros_like(scene["depths"][0])
+    normals = [np.zeros(d.shape + (3,), np.float32) for d in scene["depths"]]
+    depths = [empty, scene["depths"][1], scene["depths"][2], empty, empty]
+    lone = [None, np.full(empty.shape, 2, np.int16), np.full(empty.shape, 1, np.int16), None, None]
+    fuse = lambda depths, partners: fuse_depth_maps(cams, depths, normals, scene["images"], None,  # noqa: E731
+                                                    FusionSettings(min_views=2), partners=partners)
+    assert len(fuse(depths, None)) > 10_000                  # unmarked, the two views confirm each other
+    assert len(fuse(depths, lone)) == 0
+    # a third view that both pairs agreed on confirms them
+    depths[3] = scene["depths"][3]
+    lone[3] = np.full(empty.shape, -1, np.int16)
+    cloud = fuse(depths, lone)
+    assert len(cloud) > 10_000 and np.all(_on_planes(scene["planes"], cloud.xyz.astype(np.float64)) < 1e-3)
 
 
 def test_sparse_camera_sets_fall_back_to_wider_pairs():

@@ -131,7 +131,7 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
     else:
         overlaps = overlapping_views(n, point_index, camera_index, params.fusion.max_views)
         cloud = fuse_depth_maps(cams, depths, normals, imgs, labs if params.fusion.label_check else None,
-                                params.fusion, candidates=overlaps)
+                                params.fusion, candidates=overlaps, partners=[r.partner for r in results])
     valid = sum(s["valid"] for s in per_view)
     removed = sum(s["removed_by_mask"] for s in per_view)
     cloud.stats = {

@@ -16,6 +16,8 @@ class DepthResult:
     depth: np.ndarray                    # float32 HxW, camera z, 0 = none
     normals: np.ndarray                  # float32 HxWx3, camera frame, facing the camera
     stats: dict = field(default_factory=dict)
+    # int16 HxW: for a depth that one stereo pair alone gave, that pair's other camera; -1 otherwise
+    partner: np.ndarray | None = None
 
 
 def normals_from_depth(depth: np.ndarray, rays: np.ndarray, window: int = 5) -> np.ndarray:

@@ -47,18 +47,22 @@ class DenseCloud:
 
 
 def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
-                    params: FusionSettings = FusionSettings(), candidates: list[list[int]] | None = None) -> DenseCloud:
+                    params: FusionSettings = FusionSettings(), candidates: list[list[int]] | None = None,
+                    partners=None) -> DenseCloud:
     """Merge depth maps into one cloud by multi-view consistency.
 
     Views are visited in order; each not-yet-consumed depth pixel of a view (every
     fusion_stride-th pixel) is back-projected and reprojected into every other view. A view
     supports it when the depth it holds at the reprojected pixel is within depth_tol
-    (relative) of the reprojected depth (and, with fusion_label_check, its label there agrees
-    when both are labelled; with fusion_normal_deg > 0, its normal agrees). A point is kept when
+    (relative) of the reprojected depth (and, with label_check, its label there agrees when
+    both are labelled; with normal_deg > 0, its normal agrees). A point is kept when
     1 + supporting views >= min_views; its position, colour and normal are the means over the
     source and supporting observations, and the supporting pixels are consumed so that they do
     not start points of their own. `candidates[i]` limits the views checked for view i (all
-    others when None; `overlapping_views` gives those that share sparse points).
+    others when None; `overlapping_views` gives those that share sparse points). `partners[i]`
+    (the backends' `DepthResult.partner`, None: none) marks depths that one stereo pair alone
+    gave: such a point needs one supporting view more, and the lone depth of its own partner from
+    the same pair does not support it (the two are one measurement, wrong together).
 
     stats: source_pixels, kept, rejected_by_views, rejected_by_label (supports refused by
     label), points, seconds.
@@ -113,6 +117,10 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
             if cos_tol is not None and normals is not None:
                 nk = world_n[k].reshape(-1, 3)[pix]
                 ok &= np.sum(nk * nrm[sel], axis=1) >= cos_tol
+            if partners is not None and partners[i] is not None and partners[k] is not None:
+                # the two lone depths of one stereo pair, each from the other, are one measurement
+                same_pair = (partners[i].reshape(-1)[idx][sel] == k) & (partners[k].reshape(-1)[pix] == i)
+                ok &= ~same_pair
             if params.label_check and li is not None and labels[k] is not None:
                 lk = labels[k].reshape(-1)[pix]
                 bad = ok & (li[sel] != UNLABELED) & (lk != UNLABELED) & (li[sel] != lk)
@@ -127,7 +135,10 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
                 nrm[sel] += world_n[k].reshape(-1, 3)[pix]
             count[sel] += 1
             consumed.append((k, sel, pix))
-        keep = count >= params.min_views
+        need = params.min_views
+        if partners is not None and partners[i] is not None:  # a lone pair's depth needs one view more
+            need = params.min_views + (partners[i].reshape(-1)[idx] >= 0)
+        keep = count >= need
         stats["rejected_by_views"] += int((~keep).sum())
         used[i].reshape(-1)[idx] = True
         for k, sel, pix in consumed:

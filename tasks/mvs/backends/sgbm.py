@@ -270,13 +270,18 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
     mask); the class at the reference pixel and the class at the matched neighbour pixel are both
     labelled and differ (label_check); the depth lies outside the view's sparse depth range
     (clip_depth_range). Of the remaining per-pair depths, a pixel keeps the mean of those within
-    pair_depth_tol of their median when at least min(min_consistent_pairs, pairs computed) agree.
+    pair_depth_tol of their median when at least min(min_consistent_pairs, pairs with an estimate
+    there) agree. A depth that one pair alone gave (surfaces that only one neighbour matches:
+    ground seen past a corner, walls at an angle) is kept with that neighbour in `partner`, so
+    that fusion asks one more view to confirm it and does not count the neighbour's own lone
+    depth from the same pair (`tasks.mvs.fusion.fuse_depth_maps`).
 
     stats: pairs; valid (per-pair depth estimates at reference pixels, before any of the drops
     above, i.e. disparity computed on the whole image); removed_by_mask =
     removed_by_mask_reference + removed_by_mask_neighbour; removed_by_mask_pct = 100 *
     removed_by_mask / valid; rejected_outside; rejected_by_label; rejected_by_range;
-    rejected_by_agreement (pixels with estimates whose pairs do not agree); depth_pixels (kept);
+    rejected_by_agreement (pixels with estimates whose pairs do not agree); lone_pair_pixels (kept
+    from one pair); depth_pixels (kept);
     masked_pixels; depth_range; seconds; pair_info (per pair: tilt, disparity window, scale,
     SGBM seconds).
     """
@@ -301,7 +306,7 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
              "rejected_by_agreement": 0,
              "depth_pixels": 0, "masked_pixels": int(mask_i.sum()) if mask_i is not None else 0,
              "depth_range": None if depth_range_i is None else tuple(depth_range_i), "pair_info": []}
-    estimates = []
+    estimates, paired = [], []
     for j in neighbours:
         depth, info = _pair_depth(i, j, cameras, images, rays, depth_range_i, points, params)
         stats["pair_info"].append(info)
@@ -346,8 +351,10 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
         flat = depth.reshape(-1)
         flat[idx[drop]] = np.nan
         estimates.append(depth)
+        paired.append(j)
 
     out = np.zeros((H, W), dtype=np.float32)
+    partner = None
     if estimates:
         stack = np.stack(estimates)                          # (P, H, W) NaN = none
         n_est = np.sum(np.isfinite(stack), axis=0)
@@ -362,19 +369,27 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
                 med = np.nanmedian(sub, axis=0)
             agree = np.abs(sub - med[None]) <= params.pair_depth_tol * med[None]
         n_agree = agree.sum(axis=0)
-        need = max(1, min(params.min_consistent_pairs, len(estimates)))
+        # pairs that must agree, capped at the pairs holding an estimate at this pixel: a surface
+        # that one neighbour alone matches keeps that pair's depth, marked as lone for fusion
+        need = np.minimum(max(1, params.min_consistent_pairs), n_est[any_est])
         keep = n_agree >= need
         mean = np.where(agree, sub, 0).sum(axis=0) / np.maximum(n_agree, 1)
         vals = np.where(keep, mean, 0).astype(np.float32)
         out[any_est] = vals
+        lone_pair = keep & (n_agree == 1)
+        partner = np.full((H, W), -1, np.int16)
+        partner_vals = np.full(len(vals), -1, np.int16)
+        partner_vals[lone_pair] = np.asarray(paired, np.int16)[np.argmax(agree[:, lone_pair], axis=0)]
+        partner[any_est] = partner_vals
         stats["rejected_by_agreement"] = int((~keep).sum())
+        stats["lone_pair_pixels"] = int(lone_pair.sum())
     if mask_i is not None:
         out[mask_i] = 0                                      # nothing survives in masked pixels
     stats["depth_pixels"] = int((out > 0).sum())
     stats["removed_by_mask_pct"] = 100.0 * stats["removed_by_mask"] / max(stats["valid"], 1)
     normals = normals_from_depth(out, rays, params.normal_window)
     stats["seconds"] = time.perf_counter() - t0
-    return DepthResult(out, normals, stats)
+    return DepthResult(out, normals, stats, partner)
 
 
 def depth_maps(cameras: CameraSet, images, masks, labels, sparse, neighbours: list[list[int]],
