@@ -32,20 +32,31 @@ class MVSParams:
     """Everything dense matching computes with: resolution, view selection, the backend and its
     settings (`depth`, that backend's Settings), fusion.
 
-    Defaults chosen on training seed 7 of the synthetic scene (12 views, 960x720, `--segmenter
-    gt`, sky masked, SfM cameras), F-score at tau = 1 % of the object's size: 4 neighbours, 2 of
-    them agreeing, rows stretched 2x, SGBM 3-way: F 0.904 (accuracy 0.9998, completeness 0.824,
-    ground 0.713, 0.01 % of the points farther than 10 tau), 43 s; the former 2 neighbours, both
-    agreeing, full SGBM: F 0.771 (completeness 0.628, ground 0.293), 22 s. Alone, 4 neighbours gave
-    F 0.861, the stretch 0.828, 1 agreeing pair of 2 with 3 views in fusion 0.851; full SGBM
-    instead of 3-way 0.899 in twice the time. What is still missed is ground 20-30 m away that
-    only 2-3 views see past the building.
+    Defaults chosen on training seeds 7 and 3 of the synthetic scene (12 views, 960x720,
+    `--segmenter gt`, sky masked, SfM cameras; F-score at tau = 1 % of the object's size, "off"
+    = farther than 10 tau from the truth, not counting real ground beyond the scene's box):
+    - former (2 neighbours, both agreeing, full SGBM): seed 7 F 0.771, completeness 0.628
+      (ground 0.293), 22 s; seed 3 F 0.859, completeness 0.754, 0.006 % off;
+    - 4 neighbours, 2 agreeing, rows stretched 2x, SGBM 3-way: seed 7 F 0.904, completeness
+      0.824, 43 s (alone, 4 neighbours gave F 0.861, the stretch 0.828; full SGBM 0.899 in
+      twice the time);
+    - and a depth that one neighbour alone matches kept for fusion to confirm with one view
+      more (`sgbm.compute_depth_map`, `fusion.fuse_depth_maps`): seed 7 F 0.923, completeness
+      0.857, 0.02 % off; seed 3 F 0.917, 0.848, 0.09 % off (accepting such depths without the
+      extra view: seed 3 0.929 complete but 1.6 % off, below the ground);
+    - and uniqueness ratio 5, fusion depth tolerance 1.5 % (the defaults): seed 7 F 0.925,
+      completeness 0.862, 0.03 % off; seed 3 F 0.928, 0.867, 0.18 % off.
+    Tried and not kept: 6 neighbours and stretch 3 (within 0.005, slower), block 7 (0.02
+    less complete on seed 3); filling holes from the plane of the same-label depths around them (no gain: what is
+    missed is ground 20-30 m away that only 2-3 views see past the building, not small holes).
     """
     max_image_size: int = 1024           # stereo runs on images downscaled to this longest side (0: as given)
     views: ViewSelection = field(default_factory=ViewSelection)
     backend: str = DEFAULT_BACKEND
     depth: object = field(default_factory=SGBMSettings)
     fusion: FusionSettings = field(default_factory=FusionSettings)
+
+
 def _downscale(cameras: CameraSet, images, masks, labels, max_size: int):
     """Cameras and per-view arrays downscaled so that the longest side is at most max_size."""
     if max_size <= 0:

@@ -4,8 +4,8 @@
 views and kept when at least `min_views` views (itself included) hold a consistent depth; the
 consistent observations are averaged into one point and consumed, so a surface seen by many views
 is not repeated once per view. `fuse_depth_maps_colmap` (method "colmap") runs
-`pycolmap.stereo_fusion` on the same maps instead (measured: less complete, F 0.81 against 0.84
-on the built-in scene).
+`pycolmap.stereo_fusion` on the same maps instead (measured with the former SGBM defaults on the
+built-in scene: less complete, F 0.81 against 0.84).
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ FUSION_METHODS = ("own", "colmap")
 @dataclass(frozen=True)
 class FusionSettings:
     method: str = "own"                  # one of FUSION_METHODS
-    depth_tol: float = 0.01              # relative depth consistency when reprojecting
+    depth_tol: float = 0.015             # relative depth consistency when reprojecting
     normal_deg: float = 0.0              # max normal disagreement (0: not checked)
     min_views: int = 2                   # views (the source included) that must agree
     label_check: bool = True             # labelled views with another class do not support a point

@@ -50,7 +50,7 @@ class SGBMSettings:
     block_size: int = 5
     p1_factor: int = 8                   # P1 = p1_factor * block_size**2 (per channel)
     p2_factor: int = 32
-    uniqueness_ratio: int = 10
+    uniqueness_ratio: int = 5
     disp12_max_diff: int = 1             # left-right check, px
     speckle_window: int = 100
     speckle_range: int = 2
