@@ -513,3 +513,31 @@ def test_backend_choice_is_checked_before_any_work_and_only_its_settings_reach_t
     assert same.config_id() == base.config_id(), "another backend's setting changes nothing"
     assert MVS(**kwargs, mvs_sgbm_block_size=7).config_id() != base.config_id()
     assert MVS(**kwargs, mvs_sgbm_block_size=7).settings().depth.block_size == 7
+
+
+def test_patchmatch_backend_maps_between_distorted_and_pinhole_pixels(scene):
+    """What the GPU backend does on the CPU side: undistort the images for PatchMatch, and sample its
+    pinhole depth maps back at every original pixel. A plane's exact depths survive the round trip."""
+    from data.cameras import image_rays
+    from tasks.mvs.backends import patchmatch_cuda
+    cams = scene["cameras"]
+    distorted = CameraSet(list(cams.names), cams.K.copy(), np.tile([[-0.08, 0.01, 0, 0, 0]], (len(cams), 1)),
+                          cams.cam_from_world.copy(), cams.widths.copy(), cams.heights.copy())
+    pinhole = patchmatch_cuda._pinhole(distorted)
+    assert not pinhole.is_distorted(0) and distorted.is_distorted(0)
+    image = scene["images"][0]
+    assert patchmatch_cuda._undistorted(pinhole, 0, image) is image
+    assert patchmatch_cuda._undistorted(distorted, 0, image).shape == image.shape
+
+    def plane_depth(cameras):          # a plane tilted about the y axis: z = 10 / (1 + 0.5 x), x = X / Z
+        rays = image_rays(cameras, 0, H, W)
+        return (10.0 / (1.0 + 0.5 * rays[..., 0])).astype(np.float32)
+
+    back = patchmatch_cuda._back_to_original(distorted, 0, plane_depth(pinhole))
+    truth = plane_depth(distorted)
+    inside = back > 0
+    assert inside.mean() > 0.9
+    error = np.abs(back - truth) / truth
+    assert np.median(error[inside]) < 1e-3
+    unmapped = np.abs(plane_depth(pinhole) - truth) / truth   # what taking the pinhole map as it is would give
+    assert np.percentile(error[inside], 95) < 0.2 * np.percentile(unmapped[inside], 95)

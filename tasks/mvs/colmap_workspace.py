@@ -28,7 +28,7 @@ def write_workspace(ws: Path, cameras: CameraSet, images, sparse) -> list[str]:
     if any(cameras.is_distorted(k) for k in range(len(cameras))):
         raise ValueError("COLMAP's dense tools need undistorted (pinhole) cameras")
     names = image_names(cameras)
-    for sub in ("images", "sparse", "stereo/depth_maps", "stereo/normal_maps"):
+    for sub in ("images", "sparse", "stereo/depth_maps", "stereo/normal_maps", "stereo/consistency_graphs"):
         (ws / sub).mkdir(parents=True, exist_ok=True)
     text = ws / "sparse_text"
     _write_text_model(text, cameras, names, *sparse)
