@@ -137,7 +137,7 @@ def main(argv=None) -> int:
         if r.get("per_class"):
             print()
             print(f"{name}, per class at tau = {r['tau']:.3f}: " + ", ".join(
-                f"{c} completeness {s['completeness']:.3f} / accuracy {s['accuracy']:.4f}"
+                f"{c} completeness {s['completeness']:.3f} / accuracy {fmt(s['accuracy'], '.4f')}"
                 for c, s in r["per_class"].items()))
     if args.json:
         Path(args.json).write_text(json.dumps({"sparse_seconds": sparse_seconds, "backends": rows}, indent=2))

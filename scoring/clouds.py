@@ -101,6 +101,8 @@ def per_class_scores(to_truth: np.ndarray, nearest_class: np.ndarray, to_points:
             continue
         mine = nearest_class == c
         score = _scores(to_truth[mine], to_points[truth_labels == c], tau)
+        if not mine.any():   # no point to be accurate: not 0
+            score["accuracy"] = score["fscore"] = None
         out[CLASS_NAMES[c]] = {**{k: score[k] for k in ("accuracy", "completeness", "fscore")},
                                "points": int(mine.sum()), "truth_points": int((truth_labels == c).sum())}
     return out

@@ -83,13 +83,14 @@ def test_strict_tau_sees_noise_and_flattened_recesses(small_scene):
 def test_per_class_scores_exact():
     """Completeness over each class's truth points, accuracy over the points nearest to each class."""
     from scoring.clouds import scores_at_taus
-    truth = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
-    truth_labels = np.array([1, 1, 6, 6], np.uint8)          # building, building, ground, ground
+    truth = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [10, 0, 0]])
+    truth_labels = np.array([1, 1, 6, 6, 2], np.uint8)       # building, building, ground, ground, window
     points = np.array([[0.0, 0.05, 0], [2, 0.05, 0], [2.2, 0.5, 0]])  # building 1/2, ground 1/2; one bad near ground
     (score,) = scores_at_taus(points, truth, [0.1], truth_labels=truth_labels)
     per = score["per_class"]
-    assert set(per) == {"building", "ground"}
+    assert set(per) == {"building", "ground", "window"}
+    assert per["window"]["completeness"] == 0.0 and per["window"]["accuracy"] is None  # no point near it
     assert per["building"]["completeness"] == pytest.approx(0.5) and per["building"]["accuracy"] == 1.0
     assert per["ground"]["completeness"] == pytest.approx(0.5) and per["ground"]["accuracy"] == pytest.approx(0.5)
     assert per["ground"]["points"] == 2 and per["ground"]["truth_points"] == 2
-    assert score["completeness"] == pytest.approx(0.5)
+    assert score["completeness"] == pytest.approx(0.4)

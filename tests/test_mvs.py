@@ -272,10 +272,10 @@ def test_label_mismatch_rejects_depths(scene):
     assert on.stats["rejected_by_label"] > 0.5 * panel_ref.sum()
     assert off.stats["rejected_by_label"] == 0
     assert (off.depth[panel_ref] > 0).mean() > 0.5
-    # the panel keeps only the other pair's depths, marked as that pair's alone (fusion asks one
-    # view more of them); the wall keeps depths both pairs agree on
-    kept = panel_ref & (on.depth > 0)
-    assert np.all(on.partner[kept] == 4) and (off.partner[panel_ref & (off.depth > 0)] == -1).mean() > 0.5
+    # where one pair's labels disagree, the other pair's depth alone does not stand in (a depth
+    # that one pair alone gives is kept only where the other pairs found nothing): the panel
+    # loses its depths, the wall keeps depths both pairs agree on
+    assert (on.depth[panel_ref] > 0).mean() < 0.05
     wall_ref = scene["labels"][2] == CLASS_ID["building"]
     assert (on.depth[wall_ref] > 0).mean() > 0.5 and (on.partner[wall_ref & (on.depth > 0)] == -1).mean() > 0.5
     # unlabeled pixels are never rejected
@@ -495,6 +495,12 @@ def test_a_backend_plugged_in_by_name_is_fused_like_any(scene, monkeypatch):
     assert len(cloud) > 20_000 and cloud.stats["backend"] == "exact"
     assert np.mean(_on_planes(scene["planes"], cloud.xyz.astype(np.float64)) < 0.005) > 0.999
     assert [p[:2] for p in progress] == [(k, 6) for k in range(1, 6)] + [(5, 6), (6, 6)]
+
+
+def test_run_mvs_refuses_settings_of_another_backend(scene):
+    with pytest.raises(ValueError, match="backend 'patchmatch-cuda' takes PatchMatchSettings, not SGBMSettings"):
+        run_mvs(scene["cameras"], scene["images"], None, None, scene["xyz"], scene["point_index"],
+                scene["camera_index"], MVSParams(backend="patchmatch-cuda"))
 
 
 def test_backend_choice_is_checked_before_any_work_and_only_its_settings_reach_the_id(tmp_path):

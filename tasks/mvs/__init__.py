@@ -3,7 +3,8 @@
 The pure core is `tasks.mvs.core.run_mvs` (view selection, the backend's depth maps, fusion);
 this module holds the thin Luigi task and the reader of its folder. A backend's settings are
 Luigi parameters of this task (each backend's `PARAMETERS`); only the chosen backend's settings
-and code reach the id, so changing another backend's setting reruns nothing.
+reach the id, so changing another backend's setting reruns nothing. The code of every backend is
+in the id (the task declares their parameters, so it imports them all).
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from luigi.util import inherits
 from data.io import InputError, read_json, write_json
 from data.ply import write_ply
 from tasks.base import Stage
-from tasks.cache import code_version
+from tasks.cache import RESULT_LIBRARIES
 from tasks.ingest import Ingest, IngestedImages
 from tasks.mask import Mask, MaskSet
 from tasks.mvs.backends import BACKENDS, DEFAULT_BACKEND, backend
@@ -61,6 +62,7 @@ class MVS(Stage):
     stage = "mvs"
     publishes = {"dense_ply": DENSE_PLY}
     reads_upstream_params = ("semantic",)
+    libraries = RESULT_LIBRARIES + ("pycolmap-cuda12",)  # the CUDA build replaces pycolmap's package
     mvs_backend = checked(luigi.Parameter, "mvs_backend", DEFAULT_BACKEND, backend_problem, "sgbm",
                           description=f"depth backend: {', '.join(BACKENDS)}")
     mvs_neighbours = checked(luigi.IntParameter, "mvs_neighbours", ViewSelection.n_neighbours, at_least(1), "4",
@@ -97,9 +99,6 @@ class MVS(Stage):
     def hashed_param_names(self) -> set[str]:
         return super().hashed_param_names() - self.other_backends_params()
 
-    def config_params(self) -> dict:
-        return {**super().config_params(), "backend_code": code_version(BACKENDS[self.mvs_backend])}
-
     def settings(self) -> MVSParams:
         use_labels = self.semantic and self.mvs_label_check
         chosen = backend(self.mvs_backend)
@@ -120,7 +119,7 @@ class MVS(Stage):
         names = sparse.cameras.names
         masks = MaskSet(self.input_dir("mask"))
         params = self.settings()
-        use_labels = self.semantic and self.mvs_label_check
+        use_labels = params.fusion.label_check
         with self.step("depth maps + fusion") as progress:
             cloud = run_mvs(sparse.cameras, [images.read(n) for n in names],
                             [masks.mask(n) for n in names],

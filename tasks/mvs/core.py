@@ -102,9 +102,11 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
     removed_by_mask (those whose reference pixel, or matched neighbour pixel, is masked);
     removed_by_mask_pct = 100 * removed_by_mask / valid_depth_estimates; rejected_by_label
     (depth estimates whose matched pixel has another class); rejected_by_label_fusion (view
-    supports refused in fusion for the same reason); rejected_by_agreement; depth_pixels;
+    supports refused in fusion for the same reason); rejected_by_agreement; lone_pair_pixels
+    (depths one pair alone gave, see `sgbm.compute_depth_map`); depth_pixels;
     neighbours (name -> neighbour names); per_view; fusion; depth_seconds, fusion_seconds,
-    seconds. Raises ValueError when the arrays do not match the cameras.
+    seconds. Raises ValueError when the arrays do not match the cameras or `params.depth` is not
+    the backend's Settings.
     """
     t0 = time.perf_counter()
     n = len(cameras)
@@ -122,6 +124,9 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
                 raise ValueError(f"run_mvs: {what} of {cameras.names[k]} is {arr.shape[1]}x{arr.shape[0]} "
                                  f"but its camera is {size[1]}x{size[0]}")
     depth_backend = backend(params.backend)
+    if not isinstance(params.depth, depth_backend.Settings):
+        raise ValueError(f"run_mvs: backend {params.backend!r} takes {depth_backend.Settings.__name__}, "
+                         f"not {type(params.depth).__name__}")
     depth_backend.check()
     cams, imgs, msks, labs, scale = _downscale(cameras, images, masks, labels, params.max_image_size)
     sparse = (sparse_xyz, point_index, camera_index)
@@ -137,8 +142,10 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
     t_depth = time.perf_counter() - t0
     if progress is not None:
         progress(n, n + 1, "fusing depth maps")
-    if params.fusion.method == "colmap":
-        cloud = fuse_depth_maps_colmap(cams, depths, normals, imgs, sparse, params.fusion)
+    if params.fusion.method == "colmap":  # it cannot ask a lone pair's depths for one view more: left out
+        confirmed = [d if r.partner is None else np.where(r.partner < 0, d, 0).astype(d.dtype)
+                     for d, r in zip(depths, results)]
+        cloud = fuse_depth_maps_colmap(cams, confirmed, normals, imgs, sparse, params.fusion)
     else:
         overlaps = overlapping_views(n, point_index, camera_index, params.fusion.max_views)
         cloud = fuse_depth_maps(cams, depths, normals, imgs, labs if params.fusion.label_check else None,
@@ -157,9 +164,10 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
         "rejected_by_label": sum(s["rejected_by_label"] for s in per_view),
         "rejected_by_label_fusion": cloud.stats.get("rejected_by_label", 0),
         "rejected_by_agreement": sum(s.get("rejected_by_agreement", 0) for s in per_view),
+        "lone_pair_pixels": sum(s.get("lone_pair_pixels", 0) for s in per_view),
         "depth_pixels": sum(s["depth_pixels"] for s in per_view),
         "per_view": {cams.names[i]: {k: s.get(k) for k in ("pairs", "valid", "removed_by_mask", "rejected_by_label",
-                                                           "depth_pixels", "seconds")}
+                                                           "lone_pair_pixels", "depth_pixels", "seconds")}
                      for i, s in enumerate(per_view)},
         "fusion": cloud.stats,
         "depth_seconds": t_depth,

@@ -52,7 +52,7 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
     """Merge depth maps into one cloud by multi-view consistency.
 
     Views are visited in order; each not-yet-consumed depth pixel of a view (every
-    fusion_stride-th pixel) is back-projected and reprojected into every other view. A view
+    `stride`-th pixel) is back-projected and reprojected into every other view. A view
     supports it when the depth it holds at the reprojected pixel is within depth_tol
     (relative) of the reprojected depth (and, with label_check, its label there agrees when
     both are labelled; with normal_deg > 0, its normal agrees). A point is kept when

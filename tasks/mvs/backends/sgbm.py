@@ -12,7 +12,8 @@ than `max_disparities` is rectified at a smaller focal length. `cv2.StereoSGBM` 
 refined to sub-pixel by Gauss-Newton steps (SGBM's own sub-pixel values lock onto integers),
 sampled back at every original reference pixel (through the distortion model) and turned into
 depth in the reference camera: rectified depth f*B/D divided by the z component of the
-rectified ray R1*K^-1*(u, v, 1). Pair depths are kept where enough pairs agree.
+rectified ray R1*K^-1*(u, v, 1). Pair depths are kept where enough pairs agree, or where one
+pair alone found the surface (marked, for fusion to confirm with one view more).
 
 Masks (True = excluded) and labels act after matching: disparity is computed on the whole
 image, then a depth estimate is dropped when its reference pixel or its matched neighbour pixel
@@ -67,7 +68,7 @@ class SGBMSettings:
     vertical_stretch: float = 2.0        # rectified rows per original row (>1 helps grazing ground)
     # depth map filtering
     pair_depth_tol: float = 0.01         # relative depth agreement between neighbour pairs
-    min_consistent_pairs: int = 2        # pairs that must agree (capped at the pairs available)
+    min_consistent_pairs: int = 2        # pairs that must agree (capped per pixel, see compute_depth_map)
     min_tri_angle_deg: float = 1.0       # per-pixel triangulation angle floor
     label_check: bool = True             # drop depths whose labels differ between the two views
     clip_depth_range: bool = True        # drop depths outside the view's sparse depth range
@@ -271,10 +272,11 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
     labelled and differ (label_check); the depth lies outside the view's sparse depth range
     (clip_depth_range). Of the remaining per-pair depths, a pixel keeps the mean of those within
     pair_depth_tol of their median when at least min(min_consistent_pairs, pairs with an estimate
-    there) agree. A depth that one pair alone gave (surfaces that only one neighbour matches:
-    ground seen past a corner, walls at an angle) is kept with that neighbour in `partner`, so
-    that fusion asks one more view to confirm it and does not count the neighbour's own lone
-    depth from the same pair (`tasks.mvs.fusion.fuse_depth_maps`).
+    there; all pairs computed where a pair's labels disagreed) agree. A depth that one pair alone
+    gave (surfaces that only one neighbour matches: ground seen past a corner, walls at an angle)
+    is kept with that neighbour in `partner`, so that fusion asks one more view to confirm it and
+    does not count the neighbour's own lone depth from the same pair
+    (`tasks.mvs.fusion.fuse_depth_maps`).
 
     stats: pairs; valid (per-pair depth estimates at reference pixels, before any of the drops
     above, i.e. disparity computed on the whole image); removed_by_mask =
@@ -307,6 +309,7 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
              "depth_pixels": 0, "masked_pixels": int(mask_i.sum()) if mask_i is not None else 0,
              "depth_range": None if depth_range_i is None else tuple(depth_range_i), "pair_info": []}
     estimates, paired = [], []
+    disputed = np.zeros((H, W), bool)                      # a pair's labels disagreed here
     for j in neighbours:
         depth, info = _pair_depth(i, j, cameras, images, rays, depth_range_i, points, params)
         stats["pair_info"].append(info)
@@ -342,6 +345,7 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
             lj = labels[j][rj, cj]
             bad = (li != UNLABELED) & (lj != UNLABELED) & (li != lj) & ~drop
             stats["rejected_by_label"] += int(bad.sum())
+            disputed.reshape(-1)[idx[bad]] = True
             drop |= bad
         if params.clip_depth_range and depth_range_i is not None:
             dz = depth.reshape(-1)[idx]
@@ -370,8 +374,10 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
             agree = np.abs(sub - med[None]) <= params.pair_depth_tol * med[None]
         n_agree = agree.sum(axis=0)
         # pairs that must agree, capped at the pairs holding an estimate at this pixel: a surface
-        # that one neighbour alone matches keeps that pair's depth, marked as lone for fusion
-        need = np.minimum(max(1, params.min_consistent_pairs), n_est[any_est])
+        # that one neighbour alone matches keeps that pair's depth, marked as lone for fusion;
+        # not where a pair's labels disagreed (the label check drops such depths)
+        need = max(1, params.min_consistent_pairs)
+        need = np.where(disputed[any_est], min(need, len(estimates)), np.minimum(need, n_est[any_est]))
         keep = n_agree >= need
         mean = np.where(agree, sub, 0).sum(axis=0) / np.maximum(n_agree, 1)
         vals = np.where(keep, mean, 0).astype(np.float32)
