@@ -44,11 +44,15 @@ class MVSParams:
       more (`sgbm.compute_depth_map`, `fusion.fuse_depth_maps`): seed 7 F 0.923, completeness
       0.857, 0.02 % off; seed 3 F 0.917, 0.848, 0.09 % off (accepting such depths without the
       extra view: seed 3 0.929 complete but 1.6 % off, below the ground);
-    - and uniqueness ratio 5, fusion depth tolerance 1.5 % (the defaults): seed 7 F 0.925,
-      completeness 0.862, 0.03 % off; seed 3 F 0.928, 0.867, 0.18 % off.
+    - and uniqueness ratio 5, fusion depth tolerance 1.5 %: seed 7 F 0.925, completeness 0.862,
+      0.03 % off; seed 3 F 0.928, 0.867, 0.18 % off;
+    - and a lone depth that its partner's image confirms (NCC >= 0.8 over 7x7) standing like
+      one two pairs agree on, so that surfaces only two views see fill in (the defaults): seed 7
+      F 0.944, completeness 0.896, 0.04 % off; seed 3 F 0.949, 0.906, 0.27 % off (NCC >= 0.9:
+      seed 3 0.884, 0.19 % off).
     Tried and not kept: 6 neighbours and stretch 3 (within 0.005, slower), block 7 (0.02
     less complete on seed 3); filling holes from the plane of the same-label depths around them (no gain: what is
-    missed is ground 20-30 m away that only 2-3 views see past the building, not small holes).
+    missed was ground 20-30 m away that only 2-3 views see past the building, not small holes).
     """
     max_image_size: int = 1024           # stereo runs on images downscaled to this longest side (0: as given)
     views: ViewSelection = field(default_factory=ViewSelection)

@@ -74,6 +74,10 @@ class SGBMSettings:
     clip_depth_range: bool = True        # drop depths outside the view's sparse depth range
     neighbour_mask_check: bool = True    # also drop depths whose match lands in the neighbour's mask
     normal_window: int = 5
+    # a lone pair's depth that looks the same from both of its views (NCC over lone_window pixels,
+    # each sampled at its own depth) stands as confirmed: surfaces that only two views see
+    lone_min_ncc: float = 0.8            # (0: never)
+    lone_window: int = 7
 
 
 Settings = SGBMSettings
@@ -276,14 +280,15 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
     gave (surfaces that only one neighbour matches: ground seen past a corner, walls at an angle)
     is kept with that neighbour in `partner`, so that fusion asks one more view to confirm it and
     does not count the neighbour's own lone depth from the same pair
-    (`tasks.mvs.fusion.fuse_depth_maps`).
+    (`tasks.mvs.fusion.fuse_depth_maps`) unless the neighbour's image confirms it photometrically
+    (`lone_min_ncc`, `_verify_lone`): then it stands like a depth two pairs agree on.
 
     stats: pairs; valid (per-pair depth estimates at reference pixels, before any of the drops
     above, i.e. disparity computed on the whole image); removed_by_mask =
     removed_by_mask_reference + removed_by_mask_neighbour; removed_by_mask_pct = 100 *
     removed_by_mask / valid; rejected_outside; rejected_by_label; rejected_by_range;
     rejected_by_agreement (pixels with estimates whose pairs do not agree); lone_pair_pixels (kept
-    from one pair); depth_pixels (kept);
+    from one pair); lone_pair_confirmed (of those, confirmed by NCC); depth_pixels (kept);
     masked_pixels; depth_range; seconds; pair_info (per pair: tilt, disparity window, scale,
     SGBM seconds).
     """
@@ -391,11 +396,67 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
         stats["lone_pair_pixels"] = int(lone_pair.sum())
     if mask_i is not None:
         out[mask_i] = 0                                      # nothing survives in masked pixels
+    if partner is not None and params.lone_min_ncc > 0:
+        stats["lone_pair_confirmed"] = _verify_lone(i, out, partner, cameras, images, rays, params.lone_window,
+                                              params.lone_min_ncc)
     stats["depth_pixels"] = int((out > 0).sum())
     stats["removed_by_mask_pct"] = 100.0 * stats["removed_by_mask"] / max(stats["valid"], 1)
     normals = normals_from_depth(out, rays, params.normal_window)
     stats["seconds"] = time.perf_counter() - t0
     return DepthResult(out, normals, stats, partner)
+
+
+def _verify_lone(i: int, depth: np.ndarray, partner: np.ndarray, cameras: CameraSet, images, rays: np.ndarray,
+                 window: int, min_ncc: float) -> int:
+    """Lone-pair depths of view i that its partner's image confirms, unmarked in `partner` (in place).
+
+    Every pixel of a `window` x `window` patch around a lone depth is back-projected at its own
+    depth (the centre's where it has none or one more than 5 % away), projected into the partner
+    and sampled there; the patch stands when the normalised cross-correlation of the two samplings
+    is at least min_ncc: a wrong depth samples another patch. Returns how many stood.
+    """
+    lone = np.flatnonzero((partner.reshape(-1) >= 0) & (depth.reshape(-1) > 0))
+    if not len(lone):
+        return 0
+    H, W = depth.shape
+    gi = _gray(images[i]).astype(np.float32)
+    grays = {}
+    r0, c0 = np.divmod(lone, W)
+    d0 = depth.reshape(-1)[lone]
+    js = partner.reshape(-1)[lone]
+    flat_depth, flat_rays = depth.reshape(-1), rays.reshape(-1, 3)
+    h = window // 2
+    ref, nb = [], []
+    for dr in range(-h, h + 1):
+        for dc in range(-h, h + 1):
+            r, c = np.clip(r0 + dr, 0, H - 1), np.clip(c0 + dc, 0, W - 1)
+            q = r * W + c
+            dq = flat_depth[q]
+            dq = np.where((dq > 0) & (np.abs(dq - d0) < 0.05 * d0), dq, d0)
+            Xw = (flat_rays[q] * dq[:, None] - cameras.t[i]) @ cameras.R[i]
+            ref.append(gi[r, c])
+            vals = np.zeros(len(lone), np.float32)
+            for j in np.unique(js):
+                sel = js == j
+                if j not in grays:
+                    grays[j] = _gray(images[j]).astype(np.float32)
+                uv, _ = cameras.project(int(j), Xw[sel])
+                m = len(uv)
+                rows = -(-m // 1024)
+                mx = np.zeros(rows * 1024, np.float32)
+                my = np.zeros(rows * 1024, np.float32)
+                mx[:m], my[:m] = uv[:, 0] - 0.5, uv[:, 1] - 0.5
+                sampled = cv2.remap(grays[j], mx.reshape(rows, 1024), my.reshape(rows, 1024), cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_REPLICATE)
+                vals[sel] = sampled.reshape(-1)[:m]
+            nb.append(vals)
+    a, b = np.stack(ref), np.stack(nb)
+    a = a - a.mean(0)
+    b = b - b.mean(0)
+    ncc = (a * b).sum(0) / np.sqrt(np.maximum((a * a).sum(0) * (b * b).sum(0), 1e-6))
+    ok = ncc >= min_ncc
+    partner.reshape(-1)[lone[ok]] = -1
+    return int(ok.sum())
 
 
 def depth_maps(cameras: CameraSet, images, masks, labels, sparse, neighbours: list[list[int]],
