@@ -49,14 +49,14 @@ def test_noisy_labels_cost_no_surface(runs):
     reports, share = runs
     assert share > 0.3
     clean, noisy = reports["clean"]["mvs"], reports["corrupted"]["mvs"]
-    assert noisy["completeness"] >= 0.95 * clean["completeness"]          # measured 0.970 x (0.641, 0.660)
+    assert noisy["completeness"] >= 0.95 * clean["completeness"]          # measured 0.966 x (0.662, 0.685)
     # sky under a wrong blob is not masked: a little noise against the sky
-    assert noisy["accuracy"] > 0.97                                       # measured 0.979 (clean 0.985)
+    assert noisy["accuracy"] > 0.97                                       # measured 0.976 (clean 0.983)
 
 
 def test_noisy_labels_are_outvoted_in_3d(runs):
     reports, share = runs
     dense = reports["corrupted"]["label_transfer"]["dense"]
     # the blobs differ from view to view and are outvoted; the grown windows are in every view
-    assert dense["accuracy"] > 0.88 and dense["accuracy"] > 1 - share + 0.15  # measured 0.905 (clean 0.962)
-    assert reports["corrupted"]["mesh"]["face_accuracy"] > 0.87              # measured 0.881 (clean 0.957)
+    assert dense["accuracy"] > 0.88 and dense["accuracy"] > 1 - share + 0.15  # measured 0.903 (clean 0.963)
+    assert reports["corrupted"]["mesh"]["face_accuracy"] > 0.87              # measured 0.877 (clean 0.957)

@@ -61,15 +61,15 @@ def test_end_to_end_report(first_run):
     assert 0.88 < report["segmentation"]["accuracy"] < 0.99                       # measured 0.934
     assert report["matching"]["good_matches_constrained"] > 9000                  # measured 12,314
     assert report["matching"]["inlier_ratio_constrained"] > 0.98                  # measured 0.995
-    assert report["mvs"]["dense_points"] > 190_000                                # measured 234,575
+    assert report["mvs"]["dense_points"] > 190_000                                # measured 239,215
     assert 4 < report["mvs"]["removed_by_mask_pct"] < 12                          # measured 8.8: the sky
-    assert report["mvs"]["fscore"] > 0.75                                         # measured 0.821 at 1 %
+    assert report["mvs"]["fscore"] > 0.75                                         # measured 0.841 at 1 %
     assert set(report["mvs"]["per_class"]) >= {"building", "window", "ground"}
     at_tau = {score["basis"]: score["fscore"] for score in report["mvs"]["at_tau"]}
-    assert at_tau["0.25 % of the object's size"] > 0.2                          # measured 0.319
+    assert at_tau["0.25 % of the object's size"] > 0.2                          # measured 0.323
     assert at_tau["0.25 % of the object's size"] < at_tau["1 % of the object's size"] - 0.2
     dense = report["label_transfer"]["dense"]
-    assert dense["accuracy"] > 0.93 and dense["ambiguous_pct"] < 0.1             # measured 0.946, 0.003
+    assert dense["accuracy"] > 0.93 and dense["ambiguous_pct"] < 0.1             # measured 0.945, 0.002
     cloud = read_ply(run_dir / report["artefacts"]["dense_labeled_ply"])
     assert {"x", "y", "z", "red", "green", "blue", "label", "votes"} <= set(cloud)
     assert cloud["label"].dtype == np.uint8 and cloud["votes"].dtype == np.uint16
