@@ -85,8 +85,9 @@ def main(argv=None) -> int:
     sparse_total = sum(sparse_seconds.values())
     truth = GroundTruth(first.dataset_reader())
     images = IngestedImages(Path(requires["ingest"].output().path))
-    _, to_truth = sfm_block(images, SparseModel(sfm_dir), truth)
-    n_views = len(SparseModel(sfm_dir).cameras)
+    sparse = SparseModel(sfm_dir)
+    _, to_truth = sfm_block(images, sparse, truth)
+    n_views = len(sparse.cameras)
 
     rows = {}
     for name in BACKENDS:

@@ -72,18 +72,19 @@ def cloud_scores(points: np.ndarray, truth: np.ndarray, tau: float, scored: np.n
     return _scores(nearest_distances(scored_points, truth)[0], nearest_distances(truth, points)[0], tau)
 
 
-def scores_at_taus(points: np.ndarray, truth: np.ndarray, taus, box=None, truth_labels: np.ndarray | None = None
-                   ) -> list[dict]:
+def scores_at_taus(points: np.ndarray, truth: np.ndarray, taus, box=None, truth_labels: np.ndarray | None = None,
+                   per_class_tau: float | None = None) -> list[dict]:
     """`cloud_scores` at each tau from one nearest-neighbour pass each way; with `box` (min, max),
     accuracy counts the points inside the box grown by that tau (the evaluation volume). With
-    `truth_labels`, each score also has `per_class` (`per_class_scores`) from the same pass."""
+    `truth_labels`, the score at `per_class_tau` also has `per_class` (`per_class_scores`) from
+    the same pass."""
     to_truth, nearest = nearest_distances(points, truth) if len(points) else (np.zeros(0), np.zeros(0, np.int64))
     to_points = nearest_distances(truth, points)[0] if len(points) else np.full(len(truth), np.inf)
     out = []
     for tau in taus:
         scored = np.ones(len(points), bool) if box is None else inside_box(points, box[0], box[1], tau)
         score = _scores(to_truth[scored], to_points, float(tau))
-        if truth_labels is not None:
+        if truth_labels is not None and tau == per_class_tau:
             score["per_class"] = per_class_scores(to_truth[scored], truth_labels[nearest[scored]], to_points,
                                                   truth_labels, float(tau))
         out.append(score)

@@ -176,12 +176,11 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
         block["outside_scene_box_pct"] = 100 * float(np.mean(~inside)) if len(aligned) else 0.0
         block["sky_points_pct"] = 100 * float(np.mean(~inside & above_ground)) if len(aligned) else 0.0
     taus = truth.taus()
-    scores = scores_at_taus(aligned, truth.xyz, [tau for tau, _ in taus], box, truth.labels)
-    per_class = [score.pop("per_class", None) for score in scores]
+    scores = scores_at_taus(aligned, truth.xyz, [tau for tau, _ in taus], box, truth.labels, truth.tau)
+    at_contract_tau = next(score for score, (tau, _) in zip(scores, taus) if tau == truth.tau)
+    block["per_class"] = at_contract_tau.pop("per_class", None)
     block["at_tau"] = [{**score, "basis": basis} for score, (_, basis) in zip(scores, taus)]
-    at_contract_tau = next(k for k, (tau, _) in enumerate(taus) if tau == truth.tau)
-    block.update(scores[at_contract_tau])
-    block["per_class"] = per_class[at_contract_tau]
+    block.update(at_contract_tau)
     return block
 
 

@@ -86,7 +86,7 @@ def test_per_class_scores_exact():
     truth = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [10, 0, 0]])
     truth_labels = np.array([1, 1, 6, 6, 2], np.uint8)       # building, building, ground, ground, window
     points = np.array([[0.0, 0.05, 0], [2, 0.05, 0], [2.2, 0.5, 0]])  # building 1/2, ground 1/2; one bad near ground
-    (score,) = scores_at_taus(points, truth, [0.1], truth_labels=truth_labels)
+    (score,) = scores_at_taus(points, truth, [0.1], truth_labels=truth_labels, per_class_tau=0.1)
     per = score["per_class"]
     assert set(per) == {"building", "ground", "window"}
     assert per["window"]["completeness"] == 0.0 and per["window"]["accuracy"] is None  # no point near it

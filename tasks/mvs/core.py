@@ -50,9 +50,10 @@ class MVSParams:
       one two pairs agree on, so that surfaces only two views see fill in (the defaults): seed 7
       F 0.944, completeness 0.896, 0.04 % off; seed 3 F 0.949, 0.906, 0.27 % off (NCC >= 0.9:
       seed 3 0.884, 0.19 % off).
-    Tried and not kept: 6 neighbours and stretch 3 (within 0.005, slower), block 7 (0.02
-    less complete on seed 3); filling holes from the plane of the same-label depths around them (no gain: what is
-    missed was ground 20-30 m away that only 2-3 views see past the building, not small holes).
+    Tried and not kept: 6 neighbours and stretch 3 (within 0.005, slower), block 7 (0.02 less
+    complete on seed 3); filling holes from the plane of the same-label depths around them (no
+    gain: what was missed was ground 20-30 m away that only 2-3 views see past the building, not
+    small holes).
     """
     max_image_size: int = 1024           # stereo runs on images downscaled to this longest side (0: as given)
     views: ViewSelection = field(default_factory=ViewSelection)
@@ -181,4 +182,3 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
     if progress is not None:
         progress(n + 1, n + 1, f"{len(cloud)} dense points")
     return cloud
-

@@ -100,6 +100,8 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
         nrm = world_n[i].reshape(-1, 3)[idx].astype(np.float64) if normals is not None else None
         count = np.ones(len(idx), dtype=np.int64)
         li = labels[i].reshape(-1)[idx] if (labels is not None and labels[i] is not None) else None
+        # the pair's other camera for a depth one pair alone gave, -1 otherwise (None: not known)
+        lone_i = partners[i].reshape(-1)[idx] if (partners is not None and partners[i] is not None) else None
         consumed = []
         for k in (range(n) if candidates is None else candidates[i]):
             if k == i:
@@ -117,9 +119,9 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
             if cos_tol is not None and normals is not None:
                 nk = world_n[k].reshape(-1, 3)[pix]
                 ok &= np.sum(nk * nrm[sel], axis=1) >= cos_tol
-            if partners is not None and partners[i] is not None and partners[k] is not None:
+            if lone_i is not None and partners[k] is not None:
                 # the two lone depths of one stereo pair, each from the other, are one measurement
-                same_pair = (partners[i].reshape(-1)[idx][sel] == k) & (partners[k].reshape(-1)[pix] == i)
+                same_pair = (lone_i[sel] == k) & (partners[k].reshape(-1)[pix] == i)
                 ok &= ~same_pair
             if params.label_check and li is not None and labels[k] is not None:
                 lk = labels[k].reshape(-1)[pix]
@@ -135,9 +137,7 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
                 nrm[sel] += world_n[k].reshape(-1, 3)[pix]
             count[sel] += 1
             consumed.append((k, sel, pix))
-        need = params.min_views
-        if partners is not None and partners[i] is not None:  # a lone pair's depth needs one view more
-            need = params.min_views + (partners[i].reshape(-1)[idx] >= 0)
+        need = params.min_views if lone_i is None else params.min_views + (lone_i >= 0)  # lone: one view more
         keep = count >= need
         stats["rejected_by_views"] += int((~keep).sum())
         used[i].reshape(-1)[idx] = True

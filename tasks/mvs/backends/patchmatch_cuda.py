@@ -79,7 +79,6 @@ def _back_to_original(cameras: CameraSet, i: int, array: np.ndarray) -> np.ndarr
 def depth_maps(cameras: CameraSet, images, masks, labels, sparse, neighbours: list[list[int]],
                settings: PatchMatchSettings, progress=None) -> list[DepthResult]:
     import pycolmap
-    check()
     t0 = time.perf_counter()
     pinhole = _pinhole(cameras)
     ws = Path(tempfile.mkdtemp(prefix="mvs-patchmatch-"))
