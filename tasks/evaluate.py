@@ -306,8 +306,9 @@ class Evaluate(Stage):
         segmentation = SegmentedImages(dirs["segment"])
         sparse = SparseModel(dirs["sfm"])
         transferred = TransferredLabels(dirs["transfer"])
+        diffused = TransferredLabels(dirs["diffusion"])
         mesh = MeshResult(dirs["mesh"])
-        dense = transferred.cloud("dense")
+        dense = diffused.cloud("dense")
         dense_xyz = ply_xyz(dense)
         warnings: list[str] = []
         truth = GroundTruth(dataset, warnings)
@@ -330,7 +331,8 @@ class Evaluate(Stage):
             "mvs": mvs_block(dense_xyz, DenseResult(dirs["mvs"]).stats(), truth, to_truth),
             "label_transfer": {
                 "sparse": transfer_block(sparse.points_xyz, transferred, "sparse", truth, to_truth),
-                "dense": transfer_block(dense_xyz, transferred, "dense", truth, to_truth),
+                "dense": transfer_block(dense_xyz, diffused, "dense", truth, to_truth),
+                "dense_fused": transfer_block(dense_xyz, transferred, "dense", truth, to_truth),
                 "dense_votes": transfer_block(dense_xyz, transferred, "dense", truth, to_truth, "label_votes",
                                               "dense_votes")},
             "mesh": mesh_block(mesh, truth, to_truth),

@@ -56,12 +56,11 @@ import pyarrow as pa
 from luigi.util import inherits
 
 from data.cameras import CameraSet, project_chunk
-from data.classes import NUM_CLASSES, UNLABELED
+from data.classes import CLASS_NAMES, NUM_CLASSES, UNLABELED
 from data.io import read_table, write_table
 from data.las import LAZ_AVAILABLE, LasCloud, read_las, write_las
 from data.ply import ply_rgb, ply_xyz, read_ply, write_ply
 from tasks.base import Stage, log
-from tasks.cache import RESULT_LIBRARIES
 from tasks.params import at_least, checked
 from tasks.mvs import MVS, DenseResult
 from tasks.segment import Segment, SegmentedImages
@@ -334,7 +333,7 @@ def fuse_probabilities(points, cameras: CameraSet, probability_maps, params: Tra
         if progress:
             progress(i + 1, len(cameras), cameras.names[i])
     sums *= 1 / 255.0
-    return _fused(sums, views)
+    return fused_labels(sums, views)
 
 
 def winning_class(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -346,8 +345,9 @@ def winning_class(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return labels.astype(np.uint8), top, second
 
 
-def _fused(sums: np.ndarray, views: np.ndarray) -> FusedLabels:
-    """FusedLabels from class-major (C, N) sums of probabilities (class 0's row is empty)."""
+def fused_labels(sums: np.ndarray, views: np.ndarray) -> FusedLabels:
+    """FusedLabels from class-major (C, N) sums of probabilities (class 0's row is empty) and the
+    views that saw each point."""
     total = sums.sum(axis=0)
     probabilities = np.zeros(sums.shape[::-1], np.float32)
     seen = total > 0
@@ -489,7 +489,6 @@ def transfer_labels_loop(points, cameras: CameraSet, label_maps, confidences=Non
 # --- the Luigi task -------------------------------------------------------------------------
 
 KINDS = ("sparse", "dense")
-LAS_KINDS = ("dense",)  # the contract's LAS is of the dense cloud
 
 
 def _labeled_ply(kind: str) -> str:
@@ -498,6 +497,10 @@ def _labeled_ply(kind: str) -> str:
 
 def _labels_table(kind: str) -> str:
     return f"{kind}_labels.parquet"
+
+
+def _probabilities_table(kind: str) -> str:
+    return f"{kind}_probabilities.parquet"
 
 
 def _labeled_las(kind: str) -> str:
@@ -509,8 +512,9 @@ def _labeled_laz(kind: str) -> str:
 
 
 class TransferredLabels:
-    """Read access to a LabelTransfer folder: per kind ("sparse", "dense"), the labelled cloud and
-    its per-point table (label, votes, agreement, ambiguous); for `LAS_KINDS` the same as LAS."""
+    """Read access to a folder of labelled clouds (`write_result`: LabelTransfer's, LabelDiffusion's):
+    per kind ("sparse", "dense"), the labelled cloud, its per-point table (label, votes, agreement,
+    ambiguous, ...), its fused class probabilities where written, and its LAS where written."""
 
     def __init__(self, transfer_dir: Path):
         self.dir = Path(transfer_dir)
@@ -525,8 +529,13 @@ class TransferredLabels:
         return self.column(kind, "label")
 
     def column(self, kind: str, name: str) -> np.ndarray:
-        """One column of a kind's per-point table (`DENSE_LABELS_SCHEMA`, `POINT_LABELS_SCHEMA`)."""
+        """One column of a kind's per-point table (`LABEL_COLUMNS`)."""
         return read_table(self.dir / _labels_table(kind)).column(name).to_numpy()
+
+    def probabilities(self, kind: str) -> np.ndarray:
+        """(N, NUM_CLASSES) float32: the fused class probabilities (`write_probabilities`)."""
+        table = read_table(self.dir / _probabilities_table(kind))
+        return np.stack([table.column(name).to_numpy() for name in CLASS_NAMES], axis=1)
 
     def las_path(self, kind: str) -> Path:
         """The LAS (a `.laz` of the same lies beside it where a LAZ backend was installed)."""
@@ -536,16 +545,15 @@ class TransferredLabels:
         return read_las(self.las_path(kind))
 
 
-POINT_LABELS_SCHEMA = pa.schema([("label", pa.uint8()), ("votes", pa.uint16()),
-                                 ("agreement", pa.float32()), ("ambiguous", pa.bool_())])
-# the dense table: the fused labels, and the labels of voting alone beside them
-DENSE_LABELS_SCHEMA = pa.schema([("label", pa.uint8()), ("votes", pa.uint16()), ("agreement", pa.float32()),
-                                 ("ambiguous", pa.bool_()), ("margin", pa.float32()), ("entropy", pa.float32()),
-                                 ("label_votes", pa.uint8()), ("ambiguous_votes", pa.bool_())])
+# The per-point tables' columns (a table holds those its stage computes, in this order).
+LABEL_COLUMNS = {"label": pa.uint8(), "votes": pa.uint16(), "agreement": pa.float32(), "ambiguous": pa.bool_(),
+                 "margin": pa.float32(), "entropy": pa.float32(), "label_fused": pa.uint8(),
+                 "ambiguous_fused": pa.bool_(), "label_votes": pa.uint8(), "ambiguous_votes": pa.bool_()}
 # The table's columns as LAS extra bytes: their descriptions (at most 32 characters).
 POINT_LABEL_DESCRIPTIONS = {"votes": "views that saw the point", "agreement": "winner's share (probability)",
                             "ambiguous": "1: top two tied, left unlabeled", "margin": "top minus second probability",
-                            "entropy": "entropy of the fused classes", "label_votes": "class id from voting alone",
+                            "entropy": "entropy of the classes", "label_fused": "class id before diffusion",
+                            "ambiguous_fused": "1: tied before diffusion", "label_votes": "class id from voting alone",
                             "ambiguous_votes": "1: voting alone tied"}
 
 
@@ -554,25 +562,36 @@ def vote_columns(result: TransferResult) -> dict:
             "ambiguous": result.ambiguous}
 
 
-def fused_columns(fused: FusedLabels, voted: TransferResult) -> dict:
-    """The dense table: fused labels (agreement = the winner's fused probability) and the votes'."""
+def fused_columns(fused: FusedLabels, **earlier) -> dict:
+    """A table of fused (or diffused) labels: agreement = the winner's probability; `earlier`: the
+    columns of the labels they refine (label_votes=..., ambiguous_votes=...)."""
     return {"label": fused.labels, "votes": fused.views,
             "agreement": fused.probabilities.max(axis=1) if len(fused) else np.zeros(0, np.float32),
-            "ambiguous": fused.ambiguous, "margin": fused.margin, "entropy": fused.entropy,
-            "label_votes": voted.labels, "ambiguous_votes": voted.ambiguous}
+            "ambiguous": fused.ambiguous, "margin": fused.margin, "entropy": fused.entropy, **earlier}
 
 
-def write_result(out_dir: Path, kind: str, xyz, rgb, columns: dict) -> None:
+def write_result(out_dir: Path, kind: str, xyz, rgb, columns: dict, las: bool = False) -> None:
     """The labelled PLY of the contract (`columns["label"]`, `["votes"]`) and the per-point table
-    beside it; for `LAS_KINDS` also the PLY's points (float32, as it stores them) as LAS, and as
-    LAZ where a LAZ backend is installed, with the table's other columns as extra bytes."""
+    beside it; with `las` also the PLY's points (float32, as it stores them) as LAS, and as LAZ
+    where a LAZ backend is installed, with the table's other columns as extra bytes."""
     write_ply(out_dir / _labeled_ply(kind), xyz, rgb, labels=columns["label"], votes=columns["votes"])
-    write_table(out_dir / _labels_table(kind), columns, DENSE_LABELS_SCHEMA if kind == "dense" else POINT_LABELS_SCHEMA)
-    if kind in LAS_KINDS:
+    write_table(out_dir / _labels_table(kind), columns, pa.schema([(name, LABEL_COLUMNS[name]) for name in columns]))
+    if las:
         extra = {name: values for name, values in columns.items() if name != "label"}
         for name in [_labeled_las(kind)] + ([_labeled_laz(kind)] if LAZ_AVAILABLE else []):
             write_las(out_dir / name, np.asarray(xyz, np.float32), rgb, columns["label"], extra,
                       POINT_LABEL_DESCRIPTIONS)
+
+
+def write_probabilities(out_dir: Path, kind: str, probabilities: np.ndarray) -> None:
+    """(N, NUM_CLASSES) class probabilities per point, one float32 column per class name."""
+    write_table(out_dir / _probabilities_table(kind), {name: probabilities[:, k] for k, name in enumerate(CLASS_NAMES)},
+                pa.schema([(name, pa.float32()) for name in CLASS_NAMES]))
+
+
+def labeled_cloud_publishes(kind: str, las: bool = False) -> dict[str, str]:
+    """report.json artefact keys of a kind's labelled cloud written by `write_result`."""
+    return {f"{kind}_labeled_ply": _labeled_ply(kind), **({f"{kind}_labeled_las": _labeled_las(kind)} if las else {})}
 
 
 def summary(labels: np.ndarray, ambiguous: np.ndarray) -> dict:
@@ -585,14 +604,11 @@ def summary(labels: np.ndarray, ambiguous: np.ndarray) -> dict:
 @inherits(MVS)
 class LabelTransfer(Stage):
     """Labels for every sparse point (from its track) and dense point (z-buffered views' class
-    probabilities fused; voting alone kept beside them for comparison).
+    probabilities fused, and kept for LabelDiffusion; voting alone kept beside them for comparison).
 
-    Publishes the labelled PLYs and the dense LAS; the dense LAZ written beside the LAS where a LAZ
-    backend is installed is not published, since every published artefact must exist."""
+    Publishes the sparse labelled PLY; the dense labels' final form is LabelDiffusion's."""
     stage = "transfer"
-    libraries = RESULT_LIBRARIES + ("laspy", "lazrs")  # the LAS, and whether a LAZ is written
-    publishes = {**{f"{kind}_labeled_ply": _labeled_ply(kind) for kind in KINDS},
-                 **{f"{kind}_labeled_las": _labeled_las(kind) for kind in LAS_KINDS}}
+    publishes = labeled_cloud_publishes("sparse")
     depth_tolerance = checked(luigi.FloatParameter, "depth_tolerance", TransferParams.depth_tolerance, at_least(0),
                               "0.01", description="relative z-buffer depth tolerance")
     splat_radius = checked(luigi.IntParameter, "splat_radius", TransferParams.splat_radius, at_least(0), "1",
@@ -624,7 +640,9 @@ class LabelTransfer(Stage):
             voted = transfer_labels(xyz, cameras, label_maps, confidences, params, progress)
         with self.step("views' probabilities fused on the dense points") as progress:
             fused = fuse_probabilities(xyz, cameras, segmentation.probability_maps(cameras.names), params, progress)
-        write_result(out_dir, "dense", xyz, ply_rgb(dense), fused_columns(fused, voted))
+        write_result(out_dir, "dense", xyz, ply_rgb(dense),
+                     fused_columns(fused, label_votes=voted.labels, ambiguous_votes=voted.ambiguous))
+        write_probabilities(out_dir, "dense", fused.probabilities)
         log.info("%s: dense: %d points labelled", self.stage, len(fused))
         return {"sparse": summary(sparse_result.labels, sparse_result.ambiguous),
                 "dense": summary(fused.labels, fused.ambiguous),

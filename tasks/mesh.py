@@ -33,7 +33,8 @@ from data.io import read_label_map, write_label_map
 from data.ply import ply_normals, ply_rgb, ply_xyz, read_mesh_ply, read_ply, write_mesh_ply
 from scoring.clouds import neighbour_search
 from tasks.base import Stage, log
-from tasks.label_transfer import LabelTransfer, TransferredLabels, winning_class
+from tasks.diffusion import LabelDiffusion
+from tasks.label_transfer import TransferredLabels, winning_class
 from tasks.mvs import MVS, DenseResult
 from tasks.params import at_least, checked
 from tasks.sfm import SfM, SparseModel
@@ -156,7 +157,7 @@ class MeshResult:
         return read_label_map(path) if path.is_file() else None
 
 
-@inherits(LabelTransfer)
+@inherits(LabelDiffusion)
 class LabeledMesh(Stage):
     """A triangle mesh of the dense surface, its vertices and faces labelled; its labels rendered
     back into every view."""
@@ -166,16 +167,16 @@ class LabeledMesh(Stage):
                          description="Poisson octree depth of the labelled mesh (one more: 4 x the faces)")
 
     def requires(self):
-        return {"mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer), "sfm": self.clone(SfM)}
+        return {"mvs": self.clone(MVS), "diffusion": self.clone(LabelDiffusion), "sfm": self.clone(SfM)}
 
     def settings(self) -> MeshParams:
         return MeshParams(depth=self.mesh_depth)
 
     def build(self, out_dir: Path) -> dict:
         dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
-        transferred = TransferredLabels(self.input_dir("transfer"))
-        mesh = labelled_mesh(ply_xyz(dense), ply_rgb(dense), ply_normals(dense), transferred.labels("dense"),
-                             transferred.column("dense", "agreement"), self.settings())
+        diffused = TransferredLabels(self.input_dir("diffusion"))
+        mesh = labelled_mesh(ply_xyz(dense), ply_rgb(dense), ply_normals(dense), diffused.labels("dense"),
+                             diffused.column("dense", "agreement"), self.settings())
         if "skipped" in mesh.stats:
             log.warning("%s: no mesh: %s", self.stage, mesh.stats["skipped"])
         write_mesh_ply(out_dir / MESH_PLY, mesh.vertices, mesh.rgb, mesh.vertex_labels, mesh.triangles,

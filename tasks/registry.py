@@ -4,6 +4,7 @@ Evaluate requires every stage here (and takes every stage's parameters, so every
 `report.json` lists each stage's `publishes` as artefacts, and `workflow` exports them. Adding a
 stage is one module in tasks/ and one line here.
 """
+from tasks.diffusion import LabelDiffusion
 from tasks.features import Features
 from tasks.ingest import Ingest
 from tasks.label_transfer import LabelTransfer
@@ -23,5 +24,6 @@ PIPELINE_STAGES = (
     SfM,
     MVS,
     LabelTransfer,
+    LabelDiffusion,
     LabeledMesh,
 )

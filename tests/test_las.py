@@ -103,16 +103,17 @@ def test_ids_outside_the_class_table_are_refused(tmp_path):
         write_las(tmp_path / "cloud.las", xyz, rgb, labels)
 
 
-def test_label_transfer_writes_its_dense_ply_as_las(tmp_path):
-    from tasks.label_transfer import LabelTransfer, TransferredLabels, TransferResult, vote_columns, write_result
+def test_the_final_dense_labels_are_written_as_las_too(tmp_path):
+    from tasks.diffusion import LabelDiffusion
+    from tasks.label_transfer import TransferredLabels, TransferResult, vote_columns, write_result
     xyz, rgb, labels, extra = labelled_cloud(n=300)
     result = TransferResult(labels, extra["votes"], extra["agreement"], extra["ambiguous"])
     dense = {**vote_columns(result), "margin": extra["agreement"] / 2, "entropy": extra["agreement"] * 3,
              "label_votes": labels[::-1].copy(), "ambiguous_votes": extra["ambiguous"][::-1].copy()}
-    write_result(tmp_path, "dense", xyz.astype(np.float64) + 1e-4, rgb, dense)  # float64 in, as MVS's
+    write_result(tmp_path, "dense", xyz.astype(np.float64) + 1e-4, rgb, dense, las=True)  # float64 in, as MVS's
     write_result(tmp_path, "sparse", xyz, rgb, vote_columns(result))
     transferred = TransferredLabels(tmp_path)
-    assert transferred.las_path("dense") == tmp_path / LabelTransfer.publishes["dense_labeled_las"]
+    assert transferred.las_path("dense") == tmp_path / LabelDiffusion.publishes["dense_labeled_las"]
     ply = transferred.cloud("dense")
     las = laspy.read(transferred.las_path("dense"))
     assert_same_points(las, ply_xyz(ply), rgb, ply["label"], {k: v for k, v in dense.items() if k != "label"})

@@ -19,7 +19,7 @@ from data.las import LAS_CODE_OF_ID
 from data.ply import read_mesh_ply, read_ply
 from tasks.report import VIEWER_BUNDLE
 
-STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "mesh", "evaluate")
+STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate")
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +155,7 @@ def test_rerun_is_cached_and_changed_mask_reruns_only_downstream(first_run):
     assert run(FullPipeline(output=str(output), max_image_size=480, mask_classes=["sky", "obstacle"]))
     after = stage_dirs(run_dir)
     for stage in STAGES:
-        expected = 2 if stage in ("mask", "mvs", "transfer", "mesh", "evaluate") else 1
+        expected = 2 if stage in ("mask", "mvs", "transfer", "diffusion", "mesh", "evaluate") else 1
         assert len(after[stage]) == expected, f"{stage}: {after[stage]}"
     report = read_json(run_dir / "report.json")
     assert report["config_id"] != read_json(next(run_dir.glob(f"{before['evaluate'][0]}/report.json")))["config_id"]

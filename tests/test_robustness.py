@@ -16,7 +16,7 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 LUIGI = str(Path(sys.executable).with_name("luigi"))
-STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "mesh", "evaluate", "report")
+STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate", "report")
 # What differs between two runs of the same inputs: the clock, and where the dataset lies.
 RUN_SPECIFIC = ("timings_s", "dataset_path")
 
@@ -106,7 +106,7 @@ def test_two_runs_at_once_on_one_output(dataset, reference, tmp_path):
     run_dir = output / dataset.name
     folders = {stage: sorted(p.name for p in run_dir.glob(f"{stage}-*")) for stage in STAGES}
     for stage in STAGES:
-        expected = 2 if stage in ("mask", "mvs", "transfer", "mesh", "evaluate", "report") else 1
+        expected = 2 if stage in ("mask", "mvs", "transfer", "diffusion", "mesh", "evaluate", "report") else 1
         assert len(folders[stage]) == expected, folders
         assert all((run_dir / name / "stage.json").is_file() for name in folders[stage])
     # Evaluate's own reports: artefact paths relative to their folder, named by Evaluate's id

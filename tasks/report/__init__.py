@@ -20,7 +20,8 @@ from tasks.base import Stage, log
 from tasks.cache import file_digest
 from tasks.compare import ROWS, Comparison, read_comparison
 from tasks.evaluate import Evaluate, read_report
-from tasks.label_transfer import LabelTransfer, TransferredLabels
+from tasks.diffusion import LabelDiffusion
+from tasks.label_transfer import TransferredLabels
 from tasks.mesh import LabeledMesh, MeshResult
 from tasks.params import at_least, checked
 from tasks.report.page import comparison_section, picture_uri, report_page
@@ -67,7 +68,7 @@ def comparison_html(comparison_dir: Path) -> str:
     return comparison_section(index, ROWS, pictures)
 
 
-def write_report_page(evaluate_dir: Path, transfer_dir: Path, mesh_dir: Path, sfm_dir: Path, destination: Path,
+def write_report_page(evaluate_dir: Path, labelled_dir: Path, mesh_dir: Path, sfm_dir: Path, destination: Path,
                       max_points: int, max_faces: int, published_in: Path, run_id: str,
                       comparison_dir: Path | None = None) -> dict:
     """report.html from an Evaluate folder (figures, pictures), LabelTransfer's labelled dense cloud,
@@ -82,7 +83,7 @@ def write_report_page(evaluate_dir: Path, transfer_dir: Path, mesh_dir: Path, sf
     script = viewer_bundle()
     viewer = None
     if script is not None:
-        cloud = TransferredLabels(transfer_dir).cloud("dense")
+        cloud = TransferredLabels(labelled_dir).cloud("dense")
         meta, points = viewer_payload(ply_xyz(cloud), ply_rgb(cloud), cloud["label"], SparseModel(sfm_dir).cameras,
                                       max_points)
         vertices, triangles, face_labels = MeshResult(mesh_dir).mesh()
@@ -106,7 +107,7 @@ class Report(Stage):
                                description="about the most mesh faces in report.html's viewer (decimated)")
 
     def requires(self):
-        return {"evaluate": self.clone(Evaluate), "transfer": self.clone(LabelTransfer),
+        return {"evaluate": self.clone(Evaluate), "diffusion": self.clone(LabelDiffusion),
                 "mesh": self.clone(LabeledMesh), "sfm": self.clone(SfM)}
 
     def settings(self) -> ReportSettings:
@@ -114,7 +115,7 @@ class Report(Stage):
         return ReportSettings(file_digest(VIEWER_BUNDLE, self.digest_cache()) if VIEWER_BUNDLE.is_file() else None)
 
     def build(self, out_dir: Path) -> dict:
-        return write_report_page(self.input_dir("evaluate"), self.input_dir("transfer"), self.input_dir("mesh"),
+        return write_report_page(self.input_dir("evaluate"), self.input_dir("diffusion"), self.input_dir("mesh"),
                                  self.input_dir("sfm"), out_dir / REPORT_HTML, self.report_max_points,
                                  self.report_max_faces, self.run_dir(),
                                  self.config_id(), self.input_dir("comparison") if "comparison" in self.input() else None)
