@@ -1,5 +1,6 @@
 """Benchmark of LabelTransfer's dense methods: z-buffered voting vs the plain per-point loop, and
-the fusion of every view's class probabilities.
+the fusion of every view's class probabilities; then LabelDiffusion's graph and diffusion of the
+fused probabilities, in seconds per million points.
 
     .venv/bin/python bench/bench_label_transfer.py [--points 1000000 --cameras 30 --width 1024
         --height 768 --loop-points 1500 --repeats 3 --splat-radius 1 --k1 0]
@@ -12,6 +13,7 @@ Both methods run in this one process, on the same scene, so their ratio is meani
 loaded machine. The loop runs on a random subset of points (--loop-points) against all cameras;
 the vectorised method is also run on that subset, and the two results are compared.
 Throughput = points x cameras / seconds (every point-camera pair is projected and tested).
+Each point has its face's normal and a colour per face (with noise), as an MVS cloud has.
 Memory: the process's peak RSS (resource.getrusage) before and after the timed runs, and the peak
 of numpy allocations inside one transfer (tracemalloc; numpy reports its buffers to it).
 """
@@ -30,12 +32,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from data.cameras import CameraSet  # noqa: E402
+from tasks.diffusion import DiffusionParams, diffuse_labels, diffusion_graph  # noqa: E402
 from tasks.label_transfer import (TransferParams, fuse_probabilities, transfer_labels,  # noqa: E402
                                   transfer_labels_loop)
 
 
 def make_scene(n_points: int, n_cameras: int, width: int, height: int, k1: float, seed: int = 0):
-    """Points on a facade scene, cameras on an arc, blocky label and confidence maps."""
+    """Points on a facade scene (with normals and colours), cameras on an arc, blocky label,
+    confidence and probability maps."""
     rng = np.random.default_rng(seed)
     # Axis-aligned boxes (x0, x1, y0, y1, z0, z1); world y points down, the facade is z = 0 seen
     # from z < 0, the ground is y = 6. The facade and ground are thin slabs: only their visible
@@ -73,6 +77,10 @@ def make_scene(n_points: int, n_cameras: int, width: int, height: int, k1: float
     s, t = rng.random((2, n_points, 1))
     points = origin + s * ea + t * eb
     points += rng.normal(scale=0.005, size=points.shape)  # a little MVS-like noise
+    normals = np.cross(ea, eb)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    face_colours = rng.integers(40, 220, size=(len(faces), 3))
+    colours = np.clip(face_colours[face] + rng.normal(scale=8, size=(n_points, 3)), 0, 255).astype(np.uint8)
 
     focal = 0.9 * width
     K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1]])
@@ -100,7 +108,7 @@ def make_scene(n_points: int, n_cameras: int, width: int, height: int, k1: float
         cells = cells.reshape(height // 24 + 1, width // 24 + 1, 8)
         probability_maps.append(np.concatenate([cv2.resize(cells[..., k:k + 4], (width, height),
                                                            interpolation=cv2.INTER_NEAREST) for k in (0, 4)], axis=2))
-    return points, cameras, label_maps, confidences, probability_maps
+    return points, normals, colours, cameras, label_maps, confidences, probability_maps
 
 
 def peak_rss_mib() -> float:
@@ -125,7 +133,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     t0 = time.perf_counter()
-    points, cameras, label_maps, confidences, probability_maps = make_scene(args.points, args.cameras, args.width,
+    points, normals, colours, cameras, label_maps, confidences, probability_maps = make_scene(args.points, args.cameras, args.width,
                                                           args.height, args.k1, args.seed)
     params = TransferParams(depth_tolerance=args.depth_tolerance, splat_radius=args.splat_radius,
                             use_confidence=not args.no_confidence, chunk_size=args.chunk_size)
@@ -158,6 +166,19 @@ def main(argv=None) -> int:
     print(f"fuse_probabilities (z-buffer on, {probability_maps[0].shape[2]} classes, classes summed): "
           f"wall {', '.join(f'{t:.2f}' for t in fusion_times)} s; best {min(fusion_times):.2f} s = "
           f"{fusion_rate / 1e6:.1f} M projections/s; labeled {100 * np.mean(fused.labels > 0):.1f} %")
+    diffusion = DiffusionParams()
+    diffusion_times = []
+    for _ in range(max(1, args.repeats)):
+        t0 = time.perf_counter()
+        graph = diffusion_graph(points, normals, colours, diffusion)
+        t1 = time.perf_counter()
+        diffused = diffuse_labels(fused.probabilities, fused.views, graph, diffusion)
+        diffusion_times.append((t1 - t0, time.perf_counter() - t1))
+    graph_s, steps_s = min(diffusion_times, key=sum)
+    diffusion_per_million = (graph_s + steps_s) / args.points * 1e6
+    print(f"diffusion ({diffusion}): graph {graph_s:.2f} s + {diffusion.iterations} steps {steps_s:.2f} s = "
+          f"{diffusion_per_million:.2f} s per million points (best of {len(diffusion_times)}); "
+          f"{100 * np.mean(diffused.labels != fused.labels):.1f} % relabelled")
     rss_after = peak_rss_mib()
 
     tracemalloc.start()
@@ -190,6 +211,7 @@ def main(argv=None) -> int:
     target = 10e6
     for name, rate in (("voting", vec_rate), ("fusion", fusion_rate)):
         print(f"target >= {target / 1e6:.0f} M projections/s, {name}: {'met' if rate >= target else 'NOT met'}")
+    print(f"target <= 10 s per million points, diffusion: {'met' if diffusion_per_million <= 10 else 'NOT met'}")
     return 0
 
 

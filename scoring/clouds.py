@@ -110,20 +110,33 @@ def per_class_scores(to_truth: np.ndarray, nearest_class: np.ndarray, to_points:
 
 
 def label_confusion(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, truth_labels: np.ndarray,
-                    tau: float) -> np.ndarray | None:
+                    tau: float, truth_subset: np.ndarray | None = None) -> np.ndarray | None:
     """(C, C) counts of labelled points by the nearest ground-truth point's class (rows) and their
     own (columns); points farther than tau from any ground truth (nothing to compare with) are
-    left out. None when no labelled point is near the truth."""
+    left out, and with `truth_subset` (bool per ground-truth point) those whose nearest ground
+    truth is outside it. None when no labelled point is near the truth."""
     labelled = labels != UNLABELED
     if not labelled.any() or len(truth) == 0:
         return None
     distance, nearest = nearest_distances(points[labelled], truth)
     near = distance <= tau
+    if truth_subset is not None:
+        near &= truth_subset[nearest]
     if not near.any():
         return None
     confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
     np.add.at(confusion, (truth_labels[nearest[near]].astype(np.int64), labels[labelled][near].astype(np.int64)), 1)
     return confusion
+
+
+def class_borders(truth: np.ndarray, truth_labels: np.ndarray, radius: float, neighbours: int = 16) -> np.ndarray:
+    """Which ground-truth points lie at a class border: another class among their `neighbours`
+    nearest ground-truth points within `radius` (where labels would bleed if they bled)."""
+    if len(truth) < 2:
+        return np.zeros(len(truth), bool)
+    distance, nearest = neighbour_search(truth)(truth, min(neighbours, len(truth)))
+    other = (truth_labels[nearest] != truth_labels[:, None]) & (distance <= radius)
+    return other.any(axis=1)
 
 
 def inside_box(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> np.ndarray:

@@ -21,8 +21,10 @@ nearby locations ... following ideas from bilateral filtering". Here:
    LabelTransfer.
 
 One iteration is one sparse product (scipy.sparse, CSR) of the (N, N) graph with the (N, C)
-probabilities: ~N * neighbours * C multiply-adds (bench/bench_label_transfer.py prints the
-stage's seconds per million points).
+probabilities: ~N * neighbours * C multiply-adds. The graph numbers the points in Morton (Z-curve)
+order, so that neighbours lie near each other in memory: measured on a 1.4 M point cloud, the
+neighbour search and each product ran 1.7x and 3x faster than in MVS's order
+(bench/bench_label_transfer.py prints the stage's seconds per million points).
 """
 from __future__ import annotations
 
@@ -50,11 +52,22 @@ class DiffusionParams:
     they are); anchor: weight of a point's own views against its neighbours' (module docstring);
     distance_scale: the distance weight's scale, in median spacings; normal_sigma, colour_sigma
     (RGB units, 0..255): the normal and colour weights' scales (0: that weight is not used).
-    Chosen on the training seeds 7 and 3 (`MVS`'s docstring has their figures)."""
+
+    Chosen on training seed 7 (960x720, 12 views; its shipped-model run, and its label maps
+    corrupted as in tests/test_noisy_labels.py with --segmenter gt), scored on the points that
+    fusion labelled, against fusion's own labels there:
+    - shipped model: 0.9353 -> 0.9375 right; at class borders (ground truth of another class
+      within tau) 0.6354 -> 0.6292; the 1.3 % that fusion left unlabelled take labels 0.83 right;
+    - corrupted maps: 0.9253 -> 0.9316, at borders 0.6068 -> 0.6031; the 4 % that fusion left
+      tied (as many views for two classes) take labels 0.69 right, so 0.008 % stay ambiguous.
+    Without colour both gained a little more (0.9374, 0.9341) and lost more at borders (0.6183,
+    0.5977); anchor 1 and 10 steps with sharper distance (1 spacing) and normal (0.1) weights
+    lost nothing at the shipped model's borders (0.6354) and gained nothing elsewhere (0.9353).
+    """
     neighbours: int = 12
     iterations: int = 20
-    anchor: float = 0.1
-    distance_scale: float = 3.0
+    anchor: float = 0.03
+    distance_scale: float = 6.0
     normal_sigma: float = 0.2
     colour_sigma: float = 30.0
 
@@ -68,43 +81,67 @@ class DiffusionParams:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
+@dataclass
+class DiffusionGraph:
+    """weights: (N, N) float32 CSR of bilateral edge weights between the points numbered in
+    `order` (row r is point order[r]), the order that keeps neighbours near in memory."""
+    weights: scipy.sparse.csr_matrix
+    order: np.ndarray
+
+
+def morton_order(xyz: np.ndarray, bits: int = 10) -> np.ndarray:
+    """The points' order along a Z-curve through a 2^bits grid over their bounding box."""
+    if len(xyz) == 0:
+        return np.zeros(0, np.int64)
+    low, extent = xyz.min(axis=0), max(float(np.ptp(xyz, axis=0).max()), 1e-12)
+    cells = ((xyz - low) * ((2 ** bits - 1) / extent)).astype(np.uint64)
+    code = np.zeros(len(xyz), np.uint64)
+    for bit in range(bits):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return np.argsort(code, kind="stable")
+
+
 def diffusion_graph(xyz: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray | None,
-                    params: DiffusionParams = DiffusionParams()) -> scipy.sparse.csr_matrix:
-    """The (N, N) float32 CSR matrix of bilateral edge weights (module docstring, step 1): row i
-    holds point i's `neighbours` nearest other points (fewer in a cloud of fewer points)."""
-    n = len(xyz)
+                    params: DiffusionParams = DiffusionParams(), chunk: int = 262_144) -> DiffusionGraph:
+    """The bilateral graph of a cloud (module docstring, step 1): each point's `neighbours`
+    nearest other points (fewer in a cloud of fewer points), their weights computed `chunk`
+    points at a time (an (chunk, neighbours, 3) gather at most)."""
+    order = morton_order(np.asarray(xyz, np.float64))
+    n = len(order)
     k = min(params.neighbours, n - 1)
     if k < 1:
-        return scipy.sparse.csr_matrix((n, n), dtype=np.float32)
+        return DiffusionGraph(scipy.sparse.csr_matrix((n, n), dtype=np.float32), order)
+    xyz = np.asarray(xyz)[order]
     distance, nearest = neighbour_search(xyz)(xyz, k + 1)
     distance, nearest = distance[:, 1:].astype(np.float32), nearest[:, 1:]  # each point is its own nearest
-    spacing = float(np.median(distance[:, 0]))
-    scale = params.distance_scale * spacing
+    scale = params.distance_scale * float(np.median(distance[:, 0]))
     weight = np.exp(-np.square(distance / scale)) if scale > 0 else np.ones_like(distance)
-    if normals is not None and params.normal_sigma > 0:
-        unit = np.asarray(normals, np.float32)
-        for column in range(k):  # column by column: an (N, k, 3) gather would be 12 x the cloud
-            alike = np.abs(np.einsum("ij,ij->i", unit, unit[nearest[:, column]]))
-            weight[:, column] *= np.exp((np.minimum(alike, 1.0) - 1.0) / params.normal_sigma)
-    if rgb is not None and params.colour_sigma > 0:
-        colour = np.asarray(rgb, np.float32)
-        for column in range(k):
-            difference = np.sum(np.square(colour - colour[nearest[:, column]]), axis=1)
-            weight[:, column] *= np.exp(-difference / (2 * params.colour_sigma ** 2))
-    return scipy.sparse.csr_matrix((weight.astype(np.float32).reshape(-1), nearest.reshape(-1),
-                                    np.arange(0, n * k + 1, k)), shape=(n, n))
+    unit = np.asarray(normals, np.float32)[order] if normals is not None and params.normal_sigma > 0 else None
+    colour = np.asarray(rgb, np.float32)[order] if rgb is not None and params.colour_sigma > 0 else None
+    for start in range(0, n, chunk):
+        rows, ids = slice(start, start + chunk), nearest[start:start + chunk]
+        if unit is not None:
+            alike = np.minimum(np.abs(np.einsum("ij,ikj->ik", unit[rows], unit[ids])), 1.0)
+            weight[rows] *= np.exp((alike - 1.0) / params.normal_sigma)
+        if colour is not None:
+            difference = np.sum(np.square(colour[rows, None, :] - colour[ids]), axis=2)
+            weight[rows] *= np.exp(-difference / (2 * params.colour_sigma ** 2))
+    weights = scipy.sparse.csr_matrix((weight.astype(np.float32).reshape(-1), nearest.reshape(-1),
+                                       np.arange(0, n * k + 1, k)), shape=(n, n))
+    return DiffusionGraph(weights, order)
 
 
-def diffuse_labels(probabilities: np.ndarray, views: np.ndarray, graph: scipy.sparse.csr_matrix,
+def diffuse_labels(probabilities: np.ndarray, views: np.ndarray, graph: DiffusionGraph,
                    params: DiffusionParams = DiffusionParams(), progress=None) -> FusedLabels:
     """The fused (N, C) probabilities (rows sum to 1, or 0 where no view saw the point) diffused
     over `graph` (module docstring, step 2), `progress(done, total, message)` after each step;
     `views` (views that saw each point) is carried into the result."""
-    own = np.asarray(probabilities, np.float32)
+    own = np.asarray(probabilities, np.float32)[graph.order]
     anchored = np.float32(params.anchor) * own
     current = own.copy()
     for step in range(params.iterations):
-        current = graph @ current
+        current = graph.weights @ current
         current += anchored
         # Dividing by the row's sum is dividing by anchor * |P_i| + sum_j w_ij |Q_j|: the same
         # where every neighbour holds probabilities, and rows still sum to 1 where a neighbour
@@ -113,7 +150,9 @@ def diffuse_labels(probabilities: np.ndarray, views: np.ndarray, graph: scipy.sp
         np.divide(current, total, out=current, where=total > 0)
         if progress:
             progress(step + 1, params.iterations, f"step {step + 1}")
-    return fused_labels(current.T.astype(np.float64), views)
+    diffused = np.empty_like(current)
+    diffused[graph.order] = current
+    return fused_labels(diffused.T.astype(np.float64), views)
 
 
 # --- the Luigi task -------------------------------------------------------------------------
@@ -132,7 +171,7 @@ class LabelDiffusion(Stage):
                                    "20", description="label diffusion steps (0: the fused labels as they are)")
     diffusion_neighbours = checked(luigi.IntParameter, "diffusion_neighbours", DiffusionParams.neighbours, at_least(1),
                                    "12", description="neighbours of each point in the diffusion graph")
-    diffusion_anchor = checked(luigi.FloatParameter, "diffusion_anchor", DiffusionParams.anchor, positive, "0.1",
+    diffusion_anchor = checked(luigi.FloatParameter, "diffusion_anchor", DiffusionParams.anchor, positive, "0.03",
                                description="weight of a point's own views against its neighbours' in diffusion")
 
     def requires(self):

@@ -18,7 +18,7 @@ from data.dataset import Dataset
 from data.io import InputError, read_json, write_json, write_png
 from data.ply import ply_rgb, ply_xyz, read_ply
 from scoring.segmentation import confusion_matrix, segmentation_scores
-from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, inside_box, label_confusion,
+from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, class_borders, inside_box, label_confusion,
                             object_size, scores_at_taus)
 from tasks import registry
 from tasks.base import Stage, log, stage_record
@@ -111,6 +111,14 @@ class GroundTruth:
                 warnings.append(f"cannot read {scene_file} ({err}); its box and units are not used")
                 self.scene = {}
         self.size = object_size(self.xyz, self.labels) if self.xyz is not None else None
+        self._borders = None
+
+    @property
+    def borders(self) -> np.ndarray:
+        """Which labelled ground-truth points lie within tau of another class (`class_borders`)."""
+        if self._borders is None:
+            self._borders = class_borders(self.xyz, self.labels, self.tau)
+        return self._borders
 
     @property
     def tau(self) -> float | None:
@@ -186,12 +194,17 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
 
 def scored_labels(points: np.ndarray, labels: np.ndarray, truth: GroundTruth, to_truth) -> dict:
     """Labels of 3D points against the labelled ground truth (nearest ground-truth point within
-    tau): accuracy, and precision / recall / F1 per class with Segment's scorer; None without truth."""
-    scores = {"accuracy": None, "per_class": None}
+    tau): accuracy, and precision / recall / F1 per class with Segment's scorer; `border_accuracy`
+    on the points whose nearest ground truth lies within tau of another class (`GroundTruth.borders`:
+    where smoothing would carry labels across a border); None without truth."""
+    scores = {"accuracy": None, "border_accuracy": None, "per_class": None}
     if to_truth is not None and truth.labels is not None and truth.tau and len(points):
-        confusion = label_confusion(to_truth(points), labels, truth.xyz, truth.labels, truth.tau)
+        aligned = to_truth(points)
+        confusion = label_confusion(aligned, labels, truth.xyz, truth.labels, truth.tau)
         if confusion is not None:
+            at_borders = label_confusion(aligned, labels, truth.xyz, truth.labels, truth.tau, truth.borders)
             scores = {"accuracy": float(np.trace(confusion) / confusion.sum()),
+                      "border_accuracy": float(np.trace(at_borders) / at_borders.sum()) if at_borders is not None else None,
                       "per_class": segmentation_scores(confusion)["per_class"]}
     return scores
 
@@ -209,7 +222,8 @@ def mesh_block(mesh: MeshResult, truth: GroundTruth, to_truth) -> dict:
     vertices, triangles, face_labels = mesh.mesh()
     centroids = ply_xyz(vertices)[triangles].mean(axis=1) if len(triangles) else np.zeros((0, 3))
     scores = scored_labels(centroids, face_labels, truth, to_truth)
-    return {**stage_record(mesh.dir)["summary"], "face_accuracy": scores["accuracy"], "per_class": scores["per_class"]}
+    return {**stage_record(mesh.dir)["summary"], "face_accuracy": scores["accuracy"],
+            "face_border_accuracy": scores["border_accuracy"], "per_class": scores["per_class"]}
 
 
 def rendered_block(dataset: Dataset, images: IngestedImages, segmentation: SegmentedImages,

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from data.cameras import CameraSet
-from scoring.clouds import cloud_scores, inside_box, label_confusion
+from scoring.clouds import class_borders, cloud_scores, inside_box, label_confusion
 from tasks.evaluate import label_overlay, render_points
 
 
@@ -27,6 +27,21 @@ def test_label_scores_ignore_unlabelled_and_far_points():
     confusion = label_confusion(points, labels, truth, truth_labels, tau=0.1)
     assert confusion.sum() == 2 and np.trace(confusion) / confusion.sum() == pytest.approx(0.5)
     assert label_confusion(points, np.zeros(4, np.uint8), truth, truth_labels, tau=0.1) is None
+
+
+def test_class_borders_and_scores_there():
+    """Ground truth on a line, class 1 for x < 1 and 2 beyond, 0.1 apart: the border points are
+    those within the radius of the other class; scores there count only points nearest to them."""
+    truth = np.column_stack([np.arange(20) * 0.1, np.zeros(20), np.zeros(20)])
+    truth_labels = np.where(truth[:, 0] < 0.95, 1, 2).astype(np.uint8)
+    borders = class_borders(truth, truth_labels, radius=0.25)
+    assert np.flatnonzero(borders).tolist() == [8, 9, 10, 11]                 # within 0.25 of the other class
+    points = truth + [0, 0.01, 0]
+    labels = truth_labels.copy()
+    labels[[2, 9]] = 2                                                  # one error inside, one at the border
+    at_border = label_confusion(points, labels, truth, truth_labels, tau=0.05, truth_subset=borders)
+    assert at_border.sum() == 4 and np.trace(at_border) == 3
+    assert np.trace(label_confusion(points, labels, truth, truth_labels, tau=0.05)) == 18
 
 
 def test_inside_box():

@@ -158,9 +158,9 @@ def mvs_section(mvs: dict) -> str:
 
 def transfer_section(transfer: dict) -> str:
     rows = [[kind] + [fmt(block.get(k), 2 if k.endswith("pct") else 3) for k in
-                      ("points", "labeled_pct", "ambiguous_pct", "accuracy")]
+                      ("points", "labeled_pct", "ambiguous_pct", "accuracy", "border_accuracy")]
             for kind, block in transfer.items()]
-    out = table(["cloud", "points", "labelled %", "ambiguous %", "label accuracy"], rows)
+    out = table(["cloud", "points", "labelled %", "ambiguous %", "label accuracy", "at class borders"], rows)
     scored = {kind: block["per_class"] for kind, block in transfer.items() if block.get("per_class")}
     if scored:
         names = list(next(iter(scored.values())))
