@@ -67,6 +67,14 @@ def imports_of(path: Path, modules: dict[str, Path]) -> set[str]:
     return found
 
 
+def test_no_two_stages_publish_one_key():
+    """Evaluate's artefacts are one dict over the registry's stages: a key published twice would
+    silently point at the later stage's file."""
+    from tasks import registry
+    keys = [key for cls in registry.PIPELINE_STAGES for key in cls.publishes]
+    assert len(keys) == len(set(keys)), sorted(key for key in keys if keys.count(key) > 1)
+
+
 def test_imports_flow_one_way_without_a_circle():
     modules = project_modules()
     graph = {name: imports_of(path, modules) - {name} for name, path in modules.items()}

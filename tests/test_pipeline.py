@@ -68,8 +68,14 @@ def test_end_to_end_report(first_run):
     at_tau = {score["basis"]: score["fscore"] for score in report["mvs"]["at_tau"]}
     assert at_tau["0.25 % of the object's size"] > 0.2                          # measured 0.323
     assert at_tau["0.25 % of the object's size"] < at_tau["1 % of the object's size"] - 0.2
-    dense = report["label_transfer"]["dense"]
-    assert dense["accuracy"] > 0.93 and dense["ambiguous_pct"] < 0.1             # measured 0.945, 0.002
+    dense, fused = report["label_transfer"]["dense"], report["label_transfer"]["dense_fused"]
+    assert dense["accuracy"] > 0.93 and dense["ambiguous_pct"] < 0.01            # measured 0.946, 0 (diffused)
+    # diffusion labels what fusion left unlabelled or tied, loses nothing, and bleeds nothing at
+    # class borders (measured: 100 against 97.3 % labelled; 0.9462 against 0.9454; at borders 0.693
+    # against 0.688)
+    assert dense["labeled_pct"] > fused["labeled_pct"] + 2 and dense["ambiguous_pct"] <= fused["ambiguous_pct"]
+    assert dense["accuracy"] > fused["accuracy"] - 0.002
+    assert dense["border_accuracy"] > fused["border_accuracy"] - 0.01
     cloud = read_ply(run_dir / report["artefacts"]["dense_labeled_ply"])
     assert {"x", "y", "z", "red", "green", "blue", "label", "votes"} <= set(cloud)
     assert cloud["label"].dtype == np.uint8 and cloud["votes"].dtype == np.uint16
@@ -81,10 +87,10 @@ def test_end_to_end_report(first_run):
     # the labelled mesh, and its labels rendered back into the views
     # fusion must not lose to voting by more than half a point (measured: see the note in the test run)
     assert report["label_transfer"]["dense"]["accuracy"] > report["label_transfer"]["dense_votes"]["accuracy"] - 0.005
-    assert report["mesh"]["face_accuracy"] > 0.92 and report["mesh"]["faces"] > 100_000              # measured 0.949, 387,213
+    assert report["mesh"]["face_accuracy"] > 0.92 and report["mesh"]["faces"] > 100_000              # measured 0.934, 254,343
     rendered = report["rendered_labels"]
     # With the fine-tuned model the CNN's own maps are the better ones on this small scene (8 views,
-    # 480x360: measured 0.948 rendered back, 0.952 CNN); on the built-in 12 views at 960x720 the
+    # 480x360: measured 0.946 rendered back, 0.947 CNN); on the built-in 12 views at 960x720 the
     # rendered-back maps still win (0.947, 0.946). Rendering back must cost at most a point here.
     assert rendered["pixel_accuracy"] > rendered["segmenter_pixel_accuracy"] - 0.01
     assert 40 < rendered["covered_pct"] < 80                                                          # measured 57: sky is not covered
