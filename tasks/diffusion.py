@@ -11,12 +11,15 @@ nearby locations ... following ideas from bilateral filtering". Here:
    median nearest-neighbour spacing (so the graph does not depend on the scene's units), n the
    MVS normals and c the colours. Across a real class border the surface usually bends (a
    window's reveal, the foot of a wall) or changes colour, so few labels cross it.
-2. Diffusion (`diffuse_labels`): `iterations` Jacobi steps of
+2. Diffusion (`diffuse_labels`): a point whose views were sure (fused margin, top minus second
+   probability, at least `sure_margin`) keeps its probabilities and passes them on; the others
+   (no view saw them, their views tied, or were torn) take `iterations` Jacobi steps of
    Q_i <- (anchor * P_i + sum_j w_ij Q_j) / (anchor * |P_i| + sum_j w_ij), starting at Q = P, the
-   fused probabilities. A point's own views weigh `anchor` against its neighbours' (an edge
-   between identical points weighs 1), so a point that no view saw takes its surface's label and
-   an isolated error is outvoted by its surface, while a label that a whole region holds stays.
-   The result's rows sum to 1 (0 for a point that neither it nor any neighbour reached).
+   fused probabilities: their own views weigh `anchor` against their neighbours' (an edge between
+   identical points weighs 1). So a point that no view saw takes its surface's label, a torn
+   point sides with the sure surface around it, and a sure label is never smoothed away: letting
+   every point diffuse cost 2.5 points of accuracy at class borders on training seed 7 with
+   ground-truth labels (`DiffusionParams`). Rows sum to 1 (0 where nothing reached a point).
 3. Labels: the most probable class; a tie leaves the point unlabelled and `ambiguous`, as in
    LabelTransfer.
 
@@ -51,20 +54,26 @@ class DiffusionParams:
     """neighbours: the graph's edges per point; iterations: Jacobi steps (0: the fused labels as
     they are); anchor: weight of a point's own views against its neighbours' (module docstring);
     distance_scale: the distance weight's scale, in median spacings; normal_sigma, colour_sigma
-    (RGB units, 0..255): the normal and colour weights' scales (0: that weight is not used).
+    (RGB units, 0..255): the normal and colour weights' scales (0: that weight is not used);
+    sure_margin: a point whose fused margin is at least this keeps its fused probabilities (a
+    value above 1: every point diffuses).
 
-    Chosen on training seed 7 (960x720, 12 views; its shipped-model run, and its label maps
-    corrupted as in tests/test_noisy_labels.py with --segmenter gt), scored on the points that
-    fusion labelled, against fusion's own labels there:
-    - shipped model: 0.9353 -> 0.9375 right; at class borders (ground truth of another class
-      within tau) 0.6354 -> 0.6292; the 1.3 % that fusion left unlabelled take labels 0.83 right;
-    - corrupted maps: 0.9253 -> 0.9316, at borders 0.6068 -> 0.6031; the 4 % that fusion left
-      tied (as many views for two classes) take labels 0.69 right, so 0.008 % stay ambiguous.
-    Without colour both gained a little more (0.9374, 0.9341) and lost more at borders (0.6183,
-    0.5977); anchor 1 and 10 steps with sharper distance (1 spacing) and normal (0.1) weights
-    lost nothing at the shipped model's borders (0.6354) and gained nothing elsewhere (0.9353).
+    Chosen on training seed 7 (960x720, 12 views) with the shipped model, with ground-truth label
+    maps, and with those maps corrupted as in tests/test_noisy_labels.py, scored on the points
+    fusion labelled against fusion's own labels there (at class borders: ground truth of another
+    class within tau):
+    - shipped model: 0.9353 -> 0.9365, at borders 0.6354 -> 0.6351; the 1.3 % that fusion left
+      unlabelled take labels 0.83 right;
+    - ground-truth maps: 0.9795 -> 0.9803, at borders 0.8273 -> 0.8256; the rest 0.92 right;
+    - corrupted maps: 0.9253 -> 0.9268, at borders 0.6068 -> 0.6075; the 4 % that fusion left tied
+      take labels 0.65 right, and 0.008 % stay ambiguous.
+    Every point diffusing (sure_margin 2) gained more elsewhere (0.9375, 0.9814, 0.9316) but lost
+    at borders (0.6292, 0.8022, 0.6031); sure_margin 0.1 and 0.3 moved each figure by <= 0.001;
+    anchor 1 was no better (0.9362, 0.9800, 0.9260); without colour, with every point diffusing,
+    the shipped model's labels were no better (0.9374) and lost more at borders (0.6183).
     """
     neighbours: int = 12
+    sure_margin: float = 0.2
     iterations: int = 20
     anchor: float = 0.03
     distance_scale: float = 6.0
@@ -76,7 +85,7 @@ class DiffusionParams:
             raise ValueError(f"neighbours must be a positive integer, got {self.neighbours}")
         if int(self.iterations) != self.iterations or self.iterations < 0:
             raise ValueError(f"iterations must be a non-negative integer, got {self.iterations}")
-        for name in ("anchor", "distance_scale", "normal_sigma", "colour_sigma"):
+        for name in ("sure_margin", "anchor", "distance_scale", "normal_sigma", "colour_sigma"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
@@ -138,11 +147,15 @@ def diffuse_labels(probabilities: np.ndarray, views: np.ndarray, graph: Diffusio
     over `graph` (module docstring, step 2), `progress(done, total, message)` after each step;
     `views` (views that saw each point) is carried into the result."""
     own = np.asarray(probabilities, np.float32)[graph.order]
+    ranked = np.sort(own, axis=1)
+    margin = ranked[:, -1] - ranked[:, -2] if own.shape[1] > 1 else ranked[:, -1]
+    sure = np.flatnonzero((margin >= params.sure_margin) & (margin > 0))
     anchored = np.float32(params.anchor) * own
     current = own.copy()
     for step in range(params.iterations):
         current = graph.weights @ current
         current += anchored
+        current[sure] = own[sure]
         # Dividing by the row's sum is dividing by anchor * |P_i| + sum_j w_ij |Q_j|: the same
         # where every neighbour holds probabilities, and rows still sum to 1 where a neighbour
         # holds none yet (a point no view saw, before the labels reach it); untouched rows stay 0.
@@ -171,6 +184,9 @@ class LabelDiffusion(Stage):
                                    "20", description="label diffusion steps (0: the fused labels as they are)")
     diffusion_neighbours = checked(luigi.IntParameter, "diffusion_neighbours", DiffusionParams.neighbours, at_least(1),
                                    "12", description="neighbours of each point in the diffusion graph")
+    diffusion_sure_margin = checked(luigi.FloatParameter, "diffusion_sure_margin", DiffusionParams.sure_margin,
+                                    at_least(0), "0.2", description="fused margin at which a point keeps its label "
+                                    "in diffusion (above 1: every point diffuses)")
     diffusion_anchor = checked(luigi.FloatParameter, "diffusion_anchor", DiffusionParams.anchor, positive, "0.03",
                                description="weight of a point's own views against its neighbours' in diffusion")
 
@@ -178,8 +194,8 @@ class LabelDiffusion(Stage):
         return {"mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer)}
 
     def settings(self) -> DiffusionParams:
-        return DiffusionParams(neighbours=self.diffusion_neighbours, iterations=self.diffusion_iterations,
-                               anchor=self.diffusion_anchor)
+        return DiffusionParams(neighbours=self.diffusion_neighbours, sure_margin=self.diffusion_sure_margin,
+                               iterations=self.diffusion_iterations, anchor=self.diffusion_anchor)
 
     def build(self, out_dir: Path) -> dict:
         dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)

@@ -1,5 +1,6 @@
-"""LabelDiffusion's core on small clouds with known answers: holes filled from their surface,
-isolated errors outvoted, and no labels across a real border (a crease, a change of colour)."""
+"""LabelDiffusion's core on small clouds with known answers: holes, ties and torn points filled
+from their surface, sure labels kept, and no labels across a real border (a crease, a change of
+colour)."""
 from __future__ import annotations
 
 import numpy as np
@@ -42,19 +43,34 @@ def wall():
     return xyz, normals, rgb, truth
 
 
-def test_holes_take_their_surfaces_label_and_isolated_errors_are_outvoted(wall):
+def test_holes_and_torn_points_take_their_surfaces_label_and_sure_ones_keep_theirs(wall):
     xyz, normals, rgb, truth = wall
     rng = np.random.default_rng(0)
     labels = truth.copy()
     holes = rng.choice(len(labels), len(labels) // 10, replace=False)      # no view saw these
     labels[holes] = 0
-    wrong = rng.choice(np.setdiff1d(np.arange(len(labels)), holes), 30, replace=False)  # lone errors
-    labels[wrong] = GROUND
-    result = diffused(xyz, normals, rgb, labels)
-    assert np.array_equal(result.labels, truth)
+    probabilities = one_hot(labels)
+    rest = np.setdiff1d(np.arange(len(labels)), holes)
+    torn, tied, sure = np.split(rng.choice(rest, 90, replace=False), 3)
+    probabilities[torn] = 0
+    probabilities[torn, GROUND], probabilities[torn, truth[torn]] = 0.55, 0.45   # views torn, wrong side up
+    probabilities[tied] = 0
+    probabilities[tied, GROUND], probabilities[tied, truth[tied]] = 0.5, 0.5
+    probabilities[sure] = one_hot(np.full(len(sure), GROUND, np.uint8))        # every view sure, and wrong
+    params = DiffusionParams()
+    result = diffuse_labels(probabilities, (labels > 0).astype(np.uint16),
+                            diffusion_graph(xyz, normals, rgb, params), params)
+    expected = truth.copy()
+    expected[sure] = GROUND                                                     # a sure label is kept
+    assert np.array_equal(result.labels, expected)
     assert not result.ambiguous.any()
     assert np.allclose(result.probabilities.sum(axis=1), 1, atol=1e-5)
+    np.testing.assert_array_equal(result.probabilities[sure], probabilities[sure])
     assert np.array_equal(result.views, (labels > 0).astype(np.uint16))   # carried through
+    everyone = DiffusionParams(sure_margin=2)                                   # every point diffuses
+    smoothed = diffuse_labels(probabilities, (labels > 0).astype(np.uint16),
+                              diffusion_graph(xyz, normals, rgb, everyone), everyone)
+    assert np.array_equal(smoothed.labels, truth)                               # isolated errors outvoted
 
 
 def test_no_labels_bleed_across_a_change_of_colour(wall):

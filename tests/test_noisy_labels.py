@@ -56,7 +56,10 @@ def test_noisy_labels_cost_no_surface(runs):
 
 def test_noisy_labels_are_outvoted_in_3d(runs):
     reports, share = runs
-    dense = reports["corrupted"]["label_transfer"]["dense"]
+    dense, fused = (reports["corrupted"]["label_transfer"][key] for key in ("dense", "dense_fused"))
     # the blobs differ from view to view and are outvoted; the grown windows are in every view
-    assert dense["accuracy"] > 0.88 and dense["accuracy"] > 1 - share + 0.15  # measured 0.903 (clean 0.963)
-    assert reports["corrupted"]["mesh"]["face_accuracy"] > 0.87              # measured 0.877 (clean 0.957)
+    assert dense["accuracy"] > 0.90 and dense["accuracy"] > 1 - share + 0.15  # measured 0.912 (clean 0.963)
+    # as many views for two classes: fusion leaves a tie, diffusion gives the surface's label
+    assert fused["ambiguous_pct"] > 2 and dense["ambiguous_pct"] < 0.5      # measured 4.03, 0.005
+    assert dense["accuracy"] > fused["accuracy"] + 0.005                    # measured 0.912 against 0.903
+    assert reports["corrupted"]["mesh"]["face_accuracy"] > 0.89              # measured 0.903 (clean 0.963)
