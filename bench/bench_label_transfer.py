@@ -111,6 +111,10 @@ def make_scene(n_points: int, n_cameras: int, width: int, height: int, k1: float
     return points, normals, colours, cameras, label_maps, confidences, probability_maps
 
 
+PROJECTIONS_TARGET = 10e6  # points x cameras per second, voting and fusion alike
+DIFFUSION_TARGET_S = 10.0  # seconds per million points, graph and diffusion together
+
+
 def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
@@ -208,10 +212,11 @@ def main(argv=None) -> int:
               f"{loop_time:.2f} s (cpu {loop_cpu:.2f} s) = {loop_rate / 1e6:.3f} M projections/s; "
               f"same answer as transfer_labels on that sample: {agree}")
         print(f"speed-up (vectorised best / loop): {vec_rate / loop_rate:.0f}x")
-    target = 10e6
     for name, rate in (("voting", vec_rate), ("fusion", fusion_rate)):
-        print(f"target >= {target / 1e6:.0f} M projections/s, {name}: {'met' if rate >= target else 'NOT met'}")
-    print(f"target <= 10 s per million points, diffusion: {'met' if diffusion_per_million <= 10 else 'NOT met'}")
+        print(f"target >= {PROJECTIONS_TARGET / 1e6:.0f} M projections/s, {name}: "
+              f"{'met' if rate >= PROJECTIONS_TARGET else 'NOT met'}")
+    print(f"target <= {DIFFUSION_TARGET_S:.0f} s per million points, diffusion: "
+          f"{'met' if diffusion_per_million <= DIFFUSION_TARGET_S else 'NOT met'}")
     return 0
 
 

@@ -129,14 +129,16 @@ def label_confusion(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, t
     return confusion
 
 
-def class_borders(truth: np.ndarray, truth_labels: np.ndarray, radius: float, neighbours: int = 16) -> np.ndarray:
-    """Which ground-truth points lie at a class border: another class among their `neighbours`
-    nearest ground-truth points within `radius` (where labels would bleed if they bled)."""
-    if len(truth) < 2:
-        return np.zeros(len(truth), bool)
-    distance, nearest = neighbour_search(truth)(truth, min(neighbours, len(truth)))
-    other = (truth_labels[nearest] != truth_labels[:, None]) & (distance <= radius)
-    return other.any(axis=1)
+def class_borders(truth: np.ndarray, truth_labels: np.ndarray, radius: float) -> np.ndarray:
+    """Which ground-truth points lie at a class border: a point of another class within `radius`
+    (where labels would bleed if they bled)."""
+    borders = np.zeros(len(truth), bool)
+    for label in np.unique(truth_labels):
+        own = truth_labels == label
+        if own.all():
+            break
+        borders[own] = nearest_distances(truth[own], truth[~own])[0] <= radius
+    return borders
 
 
 def inside_box(points: np.ndarray, bbox_min, bbox_max, margin: float = 0.0) -> np.ndarray:

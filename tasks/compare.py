@@ -34,12 +34,12 @@ from luigi.util import inherits
 from data.cameras import CameraSet
 from data.classes import CLASS_ID
 from data.io import read_json, write_json, write_png, write_table
-from data.ply import ply_rgb, ply_xyz
+from data.ply import ply_rgb, ply_xyz, read_ply
 from tasks.base import Stage, stage_record
 from scoring.clouds import nearest_distances
 from tasks.evaluate import REPORT, Evaluate, GroundTruth, read_report, render_points, similarity
 from tasks.features import METHODS
-from tasks.label_transfer import TransferParams, TransferredLabels, visible_points
+from tasks.label_transfer import TransferParams, visible_points
 from tasks.match import read_pairs
 from tasks.mvs import DenseResult
 from tasks.params import at_least, checked
@@ -161,7 +161,7 @@ def run_figures(dirs: dict[str, Path], feature_type: str, semantic: bool, k_px: 
     report = read_report(dirs["evaluate"])
     sparse = SparseModel(dirs["sfm"])
     segmentation = SegmentedImages(dirs["segment"])
-    dense = TransferredLabels(dirs["transfer"]).cloud("dense")
+    dense = read_ply(DenseResult(dirs["mvs"]).ply_path)
     xyz = ply_xyz(dense)
     cameras = sparse.cameras
     counts = sky_border_counts(xyz, cameras, [segmentation.labels(n) for n in cameras.names], k_px)

@@ -43,10 +43,10 @@ from data.ply import ply_normals, ply_rgb, ply_xyz, read_ply
 from scoring.clouds import neighbour_search
 from tasks.base import Stage, log
 from tasks.cache import RESULT_LIBRARIES
-from tasks.label_transfer import (FusedLabels, LabelTransfer, TransferredLabels, fused_columns, fused_labels,
+from tasks.label_transfer import (FusedLabels, LabelTransfer, LabelledClouds, fused_columns, fused_labels,
                                   labeled_cloud_publishes, summary, write_result)
 from tasks.mvs import MVS, DenseResult
-from tasks.params import at_least, checked, positive
+from tasks.params import at_least, checked
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,7 @@ class DiffusionParams:
     """neighbours: the graph's edges per point; iterations: Jacobi steps (0: the fused labels as
     they are); anchor: weight of a point's own views against its neighbours' (module docstring);
     distance_scale: the distance weight's scale, in median spacings; normal_sigma, colour_sigma
-    (RGB units, 0..255): the normal and colour weights' scales (0: that weight is not used);
+    (RGB units, 0..255): the normal and colour weights' scales (each: 0, that weight is not used);
     sure_margin: a point whose fused margin is at least this keeps its fused probabilities (a
     value above 1: every point diffuses).
 
@@ -123,8 +123,14 @@ def diffusion_graph(xyz: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray
         return DiffusionGraph(scipy.sparse.csr_matrix((n, n), dtype=np.float32), order)
     xyz = np.asarray(xyz)[order]
     distance, nearest = neighbour_search(xyz)(xyz, k + 1)
-    distance, nearest = distance[:, 1:].astype(np.float32), nearest[:, 1:]  # each point is its own nearest
-    scale = params.distance_scale * float(np.median(distance[:, 0]))
+    # drop each point itself: first among its neighbours, unless a duplicate of it came first
+    itself = nearest == np.arange(n)[:, None]
+    itself[~itself.any(axis=1), -1] = True                   # (k + 1 duplicates: drop the farthest)
+    others = ~itself
+    distance = distance[others].reshape(n, k).astype(np.float32)
+    nearest = nearest[others].reshape(n, k).astype(np.int32)
+    positive = distance[:, 0][distance[:, 0] > 0]
+    scale = params.distance_scale * float(np.median(positive)) if len(positive) else 0.0
     weight = np.exp(-np.square(distance / scale)) if scale > 0 else np.ones_like(distance)
     unit = np.asarray(normals, np.float32)[order] if normals is not None and params.normal_sigma > 0 else None
     colour = np.asarray(rgb, np.float32)[order] if rgb is not None and params.colour_sigma > 0 else None
@@ -136,8 +142,8 @@ def diffusion_graph(xyz: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray
         if colour is not None:
             difference = np.sum(np.square(colour[rows, None, :] - colour[ids]), axis=2)
             weight[rows] *= np.exp(-difference / (2 * params.colour_sigma ** 2))
-    weights = scipy.sparse.csr_matrix((weight.astype(np.float32).reshape(-1), nearest.reshape(-1),
-                                       np.arange(0, n * k + 1, k)), shape=(n, n))
+    weights = scipy.sparse.csr_matrix((weight.reshape(-1), nearest.reshape(-1), np.arange(0, n * k + 1, k)),
+                                      shape=(n, n))
     return DiffusionGraph(weights, order)
 
 
@@ -187,7 +193,7 @@ class LabelDiffusion(Stage):
     diffusion_sure_margin = checked(luigi.FloatParameter, "diffusion_sure_margin", DiffusionParams.sure_margin,
                                     at_least(0), "0.2", description="fused margin at which a point keeps its label "
                                     "in diffusion (above 1: every point diffuses)")
-    diffusion_anchor = checked(luigi.FloatParameter, "diffusion_anchor", DiffusionParams.anchor, positive, "0.03",
+    diffusion_anchor = checked(luigi.FloatParameter, "diffusion_anchor", DiffusionParams.anchor, at_least(0), "0.03",
                                description="weight of a point's own views against its neighbours' in diffusion")
 
     def requires(self):
@@ -199,7 +205,7 @@ class LabelDiffusion(Stage):
 
     def build(self, out_dir: Path) -> dict:
         dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
-        transferred = TransferredLabels(self.input_dir("transfer"))
+        transferred = LabelledClouds(self.input_dir("transfer"))
         params = self.settings()
         graph = diffusion_graph(ply_xyz(dense), ply_normals(dense), ply_rgb(dense), params)
         with self.step("labels diffused") as progress:
@@ -210,5 +216,6 @@ class LabelDiffusion(Stage):
                     ("ambiguous_votes", "ambiguous_votes"))}
         write_result(out_dir, "dense", ply_xyz(dense), ply_rgb(dense), fused_columns(diffused, **earlier), las=True)
         changed = float(np.mean(diffused.labels != earlier["label_fused"])) if len(diffused) else 0.0
-        log.info("%s: %d points, %.2f %% relabelled", self.stage, len(diffused), 100 * changed)
-        return {"dense": {**summary(diffused.labels, diffused.ambiguous), "relabelled_pct": 100 * changed}}
+        log.info("%s: %d points, %.2f %% with another label than fusion's (most of them had none)", self.stage,
+                 len(diffused), 100 * changed)
+        return {"dense": {**summary(diffused.labels, diffused.ambiguous), "changed_pct": 100 * changed}}

@@ -25,7 +25,7 @@ from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import CONFUSION_PNG, score_against_labels, segmentation_report, write_confusion
 from tasks.features import read_features
 from tasks.ingest import IngestedImages
-from tasks.label_transfer import TransferredLabels
+from tasks.label_transfer import LabelledClouds
 from tasks.match import keypoint_labels, read_matches, read_pairs
 from tasks.mesh import MeshResult
 from tasks.mvs import DenseResult
@@ -209,12 +209,13 @@ def scored_labels(points: np.ndarray, labels: np.ndarray, truth: GroundTruth, to
     return scores
 
 
-def transfer_block(xyz: np.ndarray, transferred: TransferredLabels, kind: str, truth: GroundTruth, to_truth,
+def transfer_block(xyz: np.ndarray, clouds: LabelledClouds, kind: str, truth: GroundTruth, to_truth,
                    column: str = "label", summary_key: str | None = None) -> dict:
-    """LabelTransfer's own counts for one cloud (`summary_key`, the kind by default) and its labels
-    (`column` of the kind's table) scored (`scored_labels`)."""
-    return {**stage_record(transferred.dir)["summary"][summary_key or kind],
-            **scored_labels(xyz, transferred.column(kind, column), truth, to_truth)}
+    """The counts that the stage which wrote `clouds` (LabelTransfer, LabelDiffusion) gave one
+    cloud (`summary_key`, the kind by default), and its labels (`column` of the kind's table)
+    scored (`scored_labels`)."""
+    return {**stage_record(clouds.dir)["summary"][summary_key or kind],
+            **scored_labels(xyz, clouds.column(kind, column), truth, to_truth)}
 
 
 def mesh_block(mesh: MeshResult, truth: GroundTruth, to_truth) -> dict:
@@ -319,8 +320,8 @@ class Evaluate(Stage):
         images = IngestedImages(dirs["ingest"])
         segmentation = SegmentedImages(dirs["segment"])
         sparse = SparseModel(dirs["sfm"])
-        transferred = TransferredLabels(dirs["transfer"])
-        diffused = TransferredLabels(dirs["diffusion"])
+        transferred = LabelledClouds(dirs["transfer"])
+        diffused = LabelledClouds(dirs["diffusion"])
         mesh = MeshResult(dirs["mesh"])
         dense = diffused.cloud("dense")
         dense_xyz = ply_xyz(dense)

@@ -488,9 +488,6 @@ def transfer_labels_loop(points, cameras: CameraSet, label_maps, confidences=Non
 
 # --- the Luigi task -------------------------------------------------------------------------
 
-KINDS = ("sparse", "dense")
-
-
 def _labeled_ply(kind: str) -> str:
     return f"{kind}_labeled.ply"
 
@@ -511,13 +508,13 @@ def _labeled_laz(kind: str) -> str:
     return f"{kind}_labeled.laz"
 
 
-class TransferredLabels:
+class LabelledClouds:
     """Read access to a folder of labelled clouds (`write_result`: LabelTransfer's, LabelDiffusion's):
     per kind ("sparse", "dense"), the labelled cloud, its per-point table (label, votes, agreement,
     ambiguous, ...), its fused class probabilities where written, and its LAS where written."""
 
-    def __init__(self, transfer_dir: Path):
-        self.dir = Path(transfer_dir)
+    def __init__(self, folder: Path):
+        self.dir = Path(folder)
 
     def ply_path(self, kind: str) -> Path:
         return self.dir / _labeled_ply(kind)
@@ -545,7 +542,7 @@ class TransferredLabels:
         return read_las(self.las_path(kind))
 
 
-# The per-point tables' columns (a table holds those its stage computes, in this order).
+# The per-point tables' columns and their types (a table holds those its stage computes).
 LABEL_COLUMNS = {"label": pa.uint8(), "votes": pa.uint16(), "agreement": pa.float32(), "ambiguous": pa.bool_(),
                  "margin": pa.float32(), "entropy": pa.float32(), "label_fused": pa.uint8(),
                  "ambiguous_fused": pa.bool_(), "label_votes": pa.uint8(), "ambiguous_votes": pa.bool_()}

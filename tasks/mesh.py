@@ -7,8 +7,8 @@ from every camera.
    shape (sky, the back of the building), and goes with its faces.
 2. Labels, as the Semantic photogrammetry paper puts them on its mesh ("each pixel label is
    projected to the mesh nodes and interpolated to the faces"): each vertex takes the votes of its
-   `neighbours` nearest dense points, each weighted by that point's agreement (the winner's fused
-   probability); its label is the class with the most weight (a tie leaves it unlabelled, as in
+   `neighbours` nearest dense points, each weighted by that point's agreement (the winner's
+   probability after LabelDiffusion); its label is the class with the most weight (a tie leaves it unlabelled, as in
    LabelTransfer). A face sums its three vertices'
    votes: the class they give together (a vertex's own weights, not just its label, so a face
    between a sure building vertex and two unsure window ones is building).
@@ -34,7 +34,7 @@ from data.ply import ply_normals, ply_rgb, ply_xyz, read_mesh_ply, read_ply, wri
 from scoring.clouds import neighbour_search
 from tasks.base import Stage, log
 from tasks.diffusion import LabelDiffusion
-from tasks.label_transfer import TransferredLabels, winning_class
+from tasks.label_transfer import LabelledClouds, winning_class
 from tasks.mvs import MVS, DenseResult
 from tasks.params import at_least, checked
 from tasks.sfm import SfM, SparseModel
@@ -174,7 +174,7 @@ class LabeledMesh(Stage):
 
     def build(self, out_dir: Path) -> dict:
         dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
-        diffused = TransferredLabels(self.input_dir("diffusion"))
+        diffused = LabelledClouds(self.input_dir("diffusion"))
         mesh = labelled_mesh(ply_xyz(dense), ply_rgb(dense), ply_normals(dense), diffused.labels("dense"),
                              diffused.column("dense", "agreement"), self.settings())
         if "skipped" in mesh.stats:

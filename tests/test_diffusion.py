@@ -118,6 +118,17 @@ def test_no_steps_give_the_fused_labels_and_ties_stay_unlabelled(wall):
     assert tied.labels[0] == 0 and tied.ambiguous[0]
 
 
+def test_duplicate_points_are_neighbours_not_self_loops(wall):
+    xyz, normals, rgb, _ = wall
+    doubled = np.vstack([xyz, xyz[:200]])
+    graph = diffusion_graph(doubled, np.vstack([normals, normals[:200]]), np.vstack([rgb, rgb[:200]]))
+    weights = graph.weights
+    assert weights.diagonal().max() == 0
+    assert np.all(np.diff(weights.indptr) == DiffusionParams().neighbours)
+    # the distance weight still counts: the median spacing is that of distinct points, not 0
+    assert weights.data.min() < 0.99
+
+
 def test_a_cloud_too_small_for_a_graph_keeps_its_labels():
     xyz, labels = np.zeros((1, 3)), np.array([BUILDING], np.uint8)
     assert diffused(xyz, None, None, labels).labels.tolist() == [BUILDING]

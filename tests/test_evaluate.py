@@ -36,6 +36,8 @@ def test_class_borders_and_scores_there():
     truth_labels = np.where(truth[:, 0] < 0.95, 1, 2).astype(np.uint8)
     borders = class_borders(truth, truth_labels, radius=0.25)
     assert np.flatnonzero(borders).tolist() == [8, 9, 10, 11]                 # within 0.25 of the other class
+    fine = np.column_stack([np.arange(200) * 0.01, np.zeros(200), np.zeros(200)])  # many points in the band
+    assert class_borders(fine, np.where(fine[:, 0] < 0.995, 1, 2), radius=0.25).sum() == 50
     points = truth + [0, 0.01, 0]
     labels = truth_labels.copy()
     labels[[2, 9]] = 2                                                  # one error inside, one at the border

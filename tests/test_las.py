@@ -1,6 +1,6 @@
 """The labelled dense cloud as LAS 1.4: read back by laspy itself, with the contract's class codes,
 the Classification Lookup VLR, votes and the other per-point columns as extra bytes; LAZ where a
-LAZ backend is installed; LabelTransfer's LAS holds exactly its PLY's points."""
+LAZ backend is installed; LabelDiffusion's LAS holds exactly its PLY's points."""
 from __future__ import annotations
 
 import struct
@@ -105,14 +105,14 @@ def test_ids_outside_the_class_table_are_refused(tmp_path):
 
 def test_the_final_dense_labels_are_written_as_las_too(tmp_path):
     from tasks.diffusion import LabelDiffusion
-    from tasks.label_transfer import TransferredLabels, TransferResult, vote_columns, write_result
+    from tasks.label_transfer import LabelledClouds, TransferResult, vote_columns, write_result
     xyz, rgb, labels, extra = labelled_cloud(n=300)
     result = TransferResult(labels, extra["votes"], extra["agreement"], extra["ambiguous"])
     dense = {**vote_columns(result), "margin": extra["agreement"] / 2, "entropy": extra["agreement"] * 3,
              "label_votes": labels[::-1].copy(), "ambiguous_votes": extra["ambiguous"][::-1].copy()}
     write_result(tmp_path, "dense", xyz.astype(np.float64) + 1e-4, rgb, dense, las=True)  # float64 in, as MVS's
     write_result(tmp_path, "sparse", xyz, rgb, vote_columns(result))
-    transferred = TransferredLabels(tmp_path)
+    transferred = LabelledClouds(tmp_path)
     assert transferred.las_path("dense") == tmp_path / LabelDiffusion.publishes["dense_labeled_las"]
     ply = transferred.cloud("dense")
     las = laspy.read(transferred.las_path("dense"))

@@ -85,8 +85,8 @@ def test_end_to_end_report(first_run):
     np.testing.assert_array_equal(las["votes"], cloud["votes"])
     assert set(report["timings_s"]) >= set(STAGES)
     # the labelled mesh, and its labels rendered back into the views
-    # fusion must not lose to voting by more than half a point (measured: see the note in the test run)
-    assert report["label_transfer"]["dense"]["accuracy"] > report["label_transfer"]["dense_votes"]["accuracy"] - 0.005
+    # fusion must not lose to voting by more than half a point (measured 0.9454 against 0.9448)
+    assert report["label_transfer"]["dense_fused"]["accuracy"] > report["label_transfer"]["dense_votes"]["accuracy"] - 0.005
     assert report["mesh"]["face_accuracy"] > 0.92 and report["mesh"]["faces"] > 100_000              # measured 0.934, 254,343
     rendered = report["rendered_labels"]
     # With the fine-tuned model the CNN's own maps are the better ones on this small scene (8 views,

@@ -21,7 +21,7 @@ from tasks.cache import file_digest
 from tasks.compare import ROWS, Comparison, read_comparison
 from tasks.evaluate import Evaluate, read_report
 from tasks.diffusion import LabelDiffusion
-from tasks.label_transfer import TransferredLabels
+from tasks.label_transfer import LabelledClouds
 from tasks.mesh import LabeledMesh, MeshResult
 from tasks.params import at_least, checked
 from tasks.report.page import comparison_section, picture_uri, report_page
@@ -71,7 +71,7 @@ def comparison_html(comparison_dir: Path) -> str:
 def write_report_page(evaluate_dir: Path, labelled_dir: Path, mesh_dir: Path, sfm_dir: Path, destination: Path,
                       max_points: int, max_faces: int, published_in: Path, run_id: str,
                       comparison_dir: Path | None = None) -> dict:
-    """report.html from an Evaluate folder (figures, pictures), LabelTransfer's labelled dense cloud,
+    """report.html from an Evaluate folder (figures, pictures), LabelDiffusion's labelled dense cloud,
     LabeledMesh's mesh and SfM's cameras, with a Comparison folder's section where given; its artefact links are
     relative to `published_in`, the folder where the page is published beside report.json, and it
     names the run by `run_id` as report.json does. Returns what the page holds."""
@@ -83,7 +83,7 @@ def write_report_page(evaluate_dir: Path, labelled_dir: Path, mesh_dir: Path, sf
     script = viewer_bundle()
     viewer = None
     if script is not None:
-        cloud = TransferredLabels(labelled_dir).cloud("dense")
+        cloud = LabelledClouds(labelled_dir).cloud("dense")
         meta, points = viewer_payload(ply_xyz(cloud), ply_rgb(cloud), cloud["label"], SparseModel(sfm_dir).cameras,
                                       max_points)
         vertices, triangles, face_labels = MeshResult(mesh_dir).mesh()
