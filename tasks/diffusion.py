@@ -18,7 +18,7 @@ nearby locations ... following ideas from bilateral filtering". Here:
    fused probabilities: their own views weigh `anchor` against their neighbours' (an edge between
    identical points weighs 1). So a point that no view saw takes its surface's label, a torn
    point sides with the sure surface around it, and a sure label is never smoothed away: letting
-   every point diffuse cost 2.5 points of accuracy at class borders on training seed 7 with
+   every point diffuse cost 1.7 points of accuracy at class borders on training seed 7 with
    ground-truth labels (`DiffusionParams`). Rows sum to 1 (0 where nothing reached a point).
 3. Labels: the most probable class; a tie leaves the point unlabelled and `ambiguous`, as in
    LabelTransfer.
@@ -62,15 +62,15 @@ class DiffusionParams:
     maps, and with those maps corrupted as in tests/test_noisy_labels.py, scored on the points
     fusion labelled against fusion's own labels there (at class borders: ground truth of another
     class within tau):
-    - shipped model: 0.9353 -> 0.9365, at borders 0.6354 -> 0.6351; the 1.3 % that fusion left
+    - shipped model: 0.9353 -> 0.9365, at borders 0.7108 -> 0.7110; the 1.3 % that fusion left
       unlabelled take labels 0.83 right;
-    - ground-truth maps: 0.9795 -> 0.9803, at borders 0.8273 -> 0.8256; the rest 0.92 right;
-    - corrupted maps: 0.9253 -> 0.9268, at borders 0.6068 -> 0.6075; the 4 % that fusion left tied
+    - ground-truth maps: 0.9795 -> 0.9803, at borders 0.8771 -> 0.8761; the rest 0.92 right;
+    - corrupted maps: 0.9253 -> 0.9268, at borders 0.6766 -> 0.6773; the 4 % that fusion left tied
       take labels 0.65 right, and 0.008 % stay ambiguous.
     Every point diffusing (sure_margin 2) gained more elsewhere (0.9375, 0.9814, 0.9316) but lost
-    at borders (0.6292, 0.8022, 0.6031); sure_margin 0.1 and 0.3 moved each figure by <= 0.001;
+    at borders (0.7044, 0.8600, 0.6709); sure_margin 0.1 and 0.3 moved each figure by <= 0.001;
     anchor 1 was no better (0.9362, 0.9800, 0.9260); without colour, with every point diffusing,
-    the shipped model's labels were no better (0.9374) and lost more at borders (0.6183).
+    the shipped model's labels were no better (0.9374) and lost more at borders (0.6932).
     """
     neighbours: int = 12
     sure_margin: float = 0.2
