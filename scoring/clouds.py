@@ -119,13 +119,20 @@ def label_confusion(points: np.ndarray, labels: np.ndarray, truth: np.ndarray, t
     if not labelled.any() or len(truth) == 0:
         return None
     distance, nearest = nearest_distances(points[labelled], truth)
-    near = distance <= tau
+    return confusion_near_truth(labels[labelled], distance, nearest, truth_labels, tau, truth_subset)
+
+
+def confusion_near_truth(labels: np.ndarray, distance: np.ndarray, nearest: np.ndarray, truth_labels: np.ndarray,
+                         tau: float, truth_subset: np.ndarray | None = None) -> np.ndarray | None:
+    """`label_confusion` from each point's distance to its nearest ground-truth point and that
+    point's index (`nearest_distances`), so that several labellings of one cloud share one search."""
+    near = (labels != UNLABELED) & (distance <= tau)
     if truth_subset is not None:
         near &= truth_subset[nearest]
     if not near.any():
         return None
     confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
-    np.add.at(confusion, (truth_labels[nearest[near]].astype(np.int64), labels[labelled][near].astype(np.int64)), 1)
+    np.add.at(confusion, (truth_labels[nearest[near]].astype(np.int64), labels[near].astype(np.int64)), 1)
     return confusion
 
 

@@ -5,6 +5,7 @@ be computed (no ground truth) is None, never invented.
 """
 from __future__ import annotations
 
+import functools
 import os
 import time
 from pathlib import Path
@@ -18,8 +19,8 @@ from data.dataset import Dataset
 from data.io import InputError, read_json, write_json, write_png
 from data.ply import ply_rgb, ply_xyz, read_ply
 from scoring.segmentation import confusion_matrix, segmentation_scores
-from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, class_borders, inside_box, label_confusion,
-                            object_size, scores_at_taus)
+from scoring.clouds import (METRIC_TAUS_M, TAU_FRACTION, TAU_FRACTIONS, class_borders, confusion_near_truth,
+                            inside_box, nearest_distances, object_size, scores_at_taus)
 from tasks import registry
 from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import CONFUSION_PNG, score_against_labels, segmentation_report, write_confusion
@@ -111,14 +112,11 @@ class GroundTruth:
                 warnings.append(f"cannot read {scene_file} ({err}); its box and units are not used")
                 self.scene = {}
         self.size = object_size(self.xyz, self.labels) if self.xyz is not None else None
-        self._borders = None
 
-    @property
+    @functools.cached_property
     def borders(self) -> np.ndarray:
         """Which labelled ground-truth points lie within tau of another class (`class_borders`)."""
-        if self._borders is None:
-            self._borders = class_borders(self.xyz, self.labels, self.tau)
-        return self._borders
+        return class_borders(self.xyz, self.labels, self.tau)
 
     @property
     def tau(self) -> float | None:
@@ -192,37 +190,44 @@ def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_tru
     return block
 
 
-def scored_labels(points: np.ndarray, labels: np.ndarray, truth: GroundTruth, to_truth) -> dict:
-    """Labels of 3D points against the labelled ground truth (nearest ground-truth point within
-    tau): accuracy, and precision / recall / F1 per class with Segment's scorer; `border_accuracy`
-    on the points whose nearest ground truth lies within tau of another class (`GroundTruth.borders`:
-    where smoothing would carry labels across a border); None without truth."""
+def nearest_truth(points: np.ndarray, truth: GroundTruth, to_truth) -> tuple[np.ndarray, np.ndarray] | None:
+    """Each point's distance to its nearest labelled ground-truth point and that point's index,
+    once per cloud for all its labellings (`scored_labels`); None where labels cannot be scored."""
+    if to_truth is None or truth.labels is None or not truth.tau or not len(points) or not len(truth.xyz):
+        return None
+    return nearest_distances(to_truth(points), truth.xyz)
+
+
+def scored_labels(nearest: tuple[np.ndarray, np.ndarray] | None, labels: np.ndarray, truth: GroundTruth) -> dict:
+    """Labels of 3D points against the labelled ground truth (`nearest`: `nearest_truth` of those
+    points; within tau): accuracy, and precision / recall / F1 per class with Segment's scorer;
+    `border_accuracy` on the points whose nearest ground truth lies within tau of another class
+    (`GroundTruth.borders`: where smoothing would carry labels across a border); None without truth."""
     scores = {"accuracy": None, "border_accuracy": None, "per_class": None}
-    if to_truth is not None and truth.labels is not None and truth.tau and len(points):
-        aligned = to_truth(points)
-        confusion = label_confusion(aligned, labels, truth.xyz, truth.labels, truth.tau)
+    if nearest is not None:
+        confusion = confusion_near_truth(labels, *nearest, truth.labels, truth.tau)
         if confusion is not None:
-            at_borders = label_confusion(aligned, labels, truth.xyz, truth.labels, truth.tau, truth.borders)
+            at_borders = confusion_near_truth(labels, *nearest, truth.labels, truth.tau, truth.borders)
             scores = {"accuracy": float(np.trace(confusion) / confusion.sum()),
                       "border_accuracy": float(np.trace(at_borders) / at_borders.sum()) if at_borders is not None else None,
                       "per_class": segmentation_scores(confusion)["per_class"]}
     return scores
 
 
-def transfer_block(xyz: np.ndarray, clouds: LabelledClouds, kind: str, truth: GroundTruth, to_truth,
-                   column: str = "label", summary_key: str | None = None) -> dict:
+def transfer_block(nearest: tuple[np.ndarray, np.ndarray] | None, clouds: LabelledClouds, kind: str,
+                   truth: GroundTruth, column: str = "label", summary_key: str | None = None) -> dict:
     """The counts that the stage which wrote `clouds` (LabelTransfer, LabelDiffusion) gave one
     cloud (`summary_key`, the kind by default), and its labels (`column` of the kind's table)
-    scored (`scored_labels`)."""
+    scored (`scored_labels`, `nearest`: `nearest_truth` of the cloud)."""
     return {**stage_record(clouds.dir)["summary"][summary_key or kind],
-            **scored_labels(xyz, clouds.column(kind, column), truth, to_truth)}
+            **scored_labels(nearest, clouds.column(kind, column), truth)}
 
 
 def mesh_block(mesh: MeshResult, truth: GroundTruth, to_truth) -> dict:
     """LabeledMesh's counts, and its face labels scored, each face's centroid as a point."""
     vertices, triangles, face_labels = mesh.mesh()
     centroids = ply_xyz(vertices)[triangles].mean(axis=1) if len(triangles) else np.zeros((0, 3))
-    scores = scored_labels(centroids, face_labels, truth, to_truth)
+    scores = scored_labels(nearest_truth(centroids, truth, to_truth), face_labels, truth)
     return {**stage_record(mesh.dir)["summary"], "face_accuracy": scores["accuracy"],
             "face_border_accuracy": scores["border_accuracy"], "per_class": scores["per_class"]}
 
@@ -334,6 +339,7 @@ class Evaluate(Stage):
         if confusion is not None:
             write_confusion(confusion, out_dir / "pictures", title=f"{self.segmenter} on {dataset.name}")
         sfm, to_truth = sfm_block(images, sparse, truth)
+        dense_nearest = nearest_truth(dense_xyz, truth, to_truth)  # one search for its three labellings
         report = {
             "dataset": dataset.name,
             "config_id": self.config_id(),
@@ -345,11 +351,11 @@ class Evaluate(Stage):
             "sfm": sfm,
             "mvs": mvs_block(dense_xyz, DenseResult(dirs["mvs"]).stats(), truth, to_truth),
             "label_transfer": {
-                "sparse": transfer_block(sparse.points_xyz, transferred, "sparse", truth, to_truth),
-                "dense": transfer_block(dense_xyz, diffused, "dense", truth, to_truth),
-                "dense_fused": transfer_block(dense_xyz, transferred, "dense", truth, to_truth),
-                "dense_votes": transfer_block(dense_xyz, transferred, "dense", truth, to_truth, "label_votes",
-                                              "dense_votes")},
+                "sparse": transfer_block(nearest_truth(sparse.points_xyz, truth, to_truth), transferred, "sparse",
+                                         truth),
+                "dense": transfer_block(dense_nearest, diffused, "dense", truth),
+                "dense_fused": transfer_block(dense_nearest, transferred, "dense", truth),
+                "dense_votes": transfer_block(dense_nearest, transferred, "dense", truth, "label_votes", "dense_votes")},
             "mesh": mesh_block(mesh, truth, to_truth),
             "rendered_labels": rendered_block(dataset, images, segmentation, mesh),
             "timings_s": {key: stage_record(path)["seconds"] for key, path in dirs.items()},

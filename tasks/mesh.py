@@ -8,10 +8,10 @@ from every camera.
 2. Labels, as the Semantic photogrammetry paper puts them on its mesh ("each pixel label is
    projected to the mesh nodes and interpolated to the faces"): each vertex takes the votes of its
    `neighbours` nearest dense points, each weighted by that point's agreement (the winner's
-   probability after LabelDiffusion); its label is the class with the most weight (a tie leaves it unlabelled, as in
-   LabelTransfer). A face sums its three vertices'
-   votes: the class they give together (a vertex's own weights, not just its label, so a face
-   between a sure building vertex and two unsure window ones is building).
+   probability after LabelDiffusion); its label is the class with the most weight (a tie leaves
+   it unlabelled, as in LabelTransfer). A face sums its three vertices' votes: the class they give
+   together (a vertex's own weights, not just its label, so a face between a sure building vertex
+   and two unsure window ones is building).
 3. Labels rendered back (`render_labels`): each camera's rays through its pixel centres hit the
    mesh (Open3D's ray casting: the nearest face, a z-buffer by construction); a pixel takes that
    face's label, 0 where no face is hit. The maps agree across views because they come from one
