@@ -30,6 +30,7 @@ from tasks.label_transfer import LabelledClouds
 from tasks.match import keypoint_labels, read_matches, read_pairs
 from tasks.mesh import MeshResult
 from tasks.mvs import DenseResult
+from tasks.pairing import OVERLAP_PARTNERS, pair_overlap
 from tasks.pictures import matches_picture
 from tasks.segment import SegmentedImages
 from tasks.sfm import SparseModel, pose_errors
@@ -153,6 +154,27 @@ def sfm_block(images: IngestedImages, sparse: SparseModel, truth: GroundTruth) -
     transform = errors.pop("transform", None)
     block.update(errors)
     return block, similarity(transform) if transform is not None else None
+
+
+def pairing_block(matching: dict, pairs: dict, truth: GroundTruth) -> dict:
+    """ConstrainedMatch's figures, and with ground-truth cameras and points, the pairs that truly
+    overlap (`tasks.pairing.overlapping_pairs`) and the share of them matched; also the share of
+    each image's `OVERLAP_PARTNERS` most overlapping partners matched (what retrieval should find
+    first, even where nearly every pair overlaps)."""
+    block = {**matching, "pairs_overlapping": None, "overlapping_pairs_kept": None, "closest_partners_kept": None}
+    if truth.cameras is None or truth.xyz is None:
+        return block
+    matched = {tuple(sorted(pair)) for pair in zip(pairs["image1"], pairs["image2"])}
+    names = sorted(set(pairs["image1"]) | set(pairs["image2"]))
+    known = [truth.cameras.names.index(n) for n in names if n in truth.cameras.names]
+    if len(known) < 2:
+        return block
+    overlap = pair_overlap(truth.xyz, truth.cameras.subset(known))
+    overlapping = overlap.pairs()
+    block["pairs_overlapping"] = len(overlapping)
+    block["overlapping_pairs_kept"] = len(overlapping & matched) / len(overlapping) if overlapping else None
+    block["closest_partners_kept"] = overlap.closest_kept(matched, OVERLAP_PARTNERS)
+    return block
 
 
 def mvs_block(dense_xyz: np.ndarray, mvs_stats: dict, truth: GroundTruth, to_truth) -> dict:
@@ -347,7 +369,7 @@ class Evaluate(Stage):
             "semantic": self.semantic,
             "scene_size": truth.size,
             "segmentation": segmentation_report(confusion),
-            "matching": stage_record(dirs["match"])["summary"],
+            "matching": pairing_block(stage_record(dirs["match"])["summary"], read_pairs(dirs["match"]), truth),
             "sfm": sfm,
             "mvs": mvs_block(dense_xyz, DenseResult(dirs["mvs"]).stats(), truth, to_truth),
             "label_transfer": {

@@ -5,14 +5,12 @@
   mutual cross-check), unconstrained and label-constrained from one exact distance matrix: a
   constrained keypoint is compared only with the keypoints of the other image that carry the same
   label, and the ratio test is taken among those. Label 0 (unlabeled) only matches label 0.
-- `select_pairs`: which image pairs to match.
 - `verify_matches`: writes a COLMAP database (cameras, rigs, frames, images, keypoints, matches)
   and runs COLMAP's geometric verification on the CPU, leaving two-view geometries ready for
   incremental mapping.
 """
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 from typing import Iterable, Mapping
 
@@ -29,6 +27,7 @@ from tasks.params import at_least, checked, fraction, shared_parameter
 from tasks.features import Features, read_features
 from tasks.gemm import RowDistances
 from tasks.ingest import Ingest, IngestedImages
+from tasks.pairing import PAIRING_MODES, SEQUENTIAL_WINDOW, RetrievalParams, resolved_mode, select_pairs
 from tasks.segment import Segment, SegmentedImages
 
 # Elements of the distance block computed at once (float32: 4 MB, stays in cache).
@@ -269,32 +268,6 @@ def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, 
     return out
 
 
-# ----------------------------------------------------------------------------- pairs
-SEQUENTIAL_WINDOW = 10  # neighbours per image for sequential pairing
-
-
-def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUENTIAL_WINDOW,
-                 exhaustive_max: int = 50) -> list[tuple[str, str]]:
-    """Image pairs to match, in the order of `names`.
-
-    "exhaustive": every pair (i < j). "sequential": each image with the next `window` images
-    (for ordered captures). "auto": exhaustive up to `exhaustive_max` images, else sequential.
-    """
-    names = list(names)
-    if len(set(names)) != len(names):
-        raise ValueError("image names must be unique")
-    if mode == "auto":
-        mode = "exhaustive" if len(names) <= exhaustive_max else "sequential"
-    if mode == "exhaustive":
-        return list(itertools.combinations(names, 2))
-    if mode == "sequential":
-        if window < 1:
-            raise ValueError(f"sequential pairing needs window >= 1, got {window}")
-        return [(names[i], names[j]) for i in range(len(names))
-                for j in range(i + 1, min(len(names), i + 1 + window))]
-    raise ValueError(f"unknown pairing mode {mode!r}; use 'exhaustive', 'sequential' or 'auto'")
-
-
 # ----------------------------------------------------------------------------- verification
 def _camera_for(intrinsics: Intrinsics | None, width: int, height: int, name: str):
     import pycolmap
@@ -487,10 +460,12 @@ def pair_table(verified: Mapping[str, dict]) -> dict:
     return table
 
 
-def matching_summary(pairs: dict) -> dict:
-    """The report's "matching" block: totals over pairs, inlier ratio = inliers / good matches, and
-    the inlier ratios over the pairs whose two sets got the same two-view model."""
-    summary = {"pairs": len(pairs["image1"])}
+def matching_summary(pairs: dict, n_images: int) -> dict:
+    """The report's "matching" block: the pairs matched and their share of all pairs, totals over
+    pairs, inlier ratio = inliers / good matches, and the inlier ratios over the pairs whose two
+    sets got the same two-view model."""
+    every_pair = n_images * (n_images - 1) // 2
+    summary = {"pairs": len(pairs["image1"]), "pairs_share": len(pairs["image1"]) / every_pair if every_pair else None}
     for kind in MATCH_KINDS:
         good, inliers = int(pairs[f"good_{kind}"].sum()), int(pairs[f"inliers_{kind}"].sum())
         summary[f"good_matches_{kind}"] = good
@@ -533,16 +508,22 @@ class ConstrainedMatch(Stage):
     publishes = {"pairs_table": PAIRS_TABLE}
     ratio_threshold = shared_parameter(luigi.FloatParameter, "ratio_threshold", check=fraction,
                                        example="0.65", description="Lowe ratio test threshold")
-    pairing = shared_parameter(luigi.ChoiceParameter, "pairing", choices=["exhaustive", "sequential", "auto"],
-                               example="auto", description="image pairs: all, a sliding window, or all up to 50 images")
+    pairing = shared_parameter(luigi.ChoiceParameter, "pairing", choices=PAIRING_MODES, example="auto",
+                               description="image pairs: all, a sliding window, the most similar images, or all "
+                                           "up to a set size and the most similar beyond")
     pairing_window = checked(luigi.IntParameter, "pairing_window", SEQUENTIAL_WINDOW, at_least(1), "10",
                              description="neighbours per image for sequential pairing")
+    pairing_neighbours = checked(luigi.IntParameter, "pairing_neighbours", RetrievalParams.neighbours, at_least(1),
+                                 "10", description="most similar images paired with each image in retrieval pairing")
     ratio_scope = checked(luigi.ChoiceParameter, "ratio_scope", "all", choices=RATIO_SCOPES, example="all",
                                         description="constrained matching's ratio test among all keypoints (the "
                                                     "label only removes matches) or among same-label ones")
 
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment)}
+
+    def settings(self) -> RetrievalParams:
+        return RetrievalParams(neighbours=self.pairing_neighbours)
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
@@ -552,7 +533,10 @@ class ConstrainedMatch(Stage):
         for name in names:
             keypoints[name], descriptors[name] = read_features(self.input_dir("features"), name)
         labels = {n: keypoint_labels(keypoints[n], segmentation.labels(n)) for n in names}
-        pairs = select_pairs(names, self.pairing, self.pairing_window)
+        mode = resolved_mode(self.pairing, len(names), self.settings())
+        if mode == "retrieval":
+            log.info("match: pairing %d images by retrieval (%d most similar each)", len(names), self.pairing_neighbours)
+        pairs = select_pairs(names, mode, self.pairing_window, descriptors, self.settings())
         image_rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1],
                        "file": images.path(n).name} for n in names]
         log.info("match: constrained and unconstrained matching of %d pairs", len(pairs))
@@ -567,4 +551,4 @@ class ConstrainedMatch(Stage):
                                                 images.intrinsics, progress=progress)
         rows = pair_table(verified)
         write_table(out_dir / PAIRS_TABLE, rows)
-        return matching_summary(rows)
+        return {"pairing": mode, **matching_summary(rows, len(names))}

@@ -61,10 +61,11 @@ def test_code_version_covers_imported_project_modules():
 def _stage_tasks(tmp_path):
     from tasks.diffusion import LabelDiffusion
     from tasks.label_transfer import LabelTransfer
+    from tasks.match import ConstrainedMatch
     from tasks.mvs import MVS
     dataset = _dataset(tmp_path / "ds")
     kwargs = {"dataset": str(dataset), "output_root": str(tmp_path / "out"), "segmenter": "gt"}
-    return [MVS(**kwargs), LabelTransfer(**kwargs), LabelDiffusion(**kwargs)]
+    return [ConstrainedMatch(**kwargs), MVS(**kwargs), LabelTransfer(**kwargs), LabelDiffusion(**kwargs)]
 
 
 def _other_value(value):

@@ -117,6 +117,7 @@ def test_one_image_and_a_bare_onnx_are_refused(small_scene, tmp_path):
     ({"mask_classes": ["skyy"]}, "--mask-classes"), ({"mask_dilation": -1}, "--mask-dilation"),
     ({"mvs_neighbours": 0}, "--mvs-neighbours"), ({"depth_tolerance": -0.1}, "--depth-tolerance"),
     ({"splat_radius": -1}, "--splat-radius"), ({"pairing_window": 0}, "--pairing-window"),
+    ({"pairing_neighbours": 0}, "--pairing-neighbours"),
     ({"diffusion_neighbours": 0}, "--diffusion-neighbours"), ({"diffusion_iterations": -1}, "--diffusion-iterations"),
     ({"diffusion_anchor": -0.5}, "--diffusion-anchor"), ({"diffusion_sure_margin": -1.0}, "--diffusion-sure-margin"),
 ])

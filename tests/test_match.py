@@ -1,10 +1,10 @@
-"""ConstrainedMatch: exact answers of the ratio test, the label constraint, pairs, the database."""
+"""ConstrainedMatch: exact answers of the ratio test, the label constraint, the database."""
 import numpy as np
 import pytest
 
 from data.cameras import Intrinsics
 from tasks.match import (descriptor_metric, keypoint_labels, match_all, match_descriptors, match_pair,
-                         select_pairs, verify_matches, write_database)
+                         verify_matches, write_database)
 
 RATIO = 0.65  # the paper's Lowe ratio, luigi.cfg's default
 
@@ -169,21 +169,6 @@ def test_keypoint_labels_nearest_pixel():
     assert keypoint_labels(np.zeros((0, 4)), labels).shape == (0,)
 
 
-def test_select_pairs():
-    names = [f"{i:04d}" for i in range(6)]
-    ex = select_pairs(names)
-    assert len(ex) == 15 and ex[0] == ("0000", "0001") and len(set(ex)) == 15
-    seq = select_pairs(names, "sequential", window=2)
-    assert seq == [("0000", "0001"), ("0000", "0002"), ("0001", "0002"), ("0001", "0003"),
-                   ("0002", "0003"), ("0002", "0004"), ("0003", "0004"), ("0003", "0005"),
-                   ("0004", "0005")]
-    assert select_pairs(names, "auto", exhaustive_max=6) == ex
-    assert len(select_pairs(names, "auto", window=1, exhaustive_max=5)) == 5
-    assert select_pairs(["a"]) == []
-    with pytest.raises(ValueError):
-        select_pairs(names, "vocabtree")
-
-
 def _synthetic_views(n_points=300, seed=0):
     """Two views of random 3D points with exact correspondences (COLMAP pixels)."""
     rng = np.random.default_rng(seed)
@@ -245,8 +230,8 @@ def test_matching_summary_compares_inliers_under_the_same_two_view_model():
              "config_unconstrained": ["UNCALIBRATED", "UNCALIBRATED", "UNCALIBRATED"],
              "good_constrained": np.array([90, 190, 40]), "inliers_constrained": np.array([85, 120, 40]),
              "config_constrained": ["UNCALIBRATED", "PLANAR_OR_PANORAMIC", "UNCALIBRATED"]}
-    summary = matching_summary(pairs)
-    assert summary["pairs"] == 3 and summary["good_matches_change_pct"] == pytest.approx(-100 * 30 / 350)
+    summary = matching_summary(pairs, 4)
+    assert summary["pairs"] == 3 and summary["pairs_share"] == 0.5 and summary["good_matches_change_pct"] == pytest.approx(-100 * 30 / 350)
     assert summary["inlier_ratio_constrained"] == pytest.approx(245 / 320)
     assert summary["pairs_model_changed"] == 1
     assert summary["inlier_ratio_same_model_unconstrained"] == pytest.approx(140 / 150)

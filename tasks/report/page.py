@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from data.classes import CLASS_NAMES, PALETTE
+from tasks.pairing import OVERLAP_PARTNERS
 
 MISSING = "n/a"
 PICTURE_WIDTH = 1280  # pictures are embedded at most this wide
@@ -53,6 +54,11 @@ def fmt(value, digits: int = 3, unit: str = "") -> str:
     if isinstance(value, (float, np.floating)):
         return f"{float(value):.{digits}f}{unit}"
     return html.escape(str(value))
+
+
+def share(value) -> str:
+    """A share in [0, 1] as a percentage, None as n/a."""
+    return fmt(None if value is None else 100 * value, 1, " %")
 
 
 def table(header: list[str], rows: list[list]) -> str:
@@ -120,9 +126,15 @@ def matching_section(matching: dict) -> str:
     rows = [[kind, fmt(matching.get(f"good_matches_{kind}")), fmt(matching.get(f"inliers_{kind}")),
              fmt(matching.get(f"inlier_ratio_{kind}")), fmt(matching.get(f"inlier_ratio_same_model_{kind}"))]
             for kind in ("unconstrained", "constrained")]
-    note = (f"<p>{fmt(matching.get('pairs'))} pairs; constrained matching changes the good matches by "
-            f"{fmt(matching.get('good_matches_change_pct'), 1, ' %')}; "
-            f"{fmt(matching.get('pairs_model_changed'))} pairs got another two-view model.</p>")
+    pairing = (f"<p>Pairing {fmt(matching.get('pairing'))}: {fmt(matching.get('pairs'))} pairs matched, "
+               f"{share(matching.get('pairs_share'))} of all pairs")
+    if matching.get("pairs_overlapping") is not None:
+        pairing += (f"; of the {fmt(matching['pairs_overlapping'])} pairs that truly overlap, "
+                    f"{share(matching.get('overlapping_pairs_kept'))} matched; of each image's "
+                    f"{OVERLAP_PARTNERS} most overlapping partners, {share(matching.get('closest_partners_kept'))}")
+    note = pairing + (f".</p><p>Constrained matching changes the good matches by "
+                      f"{fmt(matching.get('good_matches_change_pct'), 1, ' %')}; "
+                      f"{fmt(matching.get('pairs_model_changed'))} pairs got another two-view model.</p>")
     return note + table(["matches", "good (ratio test)", "verified inliers", "inlier ratio",
                          "inlier ratio, same model"], rows)
 

@@ -1,0 +1,229 @@
+"""Which image pairs ConstrainedMatch matches (pure core).
+
+- "exhaustive": every pair; right for small sets, and the default below `exhaustive_max` images.
+- "sequential": each image with the next `window` (an ordered capture, a video).
+- "retrieval": each image with its `neighbours` most similar images by a global descriptor, for
+  large unordered surveys, where overlapping photos sit anywhere in the list. The descriptor is a
+  VLAD (Jegou et al. 2010) over the image's own local descriptors, with a vocabulary clustered
+  from the dataset itself (nothing is downloaded or trained beforehand): residuals to the nearest
+  word summed per word, each word's block normalised (intra-normalisation, Arandjelovic &
+  Zisserman 2013), signed square root, L2. Similarity is the dot product.
+- "auto": exhaustive up to `exhaustive_max` images, else retrieval.
+
+`pair_overlap` says from ground truth which pairs truly overlap, so that a report can tell how
+many of them a pairing kept.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from data.cameras import CameraSet
+from tasks.gemm import RowDistances
+
+PAIRING_MODES = ("exhaustive", "sequential", "retrieval", "auto")
+SEQUENTIAL_WINDOW = 10  # neighbours per image for sequential pairing
+
+
+@dataclass(frozen=True)
+class RetrievalParams:
+    """Retrieval pairing's settings.
+
+    neighbours: most similar images paired with each image (pairs are the union over images, so an
+      image may end with more).
+    exhaustive_max: "auto" matches every pair up to this many images.
+    words: VLAD vocabulary size.
+    sample_per_image: local descriptors per image that the vocabulary is clustered from.
+    iterations: k-means (Lloyd) iterations.
+    seed: the sample's and the initial words' random seed (results repeat exactly).
+    """
+    neighbours: int = 10
+    exhaustive_max: int = 30
+    words: int = 64
+    sample_per_image: int = 1000
+    iterations: int = 10
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("neighbours", "exhaustive_max", "words", "sample_per_image"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if int(self.iterations) < 0:
+            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+
+
+def _as_float(descriptors: np.ndarray) -> np.ndarray:
+    """Descriptors as float32 rows of unit length (binary descriptors: their bits)."""
+    descriptors = np.asarray(descriptors)
+    if descriptors.dtype == np.uint8 and descriptors.ndim == 2 and descriptors.shape[1] != 128:
+        descriptors = np.unpackbits(descriptors, axis=1)
+    out = descriptors.astype(np.float32)
+    norms = np.linalg.norm(out, axis=1, keepdims=True)
+    return out / np.maximum(norms, 1e-12)
+
+
+def _nearest_word(descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
+    """Index of each row's nearest word (squared L2, one GEMM)."""
+    y, _ = RowDistances(words)(descriptors)
+    return y.argmin(axis=1)
+
+
+def vocabulary(descriptors: list[np.ndarray], params: RetrievalParams = RetrievalParams()) -> np.ndarray:
+    """(K, D) float32 words: k-means (k-means++ start, Lloyd steps) over a seeded sample of every
+    image's descriptors (at most `sample_per_image` each); K <= the sample's size."""
+    rng = np.random.default_rng(params.seed)
+    sample = []
+    for desc in descriptors:
+        desc = _as_float(desc)
+        if len(desc) > params.sample_per_image:
+            desc = desc[np.sort(rng.choice(len(desc), params.sample_per_image, replace=False))]
+        sample.append(desc)
+    sample = np.concatenate(sample) if sample else np.zeros((0, 128), np.float32)
+    if len(sample) == 0:
+        raise ValueError("no local descriptors to build a vocabulary from")
+    k = min(params.words, len(sample))
+    # k-means++: each next word drawn with probability proportional to the squared distance
+    words = [sample[rng.integers(len(sample))]]
+    nearest = np.sum((sample - words[0]) ** 2, axis=1)
+    for _ in range(1, k):
+        total = nearest.sum()
+        pick = rng.integers(len(sample)) if total <= 0 else rng.choice(len(sample), p=nearest / total)
+        words.append(sample[pick])
+        np.minimum(nearest, np.sum((sample - sample[pick]) ** 2, axis=1), out=nearest)
+    words = np.stack(words).astype(np.float32)
+    for _ in range(params.iterations):
+        assignment = _nearest_word(sample, words)
+        counts = np.bincount(assignment, minlength=k)
+        sums = np.zeros_like(words)
+        np.add.at(sums, assignment, sample)
+        filled = counts > 0  # an empty word keeps its place
+        words[filled] = sums[filled] / counts[filled, None]
+    return words
+
+
+def vlad(descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
+    """One image's VLAD (K * D,) float32, unit length (zeros for an image without descriptors)."""
+    k, d = words.shape
+    out = np.zeros((k, d), np.float32)
+    desc = _as_float(descriptors).reshape(-1, d)
+    if len(desc):
+        assignment = _nearest_word(desc, words)
+        np.add.at(out, assignment, desc - words[assignment])
+        out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)  # intra-normalisation
+    out = np.sign(out) * np.sqrt(np.abs(out))
+    out = out.ravel()
+    return out / max(float(np.linalg.norm(out)), 1e-12)
+
+
+def global_descriptors(descriptors: Mapping[str, np.ndarray], params: RetrievalParams = RetrievalParams()
+                       ) -> np.ndarray:
+    """(N, K * D) VLADs of the images of `descriptors` in its order, over one vocabulary built
+    from them all."""
+    local = list(descriptors.values())
+    words = vocabulary(local, params)
+    return np.stack([vlad(desc, words) for desc in local])
+
+
+def retrieval_pairs(names: list[str], global_desc: np.ndarray, neighbours: int) -> list[tuple[str, str]]:
+    """Each image with its `neighbours` most similar others (dot product; ties to the earlier
+    image): the union as pairs (earlier, later) in the order of `names`."""
+    n = len(names)
+    similarity = global_desc @ global_desc.T
+    np.fill_diagonal(similarity, -np.inf)
+    k = min(neighbours, n - 1)
+    chosen = set()
+    for i in range(n):
+        for j in np.argsort(-similarity[i], kind="stable")[:k]:
+            chosen.add((min(i, int(j)), max(i, int(j))))
+    return [(names[i], names[j]) for i, j in sorted(chosen)]
+
+
+def resolved_mode(mode: str, n_images: int, params: RetrievalParams = RetrievalParams()) -> str:
+    """The mode that pairs `n_images` ("auto" becomes exhaustive or retrieval)."""
+    if mode not in PAIRING_MODES:
+        raise ValueError(f"unknown pairing mode {mode!r}; use one of {', '.join(PAIRING_MODES)}")
+    if mode == "auto":
+        return "exhaustive" if n_images <= params.exhaustive_max else "retrieval"
+    return mode
+
+
+def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUENTIAL_WINDOW,
+                 descriptors: Mapping[str, np.ndarray] | None = None,
+                 params: RetrievalParams = RetrievalParams()) -> list[tuple[str, str]]:
+    """Image pairs to match, (earlier, later) in the order of `names`. Retrieval (and "auto" above
+    `params.exhaustive_max` images) needs every image's local `descriptors`."""
+    names = list(names)
+    if len(set(names)) != len(names):
+        raise ValueError("image names must be unique")
+    mode = resolved_mode(mode, len(names), params)
+    if mode == "exhaustive":
+        return list(itertools.combinations(names, 2))
+    if mode == "sequential":
+        if window < 1:
+            raise ValueError(f"sequential pairing needs window >= 1, got {window}")
+        return [(names[i], names[j]) for i in range(len(names))
+                for j in range(i + 1, min(len(names), i + 1 + window))]
+    if descriptors is None:
+        raise ValueError("retrieval pairing needs the images' descriptors")
+    if len(names) < 2:
+        return []
+    return retrieval_pairs(names, global_descriptors({n: descriptors[n] for n in names}, params), params.neighbours)
+
+
+# ----------------------------------------------------------------------------- ground truth
+OVERLAP_MIN = 0.1     # a pair overlaps when this share of the smaller view's surface is seen by both
+OVERLAP_PARTNERS = 10  # each image's most overlapping partners, whose share kept a report gives
+
+
+@dataclass
+class PairOverlap:
+    """How much of the surface each pair of cameras sees in common: `shared` (N, N) counts the
+    ground-truth points both see (the diagonal: each camera's own), `names` the cameras."""
+    names: list[str]
+    shared: np.ndarray
+
+    @property
+    def share(self) -> np.ndarray:
+        """(N, N) shared surface over what the camera that sees less sees (0 where one sees none)."""
+        own = np.diag(self.shared)
+        smaller = np.minimum(own[:, None], own[None, :])
+        return np.where(smaller > 0, self.shared / np.maximum(smaller, 1), 0.0)
+
+    def pairs(self, min_overlap: float = OVERLAP_MIN) -> set[tuple[str, str]]:
+        """Pairs (sorted names) that truly overlap: a share of at least `min_overlap`."""
+        i, j = np.nonzero(np.triu(self.share >= min_overlap, k=1))
+        return {tuple(sorted((self.names[a], self.names[b]))) for a, b in zip(i, j)}
+
+    def closest_kept(self, matched: set[tuple[str, str]], partners: int = OVERLAP_PARTNERS) -> float | None:
+        """Share of each camera's `partners` most overlapping others (among those overlapping at
+        all) that `matched` (sorted name pairs) holds, over all cameras."""
+        share = self.share.copy()
+        np.fill_diagonal(share, 0.0)
+        found = total = 0
+        for i, name in enumerate(self.names):
+            order = np.argsort(-share[i], kind="stable")[:partners]
+            for j in order[share[i, order] > 0]:
+                total += 1
+                found += tuple(sorted((name, self.names[j]))) in matched
+        return found / total if total else None
+
+
+def pair_overlap(points: np.ndarray, cameras: CameraSet, splat_radius: int = 2) -> PairOverlap:
+    """The ground-truth surface points each pair of cameras sees (z-buffer visibility, as
+    LabelTransfer tests it: `visible_points`), as one sparse product."""
+    from scipy import sparse
+
+    from tasks.label_transfer import TransferParams, visible_points
+    rows, cols = [], []
+    for i, ids, _ in visible_points(points, cameras, TransferParams(splat_radius=splat_radius)):
+        rows.append(np.full(len(ids), i, np.int64))
+        cols.append(ids)
+    n = len(cameras)
+    if not rows:
+        return PairOverlap(list(cameras.names), np.zeros((n, n), np.int64))
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    seen = sparse.csr_matrix((np.ones(len(rows), np.int64), (rows, cols)), shape=(n, len(points)))
+    return PairOverlap(list(cameras.names), np.asarray((seen @ seen.T).todense(), np.int64))

@@ -1,0 +1,128 @@
+"""Pairing: exhaustive, sequential, retrieval by VLAD, and the ground truth that scores it."""
+import numpy as np
+import pytest
+
+from tasks.pairing import (PairOverlap, RetrievalParams, global_descriptors, pair_overlap, resolved_mode,
+                           retrieval_pairs, select_pairs, vlad, vocabulary)
+
+
+def test_exhaustive_and_sequential_pairs():
+    names = [f"{i:04d}" for i in range(6)]
+    ex = select_pairs(names)
+    assert len(ex) == 15 and ex[0] == ("0000", "0001") and len(set(ex)) == 15
+    assert select_pairs(names, "sequential", window=2) == [
+        ("0000", "0001"), ("0000", "0002"), ("0001", "0002"), ("0001", "0003"), ("0002", "0003"),
+        ("0002", "0004"), ("0003", "0004"), ("0003", "0005"), ("0004", "0005")]
+    assert select_pairs(["a"]) == []
+    with pytest.raises(ValueError, match="unknown pairing mode"):
+        select_pairs(names, "vocabtree")
+    with pytest.raises(ValueError, match="unique"):
+        select_pairs(["a", "a"])
+
+
+def _places(n_places=4, per_place=5, words=400, per_image=200, seed=0):
+    """Images of `n_places` places: each place has its own pool of SIFT-like descriptors, and each
+    of its images shows a random part of that pool (with noise), so the true pairs are the ones
+    within a place. Names are shuffled, as in an unordered survey."""
+    rng = np.random.default_rng(seed)
+    images, place_of = {}, {}
+    order = rng.permutation(n_places * per_place)
+    for place in range(n_places):
+        pool = rng.gamma(0.5, 1.0, (words, 128))
+        for k in range(per_place):
+            pick = rng.choice(words, per_image, replace=False)
+            desc = pool[pick] * rng.uniform(0.8, 1.2, (per_image, 128))
+            desc = desc / desc.sum(axis=1, keepdims=True)
+            name = f"img{order[place * per_place + k]:02d}"
+            images[name] = np.clip(np.sqrt(desc) * 512, 0, 255).astype(np.uint8)  # root-SIFT as COLMAP stores it
+            place_of[name] = place
+    names = sorted(images)
+    return names, {n: images[n] for n in names}, place_of
+
+
+def test_retrieval_pairs_images_of_the_same_place_only():
+    names, descriptors, place_of = _places()
+    params = RetrievalParams(neighbours=4, words=32)
+    pairs = select_pairs(names, "retrieval", descriptors=descriptors, params=params)
+    within = {(a, b) for a in names for b in names if a < b and place_of[a] == place_of[b]}
+    assert set(pairs) == within  # each image's 4 others of its place, nothing across places
+    assert all(a < b for a, b in pairs)  # (earlier, later) in the order of the names
+
+
+def test_retrieval_pairs_binary_descriptors():
+    rng = np.random.default_rng(1)
+    pools = [rng.integers(0, 256, (100, 32), dtype=np.uint8) for _ in range(2)]
+    descriptors = {f"{p}{k}": pools[p][rng.choice(100, 60, replace=False)] for p in range(2) for k in range(3)}
+    names = sorted(descriptors)
+    pairs = select_pairs(names, "retrieval", descriptors=descriptors, params=RetrievalParams(neighbours=2, words=16))
+    assert set(pairs) == {("00", "01"), ("00", "02"), ("01", "02"), ("10", "11"), ("10", "12"), ("11", "12")}
+
+
+def test_auto_is_exhaustive_up_to_its_size_then_retrieval():
+    names, descriptors, _ = _places(n_places=2, per_place=4)
+    params = RetrievalParams(neighbours=2, words=16, exhaustive_max=len(names))
+    assert resolved_mode("auto", len(names), params) == "exhaustive"
+    assert select_pairs(names, "auto", descriptors=descriptors, params=params) == select_pairs(names)
+    smaller = RetrievalParams(neighbours=2, words=16, exhaustive_max=len(names) - 1)
+    assert resolved_mode("auto", len(names), smaller) == "retrieval"
+    assert len(select_pairs(names, "auto", descriptors=descriptors, params=smaller)) < len(select_pairs(names))
+    with pytest.raises(ValueError, match="descriptors"):
+        select_pairs(names, "auto", params=smaller)
+
+
+def test_vocabulary_repeats_and_vlad_is_unit_length():
+    _, descriptors, _ = _places(n_places=2, per_place=2)
+    local = list(descriptors.values())
+    params = RetrievalParams(words=16, sample_per_image=100)
+    words = vocabulary(local, params)
+    assert words.shape == (16, 128) and np.all(np.isfinite(words))
+    np.testing.assert_array_equal(words, vocabulary(local, params))
+    assert not np.array_equal(words, vocabulary(local, RetrievalParams(words=16, sample_per_image=100, seed=1)))
+    assert vocabulary([local[0][:5]], params).shape == (5, 128)  # no more words than descriptors
+    v = vlad(local[0], words)
+    assert v.shape == (16 * 128,) and np.linalg.norm(v) == pytest.approx(1.0, abs=1e-5)
+    assert not np.any(vlad(np.zeros((0, 128), np.uint8), words))  # an image without features: no similarity
+    with pytest.raises(ValueError, match="no local descriptors"):
+        vocabulary([np.zeros((0, 128), np.uint8)])
+    with pytest.raises(ValueError, match="neighbours"):
+        RetrievalParams(neighbours=0)
+
+
+def test_retrieval_on_rendered_views_pairs_neighbours_on_the_camera_path(small_scene):
+    """The built-in scene's views stand along an arc: with SIFT features, each view's most similar
+    view is at most two steps away on the arc, and the ground truth agrees that neighbours share more."""
+    from data.dataset import Dataset
+    from data.ply import ply_xyz, read_ply
+    from tasks.features import extract_folder
+    dataset = Dataset(small_scene)
+    files = [p.name for p in dataset.image_paths]
+    features = extract_folder(dataset.images_dir, files)
+    names = list(features)
+    global_desc = global_descriptors({n: features[n][1] for n in names}, RetrievalParams(words=32))
+    pairs = retrieval_pairs(names, global_desc, 1)
+    assert all(abs(names.index(a) - names.index(b)) <= 2 for a, b in pairs)
+    cameras = dataset.gt_cameras()
+    overlap = pair_overlap(ply_xyz(read_ply(dataset.gt_points_path)), cameras.subset([cameras.index(n) for n in names]))
+    share = overlap.share
+    assert np.all(np.diag(share) == 1.0)
+    assert share[0, 1] > share[0, 5] > 0  # neighbours share more than the ends of the arc
+    assert overlap.closest_kept(set(pairs), partners=1) >= 0.5
+
+
+def test_pair_overlap_counts_surface_seen_by_both():
+    """Three cameras over a plane of points: two side by side, 2 m apart, each seeing 5 m of it at
+    5 m (a: 4.5 m, clipped by the plane's end), share 3 m; a third looks away."""
+    from data.cameras import CameraSet
+    xs, ys = np.meshgrid(np.linspace(-4, 4, 161), np.linspace(-1, 1, 41))
+    plane = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 5.0)], axis=1)
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    looks_away = np.array([[-1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 0]])
+    poses = [np.hstack([np.eye(3), [[2.0], [0], [0]]]), np.hstack([np.eye(3), [[0.0], [0], [0]]]), looks_away]
+    cameras = CameraSet(["a", "b", "c"], np.stack([K] * 3), np.zeros((3, 4)), np.stack(poses),
+                        np.full(3, 100), np.full(3, 100))
+    overlap = pair_overlap(plane, cameras)
+    assert overlap.shared[2, 2] == 0 and overlap.shared[0, 2] == 0
+    assert overlap.share[0, 1] == pytest.approx(3 / 4.5, abs=0.02)
+    assert overlap.pairs() == {("a", "b")}
+    assert overlap.closest_kept({("a", "b")}) == 1.0 and overlap.closest_kept(set()) == 0.0
+    assert PairOverlap(["x"], np.zeros((1, 1), np.int64)).closest_kept(set()) is None
