@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import logging
+import os
+import socket
 import time
 from pathlib import Path
 
@@ -179,7 +181,7 @@ class Stage(luigi.Task):
     def run(self):
         params = self.config_params()  # once: the folder's id and its stage.json say the same
         target = Path(self.output(params).path)
-        started = time.perf_counter()
+        started, started_at = time.perf_counter(), time.time()
         quiet_colmap()
         claim_run_dir(self.run_dir(), self.dataset_root())
         with build_folder(target, is_stage_folder, self.stage) as out_dir:
@@ -188,10 +190,16 @@ class Stage(luigi.Task):
                 return
             log.info("%s: %s -> %s", self.stage, self.dataset_root().name, target)
             summary = self.build(out_dir) or {}
-            seconds = time.perf_counter() - started
+            seconds = time.perf_counter() - started + self.work_seconds()
             write_json(out_dir / STAGE_RECORD, {"stage": self.stage, "config_id": self.config_id(params),
-                                                 "params": params, "seconds": seconds, "summary": summary})
+                                                 "params": params, "seconds": seconds, "summary": summary,
+                                                 "built": {"host": socket.gethostname(), "pid": os.getpid(),
+                                                           "started": started_at, "finished": time.time()}})
         log.info("%s: done in %.1f s", self.stage, seconds)
+
+    def work_seconds(self) -> float:
+        """Seconds of this stage's work done outside its own run (`tasks.blocks`), for its record."""
+        return 0.0
 
     def on_failure(self, exception):
         """Record the error beside the dataset's results (the nightly batch reports it); a user's

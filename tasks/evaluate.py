@@ -8,10 +8,12 @@ from __future__ import annotations
 import functools
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from luigi.util import inherits
+from scipy import sparse
 
 from data.cameras import CameraSet
 from data.classes import NUM_CLASSES, UNLABELED, colourise
@@ -26,11 +28,10 @@ from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import CONFUSION_PNG, score_against_labels, segmentation_report, write_confusion
 from tasks.features import read_features
 from tasks.ingest import IngestedImages
-from tasks.label_transfer import LabelledClouds
+from tasks.label_transfer import LabelledClouds, TransferParams, visible_points
 from tasks.match import keypoint_labels, read_matches, read_pairs
 from tasks.mesh import MeshResult
 from tasks.mvs import DenseResult
-from tasks.pairing import OVERLAP_PARTNERS, pair_overlap
 from tasks.pictures import matches_picture
 from tasks.segment import SegmentedImages
 from tasks.sfm import SparseModel, pose_errors
@@ -135,6 +136,58 @@ class GroundTruth:
         return taus
 
 
+OVERLAP_MIN = 0.1     # a pair overlaps when this share of the smaller view's surface is seen by both
+OVERLAP_PARTNERS = 10  # each image's most overlapping partners, whose share kept a report gives
+
+
+@dataclass
+class PairOverlap:
+    """How much of the surface each pair of cameras sees in common: `shared` (N, N) counts the
+    ground-truth points both see (the diagonal: each camera's own), `names` the cameras."""
+    names: list[str]
+    shared: np.ndarray
+
+    @property
+    def share(self) -> np.ndarray:
+        """(N, N) shared surface over what the camera that sees less sees (0 where one sees none)."""
+        own = np.diag(self.shared)
+        smaller = np.minimum(own[:, None], own[None, :])
+        return np.where(smaller > 0, self.shared / np.maximum(smaller, 1), 0.0)
+
+    def pairs(self, min_overlap: float = OVERLAP_MIN) -> set[tuple[str, str]]:
+        """Pairs (sorted names) that truly overlap: a share of at least `min_overlap`."""
+        i, j = np.nonzero(np.triu(self.share >= min_overlap, k=1))
+        return {tuple(sorted((self.names[a], self.names[b]))) for a, b in zip(i, j)}
+
+    def closest_kept(self, matched: set[tuple[str, str]], partners: int = OVERLAP_PARTNERS) -> float | None:
+        """Share of each camera's `partners` most overlapping others (among those overlapping at
+        all) that `matched` (sorted name pairs) holds, over all cameras."""
+        share = self.share.copy()
+        np.fill_diagonal(share, 0.0)
+        found = total = 0
+        for i, name in enumerate(self.names):
+            order = np.argsort(-share[i], kind="stable")[:partners]
+            for j in order[share[i, order] > 0]:
+                total += 1
+                found += tuple(sorted((name, self.names[j]))) in matched
+        return found / total if total else None
+
+
+def pair_overlap(points: np.ndarray, cameras: CameraSet, splat_radius: int = 2) -> PairOverlap:
+    """The ground-truth surface points each pair of cameras sees (z-buffer visibility, as
+    LabelTransfer tests it: `visible_points`), as one sparse product."""
+    rows, cols = [], []
+    for i, ids, _ in visible_points(points, cameras, TransferParams(splat_radius=splat_radius)):
+        rows.append(np.full(len(ids), i, np.int64))
+        cols.append(ids)
+    n = len(cameras)
+    if not rows:
+        return PairOverlap(list(cameras.names), np.zeros((n, n), np.int64))
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    seen = sparse.csr_matrix((np.ones(len(rows), np.int64), (rows, cols)), shape=(n, len(points)))
+    return PairOverlap(list(cameras.names), np.asarray((seen @ seen.T).todense(), np.int64))
+
+
 def similarity(transform):
     """x_truth = s R x + t as a function of (N, 3) points."""
     s, R, t = transform
@@ -161,7 +214,8 @@ def pairing_block(matching: dict, pairs: dict, truth: GroundTruth) -> dict:
     overlap (`tasks.pairing.overlapping_pairs`) and the share of them matched; also the share of
     each image's `OVERLAP_PARTNERS` most overlapping partners matched (what retrieval should find
     first, even where nearly every pair overlaps)."""
-    block = {**matching, "pairs_overlapping": None, "overlapping_pairs_kept": None, "closest_partners_kept": None}
+    block = {**matching, "pairs_overlapping": None, "overlapping_pairs_kept": None, "closest_partners": OVERLAP_PARTNERS,
+             "closest_partners_kept": None}
     if truth.cameras is None or truth.xyz is None:
         return block
     matched = {tuple(sorted(pair)) for pair in zip(pairs["image1"], pairs["image2"])}

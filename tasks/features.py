@@ -29,7 +29,8 @@ import pyarrow as pa
 from luigi.util import inherits
 
 from data.io import InputError, read_rgb, read_table, write_table
-from tasks.base import Stage, log
+from tasks.base import log, stage_record
+from tasks.blocks import BlockedStage, ImageBlock
 from tasks.params import at_least, shared_parameter
 from tasks.ingest import Ingest, IngestedImages
 
@@ -230,7 +231,8 @@ def read_features(features_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray
 
 
 @inherits(Ingest)
-class Features(Stage):
+class Features(BlockedStage):
+    """Keypoints and descriptors of every image, in blocks of images that workers share."""
     stage = "features"
     feature_type = shared_parameter(luigi.ChoiceParameter, "feature_type", choices=METHODS, example="sift",
                                     description="keypoint detector and descriptor")
@@ -240,13 +242,25 @@ class Features(Stage):
     def requires(self):
         return {"ingest": self.clone(Ingest)}
 
-    def build(self, out_dir: Path) -> dict:
+    def build_block(self, names: list[str], out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
         with self.step(f"images with {self.feature_type} features") as progress:
-            features = extract_folder(images.images_dir, [images.path(n).name for n in images.names],
+            features = extract_folder(images.images_dir, [images.path(n).name for n in names],
                                       self.feature_type, self.max_features, progress=progress)
         for name, (keypoints, descriptors) in features.items():
             write_features(out_dir / "keypoints" / f"{name}.parquet", keypoints, descriptors)
-        counts = [len(keypoints) for keypoints, _ in features.values()]
+        return {"keypoints": {name: len(keypoints) for name, (keypoints, _) in features.items()}}
+
+    def gather(self, out_dir: Path, block_dirs: list[Path]) -> dict:
+        counts = [n for block in block_dirs for n in stage_record(block)["summary"]["keypoints"].values()]
         log.info("%s: %d keypoints per image", self.stage, np.mean(counts))
         return {"images": len(counts), "mean_keypoints": float(np.mean(counts))}
+
+
+@inherits(Features)
+class FeaturesBlock(ImageBlock):
+    stage = "features_block"
+    stage_class = Features
+
+
+Features.block_class = FeaturesBlock

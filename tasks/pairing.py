@@ -10,8 +10,7 @@
   Zisserman 2013), signed square root, L2. Similarity is the dot product.
 - "auto": exhaustive up to `exhaustive_max` images, else retrieval.
 
-`pair_overlap` says from ground truth which pairs truly overlap, so that a report can tell how
-many of them a pairing kept.
+Evaluate scores a pairing against ground truth (`tasks.evaluate.pair_overlap`).
 """
 from __future__ import annotations
 
@@ -21,7 +20,6 @@ from typing import Mapping
 
 import numpy as np
 
-from data.cameras import CameraSet
 from tasks.gemm import RowDistances
 
 PAIRING_MODES = ("exhaustive", "sequential", "retrieval", "auto")
@@ -171,59 +169,3 @@ def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUE
     if len(names) < 2:
         return []
     return retrieval_pairs(names, global_descriptors({n: descriptors[n] for n in names}, params), params.neighbours)
-
-
-# ----------------------------------------------------------------------------- ground truth
-OVERLAP_MIN = 0.1     # a pair overlaps when this share of the smaller view's surface is seen by both
-OVERLAP_PARTNERS = 10  # each image's most overlapping partners, whose share kept a report gives
-
-
-@dataclass
-class PairOverlap:
-    """How much of the surface each pair of cameras sees in common: `shared` (N, N) counts the
-    ground-truth points both see (the diagonal: each camera's own), `names` the cameras."""
-    names: list[str]
-    shared: np.ndarray
-
-    @property
-    def share(self) -> np.ndarray:
-        """(N, N) shared surface over what the camera that sees less sees (0 where one sees none)."""
-        own = np.diag(self.shared)
-        smaller = np.minimum(own[:, None], own[None, :])
-        return np.where(smaller > 0, self.shared / np.maximum(smaller, 1), 0.0)
-
-    def pairs(self, min_overlap: float = OVERLAP_MIN) -> set[tuple[str, str]]:
-        """Pairs (sorted names) that truly overlap: a share of at least `min_overlap`."""
-        i, j = np.nonzero(np.triu(self.share >= min_overlap, k=1))
-        return {tuple(sorted((self.names[a], self.names[b]))) for a, b in zip(i, j)}
-
-    def closest_kept(self, matched: set[tuple[str, str]], partners: int = OVERLAP_PARTNERS) -> float | None:
-        """Share of each camera's `partners` most overlapping others (among those overlapping at
-        all) that `matched` (sorted name pairs) holds, over all cameras."""
-        share = self.share.copy()
-        np.fill_diagonal(share, 0.0)
-        found = total = 0
-        for i, name in enumerate(self.names):
-            order = np.argsort(-share[i], kind="stable")[:partners]
-            for j in order[share[i, order] > 0]:
-                total += 1
-                found += tuple(sorted((name, self.names[j]))) in matched
-        return found / total if total else None
-
-
-def pair_overlap(points: np.ndarray, cameras: CameraSet, splat_radius: int = 2) -> PairOverlap:
-    """The ground-truth surface points each pair of cameras sees (z-buffer visibility, as
-    LabelTransfer tests it: `visible_points`), as one sparse product."""
-    from scipy import sparse
-
-    from tasks.label_transfer import TransferParams, visible_points
-    rows, cols = [], []
-    for i, ids, _ in visible_points(points, cameras, TransferParams(splat_radius=splat_radius)):
-        rows.append(np.full(len(ids), i, np.int64))
-        cols.append(ids)
-    n = len(cameras)
-    if not rows:
-        return PairOverlap(list(cameras.names), np.zeros((n, n), np.int64))
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    seen = sparse.csr_matrix((np.ones(len(rows), np.int64), (rows, cols)), shape=(n, len(points)))
-    return PairOverlap(list(cameras.names), np.asarray((seen @ seen.T).todense(), np.int64))

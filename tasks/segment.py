@@ -36,7 +36,7 @@ from luigi.util import inherits
 from data.classes import CLASS_ID, CLASS_NAMES, NUM_CLASSES
 from data.dataset import Dataset
 from data.io import InputError, read_label_map, read_table, write_label_map, write_png, write_table
-from tasks.base import Stage
+from tasks.blocks import BlockedStage, ImageBlock
 from tasks.cache import file_digest
 from tasks.params import shared_parameter
 from tasks.ingest import Ingest, IngestedImages
@@ -520,9 +520,9 @@ SEGMENT_SCHEMA = pa.schema([
 ])
 
 
-def segment_images(images: IngestedImages, dataset: Dataset, segmenter: str, out_dir: Path,
+def segment_images(images: IngestedImages, names: Sequence[str], dataset: Dataset, segmenter: str, out_dir: Path,
                    progress=None) -> dict:
-    """Label every ingested image: labels/<name>.png, confidence/<name>.png (value/255), each
+    """Label the ingested images `names`: labels/<name>.png, confidence/<name>.png (value/255), each
     class's probability (`write_probabilities`) and the segment table's columns. `segmenter` "gt"
     takes the dataset's labels/ (confidence 1; the probabilities are those labels, one-hot)."""
     if segmenter == GT_SEGMENTER:
@@ -534,7 +534,7 @@ def segment_images(images: IngestedImages, dataset: Dataset, segmenter: str, out
     else:
         model = OnnxSegmenter(ModelConfig.load(segmenter))
     rows = {name: [] for name in SEGMENT_SCHEMA.names}
-    for i, name in enumerate(images.names):
+    for i, name in enumerate(names):
         started = time.perf_counter()
         if model is None:
             labels = dataset.read_labels(name, images.original_size(name), images.size(name))
@@ -550,7 +550,7 @@ def segment_images(images: IngestedImages, dataset: Dataset, segmenter: str, out
         rows["mean_confidence"].append(float(confidence.mean()))
         rows["class_fractions"].append(np.bincount(labels.ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES] / labels.size)
         if progress:
-            progress(i + 1, len(images.names), name)
+            progress(i + 1, len(names), name)
     return rows
 
 
@@ -603,9 +603,12 @@ def segmenter_fingerprint(segmenter: str) -> str:
 
 
 @inherits(Ingest)
-class Segment(Stage):
+class Segment(BlockedStage):
+    """Label maps, confidences and class probabilities of every image, in blocks of images that
+    workers share."""
     stage = "segment"
     publishes = {"labels_dir": LABELS_DIR, "confidence_dir": CONFIDENCE_DIR}
+    block_tables = (SEGMENT_TABLE,)
     segmenter = shared_parameter(luigi.Parameter, "segmenter",
                                  description="a model name (models/<name>.json), the path of a model "
                                  "config, or gt: the dataset's labels/")
@@ -619,9 +622,24 @@ class Segment(Stage):
     def dataset_inputs(self) -> list[Path]:
         return [self.dataset_reader().labels_dir] if self.segmenter == GT_SEGMENTER else []
 
-    def build(self, out_dir: Path) -> dict:
+    def build_block(self, names: list[str], out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
         with self.step("images segmented") as progress:
-            rows = segment_images(images, self.dataset_reader(), self.segmenter, out_dir, progress)
+            rows = segment_images(images, names, self.dataset_reader(), self.segmenter, out_dir, progress)
         write_table(out_dir / SEGMENT_TABLE, rows, SEGMENT_SCHEMA)
-        return {"images": len(rows["name"]), "seconds_per_image": float(np.mean(rows["seconds"]))}
+        return {"images": len(names)}
+
+    def gather(self, out_dir: Path, block_dirs: list[Path]) -> dict:
+        table = pa.concat_tables([read_table(block / SEGMENT_TABLE) for block in block_dirs])
+        write_table(out_dir / SEGMENT_TABLE, table, SEGMENT_SCHEMA)
+        seconds = table.column("seconds").to_numpy()
+        return {"images": table.num_rows, "seconds_per_image": float(seconds.mean()) if len(seconds) else 0.0}
+
+
+@inherits(Segment)
+class SegmentBlock(ImageBlock):
+    stage = "segment_block"
+    stage_class = Segment
+
+
+Segment.block_class = SegmentBlock

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from tasks.pairing import (PairOverlap, RetrievalParams, global_descriptors, pair_overlap, resolved_mode,
-                           retrieval_pairs, select_pairs, vlad, vocabulary)
+from tasks.evaluate import PairOverlap, pair_overlap
+from tasks.pairing import RetrievalParams, global_descriptors, resolved_mode, retrieval_pairs, select_pairs, vlad, vocabulary
 
 
 def test_exhaustive_and_sequential_pairs():

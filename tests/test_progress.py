@@ -167,8 +167,8 @@ def process(args: list[str], log: Path | None = None):
 
 
 def test_luigid_shows_a_running_stage_progress_and_eta(small_scene, tmp_path, luigid):
-    """Segment (the shipped model, one image at a time) under a real luigid on the loopback: its
-    percentage and a status message with an ETA reach the scheduler while it runs."""
+    """Segment (the shipped model, one image at a time, in one block of images) under a real luigid
+    on the loopback: its percentage and a status message with an ETA reach the scheduler while it runs."""
     port = luigid
     log = tmp_path / "worker.txt"
     args = [str(LUIGI), "--module", "workflow", "Segment", "--dataset", str(small_scene),
@@ -188,7 +188,7 @@ def test_luigid_shows_a_running_stage_progress_and_eta(small_scene, tmp_path, lu
     shown = [(name, percentage, message) for name, percentage, message in seen
              if 0 < percentage < 100 and ETA.match(message or "")]
     assert shown, f"luigid never showed a running stage's progress with an ETA; it showed {seen}"
-    assert shown[0][0] in ("Ingest", "Segment"), shown
+    assert shown[0][0] in ("Ingest", "SegmentBlock"), shown
 
 
 def test_features_report_each_image_as_it_finishes(tmp_path):

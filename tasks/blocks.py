@@ -1,0 +1,93 @@
+"""Per-image stages run as blocks of images, so that several workers share one dataset.
+
+A stage whose work is per image (Segment, Features) is a `BlockedStage`: its `run` first yields
+one `ImageBlock` task per `BLOCK_IMAGES` images of Ingest's list (a Luigi dynamic dependency:
+under `luigid` every idle worker can take a block), then builds its own folder from theirs. Each
+block is a stage folder of its own (`<stage>_block-<id>`, whole or absent like any other), its id
+the stage's parameters and the block's place in the list; the stage's folder gathers the blocks'
+files by hard link (a copy where the file system has none) and their tables, so it holds exactly
+what one worker writing every image would, and readers never see the blocks.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import luigi
+
+from tasks.base import STAGE_RECORD, Stage, stage_record
+from tasks.ingest import IngestedImages
+
+BLOCK_IMAGES = 8  # images per block task: small enough to share a survey, large enough to amortise a task
+
+
+class ImageBlock(Stage):
+    """Images [block_first, block_first + block_count) of Ingest's list, through the stage's
+    `build_block`; a subclass inherits the stage's parameters and names it (`stage_class`), and
+    its `stage` is `<the stage's>_block`. Its id is the stage's whole configuration (parameters,
+    settings, upstream ids, dataset files, code) and the block's place in the list."""
+    stage_class: type = None
+    block_first = luigi.IntParameter(description="index of the block's first image in Ingest's list")
+    block_count = luigi.IntParameter(description="images in the block")
+
+    def requires(self):
+        return self.clone(self.stage_class).requires()
+
+    def config_params(self) -> dict:
+        return {"block": [self.block_first, self.block_count], "of": self.clone(self.stage_class).config_params()}
+
+    def build(self, out_dir: Path) -> dict:
+        names = IngestedImages(self.input_dir("ingest")).names[self.block_first:self.block_first + self.block_count]
+        stage = self.clone(self.stage_class)
+        stage.tell_scheduler = self.tell_scheduler  # the work's progress is this task's, in luigid's UI
+        return stage.build_block(names, out_dir)
+
+
+def _gather(block_dir: Path, out_dir: Path, tables: tuple[str, ...]) -> None:
+    """Every file of a block folder into out_dir, by hard link, except its record and its tables."""
+    for root, _, files in os.walk(block_dir):
+        relative = Path(root).relative_to(block_dir)
+        for name in files:
+            if relative == Path(".") and name in (STAGE_RECORD, *tables):
+                continue
+            target = out_dir / relative / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.link(Path(root) / name, target)
+            except OSError:  # no hard links here (another file system, or none at all)
+                shutil.copy2(Path(root) / name, target)
+
+
+class BlockedStage(Stage):
+    """A per-image stage run as `ImageBlock`s: `block_class` names its block task, `build_block
+    (names, out_dir)` does the work for some images and returns the block's summary, `gather
+    (out_dir, block_dirs)` writes what spans all images (its tables) and returns the summary."""
+    block_class: type = None
+    block_tables: tuple[str, ...] = ()  # tables of a block that `gather` combines (not linked)
+
+    def blocks(self) -> list[ImageBlock]:
+        n = len(IngestedImages(self.input_dir("ingest")).names)
+        return [self.clone(self.block_class, block_first=first, block_count=min(BLOCK_IMAGES, n - first))
+                for first in range(0, n, BLOCK_IMAGES)]
+
+    def run(self):
+        yield self.blocks()  # Luigi runs them (on any worker) and then this method again from the top
+        super().run()
+
+    def build(self, out_dir: Path) -> dict:
+        block_dirs = [Path(block.output().path) for block in self.blocks()]
+        for block_dir in block_dirs:
+            _gather(block_dir, out_dir, self.block_tables)
+        return self.gather(out_dir, block_dirs)
+
+    def work_seconds(self) -> float:
+        """The blocks' seconds: the stage's work, which its own run only gathers (with N workers,
+        more than the wall time)."""
+        return sum(stage_record(Path(block.output().path))["seconds"] for block in self.blocks())
+
+    def build_block(self, names: list[str], out_dir: Path) -> dict:
+        raise NotImplementedError
+
+    def gather(self, out_dir: Path, block_dirs: list[Path]) -> dict:
+        raise NotImplementedError
