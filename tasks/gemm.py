@@ -14,7 +14,10 @@ so nearest neighbours are row minima of Y, and a row's distances are Y plus one 
 
 CPUs without VNNI compute uint8 x int8 products through saturating 16-bit sums, which is not
 exact; a self-test with the worst case finds that out once per process, and `RowDistances` then
-computes the same Y with a float64 GEMM.
+computes the same Y with a float32 GEMM where that is exact too (every partial dot product and
+every Y is an integer below 2**24 when |a|^2 + |b|^2 is: COLMAP's SIFT rows have |d|^2 ~ 512^2),
+which is four times faster than float64 on such a CPU (AVX2, one 10k x 10k SIFT pair: 0.57 s
+against 2.2 s), and with a float64 GEMM otherwise.
 
 The one-node ONNX graph is written by `tasks.onnx_proto` (the `onnx` package is only a training
 extra).
@@ -79,10 +82,9 @@ class RowDistances:
         self.exact = b.dtype == np.uint8
         if not self.exact:
             b = b.astype(np.float32, copy=False)
-        self._dtype = np.float64 if self.exact else np.float32  # of the GEMM fallback
         self.sq_b = np.einsum("ij,ij->i", b, b, dtype=np.int64 if self.exact else None)
         self.b = b
-        self._bt = None  # b.T in the fallback's dtype, made on its first use
+        self._bt = {}  # b.T in a fallback GEMM's dtype, made on its first use
         self.session = None
         if self.exact:
             self.max_sq_b = int(self.sq_b.max(initial=0))
@@ -93,7 +95,14 @@ class RowDistances:
 
     @property
     def backend(self) -> str:
-        return "onnxruntime-int8" if self.session is not None else np.dtype(self._dtype).name
+        """The GEMM for rows like b's own: onnxruntime's integer one, or numpy's in this dtype."""
+        if self.session is not None:
+            return "onnxruntime-int8"
+        return np.dtype(self._gemm_dtype(self.max_sq_b) if self.exact else np.float32).name
+
+    def _gemm_dtype(self, max_sq_a: int):
+        """float32 where every partial sum and every Y stay integers below 2**24, else float64."""
+        return np.float32 if max_sq_a + self.max_sq_b < _EXACT else np.float64
 
     def __call__(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.exact:
@@ -104,12 +113,14 @@ class RowDistances:
             if self.session is not None and 256 * int(sum_a.max(initial=0)) + self.max_sq_b < _EXACT:
                 y = self.session.run(None, {"A": a, "B": self.b_shifted, "bias": self.bias, **_SCALE})[0]
                 return y, (sq_a - 256 * sum_a).astype(np.float64)
+            dtype = self._gemm_dtype(int(sq_a.max(initial=0)))
         else:
             a = np.asarray(a, np.float32)
             sq_a = np.einsum("ij,ij->i", a, a)
-        if self._bt is None:
-            self._bt = np.ascontiguousarray(self.b.T, dtype=self._dtype)
-        y = a.astype(self._dtype, copy=False) @ self._bt
+            dtype = np.float32
+        if dtype not in self._bt:
+            self._bt[dtype] = np.ascontiguousarray(self.b.T, dtype=dtype)
+        y = a.astype(dtype, copy=False) @ self._bt[dtype]
         y *= -2
-        y += self.sq_b
+        y += self.sq_b.astype(dtype)
         return y, sq_a.astype(np.float64)

@@ -30,8 +30,9 @@ from tasks.ingest import Ingest, IngestedImages
 from tasks.pairing import PAIRING_MODES, SEQUENTIAL_WINDOW, RetrievalParams, resolved_mode, select_pairs
 from tasks.segment import Segment, SegmentedImages
 
-# Elements of the distance block computed at once (float32: 4 MB, stays in cache).
-_BLOCK_ELEMENTS = 1024 * 1024
+# Elements of the distance block computed at once (float32: 16 MB; numpy's GEMM on 105-row
+# blocks of a 10k x 10k SIFT pair took 2.6x the time of 420-row ones).
+_BLOCK_ELEMENTS = 4 * 1024 * 1024
 # COLMAP's default focal length guess when nothing is known: 1.2 x the longest side.
 DEFAULT_FOCAL_FACTOR = 1.2
 MATCH_KINDS = ("constrained", "unconstrained")
