@@ -50,7 +50,7 @@ def run_ours(dataset: Path, output: Path, args) -> dict:
     from tasks.sfm import SfM, SparseModel
     task = SfM(dataset=str(dataset), output_root=str(output), max_image_size=args.max_image_size,
                segmenter=args.segmenter, feature_type=args.feature_type, semantic=not args.baseline,
-               ratio_scope=args.ratio_scope)
+               ratio_scope=args.ratio_scope, matcher=args.matcher)
     started = time.perf_counter()
     ok = luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     wall = time.perf_counter() - started
@@ -135,6 +135,7 @@ def main(argv=None) -> int:
     parser.add_argument("--feature-type", default="sift", choices=["sift", "orb"])
     parser.add_argument("--baseline", action="store_true", help="map our unconstrained matches (--semantic false)")
     parser.add_argument("--ratio-scope", default="all", choices=["all", "label"], help="ConstrainedMatch's ratio_scope")
+    parser.add_argument("--matcher", default="exact", choices=["exact", "colmap"], help="ConstrainedMatch's matcher")
     parser.add_argument("--keep", default="", help="keep the work folder here instead of a temporary one")
     parser.add_argument("--json", default="", help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
@@ -167,7 +168,7 @@ def main(argv=None) -> int:
         n = len(images.names)
         print()
         kind = ("baseline (unconstrained)" if args.baseline
-                else f"semantic (label-constrained, ratio scope {args.ratio_scope})")
+                else f"semantic (label-constrained, ratio scope {args.ratio_scope})") + f", matcher {args.matcher}"
         print(f"# bench_sparse: {source.name}, {n} images at {args.max_image_size} px, "
               f"{'camera.txt held fixed' if calibration else 'no calibration'}, ours: {args.feature_type}, "
               f"{kind} matches, segmenter {args.segmenter}")

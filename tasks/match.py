@@ -23,7 +23,7 @@ from luigi.util import inherits
 from data.cameras import Intrinsics
 from data.io import InputError, read_table, write_table
 from tasks.base import Stage, log
-from tasks.params import at_least, checked, fraction, shared_parameter
+from tasks.params import ParameterError, at_least, checked, fraction, shared_parameter
 from tasks.features import Features, read_features
 from tasks.gemm import RowDistances
 from tasks.ingest import Ingest, IngestedImages
@@ -37,6 +37,7 @@ _BLOCK_ELEMENTS = 4 * 1024 * 1024
 DEFAULT_FOCAL_FACTOR = 1.2
 MATCH_KINDS = ("constrained", "unconstrained")
 RATIO_SCOPES = ("all", "label")
+MATCHERS = ("exact", "colmap")
 
 
 # ----------------------------------------------------------------------------- labels
@@ -244,25 +245,75 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: flo
     return out["constrained" if labels1 is not None else "unconstrained"]
 
 
+def colmap_match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float,
+                      labels1: np.ndarray | None = None, labels2: np.ndarray | None = None,
+                      matcher=None) -> dict[str, np.ndarray]:
+    """`match_pair`'s sets (ratio scope "all") from COLMAP's own CPU SIFT matcher, the one plain
+    COLMAP matches with: its index search (FAISS, not exhaustive, so a few true nearest
+    neighbours are missed), Lowe's ratio test, the cross-check and COLMAP's `max_distance` (0.7
+    of the unit descriptor). The constrained set is the unconstrained one less its matches across
+    labels. `matcher`: a `colmap_matcher(ratio_threshold)`, reused across pairs."""
+    import pycolmap
+    desc1, desc2 = np.asarray(desc1, np.uint8), np.asarray(desc2, np.uint8)
+    if desc1.ndim != 2 or desc2.ndim != 2 or desc1.shape[1] != 128 or desc2.shape[1] != 128:
+        raise ValueError(f"COLMAP's matcher takes SIFT descriptors (N, 128) uint8; got {desc1.shape} and {desc2.shape}")
+    if (labels1 is None) != (labels2 is None):
+        raise ValueError("give labels for both images or for neither")
+    empty = np.zeros((0, 2), np.int32)
+    if len(desc1) == 0 or len(desc2) == 0:
+        matches = empty
+    else:
+        matcher = matcher or colmap_matcher(ratio_threshold)
+        found = matcher.match(None, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, desc1),
+                              None, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, desc2))
+        matches = np.asarray(found, np.int64).reshape(-1, 2)
+        matches = matches[np.argsort(matches[:, 0], kind="stable")].astype(np.int32)
+    out = {"unconstrained": matches}
+    if labels1 is not None:
+        labels1, labels2 = np.asarray(labels1).ravel(), np.asarray(labels2).ravel()
+        out["constrained"] = matches[labels1[matches[:, 0]] == labels2[matches[:, 1]]] if len(matches) else empty
+    return out
+
+
+def colmap_matcher(ratio_threshold: float):
+    """COLMAP's CPU SIFT matcher with our ratio threshold and COLMAP's other defaults, every core."""
+    import pycolmap
+    options = pycolmap.FeatureMatchingOptions()
+    options.use_gpu = False
+    options.num_threads = -1
+    options.sift.max_ratio = float(ratio_threshold)
+    return pycolmap.FeatureMatcher.create(options, pycolmap.Device.cpu)
+
+
 def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, str]],
               ratio_threshold: float, labels: Mapping[str, np.ndarray] | None = None,
               metric: str | None = None, cross_check: bool = True, ratio_scope: str = "all",
-              progress=None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
-    """`match_pair` over `pairs`: {kind: {(a, b): matches}}, "constrained" only with `labels`
+              matcher: str = "exact", progress=None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
+    """`match_pair` (`matcher` "exact") or `colmap_match_pair` ("colmap": SIFT, ratio scope "all",
+    the cross-check) over `pairs`: {kind: {(a, b): matches}}, "constrained" only with `labels`
     ({name: (N,) labels}).
 
-    Pairs run one after another: the GEMM already uses every core.
+    Pairs run one after another: the GEMM (or COLMAP's matcher) already uses every core.
     `progress(done, total, message)` is called after each pair.
     """
+    if matcher not in MATCHERS:
+        raise ValueError(f"unknown matcher {matcher!r}; use one of {', '.join(MATCHERS)}")
+    if matcher == "colmap" and (ratio_scope != "all" or not cross_check):
+        raise ValueError("COLMAP's matcher takes the ratio test among all keypoints, with the cross-check")
     kinds = MATCH_KINDS if labels is not None else ("unconstrained",)
     out = {kind: {} for kind in kinds}
     pairs = list(pairs)
+    colmap = colmap_matcher(ratio_threshold) if matcher == "colmap" and pairs else None
     for k, (a, b) in enumerate(pairs):
         la = lb = None
         if labels is not None:
             la, lb = labels[a], labels[b]
-        for kind, matches in match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb,
-                                        metric=metric, cross_check=cross_check, ratio_scope=ratio_scope).items():
+        if colmap is not None:
+            found = colmap_match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb, colmap)
+        else:
+            found = match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb, metric=metric,
+                               cross_check=cross_check, ratio_scope=ratio_scope)
+        for kind, matches in found.items():
             out[kind][(a, b)] = matches
         if progress:
             progress(k + 1, len(pairs), f"{a}-{b}: " + ", ".join(f"{len(out[kind][(a, b)])} {kind}" for kind in kinds))
@@ -507,6 +558,7 @@ class ConstrainedMatch(Stage):
     both geometrically verified into COLMAP databases."""
     stage = "match"
     publishes = {"pairs_table": PAIRS_TABLE}
+    reads_upstream_params = ("feature_type",)  # COLMAP's matcher takes SIFT only
     ratio_threshold = shared_parameter(luigi.FloatParameter, "ratio_threshold", check=fraction,
                                        example="0.65", description="Lowe ratio test threshold")
     pairing = shared_parameter(luigi.ChoiceParameter, "pairing", choices=PAIRING_MODES, example="auto",
@@ -516,9 +568,19 @@ class ConstrainedMatch(Stage):
                              description="neighbours per image for sequential pairing")
     pairing_neighbours = checked(luigi.IntParameter, "pairing_neighbours", RetrievalParams.neighbours, at_least(1),
                                  "10", description="most similar images paired with each image in retrieval pairing")
+    matcher = checked(luigi.ChoiceParameter, "matcher", "exact", choices=MATCHERS, example="exact",
+                      description="exact: brute-force nearest neighbours; colmap: COLMAP's own CPU SIFT matcher "
+                                  "(its index search, as plain COLMAP matches; SIFT and --ratio-scope all only)")
     ratio_scope = checked(luigi.ChoiceParameter, "ratio_scope", "all", choices=RATIO_SCOPES, example="all",
                                         description="constrained matching's ratio test among all keypoints (the "
                                                     "label only removes matches) or among same-label ones")
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.matcher == "colmap" and (self.ratio_scope != "all" or self.feature_type != "sift"):
+            raise ParameterError(f"--matcher colmap with --feature-type {self.feature_type} --ratio-scope "
+                                 f"{self.ratio_scope}: COLMAP's matcher takes SIFT features and the ratio test among "
+                                 "all keypoints (e.g. --matcher colmap --feature-type sift --ratio-scope all)")
 
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment)}
@@ -543,7 +605,7 @@ class ConstrainedMatch(Stage):
         log.info("match: constrained and unconstrained matching of %d pairs", len(pairs))
         with self.step("pairs matched") as progress:
             matches = match_all(descriptors, pairs, self.ratio_threshold, labels, ratio_scope=self.ratio_scope,
-                                progress=progress)
+                                matcher=self.matcher, progress=progress)
         verified = {}
         for kind in MATCH_KINDS:
             write_table(matches_path(out_dir, kind), matches_table(matches[kind]), MATCHES_SCHEMA)

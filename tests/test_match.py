@@ -236,3 +236,46 @@ def test_matching_summary_compares_inliers_under_the_same_two_view_model():
     assert summary["pairs_model_changed"] == 1
     assert summary["inlier_ratio_same_model_unconstrained"] == pytest.approx(140 / 150)
     assert summary["inlier_ratio_same_model_constrained"] == pytest.approx(125 / 130)
+
+
+def _sift_like(n, rng):
+    """Descriptors shaped as COLMAP stores SIFT: square roots of an L1-normalised histogram, x 512."""
+    return (np.sqrt(rng.dirichlet(np.full(128, 0.3), n)) * 512).clip(0, 255).astype(np.uint8)
+
+
+def test_colmap_matcher_finds_the_correspondences_and_filters_labels():
+    """COLMAP's own matcher: image 2 holds image 1's descriptors shuffled, slightly perturbed, and
+    distractors; it recovers the shuffle, and the constrained set is the unconstrained one less
+    its matches across labels."""
+    from tasks.match import colmap_match_pair, match_all
+    rng = np.random.default_rng(3)
+    desc1 = _sift_like(400, rng)
+    order = rng.permutation(400)
+    noisy = np.clip(desc1[order].astype(np.int16) + rng.integers(-2, 3, (400, 128)), 0, 255).astype(np.uint8)
+    desc2 = np.vstack([noisy, _sift_like(200, rng)])
+    labels1 = rng.integers(1, 4, 400).astype(np.uint8)
+    labels2 = np.concatenate([labels1[order], rng.integers(1, 4, 200)]).astype(np.uint8)
+    labels2[:40] = (labels2[:40] % 3) + 1  # 40 true matches now cross a label border
+    out = colmap_match_pair(desc1, desc2, RATIO, labels1, labels2)
+    truth = {(int(order[j]), j) for j in range(400)}
+    found = set(map(tuple, out["unconstrained"].tolist()))
+    assert len(found & truth) >= 390 and len(found - truth) == 0
+    assert np.all(np.diff(out["unconstrained"][:, 0]) > 0)
+    constrained = set(map(tuple, out["constrained"].tolist()))
+    assert constrained == {(i, j) for i, j in found if labels1[i] == labels2[j]} and len(found - constrained) >= 38
+    both = match_all({"a": desc1, "b": desc2}, [("a", "b")], RATIO, {"a": labels1, "b": labels2}, matcher="colmap")
+    np.testing.assert_array_equal(both["constrained"][("a", "b")], out["constrained"])
+    with pytest.raises(ValueError, match="ratio test among all"):
+        match_all({"a": desc1, "b": desc2}, [("a", "b")], RATIO, matcher="colmap", ratio_scope="label")
+    with pytest.raises(ValueError, match="SIFT"):
+        colmap_match_pair(desc1[:, :32], desc2[:, :32], RATIO)
+    assert len(colmap_match_pair(desc1[:0], desc2, RATIO, labels1[:0], labels2)["constrained"]) == 0
+
+
+def test_colmap_matcher_is_refused_with_orb_or_label_scope():
+    from tasks.match import ConstrainedMatch
+    from tasks.params import ParameterError
+    with pytest.raises(ParameterError, match="--matcher colmap"):
+        ConstrainedMatch(matcher="colmap", ratio_scope="label")
+    with pytest.raises(ParameterError, match="--matcher colmap"):
+        ConstrainedMatch(matcher="colmap", feature_type="orb")

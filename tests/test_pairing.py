@@ -126,3 +126,21 @@ def test_pair_overlap_counts_surface_seen_by_both():
     assert overlap.pairs() == {("a", "b")}
     assert overlap.closest_kept({("a", "b")}) == 1.0 and overlap.closest_kept(set()) == 0.0
     assert PairOverlap(["x"], np.zeros((1, 1), np.int64)).closest_kept(set()) is None
+
+
+def test_match_stage_pairs_by_retrieval(small_scene, tmp_path):
+    """ConstrainedMatch with --pairing retrieval: the pairs chosen, every image in one, in its table
+    and its summary."""
+    import luigi
+
+    from tasks.base import stage_record
+    from tasks.match import ConstrainedMatch, read_pairs
+    task = ConstrainedMatch(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320,
+                            pairing="retrieval", pairing_neighbours=2)
+    assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+    summary = stage_record(task.output().path)["summary"]
+    pairs = read_pairs(task.output().path)
+    assert summary["pairing"] == "retrieval" and summary["pairs"] == len(pairs["image1"])
+    assert 6 <= summary["pairs"] < 15 and summary["pairs_share"] == summary["pairs"] / 15
+    assert set(pairs["image1"]) | set(pairs["image2"]) == {f"view_{i:03d}" for i in range(6)}
+    assert np.all(pairs["inliers_constrained"] > 0)
