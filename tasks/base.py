@@ -190,15 +190,18 @@ class Stage(luigi.Task):
                 return
             log.info("%s: %s -> %s", self.stage, self.dataset_root().name, target)
             summary = self.build(out_dir) or {}
-            seconds = time.perf_counter() - started + self.work_seconds()
+            wall_seconds = time.perf_counter() - started
+            seconds = wall_seconds + self.work_seconds()
             write_json(out_dir / STAGE_RECORD, {"stage": self.stage, "config_id": self.config_id(params),
-                                                 "params": params, "seconds": seconds, "summary": summary,
+                                                 "params": params, "seconds": seconds,
+                                                 "wall_seconds": wall_seconds, "summary": summary,
                                                  "built": {"host": socket.gethostname(), "pid": os.getpid(),
                                                            "started": started_at, "finished": time.time()}})
-        log.info("%s: done in %.1f s", self.stage, seconds)
+        log.info("%s: done in %.1f s", self.stage, wall_seconds)
 
     def work_seconds(self) -> float:
-        """Seconds of this stage's work done outside its own run (`tasks.blocks`), for its record."""
+        """Seconds of this stage's work done outside its own run (`tasks.blocks`): its record's
+        `seconds` is its work, wall time and these, `wall_seconds` its own run's."""
         return 0.0
 
     def on_failure(self, exception):

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse
 from luigi.util import inherits
-from scipy import sparse
 
 from data.cameras import CameraSet
 from data.classes import NUM_CLASSES, UNLABELED, colourise
@@ -174,17 +174,19 @@ class PairOverlap:
 
 
 def pair_overlap(points: np.ndarray, cameras: CameraSet, splat_radius: int = 2) -> PairOverlap:
-    """The ground-truth surface points each pair of cameras sees (z-buffer visibility, as
-    LabelTransfer tests it: `visible_points`), as one sparse product."""
+    """The ground-truth surface points each pair of cameras sees, as one sparse product; seen:
+    LabelTransfer's z-buffer test (`visible_points`) at the cameras' own resolution, with a
+    (2r+1)^2 splat wide enough to close the gaps between ground-truth points (6 cm apart: ~3 px
+    at the built-in scene's 20 m), so that no surface behind shows through them."""
     rows, cols = [], []
-    for i, ids, _ in visible_points(points, cameras, TransferParams(splat_radius=splat_radius)):
-        rows.append(np.full(len(ids), i, np.int64))
+    for i, ids, _ in visible_points(points, cameras, TransferParams(splat_radius=splat_radius), np.int32):
+        rows.append(np.full(len(ids), i, np.int32))
         cols.append(ids)
     n = len(cameras)
     if not rows:
         return PairOverlap(list(cameras.names), np.zeros((n, n), np.int64))
     rows, cols = np.concatenate(rows), np.concatenate(cols)
-    seen = sparse.csr_matrix((np.ones(len(rows), np.int64), (rows, cols)), shape=(n, len(points)))
+    seen = scipy.sparse.csr_matrix((np.ones(len(rows), np.int32), (rows, cols)), shape=(n, len(points)))
     return PairOverlap(list(cameras.names), np.asarray((seen @ seen.T).todense(), np.int64))
 
 
@@ -211,10 +213,10 @@ def sfm_block(images: IngestedImages, sparse: SparseModel, truth: GroundTruth) -
 
 def pairing_block(matching: dict, pairs: dict, truth: GroundTruth) -> dict:
     """ConstrainedMatch's figures, and with ground-truth cameras and points, the pairs that truly
-    overlap (`tasks.pairing.overlapping_pairs`) and the share of them matched; also the share of
+    overlap (`PairOverlap.pairs`) and the share of them matched; also the share of
     each image's `OVERLAP_PARTNERS` most overlapping partners matched (what retrieval should find
     first, even where nearly every pair overlaps)."""
-    block = {**matching, "pairs_overlapping": None, "overlapping_pairs_kept": None, "closest_partners": OVERLAP_PARTNERS,
+    block = {**matching, "pairs_overlapping": None, "overlapping_pairs_kept": None, "closest_partners_count": OVERLAP_PARTNERS,
              "closest_partners_kept": None}
     if truth.cameras is None or truth.xyz is None:
         return block

@@ -251,7 +251,7 @@ class Features(BlockedStage):
             write_features(out_dir / "keypoints" / f"{name}.parquet", keypoints, descriptors)
         return {"keypoints": {name: len(keypoints) for name, (keypoints, _) in features.items()}}
 
-    def gather(self, out_dir: Path, block_dirs: list[Path]) -> dict:
+    def combine_blocks(self, out_dir: Path, block_dirs: list[Path]) -> dict:
         counts = [n for block in block_dirs for n in stage_record(block)["summary"]["keypoints"].values()]
         log.info("%s: %d keypoints per image", self.stage, np.mean(counts))
         return {"images": len(counts), "mean_keypoints": float(np.mean(counts))}

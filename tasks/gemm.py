@@ -34,6 +34,14 @@ from tasks import onnx_proto
 _EXACT = 2 ** 24  # float32 holds every integer below this
 
 
+def descriptor_metric(desc: np.ndarray) -> str:
+    """"hamming" for binary descriptors (uint8 rows that are not 128-wide SIFT), else "l2"."""
+    desc = np.asarray(desc)
+    if desc.dtype == np.uint8 and desc.ndim == 2 and desc.shape[1] != 128:
+        return "hamming"
+    return "l2"
+
+
 def row_distance_model(k: int) -> bytes:
     """Serialized ONNX model: Y[n, m] float32 = MatMulIntegerToFloat(A[n, k] uint8, B[k, m] int8)
     x a_scale x b_scale + bias[m] (com.microsoft domain, onnxruntime's CPU kernels)."""
@@ -71,7 +79,8 @@ class RowDistances:
     (Y (n, m) float32 or float64, offset (n,) float64) with distance = Y + offset[:, None].
 
     uint8 descriptors: exact, with onnxruntime's integer GEMM where it is exact on this CPU, else
-    a float64 GEMM. Other descriptors: a float32 GEMM (`exact` is False).
+    a float32 GEMM where that is exact, else a float64 one. Other descriptors: a float32 GEMM
+    (`exact` is False).
     """
 
     def __init__(self, b: np.ndarray, session=False):

@@ -25,14 +25,16 @@ from data.io import InputError, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import ParameterError, at_least, checked, fraction, shared_parameter
 from tasks.features import Features, read_features
-from tasks.gemm import RowDistances
+from tasks.gemm import RowDistances, descriptor_metric
 from tasks.ingest import Ingest, IngestedImages
-from tasks.pairing import PAIRING_MODES, SEQUENTIAL_WINDOW, RetrievalParams, resolved_mode, select_pairs
+from tasks.pairing import PAIRING_MODES, SEQUENTIAL_WINDOW, PairingParams, resolved_mode, select_pairs
 from tasks.segment import Segment, SegmentedImages
 
-# Elements of the distance block computed at once (float32: 16 MB; numpy's GEMM on 105-row
-# blocks of a 10k x 10k SIFT pair took 2.6x the time of 420-row ones).
-_BLOCK_ELEMENTS = 4 * 1024 * 1024
+# Elements of the distance block computed at once: onnxruntime's integer GEMM was tuned with
+# 4 MB blocks that stay in cache; numpy's float32 GEMM takes 16 MB ones (on 105-row blocks of a
+# 10k x 10k SIFT pair it took 2.6x the time of 420-row ones).
+_BLOCK_ELEMENTS = {"onnxruntime-int8": 1024 * 1024}
+_NUMPY_BLOCK_ELEMENTS = 4 * 1024 * 1024
 # COLMAP's default focal length guess when nothing is known: 1.2 x the longest side.
 DEFAULT_FOCAL_FACTOR = 1.2
 MATCH_KINDS = ("constrained", "unconstrained")
@@ -56,14 +58,6 @@ def keypoint_labels(keypoints: np.ndarray, label_map: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- matching
-def descriptor_metric(desc: np.ndarray) -> str:
-    """"hamming" for binary descriptors (uint8 rows that are not 128-wide SIFT), else "l2"."""
-    desc = np.asarray(desc)
-    if desc.dtype == np.uint8 and desc.ndim == 2 and desc.shape[1] != 128:
-        return "hamming"
-    return "l2"
-
-
 def _exact(a: np.ndarray, b: np.ndarray, metric: str) -> bool:
     """Whether `_distance_blocks` computes exact (integer) distances: bits, or uint8 descriptors."""
     return metric == "hamming" or (np.asarray(a).dtype == np.uint8 and np.asarray(b).dtype == np.uint8)
@@ -83,7 +77,7 @@ def _distance_blocks(a: np.ndarray, b: np.ndarray, metric: str):
     elif not _exact(a, b, metric):
         b = np.asarray(b, np.float32)  # both sides in float32, whatever a's dtype
     distances = RowDistances(b)
-    step = max(1, _BLOCK_ELEMENTS // max(len(b), 1))
+    step = max(1, _BLOCK_ELEMENTS.get(distances.backend, _NUMPY_BLOCK_ELEMENTS) // max(len(b), 1))
     for s in range(0, len(a), step):
         yield (s, *distances(a[s:s + step]))
 
@@ -249,10 +243,11 @@ def colmap_match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: flo
                       labels1: np.ndarray | None = None, labels2: np.ndarray | None = None,
                       matcher=None) -> dict[str, np.ndarray]:
     """`match_pair`'s sets (ratio scope "all") from COLMAP's own CPU SIFT matcher, the one plain
-    COLMAP matches with: its index search (FAISS, not exhaustive, so a few true nearest
-    neighbours are missed), Lowe's ratio test, the cross-check and COLMAP's `max_distance` (0.7
-    of the unit descriptor). The constrained set is the unconstrained one less its matches across
-    labels. `matcher`: a `colmap_matcher(ratio_threshold)`, reused across pairs."""
+    COLMAP matches with (`cpu_brute_force_matcher` off: its descriptor index), Lowe's ratio test,
+    the cross-check and COLMAP's `max_distance` (0.7 of the unit descriptor): on one 10k x 10k
+    pair of the built-in scene, 4,884 of its 4,892 matches are among the exact matcher's 4,999.
+    The constrained set is the unconstrained one less its matches across labels. `matcher`: a
+    `colmap_matcher(ratio_threshold)`, reused across pairs."""
     import pycolmap
     desc1, desc2 = np.asarray(desc1, np.uint8), np.asarray(desc2, np.uint8)
     if desc1.ndim != 2 or desc2.ndim != 2 or desc1.shape[1] != 128 or desc2.shape[1] != 128:
@@ -303,13 +298,13 @@ def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, 
     kinds = MATCH_KINDS if labels is not None else ("unconstrained",)
     out = {kind: {} for kind in kinds}
     pairs = list(pairs)
-    colmap = colmap_matcher(ratio_threshold) if matcher == "colmap" and pairs else None
+    sift_matcher = colmap_matcher(ratio_threshold) if matcher == "colmap" and pairs else None
     for k, (a, b) in enumerate(pairs):
         la = lb = None
         if labels is not None:
             la, lb = labels[a], labels[b]
-        if colmap is not None:
-            found = colmap_match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb, colmap)
+        if sift_matcher is not None:
+            found = colmap_match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb, sift_matcher)
         else:
             found = match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb, metric=metric,
                                cross_check=cross_check, ratio_scope=ratio_scope)
@@ -566,7 +561,7 @@ class ConstrainedMatch(Stage):
                                            "up to a set size and the most similar beyond")
     pairing_window = checked(luigi.IntParameter, "pairing_window", SEQUENTIAL_WINDOW, at_least(1), "10",
                              description="neighbours per image for sequential pairing")
-    pairing_neighbours = checked(luigi.IntParameter, "pairing_neighbours", RetrievalParams.neighbours, at_least(1),
+    pairing_neighbours = checked(luigi.IntParameter, "pairing_neighbours", PairingParams.neighbours, at_least(1),
                                  "10", description="most similar images paired with each image in retrieval pairing")
     matcher = checked(luigi.ChoiceParameter, "matcher", "exact", choices=MATCHERS, example="exact",
                       description="exact: brute-force nearest neighbours; colmap: COLMAP's own CPU SIFT matcher "
@@ -580,13 +575,15 @@ class ConstrainedMatch(Stage):
         if self.matcher == "colmap" and (self.ratio_scope != "all" or self.feature_type != "sift"):
             raise ParameterError(f"--matcher colmap with --feature-type {self.feature_type} --ratio-scope "
                                  f"{self.ratio_scope}: COLMAP's matcher takes SIFT features and the ratio test among "
-                                 "all keypoints (e.g. --matcher colmap --feature-type sift --ratio-scope all)")
+                                 "all keypoints (e.g. --matcher colmap --feature-type sift --ratio-scope all; "
+                                 "CompareSemantics: --feature-types '[\"sift\"]')")
 
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment)}
 
-    def settings(self) -> RetrievalParams:
-        return RetrievalParams(neighbours=self.pairing_neighbours)
+    def settings(self) -> PairingParams | None:
+        """How "auto" and retrieval choose pairs (nothing that exhaustive or sequential pairing reads)."""
+        return PairingParams(neighbours=self.pairing_neighbours) if self.pairing in ("auto", "retrieval") else None
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))

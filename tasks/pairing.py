@@ -19,34 +19,39 @@ from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
+import scipy.sparse
 
-from tasks.gemm import RowDistances
+from tasks.gemm import RowDistances, descriptor_metric
 
 PAIRING_MODES = ("exhaustive", "sequential", "retrieval", "auto")
 SEQUENTIAL_WINDOW = 10  # neighbours per image for sequential pairing
 
 
 @dataclass(frozen=True)
-class RetrievalParams:
-    """Retrieval pairing's settings.
+class PairingParams:
+    """How "auto" chooses and how retrieval pairs.
 
+    exhaustive_max: "auto" matches every pair up to this many images, and retrieves beyond.
     neighbours: most similar images paired with each image (pairs are the union over images, so an
       image may end with more).
-    exhaustive_max: "auto" matches every pair up to this many images.
     words: VLAD vocabulary size.
-    sample_per_image: local descriptors per image that the vocabulary is clustered from.
+    sample_per_image, sample_total: local descriptors per image that the vocabulary is clustered
+      from, fewer where the images together would give more than `sample_total` (the clustering's
+      time and memory stay bounded for a survey of any size).
     iterations: k-means (Lloyd) iterations.
-    seed: the sample's and the initial words' random seed (results repeat exactly).
+    seed: the sample's and the initial words' random seed (on one machine, results repeat exactly;
+      another CPU's GEMM may break a near tie between two words the other way).
     """
-    neighbours: int = 10
     exhaustive_max: int = 30
+    neighbours: int = 10
     words: int = 64
     sample_per_image: int = 1000
+    sample_total: int = 100_000
     iterations: int = 10
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("neighbours", "exhaustive_max", "words", "sample_per_image"):
+        for name in ("neighbours", "exhaustive_max", "words", "sample_per_image", "sample_total"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if int(self.iterations) < 0:
@@ -56,7 +61,7 @@ class RetrievalParams:
 def _as_float(descriptors: np.ndarray) -> np.ndarray:
     """Descriptors as float32 rows of unit length (binary descriptors: their bits)."""
     descriptors = np.asarray(descriptors)
-    if descriptors.dtype == np.uint8 and descriptors.ndim == 2 and descriptors.shape[1] != 128:
+    if descriptor_metric(descriptors) == "hamming":
         descriptors = np.unpackbits(descriptors, axis=1)
     out = descriptors.astype(np.float32)
     norms = np.linalg.norm(out, axis=1, keepdims=True)
@@ -69,34 +74,44 @@ def _nearest_word(descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
     return y.argmin(axis=1)
 
 
-def vocabulary(descriptors: list[np.ndarray], params: RetrievalParams = RetrievalParams()) -> np.ndarray:
+def _sums_per_word(rows: np.ndarray, assignment: np.ndarray, k: int) -> np.ndarray:
+    """(k, D) sum of the rows assigned to each word (one sparse product, not a scattered add)."""
+    one_hot = scipy.sparse.csr_matrix((np.ones(len(rows), np.float32), (assignment, np.arange(len(rows)))),
+                                      shape=(k, len(rows)))
+    return np.asarray(one_hot @ rows, np.float32)
+
+
+def vocabulary(descriptors: list[np.ndarray], params: PairingParams = PairingParams()) -> np.ndarray:
     """(K, D) float32 words: k-means (k-means++ start, Lloyd steps) over a seeded sample of every
     image's descriptors (at most `sample_per_image` each); K <= the sample's size."""
     rng = np.random.default_rng(params.seed)
+    per_image = max(1, min(params.sample_per_image, params.sample_total // max(len(descriptors), 1)))
     sample = []
     for desc in descriptors:
         desc = _as_float(desc)
-        if len(desc) > params.sample_per_image:
-            desc = desc[np.sort(rng.choice(len(desc), params.sample_per_image, replace=False))]
+        if len(desc) > per_image:
+            desc = desc[np.sort(rng.choice(len(desc), per_image, replace=False))]
         sample.append(desc)
     sample = np.concatenate(sample) if sample else np.zeros((0, 128), np.float32)
     if len(sample) == 0:
         raise ValueError("no local descriptors to build a vocabulary from")
     k = min(params.words, len(sample))
     # k-means++: each next word drawn with probability proportional to the squared distance
-    words = [sample[rng.integers(len(sample))]]
-    nearest = np.sum((sample - words[0]) ** 2, axis=1)
+    # (|x|^2 - 2 x.c + |c|^2: one matrix-vector product per word)
+    squared = np.einsum("ij,ij->i", sample, sample)
+    first = sample[rng.integers(len(sample))]
+    words = [first]
+    nearest = np.maximum(squared - 2 * sample @ first + first @ first, 0)
     for _ in range(1, k):
-        total = nearest.sum()
-        pick = rng.integers(len(sample)) if total <= 0 else rng.choice(len(sample), p=nearest / total)
-        words.append(sample[pick])
-        np.minimum(nearest, np.sum((sample - sample[pick]) ** 2, axis=1), out=nearest)
+        total = float(nearest.sum())
+        pick = sample[rng.integers(len(sample)) if total <= 0 else rng.choice(len(sample), p=nearest / total)]
+        words.append(pick)
+        np.minimum(nearest, np.maximum(squared - 2 * sample @ pick + pick @ pick, 0), out=nearest)
     words = np.stack(words).astype(np.float32)
     for _ in range(params.iterations):
         assignment = _nearest_word(sample, words)
         counts = np.bincount(assignment, minlength=k)
-        sums = np.zeros_like(words)
-        np.add.at(sums, assignment, sample)
+        sums = _sums_per_word(sample, assignment, k)
         filled = counts > 0  # an empty word keeps its place
         words[filled] = sums[filled] / counts[filled, None]
     return words
@@ -109,14 +124,14 @@ def vlad(descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
     desc = _as_float(descriptors).reshape(-1, d)
     if len(desc):
         assignment = _nearest_word(desc, words)
-        np.add.at(out, assignment, desc - words[assignment])
+        out += _sums_per_word(desc, assignment, k) - np.bincount(assignment, minlength=k)[:, None] * words
         out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)  # intra-normalisation
     out = np.sign(out) * np.sqrt(np.abs(out))
     out = out.ravel()
     return out / max(float(np.linalg.norm(out)), 1e-12)
 
 
-def global_descriptors(descriptors: Mapping[str, np.ndarray], params: RetrievalParams = RetrievalParams()
+def global_descriptors(descriptors: Mapping[str, np.ndarray], params: PairingParams = PairingParams()
                        ) -> np.ndarray:
     """(N, K * D) VLADs of the images of `descriptors` in its order, over one vocabulary built
     from them all."""
@@ -139,7 +154,7 @@ def retrieval_pairs(names: list[str], global_desc: np.ndarray, neighbours: int) 
     return [(names[i], names[j]) for i, j in sorted(chosen)]
 
 
-def resolved_mode(mode: str, n_images: int, params: RetrievalParams = RetrievalParams()) -> str:
+def resolved_mode(mode: str, n_images: int, params: PairingParams = PairingParams()) -> str:
     """The mode that pairs `n_images` ("auto" becomes exhaustive or retrieval)."""
     if mode not in PAIRING_MODES:
         raise ValueError(f"unknown pairing mode {mode!r}; use one of {', '.join(PAIRING_MODES)}")
@@ -150,7 +165,7 @@ def resolved_mode(mode: str, n_images: int, params: RetrievalParams = RetrievalP
 
 def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUENTIAL_WINDOW,
                  descriptors: Mapping[str, np.ndarray] | None = None,
-                 params: RetrievalParams = RetrievalParams()) -> list[tuple[str, str]]:
+                 params: PairingParams = PairingParams()) -> list[tuple[str, str]]:
     """Image pairs to match, (earlier, later) in the order of `names`. Retrieval (and "auto" above
     `params.exhaustive_max` images) needs every image's local `descriptors`."""
     names = list(names)

@@ -629,7 +629,7 @@ class Segment(BlockedStage):
         write_table(out_dir / SEGMENT_TABLE, rows, SEGMENT_SCHEMA)
         return {"images": len(names)}
 
-    def gather(self, out_dir: Path, block_dirs: list[Path]) -> dict:
+    def combine_blocks(self, out_dir: Path, block_dirs: list[Path]) -> dict:
         table = pa.concat_tables([read_table(block / SEGMENT_TABLE) for block in block_dirs])
         write_table(out_dir / SEGMENT_TABLE, table, SEGMENT_SCHEMA)
         seconds = table.column("seconds").to_numpy()

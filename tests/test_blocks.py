@@ -2,10 +2,15 @@
 share under a real luigid, and ids that follow the block's place."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import luigi
 import numpy as np
+import pytest
 
 from data.io import read_table
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def _stages(dataset, output):
@@ -43,13 +48,43 @@ def test_blocks_gather_into_what_one_block_writes(small_scene, tmp_path, monkeyp
         np.testing.assert_array_equal(kp_a, kp_b)
         np.testing.assert_array_equal(desc_a, desc_b)
         np.testing.assert_array_equal(segments[0].labels(name), segments[1].labels(name))
+    # the stage's own table combines the blocks' (not a link to one), its label maps are theirs
     assert read_table(segments[1].dir / "segment.parquet").num_rows == 6
-    assert not list(segments[1].dir.glob("stage.json.*"))
-    # the stage's seconds are its blocks' work, not only the gathering
+    block_dirs = [run_dir / f"segment_block-{b['config_id']}" for b in _blocks(run_dir, "segment")]
+    assert (segments[1].dir / "segment.parquet").stat().st_ino not in {
+        (d / "segment.parquet").stat().st_ino for d in block_dirs}
+    assert (segments[1].labels_dir / "view_005.png").stat().st_ino == (
+        block_dirs[1] / "labels" / "view_005.png").stat().st_ino
+    # its seconds are its blocks' work once, and its own linking
     from tasks.base import stage_record
     record = stage_record(features[1])
-    assert record["seconds"] >= sum(b["seconds"] for b in _blocks(run_dir, "features"))
-    assert record["summary"]["images"] == 6
+    block_seconds = sum(b["seconds"] for b in _blocks(run_dir, "features"))
+    assert record["seconds"] == pytest.approx(block_seconds + record["wall_seconds"])
+    assert record["wall_seconds"] < block_seconds and record["summary"]["images"] == 6
+
+
+def test_block_files_are_copied_where_links_cannot_be_made(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from tasks.blocks import link_block_files
+    block = tmp_path / "block"
+    (block / "labels").mkdir(parents=True)
+    (block / "labels" / "a.png").write_bytes(b"a")
+    (block / "table.parquet").write_bytes(b"t")
+    with pytest.raises(RuntimeError, match="not whole"):
+        link_block_files(block, tmp_path / "out", ("table.parquet",))
+    (block / "stage.json").write_text("{}")
+
+    def no_links(source, target):
+        raise OSError(errno.EXDEV, "cross-device link")
+    monkeypatch.setattr(os, "link", no_links)
+    link_block_files(block, tmp_path / "out", ("table.parquet",))
+    assert (tmp_path / "out" / "labels" / "a.png").read_bytes() == b"a"
+    assert not (tmp_path / "out" / "table.parquet").exists() and not (tmp_path / "out" / "stage.json").exists()
+    monkeypatch.undo()
+    with pytest.raises(FileExistsError):  # two blocks writing one file: a bug, never an overwrite
+        link_block_files(block, tmp_path / "out", ("table.parquet",))
 
 
 def test_a_block_id_follows_its_place_and_the_stage(small_scene, tmp_path):
@@ -63,8 +98,8 @@ def test_a_block_id_follows_its_place_and_the_stage(small_scene, tmp_path):
 
 
 def test_two_workers_under_luigid_share_one_dataset(small_scene, tmp_path, monkeypatch, luigid):
-    """Blocks of 2 images: two workers of a real luigid on the loopback build blocks of one stage
-    at the same time, and the stages' folders are those of one worker."""
+    """Blocks of 2 images: the two worker processes of one run under a real luigid on the loopback
+    build blocks at the same time, and the stages' folders are those of one worker."""
     import tasks.blocks
     from tasks.features import read_features
     monkeypatch.setattr(tasks.blocks, "BLOCK_IMAGES", 2)
@@ -78,7 +113,31 @@ def test_two_workers_under_luigid_share_one_dataset(small_scene, tmp_path, monke
     assert len(spans) == 6
     overlapping = sum(a0 < b1 and b0 < a1 for i, (a0, a1) in enumerate(spans) for b0, b1 in spans[i + 1:])
     assert overlapping >= 1, f"no two blocks ran at once: {spans}"
-    assert len({b["built"]["pid"] for stage in ("features", "segment") for b in _blocks(run_dir, stage)}) > 1
     for name in ("view_000", "view_005"):
         np.testing.assert_array_equal(read_features(one[0].output().path, name)[1],
                                       read_features(two[0].output().path, name)[1])
+
+
+def test_an_assistant_in_another_process_takes_blocks(small_scene, tmp_path, monkeypatch, luigid):
+    """A second machine joins as a Luigi assistant (`--assistant`): a worker in another process,
+    which registered none of these tasks, builds some of the blocks."""
+    import os
+    import subprocess
+    import sys
+
+    import tasks.blocks
+    monkeypatch.setattr(tasks.blocks, "BLOCK_IMAGES", 1)
+    assistant = subprocess.Popen(
+        [sys.executable, "-c", "import luigi, workflow, tasks.blocks as blocks; blocks.BLOCK_IMAGES = 1; "
+         "luigi.configuration.get_config().set('worker', 'keep_alive', 'true'); "
+         f"luigi.build([], assistant=True, scheduler_host='127.0.0.1', scheduler_port={luigid}, workers=1, "
+         "log_level='WARNING')"], cwd=REPO_ROOT, start_new_session=True)
+    try:
+        stages = _stages(small_scene, tmp_path / "out")
+        assert luigi.build(list(stages), scheduler_host="127.0.0.1", scheduler_port=luigid, workers=1,
+                           log_level="WARNING")
+    finally:
+        os.killpg(assistant.pid, 15)
+        assistant.wait(30)
+    builders = {b["built"]["pid"] for stage in ("features", "segment") for b in _blocks(stages[0].run_dir(), stage)}
+    assert assistant.pid in builders, f"the assistant built no block: {builders}"

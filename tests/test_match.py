@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from data.cameras import Intrinsics
-from tasks.match import (descriptor_metric, keypoint_labels, match_all, match_descriptors, match_pair,
+from tasks.gemm import descriptor_metric
+from tasks.match import (keypoint_labels, match_all, match_descriptors, match_pair,
                          verify_matches, write_database)
 
 RATIO = 0.65  # the paper's Lowe ratio, luigi.cfg's default

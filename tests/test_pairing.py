@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from tasks.evaluate import PairOverlap, pair_overlap
-from tasks.pairing import RetrievalParams, global_descriptors, resolved_mode, retrieval_pairs, select_pairs, vlad, vocabulary
+from tasks.pairing import PairingParams, global_descriptors, resolved_mode, retrieval_pairs, select_pairs, vlad, vocabulary
 
 
 def test_exhaustive_and_sequential_pairs():
@@ -42,7 +42,7 @@ def _places(n_places=4, per_place=5, words=400, per_image=200, seed=0):
 
 def test_retrieval_pairs_images_of_the_same_place_only():
     names, descriptors, place_of = _places()
-    params = RetrievalParams(neighbours=4, words=32)
+    params = PairingParams(neighbours=4, words=32)
     pairs = select_pairs(names, "retrieval", descriptors=descriptors, params=params)
     within = {(a, b) for a in names for b in names if a < b and place_of[a] == place_of[b]}
     assert set(pairs) == within  # each image's 4 others of its place, nothing across places
@@ -54,16 +54,16 @@ def test_retrieval_pairs_binary_descriptors():
     pools = [rng.integers(0, 256, (100, 32), dtype=np.uint8) for _ in range(2)]
     descriptors = {f"{p}{k}": pools[p][rng.choice(100, 60, replace=False)] for p in range(2) for k in range(3)}
     names = sorted(descriptors)
-    pairs = select_pairs(names, "retrieval", descriptors=descriptors, params=RetrievalParams(neighbours=2, words=16))
+    pairs = select_pairs(names, "retrieval", descriptors=descriptors, params=PairingParams(neighbours=2, words=16))
     assert set(pairs) == {("00", "01"), ("00", "02"), ("01", "02"), ("10", "11"), ("10", "12"), ("11", "12")}
 
 
 def test_auto_is_exhaustive_up_to_its_size_then_retrieval():
     names, descriptors, _ = _places(n_places=2, per_place=4)
-    params = RetrievalParams(neighbours=2, words=16, exhaustive_max=len(names))
+    params = PairingParams(neighbours=2, words=16, exhaustive_max=len(names))
     assert resolved_mode("auto", len(names), params) == "exhaustive"
     assert select_pairs(names, "auto", descriptors=descriptors, params=params) == select_pairs(names)
-    smaller = RetrievalParams(neighbours=2, words=16, exhaustive_max=len(names) - 1)
+    smaller = PairingParams(neighbours=2, words=16, exhaustive_max=len(names) - 1)
     assert resolved_mode("auto", len(names), smaller) == "retrieval"
     assert len(select_pairs(names, "auto", descriptors=descriptors, params=smaller)) < len(select_pairs(names))
     with pytest.raises(ValueError, match="descriptors"):
@@ -73,11 +73,11 @@ def test_auto_is_exhaustive_up_to_its_size_then_retrieval():
 def test_vocabulary_repeats_and_vlad_is_unit_length():
     _, descriptors, _ = _places(n_places=2, per_place=2)
     local = list(descriptors.values())
-    params = RetrievalParams(words=16, sample_per_image=100)
+    params = PairingParams(words=16, sample_per_image=100)
     words = vocabulary(local, params)
     assert words.shape == (16, 128) and np.all(np.isfinite(words))
     np.testing.assert_array_equal(words, vocabulary(local, params))
-    assert not np.array_equal(words, vocabulary(local, RetrievalParams(words=16, sample_per_image=100, seed=1)))
+    assert not np.array_equal(words, vocabulary(local, PairingParams(words=16, sample_per_image=100, seed=1)))
     assert vocabulary([local[0][:5]], params).shape == (5, 128)  # no more words than descriptors
     v = vlad(local[0], words)
     assert v.shape == (16 * 128,) and np.linalg.norm(v) == pytest.approx(1.0, abs=1e-5)
@@ -85,7 +85,7 @@ def test_vocabulary_repeats_and_vlad_is_unit_length():
     with pytest.raises(ValueError, match="no local descriptors"):
         vocabulary([np.zeros((0, 128), np.uint8)])
     with pytest.raises(ValueError, match="neighbours"):
-        RetrievalParams(neighbours=0)
+        PairingParams(neighbours=0)
 
 
 def test_retrieval_on_rendered_views_pairs_neighbours_on_the_camera_path(small_scene):
@@ -98,7 +98,7 @@ def test_retrieval_on_rendered_views_pairs_neighbours_on_the_camera_path(small_s
     files = [p.name for p in dataset.image_paths]
     features = extract_folder(dataset.images_dir, files)
     names = list(features)
-    global_desc = global_descriptors({n: features[n][1] for n in names}, RetrievalParams(words=32))
+    global_desc = global_descriptors({n: features[n][1] for n in names}, PairingParams(words=32))
     pairs = retrieval_pairs(names, global_desc, 1)
     assert all(abs(names.index(a) - names.index(b)) <= 2 for a, b in pairs)
     cameras = dataset.gt_cameras()

@@ -130,7 +130,7 @@ def matching_section(matching: dict) -> str:
     if matching.get("pairs_overlapping") is not None:
         pairing += (f"; of the {fmt(matching['pairs_overlapping'])} pairs that truly overlap, "
                     f"{share(matching.get('overlapping_pairs_kept'))} matched; of each image's "
-                    f"{fmt(matching.get('closest_partners'))} most overlapping partners, {share(matching.get('closest_partners_kept'))}")
+                    f"{fmt(matching.get('closest_partners_count'))} most overlapping partners, {share(matching.get('closest_partners_kept'))}")
     note = pairing + (f".</p><p>Constrained matching changes the good matches by "
                       f"{fmt(matching.get('good_matches_change_pct'), 1, ' %')}; "
                       f"{fmt(matching.get('pairs_model_changed'))} pairs got another two-view model.</p>")
