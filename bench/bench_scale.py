@@ -38,6 +38,18 @@ def peak_rss_gib() -> float:
     return kib / 2 ** 20
 
 
+def peak_stage(output: Path) -> str | None:
+    """The stage of this process that raised its peak RSS to the last value its stages recorded."""
+    from data.io import read_json
+    built = [read_json(p) for p in output.glob("*/*/stage.json")]
+    built = sorted((r["built"]["finished"], r["built"].get("peak_rss_mib", 0), r["stage"]) for r in built
+                   if r.get("built", {}).get("pid") == os.getpid())
+    if not built:
+        return None
+    top = max(peak for _, peak, _ in built)
+    return next(stage for _, peak, stage in built if peak == top)
+
+
 def _configure(args, views: int) -> None:
     import luigi
     config = luigi.configuration.get_config()
@@ -63,7 +75,8 @@ def child(args) -> dict:
         task = FullPipeline(output=str(output), segmenter=args.segmenter)
         ok = luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
         report = read_json(task.index_path()) if ok else {}
-        return {"ok": ok, "peak_rss_gib": peak_rss_gib(), "timings_s": report.get("timings_s", {}),
+        return {"ok": ok, "peak_rss_gib": peak_rss_gib(), "peak_stage": peak_stage(output),
+                "timings_s": report.get("timings_s", {}),
                 "matching": report.get("matching", {}), "sfm": report.get("sfm", {}),
                 "mvs_fscore": (report.get("mvs") or {}).get("fscore")}
     from tasks.evaluate import GroundTruth, pairing_block, sfm_block
@@ -131,7 +144,7 @@ def main(argv=None) -> int:
         run_child(args, "render", views)
         runs[views] = run_child(args, "pipeline", views)
         print(f"{views} views: {sum(runs[views]['timings_s'].values()):.0f} s, peak RSS "
-              f"{runs[views]['peak_rss_gib']:.2f} GiB", flush=True)
+              f"{runs[views]['peak_rss_gib']:.2f} GiB (reached in {runs[views]['peak_stage']})", flush=True)
     exhaustive = None
     if args.exhaustive_at:
         if args.exhaustive_at not in runs:
@@ -146,13 +159,13 @@ def main(argv=None) -> int:
     print()
     print("Seconds per image per stage:")
     print()
-    print("| views | " + " | ".join(stages) + f" | total | total / {base} views' | peak RSS GiB |")
-    print("|---" * (len(stages) + 4) + "|")
+    print("| views | " + " | ".join(stages) + f" | total | total / {base} views' | peak RSS GiB | peak in |")
+    print("|---" * (len(stages) + 5) + "|")
     for v in args.views:
         total = sum(per_image[v].values())
         ratio = total / sum(per_image[base].values())
         print(f"| {v} | " + " | ".join(fmt(per_image[v].get(k), ".2f") for k in stages)
-              + f" | {total:.2f} | {ratio:.2f} | {runs[v]['peak_rss_gib']:.2f} |")
+              + f" | {total:.2f} | {ratio:.2f} | {runs[v]['peak_rss_gib']:.2f} | {runs[v]['peak_stage']} |")
     print()
     print("Pairing and poses (overlap kept: truly overlapping pairs matched; partners kept: each image's 10 most "
           "overlapping partners matched):")

@@ -199,7 +199,7 @@ def main(argv=None) -> int:
               f"{m['good_matches_constrained']} ({fmt(m.get('good_matches_change_pct'), '+.1f')} %), inlier ratio "
               f"{fmt(m['inlier_ratio_unconstrained'], '.3f')} -> {fmt(m['inlier_ratio_constrained'], '.3f')}")
         print(f"plain: {plain['points3d']} points, mean reprojection error {fmt(plain['reprojection'], '.3f')} px")
-        print(f"ratio ours/plain (sparse steps) = {ours_sparse / plain_total:.2f} (target <= 1.5)")
+        print(f"ratio ours/plain (sparse steps) = {ours_sparse / plain_total:.2f} (target <= 1.0)")
         if args.json:
             Path(args.json).write_text(json.dumps({
                 "dataset": source.name, "calibration": calibration, "images": n,

@@ -14,6 +14,7 @@ import dataclasses
 import fcntl
 import logging
 import os
+import resource
 import socket
 import time
 from pathlib import Path
@@ -196,7 +197,8 @@ class Stage(luigi.Task):
                                                  "params": params, "seconds": seconds,
                                                  "wall_seconds": wall_seconds, "summary": summary,
                                                  "built": {"host": socket.gethostname(), "pid": os.getpid(),
-                                                           "started": started_at, "finished": time.time()}})
+                                                           "started": started_at, "finished": time.time(),
+                                                           "peak_rss_mib": peak_rss_mib()}})
         log.info("%s: done in %.1f s", self.stage, wall_seconds)
 
     def work_seconds(self) -> float:
@@ -229,6 +231,12 @@ def quiet_colmap() -> None:
     COLMAP to warnings and errors."""
     import pycolmap
     pycolmap.logging.minloglevel = pycolmap.logging.WARNING
+
+
+def peak_rss_mib() -> float:
+    """The largest resident set this process has had so far (MiB): in a stage's record, what the
+    process had reached when the stage finished, so the stage that raised it is the one to look at."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def stage_record(stage_dir: Path) -> dict:

@@ -112,26 +112,36 @@ def morton_order(xyz: np.ndarray, bits: int = 10) -> np.ndarray:
 
 
 def diffusion_graph(xyz: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray | None,
-                    params: DiffusionParams = DiffusionParams(), chunk: int = 262_144) -> DiffusionGraph:
+                    params: DiffusionParams = DiffusionParams(), chunk: int = 65_536) -> DiffusionGraph:
     """The bilateral graph of a cloud (module docstring, step 1): each point's `neighbours`
-    nearest other points (fewer in a cloud of fewer points), their weights computed `chunk`
-    points at a time (an (chunk, neighbours, 3) gather at most)."""
+    nearest other points (fewer in a cloud of fewer points), found and weighed `chunk` points at
+    a time (an (chunk, neighbours, 3) gather at most), so that the graph's memory is its own."""
     order = morton_order(np.asarray(xyz, np.float64))
     n = len(order)
     k = min(params.neighbours, n - 1)
     if k < 1:
         return DiffusionGraph(scipy.sparse.csr_matrix((n, n), dtype=np.float32), order)
     xyz = np.asarray(xyz)[order]
-    distance, nearest = neighbour_search(xyz)(xyz, k + 1)
-    # drop each point itself: first among its neighbours, unless a duplicate of it came first
-    itself = nearest == np.arange(n)[:, None]
-    itself[~itself.any(axis=1), -1] = True                   # (k + 1 duplicates: drop the farthest)
-    others = ~itself
-    distance = distance[others].reshape(n, k).astype(np.float32)
-    nearest = nearest[others].reshape(n, k).astype(np.int32)
+    search = neighbour_search(xyz)
+    distance, nearest = np.empty((n, k), np.float32), np.empty((n, k), np.int32)
+    for start in range(0, n, chunk):  # the search's float64 / int64 answers, a chunk at a time
+        found_distance, found = search(xyz[start:start + chunk], k + 1)
+        # drop each point itself: first among its neighbours, unless a duplicate of it came first
+        itself = found == np.arange(start, start + len(found))[:, None]
+        itself[~itself.any(axis=1), -1] = True               # (k + 1 duplicates: drop the farthest)
+        others = ~itself
+        distance[start:start + chunk] = found_distance[others].reshape(-1, k)
+        nearest[start:start + chunk] = found[others].reshape(-1, k)
     positive = distance[:, 0][distance[:, 0] > 0]
     scale = params.distance_scale * float(np.median(positive)) if len(positive) else 0.0
-    weight = np.exp(-np.square(distance / scale)) if scale > 0 else np.ones_like(distance)
+    weight = distance                                        # weighed in place: its memory is the graph's
+    if scale > 0:
+        np.divide(weight, np.float32(scale), out=weight)
+        np.square(weight, out=weight)
+        np.negative(weight, out=weight)
+        np.exp(weight, out=weight)
+    else:
+        weight.fill(1.0)
     unit = np.asarray(normals, np.float32)[order] if normals is not None and params.normal_sigma > 0 else None
     colour = np.asarray(rgb, np.float32)[order] if rgb is not None and params.colour_sigma > 0 else None
     for start in range(0, n, chunk):

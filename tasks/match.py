@@ -239,75 +239,80 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: flo
     return out["constrained" if labels1 is not None else "unconstrained"]
 
 
-def colmap_match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float,
-                      labels1: np.ndarray | None = None, labels2: np.ndarray | None = None,
-                      matcher=None) -> dict[str, np.ndarray]:
-    """`match_pair`'s sets (ratio scope "all") from COLMAP's own CPU SIFT matcher, the one plain
-    COLMAP matches with (`cpu_brute_force_matcher` off: its descriptor index), Lowe's ratio test,
-    the cross-check and COLMAP's `max_distance` (0.7 of the unit descriptor): on one 10k x 10k
-    pair of the built-in scene, 4,884 of its 4,892 matches are among the exact matcher's 4,999.
-    The constrained set is the unconstrained one less its matches across labels. `matcher`: a
-    `colmap_matcher(ratio_threshold)`, reused across pairs."""
+def colmap_match_all(descriptors: Mapping[str, np.ndarray], pairs: list[tuple[str, str]], ratio_threshold: float,
+                     labels: Mapping[str, np.ndarray] | None = None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
+    """`match_all`'s sets (ratio scope "all") from COLMAP's own CPU SIFT matcher, as plain COLMAP
+    matches: the descriptors go into a scratch database and `pycolmap.match_image_pairs` matches
+    the listed pairs there (its descriptor index built once per image, every core; Lowe's ratio
+    test, the cross-check, `max_distance` 0.7 of the unit descriptor), 2.7 x faster than the exact
+    matcher on Herz-Jesu's 1600-px images (28 pairs: 3.6 s against 9.5 s). Its per-pair call
+    (`FeatureMatcher.match`) rebuilds both indices every time: 29 s a pair there. The constrained
+    set is the unconstrained one less its matches across labels."""
+    import tempfile
     import pycolmap
-    desc1, desc2 = np.asarray(desc1, np.uint8), np.asarray(desc2, np.uint8)
-    if desc1.ndim != 2 or desc2.ndim != 2 or desc1.shape[1] != 128 or desc2.shape[1] != 128:
-        raise ValueError(f"COLMAP's matcher takes SIFT descriptors (N, 128) uint8; got {desc1.shape} and {desc2.shape}")
-    if (labels1 is None) != (labels2 is None):
-        raise ValueError("give labels for both images or for neither")
+    for name, desc in descriptors.items():
+        if desc.ndim != 2 or desc.shape[1] != 128:
+            raise ValueError(f"COLMAP's matcher takes SIFT descriptors (N, 128) uint8; {name} has {desc.shape}")
+    names = sorted({n for pair in pairs for n in pair})
+    files = {n: f"{k}.png" for k, n in enumerate(names)}  # the pair list splits at spaces: no user names in it
     empty = np.zeros((0, 2), np.int32)
-    if len(desc1) == 0 or len(desc2) == 0:
-        matches = empty
-    else:
-        matcher = matcher or colmap_matcher(ratio_threshold)
-        found = matcher.match(None, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, desc1),
-                              None, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, desc2))
-        matches = np.asarray(found, np.int64).reshape(-1, 2)
-        matches = matches[np.argsort(matches[:, 0], kind="stable")].astype(np.int32)
-    out = {"unconstrained": matches}
-    if labels1 is not None:
-        labels1, labels2 = np.asarray(labels1).ravel(), np.asarray(labels2).ravel()
-        out["constrained"] = matches[labels1[matches[:, 0]] == labels2[matches[:, 1]]] if len(matches) else empty
+    unconstrained = {}
+    with tempfile.TemporaryDirectory(prefix="colmap-match-") as scratch:
+        database = Path(scratch) / "match.db"
+        rows = [{"name": n, "width": 1, "height": 1, "file": files[n]} for n in names]
+        ids = write_database(database, rows, {n: np.zeros((len(descriptors[n]), 4), np.float32) for n in names}, {},
+                             descriptors={n: descriptors[n] for n in names})
+        pair_list = Path(scratch) / "pairs.txt"
+        pair_list.write_text("".join(f"{files[a]} {files[b]}\n" for a, b in pairs))
+        options = pycolmap.FeatureMatchingOptions()
+        options.use_gpu = False
+        options.sift.max_ratio = float(ratio_threshold)
+        options.skip_geometric_verification = True  # verified below like every match set
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = str(pair_list)
+        if pairs:
+            pycolmap.match_image_pairs(str(database), options, pairing, device=pycolmap.Device.cpu)
+        with pycolmap.Database.open(str(database)) as db:
+            for a, b in pairs:
+                found = (np.asarray(db.read_matches(ids[a], ids[b]), np.int64).reshape(-1, 2)
+                         if db.exists_matches(ids[a], ids[b]) else empty)
+                unconstrained[(a, b)] = found[np.argsort(found[:, 0], kind="stable")].astype(np.int32)
+    out = {"unconstrained": unconstrained}
+    if labels is not None:
+        out["constrained"] = {(a, b): m[labels[a][m[:, 0]] == labels[b][m[:, 1]]] if len(m) else empty
+                              for (a, b), m in unconstrained.items()}
     return out
-
-
-def colmap_matcher(ratio_threshold: float):
-    """COLMAP's CPU SIFT matcher with our ratio threshold and COLMAP's other defaults, every core."""
-    import pycolmap
-    options = pycolmap.FeatureMatchingOptions()
-    options.use_gpu = False
-    options.num_threads = -1
-    options.sift.max_ratio = float(ratio_threshold)
-    return pycolmap.FeatureMatcher.create(options, pycolmap.Device.cpu)
 
 
 def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, str]],
               ratio_threshold: float, labels: Mapping[str, np.ndarray] | None = None,
               metric: str | None = None, cross_check: bool = True, ratio_scope: str = "all",
               matcher: str = "exact", progress=None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
-    """`match_pair` (`matcher` "exact") or `colmap_match_pair` ("colmap": SIFT, ratio scope "all",
+    """`match_pair` (`matcher` "exact") or `colmap_match_all` ("colmap": SIFT, ratio scope "all",
     the cross-check) over `pairs`: {kind: {(a, b): matches}}, "constrained" only with `labels`
     ({name: (N,) labels}).
 
     Pairs run one after another: the GEMM (or COLMAP's matcher) already uses every core.
-    `progress(done, total, message)` is called after each pair.
+    `progress(done, total, message)` is called after each pair (COLMAP's: once, at the end).
     """
     if matcher not in MATCHERS:
         raise ValueError(f"unknown matcher {matcher!r}; use one of {', '.join(MATCHERS)}")
     if matcher == "colmap" and (ratio_scope != "all" or not cross_check):
         raise ValueError("COLMAP's matcher takes the ratio test among all keypoints, with the cross-check")
+    pairs = list(pairs)
+    if matcher == "colmap":
+        out = colmap_match_all(descriptors, pairs, ratio_threshold, labels)
+        if progress:
+            progress(len(pairs), len(pairs), "COLMAP's matcher")
+        return out
     kinds = MATCH_KINDS if labels is not None else ("unconstrained",)
     out = {kind: {} for kind in kinds}
-    pairs = list(pairs)
-    sift_matcher = colmap_matcher(ratio_threshold) if matcher == "colmap" and pairs else None
     for k, (a, b) in enumerate(pairs):
         la = lb = None
         if labels is not None:
             la, lb = labels[a], labels[b]
-        if sift_matcher is not None:
-            found = colmap_match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb, sift_matcher)
-        else:
-            found = match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb, metric=metric,
-                               cross_check=cross_check, ratio_scope=ratio_scope)
+        found = match_pair(descriptors[a], descriptors[b], ratio_threshold, la, lb, metric=metric,
+                           cross_check=cross_check, ratio_scope=ratio_scope)
         for kind, matches in found.items():
             out[kind][(a, b)] = matches
         if progress:

@@ -129,6 +129,17 @@ def test_duplicate_points_are_neighbours_not_self_loops(wall):
     assert weights.data.min() < 0.99
 
 
+def test_the_graph_does_not_depend_on_the_chunk_it_is_built_in(wall):
+    """Built 97 points at a time (chunk borders everywhere, duplicates among them) the graph is
+    the one built in one piece."""
+    xyz, normals, rgb, _ = wall
+    doubled, normals, rgb = np.vstack([xyz, xyz[:200]]), np.vstack([normals, normals[:200]]), np.vstack([rgb, rgb[:200]])
+    whole, chunked = diffusion_graph(doubled, normals, rgb), diffusion_graph(doubled, normals, rgb, chunk=97)
+    np.testing.assert_array_equal(whole.order, chunked.order)
+    assert (whole.weights != chunked.weights).nnz == 0
+    np.testing.assert_array_equal(whole.weights.indices, chunked.weights.indices)
+
+
 def test_a_cloud_too_small_for_a_graph_keeps_its_labels():
     xyz, labels = np.zeros((1, 3)), np.array([BUILDING], np.uint8)
     assert diffused(xyz, None, None, labels).labels.tolist() == [BUILDING]

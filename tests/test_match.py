@@ -245,10 +245,10 @@ def _sift_like(n, rng):
 
 
 def test_colmap_matcher_finds_the_correspondences_and_filters_labels():
-    """COLMAP's own matcher: image 2 holds image 1's descriptors shuffled, slightly perturbed, and
-    distractors; it recovers the shuffle, and the constrained set is the unconstrained one less
-    its matches across labels."""
-    from tasks.match import colmap_match_pair, match_all
+    """COLMAP's own matcher: image b holds image a's descriptors shuffled, slightly perturbed, and
+    distractors; it recovers the shuffle in either pair order, and the constrained set is the
+    unconstrained one less its matches across labels."""
+    from tasks.match import match_all
     rng = np.random.default_rng(3)
     desc1 = _sift_like(400, rng)
     order = rng.permutation(400)
@@ -257,20 +257,23 @@ def test_colmap_matcher_finds_the_correspondences_and_filters_labels():
     labels1 = rng.integers(1, 4, 400).astype(np.uint8)
     labels2 = np.concatenate([labels1[order], rng.integers(1, 4, 200)]).astype(np.uint8)
     labels2[:40] = (labels2[:40] % 3) + 1  # 40 true matches now cross a label border
-    out = colmap_match_pair(desc1, desc2, RATIO, labels1, labels2)
+    descriptors = {"a b": desc1, "b": desc2, "none": desc1[:0]}  # a space in a name, an image without features
+    labels = {"a b": labels1, "b": labels2, "none": labels1[:0]}
+    out = match_all(descriptors, [("a b", "b"), ("none", "b")], RATIO, labels, matcher="colmap")
     truth = {(int(order[j]), j) for j in range(400)}
-    found = set(map(tuple, out["unconstrained"].tolist()))
+    found = set(map(tuple, out["unconstrained"][("a b", "b")].tolist()))
     assert len(found & truth) >= 390 and len(found - truth) == 0
-    assert np.all(np.diff(out["unconstrained"][:, 0]) > 0)
-    constrained = set(map(tuple, out["constrained"].tolist()))
+    assert np.all(np.diff(out["unconstrained"][("a b", "b")][:, 0]) > 0)
+    constrained = set(map(tuple, out["constrained"][("a b", "b")].tolist()))
     assert constrained == {(i, j) for i, j in found if labels1[i] == labels2[j]} and len(found - constrained) >= 38
-    both = match_all({"a": desc1, "b": desc2}, [("a", "b")], RATIO, {"a": labels1, "b": labels2}, matcher="colmap")
-    np.testing.assert_array_equal(both["constrained"][("a", "b")], out["constrained"])
+    assert len(out["unconstrained"][("none", "b")]) == 0 == len(out["constrained"][("none", "b")])
+    reverse = match_all(descriptors, [("b", "a b")], RATIO, matcher="colmap")
+    assert list(reverse) == ["unconstrained"]
+    assert set(map(tuple, reverse["unconstrained"][("b", "a b")][:, ::-1].tolist())) == found
     with pytest.raises(ValueError, match="ratio test among all"):
-        match_all({"a": desc1, "b": desc2}, [("a", "b")], RATIO, matcher="colmap", ratio_scope="label")
+        match_all(descriptors, [("a b", "b")], RATIO, matcher="colmap", ratio_scope="label")
     with pytest.raises(ValueError, match="SIFT"):
-        colmap_match_pair(desc1[:, :32], desc2[:, :32], RATIO)
-    assert len(colmap_match_pair(desc1[:0], desc2, RATIO, labels1[:0], labels2)["constrained"]) == 0
+        match_all({"a": desc1[:, :32], "b": desc2[:, :32]}, [("a", "b")], RATIO, matcher="colmap")
 
 
 def test_colmap_matcher_is_refused_with_orb_or_label_scope():

@@ -14,7 +14,7 @@ from data.cameras import CameraSet
 from data.classes import CLASS_ID
 from tasks.mvs.backends.sgbm import SGBMSettings, compute_depth_map
 from tasks.mvs.core import MVSParams, run_mvs
-from tasks.mvs.fusion import FusionSettings, fuse_depth_maps, fuse_depth_maps_colmap
+from tasks.mvs.fusion import FusionSettings, WorldMaps, fuse_depth_maps, fuse_depth_maps_colmap
 from tasks.mvs.views import ViewSelection, depth_range, select_neighbours
 
 W, H = 320, 240
@@ -298,6 +298,30 @@ def test_fusion_requires_agreeing_views(scene):
     # exact depths: every point lies on a plane and duplicates are merged (fewer points than pixels)
     assert len(cloud) < 0.6 * sum((dd > 0).sum() for dd in scene["depths"])
     assert cloud.stats["rejected_by_views"] >= 900
+
+
+def test_world_maps_are_the_whole_maps_rows_with_rays_once_per_camera(scene):
+    """Fusion's world points and normals, computed per pixel where asked, are the rows of the
+    whole maps it used to hold for every view; the rays are kept once per distinct camera."""
+    from data.cameras import image_rays
+    cams, depths = scene["cameras"], scene["depths"]
+    rng = np.random.default_rng(4)
+    normals = [rng.normal(size=d.shape + (3,)).astype(np.float32) for d in depths]
+    world = WorldMaps(cams, depths, normals)
+    for k in range(len(cams)):
+        whole = ((image_rays(cams, k, H, W) * depths[k][..., None] - cams.t[k]) @ cams.R[k]).astype(np.float32)
+        pixels = rng.choice(H * W, 500, replace=False)
+        np.testing.assert_array_equal(world.points(k, pixels), whole.reshape(-1, 3)[pixels])
+        np.testing.assert_array_equal(world.normals(k, pixels),
+                                      (normals[k] @ cams.R[k]).astype(np.float32).reshape(-1, 3)[pixels])
+    assert len(world._rays) == 1  # one camera shared by every view
+    other = CameraSet(cams.names, cams.K.copy(), cams.dist.copy(),
+                      cams.cam_from_world, cams.widths, cams.heights)
+    other.K[1, 0, 0] += 1.0
+    distinct = WorldMaps(other, depths, normals)
+    for k in range(len(cams)):
+        distinct.points(k, np.arange(10))
+    assert len(distinct._rays) == 2
 
 
 def test_fusion_does_not_count_a_lone_pair_twice(scene):

@@ -46,6 +46,34 @@ class DenseCloud:
         return len(self.xyz)
 
 
+class WorldMaps:
+    """World points and normals of depth-map pixels, computed where fusion asks for them.
+
+    Holding both for every view (24 bytes a pixel) would double fusion's memory on a survey; the
+    rays they start from are kept once per distinct camera (intrinsics and size), which SfM shares
+    between the images of one camera. The arithmetic is that of whole maps, row by row."""
+
+    def __init__(self, cameras: CameraSet, depths, normals):
+        self.cameras, self.depths, self.camera_normals = cameras, depths, normals
+        self._rays: dict[tuple, np.ndarray] = {}
+
+    def rays(self, k: int) -> np.ndarray:
+        h, w = self.depths[k].shape
+        key = (self.cameras.K[k].tobytes(), self.cameras.dist[k].tobytes(), h, w)
+        if key not in self._rays:
+            self._rays[key] = image_rays(self.cameras, k, h, w).reshape(-1, 3)
+        return self._rays[key]
+
+    def points(self, k: int, pixels: np.ndarray) -> np.ndarray:
+        """float32 (len(pixels), 3) world points of view k's flat pixel indices."""
+        camera_points = self.rays(k)[pixels] * self.depths[k].reshape(-1)[pixels, None]
+        return ((camera_points - self.cameras.t[k]) @ self.cameras.R[k]).astype(np.float32)
+
+    def normals(self, k: int, pixels: np.ndarray) -> np.ndarray:
+        """float32 (len(pixels), 3) world normals of view k's flat pixel indices."""
+        return (self.camera_normals[k].reshape(-1, 3)[pixels] @ self.cameras.R[k]).astype(np.float32)
+
+
 def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
                     params: FusionSettings = FusionSettings(), candidates: list[list[int]] | None = None,
                     partners=None) -> DenseCloud:
@@ -71,14 +99,7 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
     n = len(cameras)
     Hs = [d.shape[0] for d in depths]
     Ws = [d.shape[1] for d in depths]
-    R, t = cameras.R, cameras.t
-    # world points, world normals per view (full maps, computed once)
-    world = []
-    world_n = []
-    for k in range(n):
-        Xc = image_rays(cameras, k, Hs[k], Ws[k]) * depths[k][..., None]
-        world.append(((Xc - t[k]) @ R[k]).astype(np.float32))
-        world_n.append((normals[k] @ R[k]).astype(np.float32) if normals is not None else None)
+    world = WorldMaps(cameras, depths, normals)
     used = [np.zeros(d.shape, dtype=bool) for d in depths]
     cos_tol = math.cos(math.radians(params.normal_deg)) if params.normal_deg > 0 else None
     out_xyz, out_rgb, out_n, out_support = [], [], [], []
@@ -94,10 +115,10 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
         if len(idx) == 0:
             continue
         stats["source_pixels"] += len(idx)
-        X = world[i].reshape(-1, 3)[idx].astype(np.float64)
+        X = world.points(i, idx).astype(np.float64)
         acc = X.copy()
         col = images[i].reshape(-1, 3)[idx].astype(np.float64)
-        nrm = world_n[i].reshape(-1, 3)[idx].astype(np.float64) if normals is not None else None
+        nrm = world.normals(i, idx).astype(np.float64) if normals is not None else None
         count = np.ones(len(idx), dtype=np.int64)
         li = labels[i].reshape(-1)[idx] if (labels is not None and labels[i] is not None) else None
         # the pair's other camera for a depth one pair alone gave, -1 otherwise (None: not known)
@@ -117,7 +138,7 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
             dk = depths[k].reshape(-1)[pix]
             ok = (dk > 0) & (np.abs(dk - z[sel]) <= params.depth_tol * z[sel])
             if cos_tol is not None and normals is not None:
-                nk = world_n[k].reshape(-1, 3)[pix]
+                nk = world.normals(k, pix)
                 ok &= np.sum(nk * nrm[sel], axis=1) >= cos_tol
             if lone_i is not None and partners[k] is not None:
                 # the two lone depths of one stereo pair, each from the other, are one measurement
@@ -131,10 +152,10 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
             sel, pix = sel[ok], pix[ok]
             if len(sel) == 0:
                 continue
-            acc[sel] += world[k].reshape(-1, 3)[pix]
+            acc[sel] += world.points(k, pix)
             col[sel] += images[k].reshape(-1, 3)[pix]
             if nrm is not None:
-                nrm[sel] += world_n[k].reshape(-1, 3)[pix]
+                nrm[sel] += world.normals(k, pix)
             count[sel] += 1
             consumed.append((k, sel, pix))
         need = params.min_views if lone_i is None else params.min_views + (lone_i >= 0)  # lone: one view more
