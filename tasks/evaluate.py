@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse
 from luigi.util import inherits
 
 from data.cameras import CameraSet
@@ -174,20 +173,22 @@ class PairOverlap:
 
 
 def pair_overlap(points: np.ndarray, cameras: CameraSet, splat_radius: int = 2) -> PairOverlap:
-    """The ground-truth surface points each pair of cameras sees, as one sparse product; seen:
-    LabelTransfer's z-buffer test (`visible_points`) at the cameras' own resolution, with a
-    (2r+1)^2 splat wide enough to close the gaps between ground-truth points (6 cm apart: ~3 px
-    at the built-in scene's 20 m), so that no surface behind shows through them."""
-    rows, cols = [], []
-    for i, ids, _ in visible_points(points, cameras, TransferParams(splat_radius=splat_radius), np.int32):
-        rows.append(np.full(len(ids), i, np.int32))
-        cols.append(ids)
+    """The ground-truth surface points each pair of cameras sees; seen: LabelTransfer's z-buffer
+    test (`visible_points`) at the cameras' own resolution, with a (2r+1)^2 splat wide enough to
+    close the gaps between ground-truth points (6 cm apart: ~3 px at the built-in scene's 20 m),
+    so that no surface behind shows through them. Each camera's view is kept as one bit a point
+    (a survey's cameras times its points, in bits), each pair's count a popcount of their AND."""
     n = len(cameras)
-    if not rows:
-        return PairOverlap(list(cameras.names), np.zeros((n, n), np.int64))
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    seen = scipy.sparse.csr_matrix((np.ones(len(rows), np.int32), (rows, cols)), shape=(n, len(points)))
-    return PairOverlap(list(cameras.names), np.asarray((seen @ seen.T).todense(), np.int64))
+    seen = np.zeros((n, (len(points) + 7) // 8), np.uint8)
+    for i, ids, _ in visible_points(points, cameras, TransferParams(splat_radius=splat_radius), np.int32):
+        mask = np.zeros(len(points), bool)
+        mask[ids] = True
+        seen[i] = np.packbits(mask)
+    shared = np.zeros((n, n), np.int64)
+    for i in range(n):
+        shared[i, i:] = np.bitwise_count(seen[i] & seen[i:]).sum(axis=1, dtype=np.int64)
+        shared[i:, i] = shared[i, i:]
+    return PairOverlap(list(cameras.names), shared)
 
 
 def similarity(transform):
@@ -417,6 +418,8 @@ class Evaluate(Stage):
         if confusion is not None:
             write_confusion(confusion, out_dir / "pictures", title=f"{self.segmenter} on {dataset.name}")
         sfm, to_truth = sfm_block(images, sparse, truth)
+        sfm.update({key: stage_record(dirs["sfm"])["summary"].get(key) for key in ("pairs_added",
+                                                                                  "registered_before_adding")})
         dense_nearest = nearest_truth(dense_xyz, truth, to_truth)  # one search for its three labellings
         report = {
             "dataset": dataset.name,

@@ -433,6 +433,38 @@ def _config_name(config) -> str:
     return pycolmap.TwoViewGeometryConfiguration(int(config)).name
 
 
+def _verify_database(database_path, num_threads: int = -1, seed: int | None = 0, two_view_options=None) -> None:
+    """COLMAP's geometric verification of every matched pair of the database that has no
+    two-view geometry yet (those verified already are left as they are)."""
+    import pycolmap
+    verifier = pycolmap.GeometricVerifierOptions()
+    verifier.num_threads = int(num_threads)
+    pycolmap.geometric_verification(str(database_path), verifier_options=verifier,
+                                    two_view_geometry_options=two_view_options or two_view_geometry_options(seed))
+
+
+def add_verified_matches(database_path, files: Mapping[str, str], matches: Mapping[tuple[str, str], np.ndarray],
+                         num_threads: int = -1, seed: int | None = 0) -> dict[tuple[str, str], int]:
+    """Matches of pairs the database does not hold yet, written into it (images by name:
+    `files[name]` is the image's name in the database) and verified as `verify_matches` verifies,
+    the pairs already there untouched. Returns each added pair's inliers."""
+    import pycolmap
+    with pycolmap.Database.open(str(database_path)) as db:
+        ids = {name: db.read_image_with_name(files[name]).image_id for pair in matches for name in pair}
+        for (a, b), m in matches.items():
+            m = np.asarray(m, np.int64).reshape(-1, 2)
+            ia, ib = ids[a], ids[b]
+            if ia > ib:
+                ia, ib, m = ib, ia, m[:, ::-1]
+            if db.exists_matches(ia, ib):
+                raise ValueError(f"pair ({a}, {b}) is in {database_path} already")
+            db.write_matches(ia, ib, np.ascontiguousarray(m, dtype=np.uint32))
+    _verify_database(database_path, num_threads, seed)
+    with pycolmap.Database.open(str(database_path)) as db:
+        return {(a, b): (len(db.read_two_view_geometry(ids[a], ids[b]).inlier_matches)
+                         if db.exists_two_view_geometry(ids[a], ids[b]) else 0) for a, b in matches}
+
+
 def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np.ndarray],
                    matches: Mapping[tuple[str, str], np.ndarray], intrinsics: Intrinsics | None = None,
                    num_threads: int = -1, seed: int | None = 0, two_view_options=None,
@@ -446,12 +478,7 @@ def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np
     """
     import pycolmap
     ids = write_database(database_path, images, keypoints, matches, intrinsics, descriptors)
-    verifier = pycolmap.GeometricVerifierOptions()
-    verifier.num_threads = int(num_threads)
-    options = two_view_options or two_view_geometry_options(seed)
-
-    pycolmap.geometric_verification(str(database_path), verifier_options=verifier,
-                                    two_view_geometry_options=options)
+    _verify_database(database_path, num_threads, seed, two_view_options)
     if progress:
         progress(len(matches), len(matches), "")
     with pycolmap.Database.open(str(database_path)) as db:
@@ -546,6 +573,17 @@ def database_path(match_dir: Path, kind: str) -> Path:
     return Path(match_dir) / f"database_{kind}.db"
 
 
+def matching_inputs(features_dir: Path, segment_dir: Path, names: list[str]):
+    """What matching reads of Features and Segment: {name: keypoints}, {name: descriptors} and
+    {name: the label under each keypoint}."""
+    segmentation = SegmentedImages(segment_dir)
+    keypoints, descriptors = {}, {}
+    for name in names:
+        keypoints[name], descriptors[name] = read_features(features_dir, name)
+    labels = {n: keypoint_labels(keypoints[n], segmentation.labels(n)) for n in names}
+    return keypoints, descriptors, labels
+
+
 def read_pairs(match_dir: Path) -> dict[str, np.ndarray]:
     """A ConstrainedMatch folder's per-pair table as numpy columns (`pair_table`'s)."""
     table = read_table(Path(match_dir) / PAIRS_TABLE)
@@ -586,18 +624,19 @@ class ConstrainedMatch(Stage):
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment)}
 
+    def match(self, descriptors, pairs, labels=None, progress=None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
+        """`match_all` with this task's matching parameters (SfM's add-back matches with them too)."""
+        return match_all(descriptors, pairs, self.ratio_threshold, labels, ratio_scope=self.ratio_scope,
+                         matcher=self.matcher, progress=progress)
+
     def settings(self) -> PairingParams | None:
         """How "auto" and retrieval choose pairs (nothing that exhaustive or sequential pairing reads)."""
         return PairingParams(neighbours=self.pairing_neighbours) if self.pairing in ("auto", "retrieval") else None
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
-        segmentation = SegmentedImages(self.input_dir("segment"))
         names = images.names
-        keypoints, descriptors = {}, {}
-        for name in names:
-            keypoints[name], descriptors[name] = read_features(self.input_dir("features"), name)
-        labels = {n: keypoint_labels(keypoints[n], segmentation.labels(n)) for n in names}
+        keypoints, descriptors, labels = matching_inputs(self.input_dir("features"), self.input_dir("segment"), names)
         mode = resolved_mode(self.pairing, len(names), self.settings())
         if mode == "retrieval":
             log.info("match: pairing %d images by retrieval (%d most similar each)", len(names), self.pairing_neighbours)
@@ -606,8 +645,7 @@ class ConstrainedMatch(Stage):
                        "file": images.path(n).name} for n in names]
         log.info("match: constrained and unconstrained matching of %d pairs", len(pairs))
         with self.step("pairs matched") as progress:
-            matches = match_all(descriptors, pairs, self.ratio_threshold, labels, ratio_scope=self.ratio_scope,
-                                matcher=self.matcher, progress=progress)
+            matches = self.match(descriptors, pairs, labels, progress)
         verified = {}
         for kind in MATCH_KINDS:
             write_table(matches_path(out_dir, kind), matches_table(matches[kind]), MATCHES_SCHEMA)

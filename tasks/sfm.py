@@ -3,6 +3,9 @@
 - `reconstruct`: pycolmap.incremental_mapping on a database written by `tasks.match.verify_matches`;
   a known calibration (cameras with the prior-focal flag) is held fixed unless `refine_intrinsics`;
   the largest model is kept and written (binary) to `out_dir`.
+- `pairs_to_add`: where the pairing matched only some pairs (retrieval) and images did not
+  register, those images with every image they were not matched with; SfM matches, verifies
+  and adds them to its database and maps again.
 - `reconstruction_tables`: cameras, images, points and tracks as numpy columns, ready for
   `data.io.write_table`.
 - `write_sparse_ply`: the 3D points with their colours, via `data.ply.write_ply`.
@@ -12,6 +15,7 @@
 from __future__ import annotations
 
 import itertools
+from typing import Iterable
 import logging
 import shutil
 from pathlib import Path
@@ -26,7 +30,9 @@ from data.ply import write_ply
 from tasks.base import Stage
 from tasks.params import checked, semantic_parameter
 from tasks.ingest import Ingest, IngestedImages
-from tasks.match import ConstrainedMatch, database_path
+from tasks.features import Features
+from tasks.match import ConstrainedMatch, add_verified_matches, database_path, matching_inputs, read_pairs
+from tasks.segment import Segment
 
 log = logging.getLogger("semantic_photogrammetry")
 
@@ -113,6 +119,28 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
                     ", ".join(_stem(n) for n in missing))
     best.write(str(out_dir))
     return best
+
+
+def registered_names(reconstruction) -> set[str]:
+    """The stems of the images a reconstruction registered."""
+    return {_stem(reconstruction.images[i].name) for i in reconstruction.reg_image_ids()}
+
+
+def pairs_to_add(names: list[str], matched: Iterable[tuple[str, str]], registered: set[str]) -> list[tuple[str, str]]:
+    """Each image that did not register paired with every image it was not matched with (each
+    pair once, in `names` order): retrieval can leave an image without the partners that would
+    place it, and exhaustive pairing leaves nothing to add."""
+    done = {frozenset(pair) for pair in matched}
+    added = []
+    for name in names:
+        if name in registered:
+            continue
+        for other in names:
+            pair = frozenset((name, other))
+            if other != name and pair not in done:
+                done.add(pair)
+                added.append((name, other))
+    return added
 
 
 def _raise_not_registered(names, registered, pair_ids, inliers, id_to_name):
@@ -409,16 +437,19 @@ class SfM(Stage):
                                             description="refine a known camera.txt calibration in SfM")
 
     def requires(self):
-        return {"ingest": self.clone(Ingest), "match": self.clone(ConstrainedMatch)}
+        return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment),
+                "match": self.clone(ConstrainedMatch)}
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
         kind = "constrained" if self.semantic else "unconstrained"
         database = out_dir / "database.db"
         shutil.copyfile(database_path(self.input_dir("match"), kind), database)
-        with self.step(f"images registered on {kind} matches") as progress:
-            reconstruction = reconstruct(database, images.images_dir, out_dir / MODEL_DIR,
-                                         refine_intrinsics=self.refine_intrinsics, progress=progress)
+        reconstruction = self.map(database, images, out_dir, kind)
+        registered_first = reconstruction.num_reg_images()
+        added = self.add_pairs(database, images, kind, registered_names(reconstruction))
+        if added:
+            reconstruction = self.map(database, images, out_dir, kind)
         database.unlink()
         tables = reconstruction_tables(reconstruction, [images.path(n).name for n in images.names])
         for name, columns in tables.items():
@@ -426,4 +457,29 @@ class SfM(Stage):
         write_sparse_ply(reconstruction, out_dir / SPARSE_PLY)
         registered = reconstruction.num_reg_images()
         return {"matches": kind, "images": len(images.names), "registered": registered,
-                "points3d": reconstruction.num_points3D()}
+                "points3d": reconstruction.num_points3D(), "pairs_added": len(added),
+                "registered_before_adding": registered_first}
+
+    def map(self, database: Path, images: IngestedImages, out_dir: Path, kind: str):
+        with self.step(f"images registered on {kind} matches") as progress:
+            return reconstruct(database, images.images_dir, out_dir / MODEL_DIR,
+                               refine_intrinsics=self.refine_intrinsics, progress=progress)
+
+    def add_pairs(self, database: Path, images: IngestedImages, kind: str, registered: set[str]) -> dict:
+        """`pairs_to_add` matched as ConstrainedMatch matches and verified into `database`:
+        {pair: inliers} ({} when every image registered or every pair was matched)."""
+        matched = read_pairs(self.input_dir("match"))
+        pairs = pairs_to_add(images.names, zip(matched["image1"], matched["image2"]), registered)
+        if not pairs:
+            return {}
+        missing = [n for n in images.names if n not in registered]
+        log.info("sfm: matching %d more pairs for the %d images that did not register (%s)", len(pairs),
+                 len(missing), ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
+        involved = sorted({n for pair in pairs for n in pair})
+        _, descriptors, labels = matching_inputs(self.input_dir("features"), self.input_dir("segment"), involved)
+        with self.step("more pairs matched") as progress:
+            matches = self.clone(ConstrainedMatch).match(descriptors, pairs, labels if self.semantic else None,
+                                                         progress)[kind]
+        added = add_verified_matches(database, {n: images.path(n).name for n in involved}, matches)
+        log.info("sfm: %d of the %d added pairs verified", sum(1 for v in added.values() if v > 0), len(added))
+        return added

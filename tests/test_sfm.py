@@ -175,3 +175,34 @@ def test_pose_errors_few_cameras():
     assert err["position_error_max"] < 1e-9
     empty = pose_errors(est.subset(np.array([], int)), truth)
     assert empty["registered"] == 0 and empty["rotation_error_deg_median"] is None
+
+
+def test_pairs_to_add_pair_each_missing_image_with_the_images_it_was_not_matched_with():
+    from tasks.sfm import pairs_to_add
+    names = ["a", "b", "c", "d"]
+    matched = [("a", "b"), ("b", "c"), ("d", "a")]
+    assert pairs_to_add(names, matched, {"a", "b", "c"}) == [("d", "b"), ("d", "c")]
+    assert pairs_to_add(names, matched, {"a", "b"}) == [("c", "a"), ("c", "d"), ("d", "b")]
+    assert pairs_to_add(names, matched, set(names)) == []
+    assert pairs_to_add(names, [("a", "b"), ("a", "c"), ("a", "d"), ("b", "c"), ("b", "d"), ("c", "d")], {"a"}) == []
+
+
+def test_sfm_matches_an_image_that_did_not_register_with_the_rest(small_scene, tmp_path, monkeypatch):
+    """Retrieval that left one image without partners: the first mapping cannot place it, SfM
+    matches it with every other image, verifies those pairs into its database and maps again."""
+    import luigi
+
+    import tasks.match
+    from tasks.base import stage_record
+    from tasks.sfm import SfM, SparseModel
+    chosen = tasks.match.select_pairs
+    lonely = "view_005"
+    monkeypatch.setattr(tasks.match, "select_pairs",
+                        lambda *args, **kwargs: [p for p in chosen(*args, **kwargs) if lonely not in p])
+    task = SfM(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320,
+               pairing="retrieval", pairing_neighbours=2)
+    assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+    summary = stage_record(task.output().path)["summary"]
+    assert summary["registered_before_adding"] == 5 and summary["pairs_added"] == 5
+    assert summary["registered"] == 6
+    assert lonely in SparseModel(task.output().path).cameras.names

@@ -141,6 +141,7 @@ def matching_section(matching: dict) -> str:
 def sfm_section(sfm: dict) -> str:
     rows = [["images registered", f"{fmt(sfm.get('registered'))} of {fmt(sfm.get('images'))}"],
             ["sparse points", fmt(sfm.get("points3d"))],
+            ["pairs added for images that did not register", fmt(sfm.get("pairs_added"))],
             ["mean reprojection error (px)", fmt(sfm.get("mean_reprojection_error"))],
             ["rotation error, median (deg)", fmt(sfm.get("rotation_error_deg_median"))],
             ["position error, median", fmt(sfm.get("position_error_median"), 4)]]
