@@ -179,9 +179,11 @@ def diffuse_labels(probabilities: np.ndarray, views: np.ndarray, graph: Diffusio
         np.divide(current, total, out=current, where=total > 0)
         if progress:
             progress(step + 1, params.iterations, f"step {step + 1}")
+    del anchored, ranked, own
     diffused = np.empty_like(current)
     diffused[graph.order] = current
-    return fused_labels(diffused.T.astype(np.float64), views)
+    del current
+    return fused_labels(diffused.T, views)
 
 
 # --- the Luigi task -------------------------------------------------------------------------

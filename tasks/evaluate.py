@@ -48,24 +48,35 @@ def label_overlay(image: np.ndarray, labels: np.ndarray, alpha: float = 0.5) -> 
 def render_points(points: np.ndarray, colours: np.ndarray, cameras: CameraSet, i: int,
                   splat_radius: int = 1, background=(32, 32, 32)) -> np.ndarray:
     """Render a point cloud from camera i with a z-buffer: the nearest point colours each pixel
-    (far points are drawn first and overwritten), each point splatted over a small square."""
+    (of equal depths the later point, the later square offset), each point splatted over a small
+    square. One pass per offset of the square, each over the points sorted far to near (the last
+    written is the nearest), so memory follows the points, not the points times the square."""
     width, height = int(cameras.widths[i]), int(cameras.heights[i])
     uv, depth = cameras.project(i, points)
-    keep = (depth > 0) & np.all(np.isfinite(uv), axis=1)
-    cols = np.floor(uv[keep, 0]).astype(np.int64)
-    rows = np.floor(uv[keep, 1]).astype(np.int64)
-    offsets = [(dy, dx) for dy in range(-splat_radius, splat_radius + 1)
-               for dx in range(-splat_radius, splat_radius + 1)]
-    rows = np.concatenate([rows + dy for dy, _ in offsets])
-    cols = np.concatenate([cols + dx for _, dx in offsets])
-    depth = np.tile(depth[keep], len(offsets))
-    colours = np.tile(colours[keep], (len(offsets), 1))
-    inside = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
-    order = np.argsort(-depth[inside], kind="stable")
-    canvas = np.empty((height, width, 3), dtype=np.uint8)
+    r = splat_radius
+    with np.errstate(invalid="ignore"):  # NaN fails every test
+        keep = ((depth > 0) & (uv[:, 0] >= -r) & (uv[:, 0] < width + r)
+                & (uv[:, 1] >= -r) & (uv[:, 1] < height + r))
+    far_first = np.argsort(-depth[keep], kind="stable")
+    cols = np.floor(uv[keep, 0]).astype(np.int32)[far_first]
+    rows = np.floor(uv[keep, 1]).astype(np.int32)[far_first]
+    depth, colours = depth[keep][far_first], colours[keep][far_first]
+    nearest = np.full(height * width, np.inf)
+    canvas = np.empty((height * width, 3), dtype=np.uint8)
     canvas[:] = background
-    canvas[rows[inside][order], cols[inside][order]] = colours[inside][order]
-    return canvas
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            row, col = rows + dy, cols + dx
+            inside = np.flatnonzero((row >= 0) & (row < height) & (col >= 0) & (col < width))
+            pixels = row[inside] * width + col[inside]
+            offset_depth = np.full(height * width, np.inf)
+            offset_depth[pixels] = depth[inside]
+            offset_colour = np.zeros_like(canvas)
+            offset_colour[pixels] = colours[inside]
+            wins = np.isfinite(offset_depth) & (offset_depth <= nearest)
+            nearest[wins] = offset_depth[wins]
+            canvas[wins] = offset_colour[wins]
+    return canvas.reshape(height, width, 3)
 
 
 # --- the Luigi task -------------------------------------------------------------------------

@@ -345,19 +345,28 @@ def winning_class(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return labels.astype(np.uint8), top, second
 
 
-def fused_labels(sums: np.ndarray, views: np.ndarray) -> FusedLabels:
+def fused_labels(sums: np.ndarray, views: np.ndarray, chunk: int = 1 << 20) -> FusedLabels:
     """FusedLabels from class-major (C, N) sums of probabilities (class 0's row is empty) and the
-    views that saw each point."""
-    total = sums.sum(axis=0)
+    views that saw each point, `chunk` points at a time (in float64 there), so that a survey's
+    cloud needs no temporaries of its size."""
+    n = sums.shape[1]
     probabilities = np.zeros(sums.shape[::-1], np.float32)
-    seen = total > 0
-    probabilities[seen] = (sums[:, seen] / total[seen]).T
-    labels, top, second = winning_class(probabilities)
-    ambiguous = seen & (top == second)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        entropy = -np.sum(np.where(probabilities > 0, probabilities * np.log(probabilities), 0.0), axis=1)
-    return FusedLabels(probabilities, labels, (top - second).astype(np.float32), entropy.astype(np.float32),
-                       _votes_u16(views), ambiguous)
+    labels = np.zeros(n, np.uint8)
+    margin, entropy = np.zeros(n, np.float32), np.zeros(n, np.float32)
+    ambiguous = np.zeros(n, bool)
+    for start in range(0, n, chunk):
+        rows = slice(start, start + chunk)
+        part = np.asarray(sums[:, rows], np.float64)
+        total = part.sum(axis=0)
+        seen = total > 0
+        fused = probabilities[rows]
+        fused[seen] = (part[:, seen] / total[seen]).T
+        labels[rows], top, second = winning_class(fused)
+        ambiguous[rows] = seen & (top == second)
+        margin[rows] = top - second
+        with np.errstate(divide="ignore", invalid="ignore"):
+            entropy[rows] = -np.sum(np.where(fused > 0, fused * np.log(fused), 0.0), axis=1)
+    return FusedLabels(probabilities, labels, margin, entropy, _votes_u16(views), ambiguous)
 
 
 # --------------------------------------------------------------------------- sparse: tracks

@@ -65,6 +65,30 @@ def test_render_points_nearest_point_wins():
     assert overlay[0, 0].tolist() == [255, 255, 0]
 
 
+def test_render_points_is_the_nearest_of_every_splat_in_order():
+    """Against splats drawn one by one (offset by offset, point by point, a pixel taking any
+    splat at most as deep as what it holds): random points, repeated depths, points beside and
+    behind the camera."""
+    K = np.array([[[20.0, 0, 8], [0, 20, 6], [0, 0, 1]]])
+    pose = np.concatenate([np.eye(3), np.zeros((3, 1))], axis=1)[None]
+    cams = CameraSet(["a"], K, np.zeros((1, 5)), pose, np.array([16]), np.array([12]))
+    rng = np.random.default_rng(5)
+    depth = rng.choice([-1.0, 1.0, 1.5, 2.0, 2.5], 400)                # few depths: many ties
+    uv = rng.uniform(-3, 19, (400, 2))
+    points = np.column_stack([(uv - K[0, :2, 2]) / 20.0 * depth[:, None], depth])
+    colours = rng.integers(0, 256, (400, 3)).astype(np.uint8)
+    expected = np.full((12, 16, 3), 32, np.uint8)
+    nearest = np.full((12, 16), np.inf)
+    cols, rows = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            for j in range(400):
+                r, c = rows[j] + dy, cols[j] + dx
+                if depth[j] > 0 and 0 <= r < 12 and 0 <= c < 16 and depth[j] <= nearest[r, c]:
+                    nearest[r, c], expected[r, c] = depth[j], colours[j]
+    np.testing.assert_array_equal(render_points(points, colours, cams, 0, splat_radius=1), expected)
+
+
 def test_strict_tau_sees_noise_and_flattened_recesses(small_scene):
     """On the built-in scene's ground truth: noise of 0.1 m and window and door recesses pushed
     flat into the facade pass at 1 % of the object's size, and lose F at the strict tau."""
