@@ -240,14 +240,16 @@ def match_descriptors(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: flo
 
 
 def colmap_match_all(descriptors: Mapping[str, np.ndarray], pairs: list[tuple[str, str]], ratio_threshold: float,
-                     labels: Mapping[str, np.ndarray] | None = None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
+                     labels: Mapping[str, np.ndarray] | None = None,
+                     scratch_dir: Path | None = None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
     """`match_all`'s sets (ratio scope "all") from COLMAP's own CPU SIFT matcher, as plain COLMAP
     matches: the descriptors go into a scratch database and `pycolmap.match_image_pairs` matches
     the listed pairs there (its descriptor index built once per image, every core; Lowe's ratio
     test, the cross-check, `max_distance` 0.7 of the unit descriptor), 2.7 x faster than the exact
     matcher on Herz-Jesu's 1600-px images (28 pairs: 3.6 s against 9.5 s). Its per-pair call
     (`FeatureMatcher.match`) rebuilds both indices every time: 29 s a pair there. The constrained
-    set is the unconstrained one less its matches across labels."""
+    set is the unconstrained one less its matches across labels. The scratch database lives in
+    `scratch_dir` (the stage's own folder; None: the system's temporary folder)."""
     import tempfile
     import pycolmap
     for name, desc in descriptors.items():
@@ -257,7 +259,7 @@ def colmap_match_all(descriptors: Mapping[str, np.ndarray], pairs: list[tuple[st
     files = {n: f"{k}.png" for k, n in enumerate(names)}  # the pair list splits at spaces: no user names in it
     empty = np.zeros((0, 2), np.int32)
     unconstrained = {}
-    with tempfile.TemporaryDirectory(prefix="colmap-match-") as scratch:
+    with tempfile.TemporaryDirectory(prefix=".colmap-match-", dir=scratch_dir) as scratch:
         database = Path(scratch) / "match.db"
         rows = [{"name": n, "width": 1, "height": 1, "file": files[n]} for n in names]
         ids = write_database(database, rows, {n: np.zeros((len(descriptors[n]), 4), np.float32) for n in names}, {},
@@ -287,13 +289,15 @@ def colmap_match_all(descriptors: Mapping[str, np.ndarray], pairs: list[tuple[st
 def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, str]],
               ratio_threshold: float, labels: Mapping[str, np.ndarray] | None = None,
               metric: str | None = None, cross_check: bool = True, ratio_scope: str = "all",
-              matcher: str = "exact", progress=None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
+              matcher: str = "exact", progress=None,
+              scratch_dir: Path | None = None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
     """`match_pair` (`matcher` "exact") or `colmap_match_all` ("colmap": SIFT, ratio scope "all",
     the cross-check) over `pairs`: {kind: {(a, b): matches}}, "constrained" only with `labels`
-    ({name: (N,) labels}).
+    ({name: (N,) labels}); `scratch_dir`: where COLMAP's matcher keeps its scratch database.
 
-    Pairs run one after another: the GEMM (or COLMAP's matcher) already uses every core.
-    `progress(done, total, message)` is called after each pair (COLMAP's: once, at the end).
+    The exact matcher takes the pairs one after another (its GEMM already uses every core), COLMAP's
+    its own way, on every core. `progress(done, total, message)` is called after each pair
+    (COLMAP's: once, at the end).
     """
     if matcher not in MATCHERS:
         raise ValueError(f"unknown matcher {matcher!r}; use one of {', '.join(MATCHERS)}")
@@ -301,7 +305,7 @@ def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, 
         raise ValueError("COLMAP's matcher takes the ratio test among all keypoints, with the cross-check")
     pairs = list(pairs)
     if matcher == "colmap":
-        out = colmap_match_all(descriptors, pairs, ratio_threshold, labels)
+        out = colmap_match_all(descriptors, pairs, ratio_threshold, labels, scratch_dir)
         if progress:
             progress(len(pairs), len(pairs), "COLMAP's matcher")
         return out
@@ -624,10 +628,11 @@ class ConstrainedMatch(Stage):
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment)}
 
-    def match(self, descriptors, pairs, labels=None, progress=None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
+    def match(self, descriptors, pairs, labels=None, progress=None,
+              scratch_dir: Path | None = None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
         """`match_all` with this task's matching parameters (SfM's add-back matches with them too)."""
         return match_all(descriptors, pairs, self.ratio_threshold, labels, ratio_scope=self.ratio_scope,
-                         matcher=self.matcher, progress=progress)
+                         matcher=self.matcher, progress=progress, scratch_dir=scratch_dir)
 
     def settings(self) -> PairingParams | None:
         """How "auto" and retrieval choose pairs (nothing that exhaustive or sequential pairing reads)."""
@@ -645,7 +650,7 @@ class ConstrainedMatch(Stage):
                        "file": images.path(n).name} for n in names]
         log.info("match: constrained and unconstrained matching of %d pairs", len(pairs))
         with self.step("pairs matched") as progress:
-            matches = self.match(descriptors, pairs, labels, progress)
+            matches = self.match(descriptors, pairs, labels, progress, scratch_dir=out_dir)
         verified = {}
         for kind in MATCH_KINDS:
             write_table(matches_path(out_dir, kind), matches_table(matches[kind]), MATCHES_SCHEMA)

@@ -3,9 +3,10 @@
 - `reconstruct`: pycolmap.incremental_mapping on a database written by `tasks.match.verify_matches`;
   a known calibration (cameras with the prior-focal flag) is held fixed unless `refine_intrinsics`;
   the largest model is kept and written (binary) to `out_dir`.
-- `pairs_to_add`: where the pairing matched only some pairs (retrieval) and images did not
-  register, those images with every image they were not matched with; SfM matches, verifies
-  and adds them to its database and maps again.
+- `pairs_to_add`: where the pairing matched only some pairs (retrieval, sequential) and images
+  did not register, those images with every image they were not matched with (at most as many
+  pairs again as the pairing matched); SfM matches, verifies and adds them to its database and
+  maps again, keeping the second model where it registers more.
 - `reconstruction_tables`: cameras, images, points and tracks as numpy columns, ready for
   `data.io.write_table`.
 - `write_sparse_ply`: the 3D points with their colours, via `data.ply.write_ply`.
@@ -126,21 +127,25 @@ def registered_names(reconstruction) -> set[str]:
     return {_stem(reconstruction.images[i].name) for i in reconstruction.reg_image_ids()}
 
 
-def pairs_to_add(names: list[str], matched: Iterable[tuple[str, str]], registered: set[str]) -> list[tuple[str, str]]:
+def pairs_to_add(names: list[str], matched: Iterable[tuple[str, str]], registered: set[str],
+                 limit: int) -> tuple[list[tuple[str, str]], list[str]]:
     """Each image that did not register paired with every image it was not matched with (each
-    pair once, in `names` order): retrieval can leave an image without the partners that would
-    place it, and exhaustive pairing leaves nothing to add."""
+    pair once, in `names` order), image by image while the pairs stay within `limit`: retrieval
+    or a sliding window can leave an image without the partners that would place it, and
+    exhaustive pairing leaves nothing to add. Returns the pairs and the images left out by the
+    limit."""
     done = {frozenset(pair) for pair in matched}
-    added = []
+    added, left_out = [], []
     for name in names:
         if name in registered:
             continue
-        for other in names:
-            pair = frozenset((name, other))
-            if other != name and pair not in done:
-                done.add(pair)
-                added.append((name, other))
-    return added
+        partners = [other for other in names if other != name and frozenset((name, other)) not in done]
+        if len(added) + len(partners) > limit:
+            left_out.append(name)
+            continue
+        done.update(frozenset((name, other)) for other in partners)
+        added.extend((name, other) for other in partners)
+    return added, left_out
 
 
 def _raise_not_registered(names, registered, pair_ids, inliers, id_to_name):
@@ -399,6 +404,7 @@ def pose_errors(estimated: CameraSet, truth: CameraSet, threshold: float | None 
 
 # ----------------------------------------------------------------------------- the Luigi task
 MODEL_DIR, SPARSE_PLY, POINTS_TABLE, TRACKS_TABLE = "model", "sparse.ply", "points.parquet", "tracks.parquet"
+ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it registers more
 
 
 class SparseModel:
@@ -445,11 +451,17 @@ class SfM(Stage):
         kind = "constrained" if self.semantic else "unconstrained"
         database = out_dir / "database.db"
         shutil.copyfile(database_path(self.input_dir("match"), kind), database)
-        reconstruction = self.map(database, images, out_dir, kind)
+        reconstruction = self.map(database, images, out_dir / MODEL_DIR, kind)
         registered_first = reconstruction.num_reg_images()
-        added = self.add_pairs(database, images, kind, registered_names(reconstruction))
-        if added:
-            reconstruction = self.map(database, images, out_dir, kind)
+        added = self.add_pairs(database, images, kind, registered_names(reconstruction), out_dir)
+        if any(inliers > 0 for inliers in added.values()):
+            second = self.map(database, images, out_dir / ADDED_MODEL_DIR, kind)
+            if second.num_reg_images() > registered_first:
+                shutil.rmtree(out_dir / MODEL_DIR)
+                (out_dir / ADDED_MODEL_DIR).rename(out_dir / MODEL_DIR)
+                reconstruction = second
+            else:
+                shutil.rmtree(out_dir / ADDED_MODEL_DIR)
         database.unlink()
         tables = reconstruction_tables(reconstruction, [images.path(n).name for n in images.names])
         for name, columns in tables.items():
@@ -458,28 +470,36 @@ class SfM(Stage):
         registered = reconstruction.num_reg_images()
         return {"matches": kind, "images": len(images.names), "registered": registered,
                 "points3d": reconstruction.num_points3D(), "pairs_added": len(added),
+                "pairs_added_verified": sum(1 for inliers in added.values() if inliers > 0),
                 "registered_before_adding": registered_first}
 
-    def map(self, database: Path, images: IngestedImages, out_dir: Path, kind: str):
+    def map(self, database: Path, images: IngestedImages, model_dir: Path, kind: str):
         with self.step(f"images registered on {kind} matches") as progress:
-            return reconstruct(database, images.images_dir, out_dir / MODEL_DIR,
+            return reconstruct(database, images.images_dir, model_dir,
                                refine_intrinsics=self.refine_intrinsics, progress=progress)
 
-    def add_pairs(self, database: Path, images: IngestedImages, kind: str, registered: set[str]) -> dict:
-        """`pairs_to_add` matched as ConstrainedMatch matches and verified into `database`:
-        {pair: inliers} ({} when every image registered or every pair was matched)."""
+    def add_pairs(self, database: Path, images: IngestedImages, kind: str, registered: set[str],
+                  out_dir: Path) -> dict:
+        """`pairs_to_add` (at most as many pairs again as the pairing matched) matched as
+        ConstrainedMatch matches and verified into `database`: {pair: inliers} ({} when every
+        image registered or every pair was matched)."""
         matched = read_pairs(self.input_dir("match"))
-        pairs = pairs_to_add(images.names, zip(matched["image1"], matched["image2"]), registered)
+        pairs, left_out = pairs_to_add(images.names, zip(matched["image1"], matched["image2"]), registered,
+                                       limit=max(len(matched["image1"]), len(images.names) - 1))
+        if left_out:
+            log.warning("sfm: %d images that did not register are not matched again (as many pairs again as the "
+                        "pairing matched at most): %s; --pairing exhaustive matches every pair",
+                        len(left_out), ", ".join(left_out[:5]) + (" ..." if len(left_out) > 5 else ""))
         if not pairs:
             return {}
-        missing = [n for n in images.names if n not in registered]
+        missing = sorted({a for a, _ in pairs})
         log.info("sfm: matching %d more pairs for the %d images that did not register (%s)", len(pairs),
                  len(missing), ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
         involved = sorted({n for pair in pairs for n in pair})
         _, descriptors, labels = matching_inputs(self.input_dir("features"), self.input_dir("segment"), involved)
         with self.step("more pairs matched") as progress:
             matches = self.clone(ConstrainedMatch).match(descriptors, pairs, labels if self.semantic else None,
-                                                         progress)[kind]
+                                                         progress, scratch_dir=out_dir)[kind]
         added = add_verified_matches(database, {n: images.path(n).name for n in involved}, matches)
         log.info("sfm: %d of the %d added pairs verified", sum(1 for v in added.values() if v > 0), len(added))
         return added

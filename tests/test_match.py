@@ -244,7 +244,7 @@ def _sift_like(n, rng):
     return (np.sqrt(rng.dirichlet(np.full(128, 0.3), n)) * 512).clip(0, 255).astype(np.uint8)
 
 
-def test_colmap_matcher_finds_the_correspondences_and_filters_labels():
+def test_colmap_matcher_finds_the_correspondences_and_filters_labels(tmp_path):
     """COLMAP's own matcher: image b holds image a's descriptors shuffled, slightly perturbed, and
     distractors; it recovers the shuffle in either pair order, and the constrained set is the
     unconstrained one less its matches across labels."""
@@ -259,7 +259,8 @@ def test_colmap_matcher_finds_the_correspondences_and_filters_labels():
     labels2[:40] = (labels2[:40] % 3) + 1  # 40 true matches now cross a label border
     descriptors = {"a b": desc1, "b": desc2, "none": desc1[:0]}  # a space in a name, an image without features
     labels = {"a b": labels1, "b": labels2, "none": labels1[:0]}
-    out = match_all(descriptors, [("a b", "b"), ("none", "b")], RATIO, labels, matcher="colmap")
+    out = match_all(descriptors, [("a b", "b"), ("none", "b")], RATIO, labels, matcher="colmap", scratch_dir=tmp_path)
+    assert list(tmp_path.iterdir()) == []  # its scratch database is gone
     truth = {(int(order[j]), j) for j in range(400)}
     found = set(map(tuple, out["unconstrained"][("a b", "b")].tolist()))
     assert len(found & truth) >= 390 and len(found - truth) == 0

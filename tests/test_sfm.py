@@ -1,4 +1,6 @@
 """SfM: a small real subset registers with small pose errors; clear errors; exact pose_errors."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -181,10 +183,14 @@ def test_pairs_to_add_pair_each_missing_image_with_the_images_it_was_not_matched
     from tasks.sfm import pairs_to_add
     names = ["a", "b", "c", "d"]
     matched = [("a", "b"), ("b", "c"), ("d", "a")]
-    assert pairs_to_add(names, matched, {"a", "b", "c"}) == [("d", "b"), ("d", "c")]
-    assert pairs_to_add(names, matched, {"a", "b"}) == [("c", "a"), ("c", "d"), ("d", "b")]
-    assert pairs_to_add(names, matched, set(names)) == []
-    assert pairs_to_add(names, [("a", "b"), ("a", "c"), ("a", "d"), ("b", "c"), ("b", "d"), ("c", "d")], {"a"}) == []
+    assert pairs_to_add(names, matched, {"a", "b", "c"}, limit=3) == ([("d", "b"), ("d", "c")], [])
+    assert pairs_to_add(names, matched, {"a", "b"}, limit=3) == ([("c", "a"), ("c", "d"), ("d", "b")], [])
+    assert pairs_to_add(names, matched, set(names), limit=3) == ([], [])
+    every = [("a", "b"), ("a", "c"), ("a", "d"), ("b", "c"), ("b", "d"), ("c", "d")]
+    assert pairs_to_add(names, every, {"a"}, limit=3) == ([], [])
+    # whole images only, while the pairs stay within the limit
+    assert pairs_to_add(names, matched, {"a", "b"}, limit=2) == ([("c", "a"), ("c", "d")], ["d"])
+    assert pairs_to_add(names, [], set(), limit=3) == ([("a", "b"), ("a", "c"), ("a", "d")], ["b", "c", "d"])
 
 
 def test_sfm_matches_an_image_that_did_not_register_with_the_rest(small_scene, tmp_path, monkeypatch):
@@ -204,5 +210,6 @@ def test_sfm_matches_an_image_that_did_not_register_with_the_rest(small_scene, t
     assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     summary = stage_record(task.output().path)["summary"]
     assert summary["registered_before_adding"] == 5 and summary["pairs_added"] == 5
-    assert summary["registered"] == 6
+    assert summary["pairs_added_verified"] >= 2 and summary["registered"] == 6
+    assert sorted(p.name for p in Path(task.output().path).iterdir() if p.is_dir()) == ["model"]
     assert lonely in SparseModel(task.output().path).cameras.names

@@ -49,9 +49,10 @@ class DenseCloud:
 class WorldMaps:
     """World points and normals of depth-map pixels, computed where fusion asks for them.
 
-    Holding both for every view (24 bytes a pixel) would double fusion's memory on a survey; the
-    rays they start from are kept once per distinct camera (intrinsics and size), which SfM shares
-    between the images of one camera. The arithmetic is that of whole maps, row by row."""
+    Holding both for every view (24 bytes a pixel) doubled fusion's memory on a survey; the rays
+    they start from are kept once per distinct camera (intrinsics and size), which SfM shares
+    between the images of one camera (where every view has a camera of its own, the rays weigh
+    what the two maps did). The arithmetic is that of whole maps, row by row."""
 
     def __init__(self, cameras: CameraSet, depths, normals):
         self.cameras, self.depths, self.camera_normals = cameras, depths, normals
