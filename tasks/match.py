@@ -245,9 +245,10 @@ def colmap_match_all(descriptors: Mapping[str, np.ndarray], pairs: list[tuple[st
     """`match_all`'s sets (ratio scope "all") from COLMAP's own CPU SIFT matcher, as plain COLMAP
     matches: the descriptors go into a scratch database and `pycolmap.match_image_pairs` matches
     the listed pairs there (its descriptor index built once per image, every core; Lowe's ratio
-    test, the cross-check, `max_distance` 0.7 of the unit descriptor), 2.7 x faster than the exact
-    matcher on Herz-Jesu's 1600-px images (28 pairs: 3.6 s against 9.5 s). Its per-pair call
-    (`FeatureMatcher.match`) rebuilds both indices every time: 29 s a pair there. The constrained
+    test, the cross-check, `max_distance` 0.7 of the unit descriptor): on Herz-Jesu's 1600-px
+    images (bench/bench_sparse.py) matching and verification took 4.7 s against the exact
+    matcher's 7.7 s. Its per-pair call (`FeatureMatcher.match`) rebuilds both indices every time:
+    29 s a pair there. The constrained
     set is the unconstrained one less its matches across labels. The scratch database lives in
     `scratch_dir` (the stage's own folder; None: the system's temporary folder)."""
     import tempfile
@@ -424,10 +425,15 @@ def write_database(database_path, images: list[dict], keypoints: Mapping[str, np
             if len(m) and (m.min() < 0 or m[:, 0].max() >= len(keypoints[a])
                            or m[:, 1].max() >= len(keypoints[b])):
                 raise ValueError(f"pair ({a}, {b}): match indices out of range of the keypoints")
-            if ia > ib:
-                ia, ib, m = ib, ia, m[:, ::-1]
-            db.write_matches(ia, ib, np.ascontiguousarray(m, dtype=np.uint32))
+            _write_matches(db, ia, ib, m)
     return ids
+
+
+def _write_matches(db, image_id1: int, image_id2: int, matches: np.ndarray) -> None:
+    """One pair's (M, 2) matches into an open database, the smaller image id first."""
+    if image_id1 > image_id2:
+        image_id1, image_id2, matches = image_id2, image_id1, matches[:, ::-1]
+    db.write_matches(image_id1, image_id2, np.ascontiguousarray(matches, dtype=np.uint32))
 
 
 def _config_name(config) -> str:
@@ -456,13 +462,9 @@ def add_verified_matches(database_path, files: Mapping[str, str], matches: Mappi
     with pycolmap.Database.open(str(database_path)) as db:
         ids = {name: db.read_image_with_name(files[name]).image_id for pair in matches for name in pair}
         for (a, b), m in matches.items():
-            m = np.asarray(m, np.int64).reshape(-1, 2)
-            ia, ib = ids[a], ids[b]
-            if ia > ib:
-                ia, ib, m = ib, ia, m[:, ::-1]
-            if db.exists_matches(ia, ib):
+            if db.exists_matches(ids[a], ids[b]):
                 raise ValueError(f"pair ({a}, {b}) is in {database_path} already")
-            db.write_matches(ia, ib, np.ascontiguousarray(m, dtype=np.uint32))
+            _write_matches(db, ids[a], ids[b], np.asarray(m, np.int64).reshape(-1, 2))
     _verify_database(database_path, num_threads, seed)
     with pycolmap.Database.open(str(database_path)) as db:
         return {(a, b): (len(db.read_two_view_geometry(ids[a], ids[b]).inlier_matches)

@@ -16,10 +16,10 @@
 from __future__ import annotations
 
 import itertools
-from typing import Iterable
 import logging
 import shutil
 from pathlib import Path
+from typing import Iterable
 
 import luigi
 import numpy as np
