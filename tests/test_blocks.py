@@ -118,6 +118,21 @@ def test_two_workers_under_luigid_share_one_dataset(small_scene, tmp_path, monke
                                       read_features(two[0].output().path, name)[1])
 
 
+def _wait_for_a_worker(port: int, process, timeout: float = 120.0) -> None:
+    """Until the scheduler on `port` knows a worker (the assistant asking it for work)."""
+    import json
+    import time
+    import urllib.request
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert process.poll() is None, f"the assistant exited with {process.returncode}"
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/worker_list") as answer:
+            if json.load(answer)["response"]:
+                return
+        time.sleep(0.2)
+    raise AssertionError(f"no worker reached the scheduler within {timeout} s")
+
+
 def test_an_assistant_in_another_process_takes_blocks(small_scene, tmp_path, monkeypatch, luigid):
     """A second machine joins as a Luigi assistant (`--assistant`): a worker in another process,
     which registered none of these tasks, builds some of the blocks."""
@@ -125,14 +140,22 @@ def test_an_assistant_in_another_process_takes_blocks(small_scene, tmp_path, mon
     import subprocess
     import sys
 
+    import time
+
     import tasks.blocks
     monkeypatch.setattr(tasks.blocks, "BLOCK_IMAGES", 1)
+    # this process's blocks slowed down (a slower first machine), so that the assistant, asking for
+    # work every 0.1 s, is sure to find some pending, however fast a block is here
+    build = tasks.blocks.ImageBlock.build
+    monkeypatch.setattr(tasks.blocks.ImageBlock, "build", lambda self, out_dir: (time.sleep(1.0), build(self, out_dir))[1])
     assistant = subprocess.Popen(
         [sys.executable, "-c", "import luigi, workflow, tasks.blocks as blocks; blocks.BLOCK_IMAGES = 1; "
          "luigi.configuration.get_config().set('worker', 'keep_alive', 'true'); "
+         "luigi.configuration.get_config().set('worker', 'wait_interval', '0.1'); "
          f"luigi.build([], assistant=True, scheduler_host='127.0.0.1', scheduler_port={luigid}, workers=1, "
          "log_level='WARNING')"], cwd=REPO_ROOT, start_new_session=True)
     try:
+        _wait_for_a_worker(luigid, assistant)  # else a quick run can be over before it has started
         stages = _stages(small_scene, tmp_path / "out")
         assert luigi.build(list(stages), scheduler_host="127.0.0.1", scheduler_port=luigid, workers=1,
                            log_level="WARNING")
