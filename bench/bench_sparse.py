@@ -135,7 +135,8 @@ def main(argv=None) -> int:
     parser.add_argument("--feature-type", default="sift", choices=["sift", "orb"])
     parser.add_argument("--baseline", action="store_true", help="map our unconstrained matches (--semantic false)")
     parser.add_argument("--ratio-scope", default="all", choices=["all", "label"], help="ConstrainedMatch's ratio_scope")
-    parser.add_argument("--matcher", default="exact", choices=["exact", "colmap"], help="ConstrainedMatch's matcher")
+    parser.add_argument("--matcher", default="auto", choices=["auto", "exact", "colmap"],
+                        help="ConstrainedMatch's matcher (auto: colmap for SIFT with ratio scope all)")
     parser.add_argument("--keep", default="", help="keep the work folder here instead of a temporary one")
     parser.add_argument("--json", default="", help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
@@ -166,9 +167,11 @@ def main(argv=None) -> int:
         plain_total = p["extract"] + p["match"] + p["map"]
         e_ours, e_plain = errors(ours["cameras"], truth), errors(plain["cameras"], truth)
         n = len(images.names)
+        from tasks.match import resolved_matcher
+        matcher = resolved_matcher(args.matcher, args.feature_type, args.ratio_scope)
         print()
         kind = ("baseline (unconstrained)" if args.baseline
-                else f"semantic (label-constrained, ratio scope {args.ratio_scope})") + f", matcher {args.matcher}"
+                else f"semantic (label-constrained, ratio scope {args.ratio_scope})") + f", matcher {matcher}"
         print(f"# bench_sparse: {source.name}, {n} images at {args.max_image_size} px, "
               f"{'camera.txt held fixed' if calibration else 'no calibration'}, ours: {args.feature_type}, "
               f"{kind} matches, segmenter {args.segmenter}")
@@ -181,6 +184,9 @@ def main(argv=None) -> int:
         print(f"| **sparse total** | **{ours_sparse:.1f}** | **{plain_total:.1f}** | **{ours_sparse / plain_total:.2f}** |")
         print(f"| (ours only) ingest | {o['ingest']:.1f} | - | - |")
         print(f"| (ours only) segment | {o['segment']:.1f} | - | - |")
+        with_segment = ours_sparse + o["segment"]
+        print(f"| (ours) sparse total and segment | {with_segment:.1f} | {plain_total:.1f} | "
+              f"{with_segment / plain_total:.2f} |")
         print(f"| (ours) luigi.build wall, all of it | {ours['wall']:.1f} | {plain_total:.1f} | {ours['wall'] / plain_total:.2f} |")
         print()
         print("| accuracy vs gt/sparse | ours | plain pycolmap |")

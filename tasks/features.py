@@ -30,12 +30,14 @@ from luigi.util import inherits
 
 from data.io import InputError, read_rgb, read_table, write_table
 from tasks.base import log, stage_record
-from tasks.blocks import BlockedStage, ImageBlock
+from tasks.blocks import BLOCK_IMAGES, BlockedStage, ImageBlock
 from tasks.params import at_least, shared_parameter
 from tasks.ingest import Ingest, IngestedImages
 
 METHODS = ("sift", "orb")
-SIFT_CHUNK_IMAGES = 4      # images per COLMAP extraction call, at least (each call opens its database)
+# images per COLMAP extraction call, at least: a whole block in one call (each call opens its
+# database and starts its threads: calls of 4 images took 5 % longer than one of 8 on Herz-Jesu)
+SIFT_CHUNK_IMAGES = BLOCK_IMAGES
 SIFT_PROGRESS_STEPS = 20   # and at most this many calls per stage
 COLMAP_SIFT_BUDGET = 8192  # COLMAP's SiftExtractionOptions.max_num_features, its detection budget
 SIFT_DIM = 128

@@ -40,6 +40,15 @@ DEFAULT_FOCAL_FACTOR = 1.2
 MATCH_KINDS = ("constrained", "unconstrained")
 RATIO_SCOPES = ("all", "label")
 MATCHERS = ("exact", "colmap")
+MATCHER_CHOICES = ("auto",) + MATCHERS  # the task's: "auto" is COLMAP's where it takes the features, else exact
+
+
+def resolved_matcher(matcher: str, feature_type: str, ratio_scope: str) -> str:
+    """The matcher that "auto" stands for: COLMAP's own (as plain COLMAP matches, about twice as
+    fast as exact on 1600-px photos) for SIFT with ratio scope "all", the exact one otherwise."""
+    if matcher != "auto":
+        return matcher
+    return "colmap" if feature_type == "sift" and ratio_scope == "all" else "exact"
 
 
 # ----------------------------------------------------------------------------- labels
@@ -612,9 +621,10 @@ class ConstrainedMatch(Stage):
                              description="neighbours per image for sequential pairing")
     pairing_neighbours = checked(luigi.IntParameter, "pairing_neighbours", PairingParams.neighbours, at_least(1),
                                  "10", description="most similar images paired with each image in retrieval pairing")
-    matcher = checked(luigi.ChoiceParameter, "matcher", "exact", choices=MATCHERS, example="exact",
-                      description="exact: brute-force nearest neighbours; colmap: COLMAP's own CPU SIFT matcher "
-                                  "(its index search, as plain COLMAP matches; SIFT and --ratio-scope all only)")
+    matcher = checked(luigi.ChoiceParameter, "matcher", "auto", choices=MATCHER_CHOICES, example="exact",
+                      description="auto: colmap for SIFT with --ratio-scope all, else exact; exact: brute-force "
+                                  "nearest neighbours; colmap: COLMAP's own CPU SIFT matcher (its index search, as "
+                                  "plain COLMAP matches; SIFT and --ratio-scope all only)")
     ratio_scope = checked(luigi.ChoiceParameter, "ratio_scope", "all", choices=RATIO_SCOPES, example="all",
                                         description="constrained matching's ratio test among all keypoints (the "
                                                     "label only removes matches) or among same-label ones")
@@ -634,7 +644,10 @@ class ConstrainedMatch(Stage):
               scratch_dir: Path | None = None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
         """`match_all` with this task's matching parameters (SfM's add-back matches with them too)."""
         return match_all(descriptors, pairs, self.ratio_threshold, labels, ratio_scope=self.ratio_scope,
-                         matcher=self.matcher, progress=progress, scratch_dir=scratch_dir)
+                         matcher=self.resolved_matcher(), progress=progress, scratch_dir=scratch_dir)
+
+    def resolved_matcher(self) -> str:
+        return resolved_matcher(self.matcher, self.feature_type, self.ratio_scope)
 
     def settings(self) -> PairingParams | None:
         """How "auto" and retrieval choose pairs (nothing that exhaustive or sequential pairing reads)."""
@@ -650,7 +663,8 @@ class ConstrainedMatch(Stage):
         pairs = select_pairs(names, mode, self.pairing_window, descriptors, self.settings())
         image_rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1],
                        "file": images.path(n).name} for n in names]
-        log.info("match: constrained and unconstrained matching of %d pairs", len(pairs))
+        log.info("match: constrained and unconstrained matching of %d pairs (%s matcher)", len(pairs),
+                 self.resolved_matcher())
         with self.step("pairs matched") as progress:
             matches = self.match(descriptors, pairs, labels, progress, scratch_dir=out_dir)
         verified = {}
@@ -661,4 +675,4 @@ class ConstrainedMatch(Stage):
                                                 images.intrinsics, progress=progress)
         rows = pair_table(verified)
         write_table(out_dir / PAIRS_TABLE, rows)
-        return {"pairing": mode, **matching_summary(rows, len(names))}
+        return {"pairing": mode, "matcher": self.resolved_matcher(), **matching_summary(rows, len(names))}
