@@ -1,7 +1,8 @@
 """Per-image stages run as blocks of images, so that several workers share one dataset.
 
-A stage whose work is per image (Segment, Features) is a `BlockedStage`: its `run` first yields
-one `ImageBlock` task per `BLOCK_IMAGES` images of Ingest's list (a Luigi dynamic dependency,
+A stage whose work is per image (Segment, Features, MVS's depth maps) is a `BlockedStage`: its
+`run` first yields one `ImageBlock` task per `BLOCK_IMAGES` images of its list (Ingest's; MVS's:
+the registered views) (a Luigi dynamic dependency,
 which the worker processes of the run's `--workers N`, and under `luigid` any `--assistant`
 worker, can take), then builds its own folder from theirs. Each block is a stage folder of its
 own (`<stage>_block-<id>`, whole or absent like any other), its id the stage's configuration and
@@ -27,12 +28,12 @@ _NO_LINK = {errno.EXDEV, errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EML
 
 
 class ImageBlock(Stage):
-    """Images [block_first, block_first + block_count) of Ingest's list, through the stage's
+    """Images [block_first, block_first + block_count) of the stage's `block_names`, through its
     `build_block`; a subclass inherits the stage's parameters and names it (`stage_class`), and
     its `stage` is `<the stage's>_block`. Its id is the stage's whole configuration (parameters,
     settings, upstream ids, dataset files, code) and the block's place in the list."""
     stage_class: type = None
-    block_first = luigi.IntParameter(description="index of the block's first image in Ingest's list")
+    block_first = luigi.IntParameter(description="index of the block's first image in the stage's list")
     block_count = luigi.IntParameter(description="images in the block")
 
     def requires(self):
@@ -42,8 +43,8 @@ class ImageBlock(Stage):
         return {"block": [self.block_first, self.block_count], "of": self.clone(self.stage_class).config_params()}
 
     def build(self, out_dir: Path) -> dict:
-        names = IngestedImages(self.input_dir("ingest")).names[self.block_first:self.block_first + self.block_count]
         stage = self.clone(self.stage_class)  # Luigi's cached instance: restore it after
+        names = stage.block_names()[self.block_first:self.block_first + self.block_count]
         stage.tell_scheduler = self.tell_scheduler  # the work's progress is this task's, in luigid's UI
         try:
             return stage.build_block(names, out_dir)
@@ -79,10 +80,17 @@ class BlockedStage(Stage):
     block_class: type = None
     block_tables: tuple[str, ...] = ()  # tables of a block that `combine_blocks` combines (not linked)
 
+    def block_names(self) -> list[str]:
+        """The images that the blocks share out, in order: Ingest's list."""
+        return IngestedImages(self.input_dir("ingest")).names
+
+    def block_size(self) -> int:
+        return BLOCK_IMAGES
+
     def blocks(self) -> list[ImageBlock]:
-        n = len(IngestedImages(self.input_dir("ingest")).names)
-        return [self.clone(self.block_class, block_first=first, block_count=min(BLOCK_IMAGES, n - first))
-                for first in range(0, n, BLOCK_IMAGES)]
+        n, size = len(self.block_names()), max(1, self.block_size())
+        return [self.clone(self.block_class, block_first=first, block_count=min(size, n - first))
+                for first in range(0, n, size)]
 
     def run(self):
         yield self.blocks()  # Luigi runs them (on any worker) and then this method again from the top

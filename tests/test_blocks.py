@@ -63,6 +63,36 @@ def test_blocks_gather_into_what_one_block_writes(small_scene, tmp_path, monkeyp
     assert record["wall_seconds"] < block_seconds and record["summary"]["images"] == 6
 
 
+def _without_seconds(value):
+    if isinstance(value, dict):
+        return {k: _without_seconds(v) for k, v in value.items() if "seconds" not in k}
+    return value
+
+
+def test_depth_maps_in_blocks_fuse_into_the_cloud_of_one_block(small_scene, tmp_path, monkeypatch):
+    """MVS's depth maps in blocks of registered views, fused from their files: the very cloud
+    and statistics of one block of every view."""
+    import tasks.blocks
+    from tasks.mvs import MVS, DenseResult
+    kwargs = {"dataset": str(small_scene), "max_image_size": 320, "segmenter": "gt"}
+    runs = {}
+    for size in (100, 4):
+        monkeypatch.setattr(tasks.blocks, "BLOCK_IMAGES", size)
+        runs[size] = MVS(**kwargs, output_root=str(tmp_path / str(size)))
+        assert luigi.build([runs[size]], local_scheduler=True, workers=1, log_level="WARNING")
+    whole, blocked = (DenseResult(Path(runs[size].output().path)) for size in (100, 4))
+    assert [b["params"]["block"] for b in _blocks(runs[4].run_dir(), "mvs")] == [[0, 4], [4, 2]]
+    assert blocked.ply_path.read_bytes() == whole.ply_path.read_bytes()
+    assert _without_seconds(blocked.stats()) == _without_seconds(whole.stats())
+    assert blocked.stats()["dense_points"] > 10_000
+    name = runs[4].block_names()[5]  # in the second block
+    (block_dir,) = [runs[4].run_dir() / f"mvs_block-{b['config_id']}" for b in _blocks(runs[4].run_dir(), "mvs")
+                    if b["params"]["block"] == [4, 2]]
+    assert (blocked.dir / "depth_maps" / f"{name}.npz").stat().st_ino == (
+        block_dir / "depth_maps" / f"{name}.npz").stat().st_ino
+    np.testing.assert_array_equal(blocked.depth_map(name)["depth"], whole.depth_map(name)["depth"])
+
+
 def test_block_files_are_copied_where_links_cannot_be_made(tmp_path, monkeypatch):
     import errno
     import os

@@ -371,6 +371,39 @@ def test_depth_range_ignores_points_at_infinity(scene):
     assert 7.5 < dmin < 8.5 and 9.5 < dmax < 11.0
 
 
+def test_views_a_few_at_a_time_give_what_all_in_memory_give(scene):
+    """Depth maps of a block of views equal those computed with every view, and fusion from views
+    loaded on demand, two held at a time (each loaded again as it is asked for), equals fusion
+    from lists: what lets MVS run in blocks and fuse without holding the survey."""
+    from tasks.mvs.core import ViewArrays, fuse_views, plan_views, scaled_view, view_depth_maps
+    cams = scene["cameras"]
+    sparse = (scene["xyz"], scene["point_index"], scene["camera_index"])
+    params = MVSParams(max_image_size=200)
+    plan = plan_views(cams, sparse, params)
+    inputs = [scaled_view(plan.cameras, k, scene["images"][k], None, scene["labels"][k]) for k in range(len(cams))]
+    every = view_depth_maps(plan, None, inputs, sparse, params)
+    loads = []
+    lazy = ViewArrays(len(cams), lambda k: loads.append(k) or inputs[k])
+    some = view_depth_maps(plan, [3, 1], lazy, sparse, params)
+    assert set(loads) <= {3, 1, *plan.neighbours[3], *plan.neighbours[1]} and len(loads) == len(set(loads))
+    for k, result in zip([3, 1], some):
+        np.testing.assert_array_equal(result.depth, every[k].depth)
+        np.testing.assert_array_equal(result.normals, every[k].normals)
+    assert all(r.depth.any() for r in every)
+    lists = fuse_views(plan, [r.depth for r in every], [r.normals for r in every], [v["image"] for v in inputs],
+                       [v["label"] for v in inputs], [r.partner for r in every], sparse, params)
+    loads.clear()
+    held = ViewArrays(len(cams), lambda k: loads.append(k) or {
+        "depth": every[k].depth, "normals": every[k].normals, "partner": every[k].partner,
+        "image": inputs[k]["image"], "label": inputs[k]["label"]}, capacity=2)
+    lazy_cloud = fuse_views(plan, held.column("depth"), held.column("normals"), held.column("image"),
+                            held.column("label"), held.column("partner"), sparse, params)
+    assert len(loads) > len(cams)  # views were let go and loaded again
+    assert len(lists) > 10_000
+    for field in ("xyz", "rgb", "normals", "support"):
+        np.testing.assert_array_equal(getattr(lazy_cloud, field), getattr(lists, field))
+
+
 def test_run_mvs_downscales_and_checks_sizes(scene):
     cams = scene["cameras"]
     args = (scene["xyz"], scene["point_index"], scene["camera_index"])

@@ -17,6 +17,7 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parents[1]
 LUIGI = str(Path(sys.executable).with_name("luigi"))
 STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate", "report")
+BLOCKS = ("segment_block", "features_block", "mvs_block")  # the folders of stages that run in blocks
 # What differs between two runs of the same inputs: the clock, and where the dataset lies.
 RUN_SPECIFIC = ("timings_s", "dataset_path")
 
@@ -62,7 +63,7 @@ def reference(dataset, tmp_path_factory) -> dict:
     return json.loads((output / dataset.name / "report.json").read_text())
 
 
-@pytest.mark.parametrize("stage, sig", [("match", signal.SIGKILL), ("mvs", signal.SIGKILL),
+@pytest.mark.parametrize("stage, sig", [("match", signal.SIGKILL), ("mvs_block", signal.SIGKILL), ("mvs", signal.SIGKILL),
                                         ("sfm", signal.SIGINT), ("transfer", signal.SIGINT)])
 def test_stopped_mid_stage_then_rerun(dataset, reference, tmp_path, stage, sig):
     """kill -9 or Ctrl-C while a stage is being built; the rerun builds only the stages that were
@@ -86,7 +87,7 @@ def test_stopped_mid_stage_then_rerun(dataset, reference, tmp_path, stage, sig):
     after = finished_stages(run_dir)
     assert all(after[name] == mtime for name, mtime in before.items()), "a finished stage ran again"
     rebuilt = {name.split("-")[0] for name in set(after) - set(before)}
-    assert rebuilt == set(STAGES) - {name.split("-")[0] for name in before}
+    assert rebuilt == set(STAGES + BLOCKS) - {name.split("-")[0] for name in before}
     assert stage in rebuilt
     assert not list(run_dir.glob(".*.tmp-*")), "a temporary folder was left behind"
     report = json.loads((run_dir / "report.json").read_text())

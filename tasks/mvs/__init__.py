@@ -1,7 +1,11 @@
 """MVS stage: a dense point cloud, masked, label-aware and fused, from a backend chosen by name.
 
-The pure core is `tasks.mvs.core.run_mvs` (view selection, the backend's depth maps, fusion);
-this module holds the thin Luigi task and the reader of its folder. A backend's settings are
+The pure core is `tasks.mvs.core` (view selection, the backend's depth maps, fusion; `run_mvs`
+runs them in memory); this module holds the thin Luigi task and the reader of its folder. Where
+the backend computes depth maps view by view (sgbm), they are `MVSBlock` tasks of
+`BLOCK_IMAGES` views that workers share, each writing its views' maps to `depth_maps/`; the
+stage then fuses from those files, holding only the views that fusion is comparing (the
+`FusionSettings.max_views` that overlap a view most), not the survey's. A backend's settings are
 Luigi parameters of this task (each backend's `PARAMETERS`); only the chosen backend's settings
 reach the id, so changing another backend's setting reruns nothing. The code of every backend is
 in the id (the task declares their parameters, so it imports them all).
@@ -12,25 +16,34 @@ import dataclasses
 from pathlib import Path
 
 import luigi
+import numpy as np
 from luigi.util import inherits
 
-from data.io import InputError, read_json, write_json
+from data.io import InputError, atomic_path, read_json, write_json
 from data.ply import write_ply
-from tasks.base import Stage
+from tasks.base import log, stage_record
+from tasks.blocks import BlockedStage, ImageBlock
 from tasks.cache import RESULT_LIBRARIES
 from tasks.ingest import Ingest, IngestedImages
 from tasks.mask import Mask, MaskSet
 from tasks.mvs.backends import BACKENDS, DEFAULT_BACKEND, backend
 from tasks.mvs.backends.patchmatch_cuda import PatchMatchSettings
 from tasks.mvs.backends.sgbm import SGBMSettings
-from tasks.mvs.core import MVSParams, run_mvs
+from tasks.mvs.core import (PER_VIEW_STATS, MVSParams, ViewArrays, fuse_views, mvs_stats, per_view_backend,
+                            plan_views, scaled_view, view_depth_maps)
+from tasks.mvs.depth import DepthResult
 from tasks.mvs.fusion import FUSION_METHODS, FusionSettings
 from tasks.mvs.views import ViewSelection
 from tasks.params import at_least, checked
 from tasks.segment import Segment, SegmentedImages
 from tasks.sfm import SfM, SparseModel
 
-DENSE_PLY, MVS_STATS = "dense.ply", "mvs.json"
+DENSE_PLY, MVS_STATS, DEPTH_MAPS_DIR = "dense.ply", "mvs.json", "depth_maps"
+# fusion holds the views it compares (at least FusionSettings.max_views + 1) and more up to this,
+# so that a survey whose overlapping photos are far apart in its list reads each view fewer times
+FUSION_HELD_BYTES = 1 << 30
+# what fusion holds of a view, bytes a pixel: depth 4, normals 12, partner 2, colour 3, label 1
+FUSION_VIEW_BYTES_PER_PIXEL = 22
 
 
 def backend_problem(name: str) -> str | None:
@@ -55,10 +68,32 @@ class DenseResult:
     def stats(self) -> dict:
         return read_json(self.dir / MVS_STATS)
 
+    def depth_map(self, name: str) -> dict:
+        """View `name`'s depth map (camera z, 0: none), normals and lone-pair partners (see
+        `DepthResult`), at stereo resolution; only where the backend works view by view."""
+        return read_depth_map(self.dir / DEPTH_MAPS_DIR / f"{name}.npz")
+
+
+def write_depth_map(path: Path, result: DepthResult) -> None:
+    """One view's depth map, normals and partners, uncompressed (fusion reads each several times)."""
+    arrays = {"depth": result.depth, "normals": result.normals}
+    if result.partner is not None:
+        arrays["partner"] = result.partner
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+
+def read_depth_map(path: Path) -> dict:
+    with np.load(path) as arrays:
+        return {"depth": arrays["depth"], "normals": arrays["normals"],
+                "partner": arrays["partner"] if "partner" in arrays.files else None}
+
 
 @inherits(SfM, Mask)
-class MVS(Stage):
-    """A dense point cloud: depth maps from the chosen backend, masked, label-checked, fused."""
+class MVS(BlockedStage):
+    """A dense point cloud: depth maps from the chosen backend (in blocks of views where it works
+    view by view), masked, label-checked, fused."""
     stage = "mvs"
     publishes = {"dense_ply": DENSE_PLY}
     reads_upstream_params = ("semantic",)
@@ -112,20 +147,74 @@ class MVS(Stage):
                          fusion=FusionSettings(method=self.mvs_fusion, min_views=self.mvs_min_views,
                                                label_check=use_labels))
 
-    def build(self, out_dir: Path) -> dict:
-        images = IngestedImages(self.input_dir("ingest"))
-        segmentation = SegmentedImages(self.input_dir("segment"))
+    def block_names(self) -> list[str]:
+        """The registered views, whose depth maps the blocks share out."""
+        return SparseModel(self.input_dir("sfm")).cameras.names
+
+    def block_size(self) -> int:
+        """A block of views where the backend works view by view, else one block of them all."""
+        return super().block_size() if per_view_backend(self.settings()) else len(self.block_names())
+
+    def _sparse(self):
         sparse = SparseModel(self.input_dir("sfm"))
-        names = sparse.cameras.names
-        masks = MaskSet(self.input_dir("mask"))
+        return sparse.cameras, (sparse.points_xyz, sparse.track_point_index, sparse.track_camera_index)
+
+    def _view_loader(self, cameras, with_masks: bool = True):
+        """load(k): view k's image, mask (None without `with_masks`) and, with the label check,
+        label map at stereo resolution."""
+        images = IngestedImages(self.input_dir("ingest"))
+        masks = MaskSet(self.input_dir("mask")) if with_masks else None
+        segmentation = SegmentedImages(self.input_dir("segment")) if self.settings().fusion.label_check else None
+
+        def load(k: int) -> dict:
+            name = cameras.names[k]
+            return scaled_view(cameras, k, images.read(name), masks.mask(name) if masks is not None else None,
+                               segmentation.labels(name) if segmentation is not None else None)
+        return load
+
+    def build_block(self, names: list[str], out_dir: Path) -> dict:
         params = self.settings()
-        use_labels = params.fusion.label_check
-        with self.step("depth maps + fusion") as progress:
-            cloud = run_mvs(sparse.cameras, [images.read(n) for n in names],
-                            [masks.mask(n) for n in names],
-                            [segmentation.labels(n) for n in names] if use_labels else None,
-                            sparse.points_xyz, sparse.track_point_index, sparse.track_camera_index,
-                            params, progress=progress)
+        cameras, sparse = self._sparse()
+        plan = plan_views(cameras, sparse, params)
+        views = [cameras.names.index(n) for n in names] if per_view_backend(params) else None
+        # the next views read a view's neighbours again: the block's views and theirs are held
+        inputs = ViewArrays(len(cameras), self._view_loader(plan.cameras))
+        with self.step("depth maps") as progress:
+            results = view_depth_maps(plan, views, inputs, sparse, params, progress)
+        for name, result in zip(names, results):
+            write_depth_map(out_dir / DEPTH_MAPS_DIR / f"{name}.npz", result)
+        return {"per_view": {name: {k: r.stats.get(k) for k in PER_VIEW_STATS} for name, r in zip(names, results)}}
+
+    def combine_blocks(self, out_dir: Path, block_dirs: list[Path]) -> dict:
+        params = self.settings()
+        cameras, sparse = self._sparse()
+        plan = plan_views(cameras, sparse, params)
+        per_view = {}
+        for block_dir in block_dirs:
+            per_view.update(stage_record(block_dir)["summary"]["per_view"])
+        dense, view_inputs = DenseResult(out_dir), self._view_loader(plan.cameras, with_masks=False)
+
+        def load(k: int) -> dict:
+            inputs = view_inputs(k)
+            return {**dense.depth_map(cameras.names[k]), "image": inputs["image"], "label": inputs["label"]}
+        # fusion compares a view with the max_views that overlap it most: those and the view at least
+        view_bytes = FUSION_VIEW_BYTES_PER_PIXEL * int(max(plan.cameras.widths * plan.cameras.heights))
+        maps = ViewArrays(len(cameras), load, max(params.fusion.max_views + 1, FUSION_HELD_BYTES // view_bytes))
+        log.info("mvs: fusing the depth maps of %d views", len(cameras))
+        cloud = fuse_views(plan, maps.column("depth"), maps.column("normals"), maps.column("image"),
+                           maps.column("label"), maps.column("partner"), sparse, params)
+        depth_seconds = sum(stage_record(block_dir)["seconds"] for block_dir in block_dirs)
+        cloud.stats = mvs_stats(plan, [per_view[n] for n in cameras.names], cloud, params.backend, depth_seconds,
+                                depth_seconds + cloud.stats["seconds"])
         write_ply(out_dir / DENSE_PLY, cloud.xyz, cloud.rgb, normals=cloud.normals)
         write_json(out_dir / MVS_STATS, cloud.stats)
         return {"dense_points": len(cloud), "removed_by_mask_pct": cloud.stats.get("removed_by_mask_pct")}
+
+
+@inherits(MVS)
+class MVSBlock(ImageBlock):
+    stage = "mvs_block"
+    stage_class = MVS
+
+
+MVS.block_class = MVSBlock

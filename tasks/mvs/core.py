@@ -12,6 +12,8 @@ centre at (0.5, 0.5), OpenCV distortion); masks True = excluded; labels uint8 cl
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -62,40 +64,192 @@ class MVSParams:
     fusion: FusionSettings = field(default_factory=FusionSettings)
 
 
-def _downscale(cameras: CameraSet, images, masks, labels, max_size: int):
-    """Cameras and per-view arrays downscaled so that the longest side is at most max_size."""
-    if max_size <= 0:
-        return cameras, images, masks, labels, 1.0
-    longest = max(max(im.shape[:2]) for im in images)
-    if longest <= max_size:
-        return cameras, images, masks, labels, 1.0
+# the per-view figures the stage keeps (`mvs.json`'s per_view) and sums (its totals)
+PER_VIEW_STATS = ("pairs", "valid", "removed_by_mask", "rejected_by_label", "rejected_by_agreement",
+                  "lone_pair_pixels", "depth_pixels", "seconds")
+
+
+class ViewArrays(Sequence):
+    """Each view's arrays (a dict per view, from `load(k)`) loaded when asked for, the `capacity`
+    most recently used kept (None: every one): so that a block's depth maps and fusion hold the
+    views they work on, not the survey's. `column(key)` is the sequence of one array of every
+    view (None where a view has none), which the backends and fusion index like a list."""
+
+    def __init__(self, count: int, load: Callable[[int], dict], capacity: int | None = None):
+        self.count, self.load, self.capacity = int(count), load, capacity
+        self._held: OrderedDict[int, dict] = OrderedDict()
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __getitem__(self, k: int) -> dict:
+        if not 0 <= k < self.count:
+            raise IndexError(k)
+        if k in self._held:
+            self._held.move_to_end(k)
+            return self._held[k]
+        arrays = self.load(k)
+        self._held[k] = arrays
+        if self.capacity is not None:
+            while len(self._held) > max(self.capacity, 1):
+                self._held.popitem(last=False)
+        return arrays
+
+    def column(self, key: str) -> "Sequence":
+        return _Column(self, key)
+
+
+class _Column(Sequence):
+    """One array of every view of a sequence of per-view dicts."""
+
+    def __init__(self, views: Sequence, key: str):
+        self.views, self.key = views, key
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+    def __getitem__(self, k: int):
+        return self.views[k].get(self.key)
+
+
+@dataclass
+class ViewPlan:
+    """The cameras at stereo resolution (`scale` of the given ones) and each view's neighbours:
+    what every depth map and fusion compute with, the same for a block of views as for all."""
+    cameras: CameraSet
+    scale: float
+    neighbours: list[list[int]]
+
+
+def scaled_cameras(cameras: CameraSet, max_size: int) -> tuple[CameraSet, float]:
+    """Cameras downscaled so that the longest image side is at most max_size (0: as given)."""
+    longest = int(max(max(cameras.widths), max(cameras.heights))) if len(cameras) else 0
+    if max_size <= 0 or longest <= max_size:
+        return cameras, 1.0
     s = max_size / longest
     K = cameras.K.copy()
     widths, heights = [], []
-    new_images, new_masks, new_labels = [], [], []
-    for k, im in enumerate(images):
-        h, w = im.shape[:2]
+    for k in range(len(cameras)):
+        w, h = int(cameras.widths[k]), int(cameras.heights[k])
         size = (max(1, round(w * s)), max(1, round(h * s)))
-        sx, sy = size[0] / w, size[1] / h
-        K[k][0, :] *= sx
-        K[k][1, :] *= sy
+        K[k][0, :] *= size[0] / w
+        K[k][1, :] *= size[1] / h
         K[k][2] = (0, 0, 1)
         widths.append(size[0])
         heights.append(size[1])
-        new_images.append(cv2.resize(im, size, interpolation=cv2.INTER_AREA))
-        m = masks[k] if masks is not None else None
-        new_masks.append(None if m is None else
-                         cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0)
-        lab = labels[k] if labels is not None else None
-        new_labels.append(None if lab is None else cv2.resize(lab, size, interpolation=cv2.INTER_NEAREST))
     scaled = CameraSet(list(cameras.names), K, cameras.dist.copy(), cameras.cam_from_world.copy(),
                        np.array(widths), np.array(heights), cameras.image_ids)
-    return scaled, new_images, new_masks, new_labels, s
+    return scaled, s
+
+
+def scaled_view(cameras: CameraSet, k: int, image, mask=None, label=None) -> dict:
+    """View k's image, mask (True = excluded) and label map at its camera's size in `cameras`."""
+    size = (int(cameras.widths[k]), int(cameras.heights[k]))
+    same = tuple(image.shape[:2]) == (size[1], size[0])
+    return {"image": image if same else cv2.resize(image, size, interpolation=cv2.INTER_AREA),
+            "mask": None if mask is None else (mask if same else cv2.resize(
+                mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0),
+            "label": None if label is None else (label if same else cv2.resize(
+                label, size, interpolation=cv2.INTER_NEAREST))}
+
+
+def plan_views(cameras: CameraSet, sparse, params: MVSParams = MVSParams()) -> ViewPlan:
+    """Stereo resolution and view selection from the cameras and the sparse model (`sparse` =
+    xyz, point_index, camera_index), before any image is read."""
+    cams, scale = scaled_cameras(cameras, params.max_image_size)
+    return ViewPlan(cams, scale, select_neighbours(cams, *sparse, params.views))
+
+
+def per_view_backend(params: MVSParams) -> bool:
+    """Whether the backend computes depth maps a few views at a time (each from its own and its
+    neighbours' images: `PER_VIEW`), so that a block of views can be one task."""
+    return bool(getattr(backend(params.backend), "PER_VIEW", False))
+
+
+def checked_backend(params: MVSParams):
+    """The backend module of `params`, after its own check (can it run here?) and a check that
+    `params.depth` is its Settings (ValueError)."""
+    depth_backend = backend(params.backend)
+    if not isinstance(params.depth, depth_backend.Settings):
+        raise ValueError(f"MVS: backend {params.backend!r} takes {depth_backend.Settings.__name__}, "
+                         f"not {type(params.depth).__name__}")
+    depth_backend.check()
+    return depth_backend
+
+
+def view_depth_maps(plan: ViewPlan, views: list[int] | None, inputs: Sequence, sparse,
+                    params: MVSParams = MVSParams(), progress: Progress | None = None) -> list:
+    """The backend's depth maps (`DepthResult`s) of `views` (None: every view, the only choice
+    for a backend that is not `per_view_backend`); `inputs[k]` is view k's `scaled_view` dict."""
+    depth_backend = checked_backend(params)
+    columns = [_Column(inputs, key) for key in ("image", "mask", "label")]
+    extra = {}
+    if views is not None:
+        if not per_view_backend(params):
+            raise ValueError(f"backend {params.backend!r} computes every view's depth map at once")
+        extra["views"] = list(views)
+    return depth_backend.depth_maps(plan.cameras, *columns, sparse, plan.neighbours, params.depth, progress, **extra)
+
+
+def fuse_views(plan: ViewPlan, depths, normals, images, labels, partners, sparse,
+               params: MVSParams = MVSParams()) -> DenseCloud:
+    """Fusion of every view's depth map (sequences indexed by view, lists or `ViewArrays`
+    columns), by our method or COLMAP's."""
+    cams, fusion = plan.cameras, params.fusion
+    if fusion.method == "colmap":  # it cannot ask a lone pair's depths for one view more: left out
+        confirmed = _Confirmed(depths, partners)
+        return fuse_depth_maps_colmap(cams, confirmed, normals, images, sparse, fusion)
+    overlaps = overlapping_views(len(cams), sparse[1], sparse[2], fusion.max_views)
+    return fuse_depth_maps(cams, depths, normals, images, labels if fusion.label_check else None,
+                           fusion, candidates=overlaps, partners=partners)
+
+
+class _Confirmed(Sequence):
+    """Depth maps less the depths one pair alone gave (COLMAP's fusion cannot confirm them)."""
+
+    def __init__(self, depths, partners):
+        self.depths, self.partners = depths, partners
+
+    def __len__(self) -> int:
+        return len(self.depths)
+
+    def __getitem__(self, k: int):
+        d, partner = self.depths[k], self.partners[k]
+        return d if partner is None else np.where(partner < 0, d, 0).astype(d.dtype)
+
+
+def mvs_stats(plan: ViewPlan, per_view: list[dict], cloud: DenseCloud, backend_name: str,
+              depth_seconds: float, seconds: float) -> dict:
+    """The stage's statistics (see `run_mvs`) from each view's depth-map figures and the cloud."""
+    cams = plan.cameras
+    valid = sum(s["valid"] for s in per_view)
+    removed = sum(s["removed_by_mask"] for s in per_view)
+    return {
+        "dense_points": len(cloud),
+        "views": len(cams),
+        "scale": plan.scale,
+        "backend": backend_name,
+        "neighbours": {cams.names[i]: [cams.names[j] for j in nb] for i, nb in enumerate(plan.neighbours)},
+        "valid_depth_estimates": valid,
+        "removed_by_mask": removed,
+        "removed_by_mask_pct": 100.0 * removed / max(valid, 1),
+        "rejected_by_label": sum(s["rejected_by_label"] for s in per_view),
+        "rejected_by_label_fusion": cloud.stats.get("rejected_by_label", 0),
+        "rejected_by_agreement": sum(s.get("rejected_by_agreement", 0) for s in per_view),
+        "lone_pair_pixels": sum(s.get("lone_pair_pixels", 0) for s in per_view),
+        "depth_pixels": sum(s["depth_pixels"] for s in per_view),
+        "per_view": {cams.names[i]: {k: s.get(k) for k in PER_VIEW_STATS} for i, s in enumerate(per_view)},
+        "fusion": cloud.stats,
+        "depth_seconds": depth_seconds,
+        "fusion_seconds": cloud.stats["seconds"],
+        "seconds": seconds,
+    }
 
 
 def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, camera_index,
             params: MVSParams = MVSParams(), progress: Progress | None = None) -> DenseCloud:
-    """Depth maps for every camera, then fusion: the MVS stage without I/O.
+    """Depth maps for every camera, then fusion: the MVS stage without I/O and in memory (the
+    stage itself runs `view_depth_maps` per block of views and fuses from their files).
 
     images: RGB uint8 per camera (same order as `cameras`); masks: bool (True = excluded) or
     None; labels: uint8 class ids or None; sparse points with their tracks as parallel arrays
@@ -128,57 +282,24 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
             if arr is not None and tuple(arr.shape[:2]) != size:
                 raise ValueError(f"run_mvs: {what} of {cameras.names[k]} is {arr.shape[1]}x{arr.shape[0]} "
                                  f"but its camera is {size[1]}x{size[0]}")
-    depth_backend = backend(params.backend)
-    if not isinstance(params.depth, depth_backend.Settings):
-        raise ValueError(f"run_mvs: backend {params.backend!r} takes {depth_backend.Settings.__name__}, "
-                         f"not {type(params.depth).__name__}")
-    depth_backend.check()
-    cams, imgs, msks, labs, scale = _downscale(cameras, images, masks, labels, params.max_image_size)
+    checked_backend(params)
     sparse = (sparse_xyz, point_index, camera_index)
-    neighbours = select_neighbours(cams, *sparse, params.views)
+    plan = plan_views(cameras, sparse, params)
+    inputs = [scaled_view(plan.cameras, k, images[k], masks[k], labels[k]) for k in range(n)]
 
     def depth_progress(done: int, total: int, message: str) -> None:
         if progress is not None:
             progress(done, total + 1, message)
 
-    results = depth_backend.depth_maps(cams, imgs, msks, labs, sparse, neighbours, params.depth, depth_progress)
-    depths, normals, per_view = ([r.depth for r in results], [r.normals for r in results],
-                                 [r.stats for r in results])
+    results = view_depth_maps(plan, None, inputs, sparse, params, depth_progress)
     t_depth = time.perf_counter() - t0
     if progress is not None:
         progress(n, n + 1, "fusing depth maps")
-    if params.fusion.method == "colmap":  # it cannot ask a lone pair's depths for one view more: left out
-        confirmed = [d if r.partner is None else np.where(r.partner < 0, d, 0).astype(d.dtype)
-                     for d, r in zip(depths, results)]
-        cloud = fuse_depth_maps_colmap(cams, confirmed, normals, imgs, sparse, params.fusion)
-    else:
-        overlaps = overlapping_views(n, point_index, camera_index, params.fusion.max_views)
-        cloud = fuse_depth_maps(cams, depths, normals, imgs, labs if params.fusion.label_check else None,
-                                params.fusion, candidates=overlaps, partners=[r.partner for r in results])
-    valid = sum(s["valid"] for s in per_view)
-    removed = sum(s["removed_by_mask"] for s in per_view)
-    cloud.stats = {
-        "dense_points": len(cloud),
-        "views": n,
-        "scale": scale,
-        "backend": params.backend,
-        "neighbours": {cams.names[i]: [cams.names[j] for j in nb] for i, nb in enumerate(neighbours)},
-        "valid_depth_estimates": valid,
-        "removed_by_mask": removed,
-        "removed_by_mask_pct": 100.0 * removed / max(valid, 1),
-        "rejected_by_label": sum(s["rejected_by_label"] for s in per_view),
-        "rejected_by_label_fusion": cloud.stats.get("rejected_by_label", 0),
-        "rejected_by_agreement": sum(s.get("rejected_by_agreement", 0) for s in per_view),
-        "lone_pair_pixels": sum(s.get("lone_pair_pixels", 0) for s in per_view),
-        "depth_pixels": sum(s["depth_pixels"] for s in per_view),
-        "per_view": {cams.names[i]: {k: s.get(k) for k in ("pairs", "valid", "removed_by_mask", "rejected_by_label",
-                                                           "lone_pair_pixels", "depth_pixels", "seconds")}
-                     for i, s in enumerate(per_view)},
-        "fusion": cloud.stats,
-        "depth_seconds": t_depth,
-        "fusion_seconds": cloud.stats["seconds"],
-        "seconds": time.perf_counter() - t0,
-    }
+    cloud = fuse_views(plan, [r.depth for r in results], [r.normals for r in results],
+                       [v["image"] for v in inputs], [v["label"] for v in inputs],
+                       [r.partner for r in results], sparse, params)
+    cloud.stats = mvs_stats(plan, [r.stats for r in results], cloud, params.backend, t_depth,
+                            time.perf_counter() - t0)
     if progress is not None:
         progress(n + 1, n + 1, f"{len(cloud)} dense points")
     return cloud

@@ -59,7 +59,7 @@ class WorldMaps:
         self._rays: dict[tuple, np.ndarray] = {}
 
     def rays(self, k: int) -> np.ndarray:
-        h, w = self.depths[k].shape
+        h, w = int(self.cameras.heights[k]), int(self.cameras.widths[k])
         key = (self.cameras.K[k].tobytes(), self.cameras.dist[k].tobytes(), h, w)
         if key not in self._rays:
             self._rays[key] = image_rays(self.cameras, k, h, w).reshape(-1, 3)
@@ -98,15 +98,18 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
     """
     t0 = time.perf_counter()
     n = len(cameras)
-    Hs = [d.shape[0] for d in depths]
-    Ws = [d.shape[1] for d in depths]
+    Hs = [int(h) for h in cameras.heights]
+    Ws = [int(w) for w in cameras.widths]
     world = WorldMaps(cameras, depths, normals)
-    used = [np.zeros(d.shape, dtype=bool) for d in depths]
+    used = [np.zeros((h, w), dtype=bool) for h, w in zip(Hs, Ws)]
     cos_tol = math.cos(math.radians(params.normal_deg)) if params.normal_deg > 0 else None
     out_xyz, out_rgb, out_n, out_support = [], [], [], []
     stats = {"source_pixels": 0, "kept": 0, "rejected_by_views": 0, "rejected_by_label": 0}
     stride = max(1, int(params.stride))
     for i in range(n):
+        if depths[i].shape != used[i].shape:
+            raise ValueError(f"fusion: the depth map of {cameras.names[i]} is {depths[i].shape[1]}x"
+                             f"{depths[i].shape[0]} but its camera is {Ws[i]}x{Hs[i]}")
         valid = (depths[i] > 0) & ~used[i]
         if stride > 1:
             grid = np.zeros_like(valid)

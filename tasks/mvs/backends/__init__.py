@@ -7,6 +7,9 @@ hloc's extractors and matchers. A backend is a module here that defines
     check()             raises InputError when it cannot run on this machine (before any work)
     depth_maps(cameras, images, masks, labels, sparse, neighbours, settings, progress)
                         -> one `tasks.mvs.depth.DepthResult` per camera
+    PER_VIEW            (optional, default False) True where `depth_maps` also takes `views=`
+                        (cameras to compute, reading only theirs and their neighbours' arrays):
+                        MVS then runs blocks of views as tasks that workers share
 
 and one line in BACKENDS. Fusion and scoring are the same for every backend.
 """

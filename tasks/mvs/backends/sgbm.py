@@ -81,6 +81,7 @@ class SGBMSettings:
 
 
 Settings = SGBMSettings
+PER_VIEW = True  # a depth map reads only its view's and its neighbours' images: blocks of views can be tasks
 # MVS's Luigi parameters for this backend -> its settings
 PARAMETERS = {"mvs_sgbm_block_size": "block_size", "mvs_consistent_pairs": "min_consistent_pairs"}
 
@@ -460,13 +461,16 @@ def _verify_lone(i: int, depth: np.ndarray, partner: np.ndarray, cameras: Camera
 
 
 def depth_maps(cameras: CameraSet, images, masks, labels, sparse, neighbours: list[list[int]],
-               settings: SGBMSettings, progress=None) -> list[DepthResult]:
-    """The backend's entry: a depth map per camera against its neighbours (`compute_depth_map`);
-    an empty one where a camera has no neighbour or sees no well-triangulated sparse point.
-    `progress(done, total, message)` after each view."""
+               settings: SGBMSettings, progress=None, views: list[int] | None = None) -> list[DepthResult]:
+    """The backend's entry: a depth map per camera of `views` (None: every camera) against its
+    neighbours (`compute_depth_map`), in that order; an empty one where a camera has no neighbour
+    or sees no well-triangulated sparse point. Each view reads only its own and its neighbours'
+    images, masks and labels (sequences indexed by camera). `progress(done, total, message)`
+    after each view."""
+    views = list(range(len(cameras))) if views is None else list(views)
     results = []
-    for i in range(len(cameras)):
-        H, W = images[i].shape[:2]
+    for done, i in enumerate(views, 1):
+        H, W = int(cameras.heights[i]), int(cameras.widths[i])
         try:
             drange = depth_range(cameras, i, *sparse, settings.depth_percentiles, settings.depth_margin,
                                  settings.min_sparse_angle_deg)
@@ -481,5 +485,5 @@ def depth_maps(cameras: CameraSet, images, masks, labels, sparse, neighbours: li
                                     depth_range_i=drange, sparse=sparse)
         results.append(res)
         if progress is not None:
-            progress(i + 1, len(cameras), f"depth map {cameras.names[i]}: {res.stats['depth_pixels']} px")
+            progress(done, len(views), f"depth map {cameras.names[i]}: {res.stats['depth_pixels']} px")
     return results
