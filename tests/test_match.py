@@ -284,3 +284,14 @@ def test_colmap_matcher_is_refused_with_orb_or_label_scope():
         ConstrainedMatch(matcher="colmap", ratio_scope="label")
     with pytest.raises(ParameterError, match="--matcher colmap"):
         ConstrainedMatch(matcher="colmap", feature_type="orb")
+
+
+def test_the_default_matcher_is_colmaps_where_it_takes_the_features():
+    """`--matcher auto` (the default): COLMAP's matcher for SIFT with ratio scope all, as plain
+    COLMAP matches; the exact one for ORB or the ratio test among same-label keypoints."""
+    from tasks.match import ConstrainedMatch
+    assert ConstrainedMatch().matcher == "auto"
+    assert ConstrainedMatch().resolved_matcher() == "colmap"
+    assert ConstrainedMatch(feature_type="orb").resolved_matcher() == "exact"
+    assert ConstrainedMatch(ratio_scope="label").resolved_matcher() == "exact"
+    assert ConstrainedMatch(matcher="exact").resolved_matcher() == "exact"

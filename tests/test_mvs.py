@@ -384,7 +384,10 @@ def test_views_a_few_at_a_time_give_what_all_in_memory_give(scene):
     every = view_depth_maps(plan, None, inputs, sparse, params)
     loads = []
     lazy = ViewArrays(len(cams), lambda k: loads.append(k) or inputs[k])
-    some = view_depth_maps(plan, [3, 1], lazy, sparse, params)
+    block = plan_views(cams, sparse, params, views=[3, 1])  # neighbours of these two only
+    assert [block.neighbours[k] for k in (3, 1)] == [plan.neighbours[k] for k in (3, 1)]
+    assert all(block.neighbours[k] is None for k in range(len(cams)) if k not in (3, 1))
+    some = view_depth_maps(block, [3, 1], lazy, sparse, params)
     assert set(loads) <= {3, 1, *plan.neighbours[3], *plan.neighbours[1]} and len(loads) == len(set(loads))
     for k, result in zip([3, 1], some):
         np.testing.assert_array_equal(result.depth, every[k].depth)

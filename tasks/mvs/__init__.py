@@ -30,7 +30,7 @@ from tasks.mvs.backends import BACKENDS, DEFAULT_BACKEND, backend
 from tasks.mvs.backends.patchmatch_cuda import PatchMatchSettings
 from tasks.mvs.backends.sgbm import SGBMSettings
 from tasks.mvs.core import (PER_VIEW_STATS, MVSParams, ViewArrays, fuse_views, mvs_stats, per_view_backend,
-                            plan_views, scaled_view, view_depth_maps)
+                            plan_views, scaled_view, view_depth_maps, view_neighbours)
 from tasks.mvs.depth import DepthResult
 from tasks.mvs.fusion import FUSION_METHODS, FusionSettings
 from tasks.mvs.views import ViewSelection
@@ -175,23 +175,27 @@ class MVS(BlockedStage):
     def build_block(self, names: list[str], out_dir: Path) -> dict:
         params = self.settings()
         cameras, sparse = self._sparse()
-        plan = plan_views(cameras, sparse, params)
         views = [cameras.names.index(n) for n in names] if per_view_backend(params) else None
+        plan = plan_views(cameras, sparse, params, views)
         # the next views read a view's neighbours again: the block's views and theirs are held
         inputs = ViewArrays(len(cameras), self._view_loader(plan.cameras))
         with self.step("depth maps") as progress:
             results = view_depth_maps(plan, views, inputs, sparse, params, progress)
         for name, result in zip(names, results):
             write_depth_map(out_dir / DEPTH_MAPS_DIR / f"{name}.npz", result)
-        return {"per_view": {name: {k: r.stats.get(k) for k in PER_VIEW_STATS} for name, r in zip(names, results)}}
+        neighbours = view_neighbours(plan)
+        return {"per_view": {name: {k: r.stats.get(k) for k in PER_VIEW_STATS} for name, r in zip(names, results)},
+                "neighbours": {name: neighbours[name] for name in names}}
 
     def combine_blocks(self, out_dir: Path, block_dirs: list[Path]) -> dict:
         params = self.settings()
         cameras, sparse = self._sparse()
-        plan = plan_views(cameras, sparse, params)
-        per_view = {}
+        plan = plan_views(cameras, sparse, params, views=[])  # the neighbours are the blocks'
+        per_view, neighbours = {}, {}
         for block_dir in block_dirs:
-            per_view.update(stage_record(block_dir)["summary"]["per_view"])
+            summary = stage_record(block_dir)["summary"]
+            per_view.update(summary["per_view"])
+            neighbours.update(summary["neighbours"])
         dense, view_inputs = DenseResult(out_dir), self._view_loader(plan.cameras, with_masks=False)
 
         def load(k: int) -> dict:
@@ -204,8 +208,8 @@ class MVS(BlockedStage):
         cloud = fuse_views(plan, maps.column("depth"), maps.column("normals"), maps.column("image"),
                            maps.column("label"), maps.column("partner"), sparse, params)
         depth_seconds = sum(stage_record(block_dir)["seconds"] for block_dir in block_dirs)
-        cloud.stats = mvs_stats(plan, [per_view[n] for n in cameras.names], cloud, params.backend, depth_seconds,
-                                depth_seconds + cloud.stats["seconds"])
+        cloud.stats = mvs_stats(plan, [per_view[n] for n in cameras.names], neighbours, cloud, params.backend,
+                                depth_seconds, depth_seconds + cloud.stats["seconds"])
         write_ply(out_dir / DENSE_PLY, cloud.xyz, cloud.rgb, normals=cloud.normals)
         write_json(out_dir / MVS_STATS, cloud.stats)
         return {"dense_points": len(cloud), "removed_by_mask_pct": cloud.stats.get("removed_by_mask_pct")}

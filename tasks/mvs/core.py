@@ -114,11 +114,12 @@ class _Column(Sequence):
 
 @dataclass
 class ViewPlan:
-    """The cameras at stereo resolution (`scale` of the given ones) and each view's neighbours:
-    what every depth map and fusion compute with, the same for a block of views as for all."""
+    """The cameras at stereo resolution (`scale` of the given ones) and the neighbours of the
+    views planned (None for the others): what depth maps and fusion compute with, the same for a
+    block of views as for all."""
     cameras: CameraSet
     scale: float
-    neighbours: list[list[int]]
+    neighbours: list[list[int] | None]
 
 
 def scaled_cameras(cameras: CameraSet, max_size: int) -> tuple[CameraSet, float]:
@@ -153,11 +154,12 @@ def scaled_view(cameras: CameraSet, k: int, image, mask=None, label=None) -> dic
                 label, size, interpolation=cv2.INTER_NEAREST))}
 
 
-def plan_views(cameras: CameraSet, sparse, params: MVSParams = MVSParams()) -> ViewPlan:
-    """Stereo resolution and view selection from the cameras and the sparse model (`sparse` =
-    xyz, point_index, camera_index), before any image is read."""
+def plan_views(cameras: CameraSet, sparse, params: MVSParams = MVSParams(), views: list[int] | None = None
+               ) -> ViewPlan:
+    """Stereo resolution and the neighbours of `views` (None: every view) from the cameras and
+    the sparse model (`sparse` = xyz, point_index, camera_index), before any image is read."""
     cams, scale = scaled_cameras(cameras, params.max_image_size)
-    return ViewPlan(cams, scale, select_neighbours(cams, *sparse, params.views))
+    return ViewPlan(cams, scale, select_neighbours(cams, *sparse, params.views, views=views))
 
 
 def per_view_backend(params: MVSParams) -> bool:
@@ -218,9 +220,16 @@ class _Confirmed(Sequence):
         return d if partner is None else np.where(partner < 0, d, 0).astype(d.dtype)
 
 
-def mvs_stats(plan: ViewPlan, per_view: list[dict], cloud: DenseCloud, backend_name: str,
-              depth_seconds: float, seconds: float) -> dict:
-    """The stage's statistics (see `run_mvs`) from each view's depth-map figures and the cloud."""
+def view_neighbours(plan: ViewPlan) -> dict[str, list[str]]:
+    """The planned views' neighbours by name."""
+    names = plan.cameras.names
+    return {names[i]: [names[j] for j in nb] for i, nb in enumerate(plan.neighbours) if nb is not None}
+
+
+def mvs_stats(plan: ViewPlan, per_view: list[dict], neighbours: dict[str, list[str]], cloud: DenseCloud,
+              backend_name: str, depth_seconds: float, seconds: float) -> dict:
+    """The stage's statistics (see `run_mvs`) from each view's depth-map figures, every view's
+    neighbours (by name) and the cloud."""
     cams = plan.cameras
     valid = sum(s["valid"] for s in per_view)
     removed = sum(s["removed_by_mask"] for s in per_view)
@@ -229,7 +238,7 @@ def mvs_stats(plan: ViewPlan, per_view: list[dict], cloud: DenseCloud, backend_n
         "views": len(cams),
         "scale": plan.scale,
         "backend": backend_name,
-        "neighbours": {cams.names[i]: [cams.names[j] for j in nb] for i, nb in enumerate(plan.neighbours)},
+        "neighbours": {name: neighbours[name] for name in cams.names},
         "valid_depth_estimates": valid,
         "removed_by_mask": removed,
         "removed_by_mask_pct": 100.0 * removed / max(valid, 1),
@@ -298,8 +307,8 @@ def run_mvs(cameras: CameraSet, images, masks, labels, sparse_xyz, point_index, 
     cloud = fuse_views(plan, [r.depth for r in results], [r.normals for r in results],
                        [v["image"] for v in inputs], [v["label"] for v in inputs],
                        [r.partner for r in results], sparse, params)
-    cloud.stats = mvs_stats(plan, [r.stats for r in results], cloud, params.backend, t_depth,
-                            time.perf_counter() - t0)
+    cloud.stats = mvs_stats(plan, [r.stats for r in results], view_neighbours(plan), cloud, params.backend,
+                            t_depth, time.perf_counter() - t0)
     if progress is not None:
         progress(n + 1, n + 1, f"{len(cloud)} dense points")
     return cloud

@@ -59,8 +59,11 @@ def rectifying_rotation(cameras: CameraSet, i: int, j: int) -> tuple[np.ndarray,
 
 
 def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
-                      selection: ViewSelection = ViewSelection(), min_shared_points: int = 8) -> list[list[int]]:
-    """Neighbours of every camera, best first, by the sparse points they share with it.
+                      selection: ViewSelection = ViewSelection(), min_shared_points: int = 8,
+                      views: list[int] | None = None) -> list[list[int] | None]:
+    """Neighbours of every camera of `views` (None: every camera), best first, by the sparse
+    points they share with it; None for the cameras left out (each camera costs a pass over all
+    the others: a block of views asks for its own).
 
     A candidate j of reference i scores the sum over their shared sparse points of
     min(angle / ideal_angle, 1), where angle is the triangulation angle at the point between the
@@ -78,8 +81,8 @@ def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
     C = cameras.centers
     sel = selection
     ideal = max(sel.ideal_angle_deg, 1e-9)
-    result: list[list[int]] = []
-    for i in range(n):
+    result: list[list[int] | None] = [None] * n
+    for i in (range(n) if views is None else views):
         primary, fallback = [], []
         for j in range(n):
             if j == i or np.linalg.norm(C[j] - C[i]) < 1e-12:
@@ -101,7 +104,7 @@ def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
                 fallback.append((float(weight[wide].sum()), j))
         primary.sort(key=lambda s: (-s[0], s[1]))
         fallback.sort(key=lambda s: (-s[0], s[1]))
-        result.append([j for _, j in (primary + fallback)[:sel.n_neighbours]])
+        result[i] = [j for _, j in (primary + fallback)[:sel.n_neighbours]]
     return result
 
 

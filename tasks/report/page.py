@@ -125,8 +125,8 @@ def matching_section(matching: dict) -> str:
     rows = [[kind, fmt(matching.get(f"good_matches_{kind}")), fmt(matching.get(f"inliers_{kind}")),
              fmt(matching.get(f"inlier_ratio_{kind}")), fmt(matching.get(f"inlier_ratio_same_model_{kind}"))]
             for kind in ("unconstrained", "constrained")]
-    pairing = (f"<p>Pairing {fmt(matching.get('pairing'))}: {fmt(matching.get('pairs'))} pairs matched, "
-               f"{share(matching.get('pairs_share'))} of all pairs")
+    pairing = (f"<p>Pairing {fmt(matching.get('pairing'))}: {fmt(matching.get('pairs'))} pairs matched "
+               f"({fmt(matching.get('matcher'))} matcher), {share(matching.get('pairs_share'))} of all pairs")
     if matching.get("pairs_overlapping") is not None:
         pairing += (f"; of the {fmt(matching['pairs_overlapping'])} pairs that truly overlap, "
                     f"{share(matching.get('overlapping_pairs_kept'))} matched; of each image's "
