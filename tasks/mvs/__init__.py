@@ -1,11 +1,12 @@
 """MVS stage: a dense point cloud, masked, label-aware and fused, from a backend chosen by name.
 
 The pure core is `tasks.mvs.core` (view selection, the backend's depth maps, fusion; `run_mvs`
-runs them in memory); this module holds the thin Luigi task and the reader of its folder. Where
-the backend computes depth maps view by view (sgbm), they are `MVSBlock` tasks of
-`BLOCK_IMAGES` views that workers share, each writing its views' maps to `depth_maps/`; the
-stage then fuses from those files, holding only the views that fusion is comparing (the
-`FusionSettings.max_views` that overlap a view most), not the survey's. A backend's settings are
+runs them in memory); this module holds the thin Luigi task and the reader of its folder. The
+depth maps are `MVSBlock` tasks, of `BLOCK_IMAGES` views that workers share where the backend
+computes them view by view (sgbm), else one of every view; each writes its views' maps to
+`depth_maps/`. The stage then fuses from those files, holding the views that fusion is comparing
+(the `FusionSettings.max_views` that overlap a view most, and others up to `FUSION_HELD_BYTES`),
+not the survey's. A backend's settings are
 Luigi parameters of this task (each backend's `PARAMETERS`); only the chosen backend's settings
 reach the id, so changing another backend's setting reruns nothing. The code of every backend is
 in the id (the task declares their parameters, so it imports them all).
@@ -70,7 +71,7 @@ class DenseResult:
 
     def depth_map(self, name: str) -> dict:
         """View `name`'s depth map (camera z, 0: none), normals and lone-pair partners (see
-        `DepthResult`), at stereo resolution; only where the backend works view by view."""
+        `DepthResult`), at stereo resolution."""
         return read_depth_map(self.dir / DEPTH_MAPS_DIR / f"{name}.npz")
 
 
