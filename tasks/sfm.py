@@ -15,6 +15,7 @@
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import shutil
@@ -407,15 +408,32 @@ MODEL_DIR, SPARSE_PLY, POINTS_TABLE, TRACKS_TABLE = "model", "sparse.ply", "poin
 ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it registers more
 
 
+def _reconstruction(sfm_dir: Path):
+    import pycolmap
+    return pycolmap.Reconstruction(str(Path(sfm_dir) / MODEL_DIR))
+
+
+def _registered_cameras(reconstruction) -> CameraSet:
+    cameras = CameraSet.from_reconstruction(reconstruction)
+    cameras.names = [_stem(n) for n in cameras.names]
+    return cameras
+
+
+@functools.lru_cache(maxsize=64)
+def registered_views(sfm_dir: Path) -> tuple[str, ...]:
+    """The registered images of a whole SfM folder (`registered_names`, in `SparseModel.cameras`'
+    order), without its points and tracks (a third of the time at 96 views); read once per folder
+    and process, as a whole stage folder never changes (its name is the id of what it holds)."""
+    return tuple(_registered_cameras(_reconstruction(sfm_dir)).names)
+
+
 class SparseModel:
     """Read access to an SfM folder: registered cameras (names as stems), points and tracks."""
 
     def __init__(self, sfm_dir: Path):
-        import pycolmap
         self.dir = Path(sfm_dir)
-        self.reconstruction = pycolmap.Reconstruction(str(self.dir / MODEL_DIR))
-        self.cameras = CameraSet.from_reconstruction(self.reconstruction)
-        self.cameras.names = [_stem(n) for n in self.cameras.names]
+        self.reconstruction = _reconstruction(self.dir)
+        self.cameras = _registered_cameras(self.reconstruction)
         points = read_table(self.dir / POINTS_TABLE)
         self.track_lengths = points.column("track_length").to_numpy()
         self.points_xyz = column_2d(points, "xyz")

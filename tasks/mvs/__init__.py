@@ -37,7 +37,7 @@ from tasks.mvs.fusion import FUSION_METHODS, FusionSettings
 from tasks.mvs.views import ViewSelection
 from tasks.params import at_least, checked
 from tasks.segment import Segment, SegmentedImages
-from tasks.sfm import SfM, SparseModel
+from tasks.sfm import SfM, SparseModel, registered_views
 
 DENSE_PLY, MVS_STATS, DEPTH_MAPS_DIR = "dense.ply", "mvs.json", "depth_maps"
 # fusion holds the views it compares (at least FusionSettings.max_views + 1) and more up to this,
@@ -149,8 +149,9 @@ class MVS(BlockedStage):
                                                label_check=use_labels))
 
     def block_names(self) -> list[str]:
-        """The registered views, whose depth maps the blocks share out."""
-        return SparseModel(self.input_dir("sfm")).cameras.names
+        """The registered views, whose depth maps the blocks share out (asked for by every block
+        and several times by the stage: read once per SfM folder)."""
+        return list(registered_views(self.input_dir("sfm")))
 
     def block_size(self) -> int:
         """A block of views where the backend works view by view, else one block of them all."""
