@@ -609,3 +609,19 @@ def test_patchmatch_backend_maps_between_distorted_and_pinhole_pixels(scene):
     assert np.median(error[inside]) < 1e-3
     unmapped = np.abs(plane_depth(pinhole) - truth) / truth   # what taking the pinhole map as it is would give
     assert np.percentile(error[inside], 95) < 0.2 * np.percentile(unmapped[inside], 95)
+
+
+def test_a_damaged_depth_map_names_the_folder_to_remove(tmp_path):
+    """A depth map file cut short (a disk fault): the error names the file and the folder to remove."""
+    from data.io import InputError
+    from tasks.mvs import read_depth_map, write_depth_map
+    from tasks.mvs.depth import DepthResult
+    path = tmp_path / "mvs_block-x" / "depth_maps" / "view_000.npz"
+    depth = np.arange(12, dtype=np.float32).reshape(3, 4)
+    write_depth_map(path, DepthResult(depth, np.zeros((3, 4, 3), np.float32), partner=np.full((3, 4), -1, np.int16)))
+    read = read_depth_map(path)
+    np.testing.assert_array_equal(read["depth"], depth)
+    assert read["partner"].dtype == np.int16
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(InputError, match=r"view_000\.npz cannot be read.*remove its folder .*mvs_block-x and run"):
+        read_depth_map(path)

@@ -14,6 +14,7 @@ in the id (the task declares their parameters, so it imports them all).
 from __future__ import annotations
 
 import dataclasses
+import zipfile
 from pathlib import Path
 
 import luigi
@@ -86,9 +87,14 @@ def write_depth_map(path: Path, result: DepthResult) -> None:
 
 
 def read_depth_map(path: Path) -> dict:
-    with np.load(path) as arrays:
-        return {"depth": arrays["depth"], "normals": arrays["normals"],
-                "partner": arrays["partner"] if "partner" in arrays.files else None}
+    """What `write_depth_map` wrote; InputError naming the folder to remove where the file is damaged."""
+    try:
+        with np.load(path) as arrays:
+            return {"depth": arrays["depth"], "normals": arrays["normals"],
+                    "partner": arrays["partner"] if "partner" in arrays.files else None}
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as err:
+        raise InputError(f"depth map {path} cannot be read ({err}): the file is damaged; remove its folder "
+                         f"{Path(path).parent.parent} and run again") from None
 
 
 @inherits(SfM, Mask)
@@ -193,16 +199,18 @@ class MVS(BlockedStage):
         params = self.settings()
         cameras, sparse = self._sparse()
         plan = plan_views(cameras, sparse, params, views=[])  # the neighbours are the blocks'
-        per_view, neighbours = {}, {}
+        per_view, neighbours, block_of = {}, {}, {}
         for block_dir in block_dirs:
             summary = stage_record(block_dir)["summary"]
             per_view.update(summary["per_view"])
             neighbours.update(summary["neighbours"])
-        dense, view_inputs = DenseResult(out_dir), self._view_loader(plan.cameras, with_masks=False)
+            block_of.update({name: block_dir for name in summary["per_view"]})
+        view_inputs = self._view_loader(plan.cameras, with_masks=False)
 
-        def load(k: int) -> dict:
-            inputs = view_inputs(k)
-            return {**dense.depth_map(cameras.names[k]), "image": inputs["image"], "label": inputs["label"]}
+        def load(k: int) -> dict:  # from the block's own file (the one linked here), so that an error names it
+            name, inputs = cameras.names[k], view_inputs(k)
+            return {**read_depth_map(block_of[name] / DEPTH_MAPS_DIR / f"{name}.npz"), "image": inputs["image"],
+                    "label": inputs["label"]}
         # fusion compares a view with the max_views that overlap it most: those and the view at least
         view_bytes = FUSION_VIEW_BYTES_PER_PIXEL * int(max(plan.cameras.widths * plan.cameras.heights))
         maps = ViewArrays(len(cameras), load, max(params.fusion.max_views + 1, FUSION_HELD_BYTES // view_bytes))
