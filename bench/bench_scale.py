@@ -12,6 +12,11 @@ figures beside the default's.
 
     .venv/bin/python bench/bench_scale.py                                 # 12, 48, 96 views
     .venv/bin/python bench/bench_scale.py --views 12 48 --exhaustive-at 48
+    .venv/bin/python bench/bench_scale.py --layout street --views 48 --exhaustive-at 48
+
+On the facade layout every pair of views overlaps (an arc before one building), so only the share
+of each image's closest partners says how well retrieval pairs; the street layout (buildings side
+by side, photos in no order) is where the share of truly overlapping pairs kept means something.
 """
 from __future__ import annotations
 
@@ -27,6 +32,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.chdir(ROOT)  # luigi.cfg and models/ are found from the repository root
+
+from scenes.layout import LAYOUTS  # noqa: E402 (after the path is set)
 
 STAGE_ORDER = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "mesh",
                "evaluate")
@@ -53,7 +60,7 @@ def peak_stage(output: Path) -> str | None:
 def _configure(args, views: int) -> None:
     import luigi
     config = luigi.configuration.get_config()
-    for key, value in (("seed", args.seed), ("views", views)):
+    for key, value in (("seed", args.seed), ("views", views), ("layout", args.layout)):
         config.set("BuiltinScene", key, str(value))
 
 
@@ -99,7 +106,7 @@ def child(args) -> dict:
 
 def run_child(args, step: str, views: int) -> dict:
     command = [sys.executable, __file__, "--child", step, "--child-views", str(views), "--seed", str(args.seed),
-               "--segmenter", args.segmenter, "--output", args.output]
+               "--layout", args.layout, "--segmenter", args.segmenter, "--output", args.output]
     done = subprocess.run(command, stdout=subprocess.PIPE, text=True)
     lines = done.stdout.strip().splitlines()
     if done.returncode != 0 or not lines:
@@ -127,6 +134,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--views", type=int, nargs="+", default=[12, 48, 96], help="view counts, the first the base")
     parser.add_argument("--seed", type=int, default=0, help="built-in scene's seed")
+    parser.add_argument("--layout", choices=LAYOUTS, default="facade",
+                        help="built-in scene's layout: street for an unordered survey whose pairs overlap sparsely")
     parser.add_argument("--segmenter", default="facade-deeplab")
     parser.add_argument("--exhaustive-at", type=int, default=0, help="also map this view count from every pair")
     parser.add_argument("--output", default="", help="output folder to keep (default: a temporary one)")
@@ -155,7 +164,7 @@ def main(argv=None) -> int:
     per_image = {v: {k: s / v for k, s in r["timings_s"].items()} for v, r in runs.items()}
     stages = [k for k in STAGE_ORDER if any(k in p for p in per_image.values())]
     print()
-    print(f"# bench_scale: built-in scene, seed {args.seed}, segmenter {args.segmenter}, output {args.output}")
+    print(f"# bench_scale: built-in scene, {args.layout} layout, seed {args.seed}, segmenter {args.segmenter}, output {args.output}")
     print()
     print("Seconds per image per stage:")
     print()

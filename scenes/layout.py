@@ -9,6 +9,7 @@ views. `scenes.synthetic` shades and renders them.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,10 +104,11 @@ PLASTERS = ((0.86, 0.76, 0.62), (0.80, 0.80, 0.78), (0.85, 0.68, 0.55), (0.72, 0
 FORECOURTS = ("paving", "gravel", "lawn")
 
 
-def building_plan(seed: int) -> BuildingPlan:
-    """The building of a seed, every dimension drawn. An evaluation seed's building is also turned
-    by 4-10 degrees, so none of its walls is parallel to, let alone on, a training seed's."""
-    rng = np.random.default_rng([seed, 5])
+def building_plan(seed: int, index: int = 0) -> BuildingPlan:
+    """The building of a seed (the `index`-th of a street), every dimension drawn. An evaluation
+    seed's building is also turned by 4-10 degrees, so none of its walls is parallel to, let alone
+    on, a training seed's."""
+    rng = np.random.default_rng([seed, 5] if index == 0 else [seed, 5, index])
     half_width = float(rng.uniform(7.0, 12.0))
     storey_height = float(rng.uniform(3.1, 3.8))
     sill_height = float(rng.uniform(0.8, 1.1))
@@ -133,12 +135,70 @@ def building_plan(seed: int) -> BuildingPlan:
         yaw_deg=0.0 if is_training_seed(seed) else yaw)
 
 
+LAYOUTS = ("facade", "street")
+STREET_BUILDINGS = 8      # buildings along a street, ~200 m: a camera sees one or two of them
+
+
 @dataclass(frozen=True)
 class SceneConfig:
+    """What the built-in scene renders. `layout`: "facade", one building seen from an arc in front
+    of it (every view sees most of it), or "street", `STREET_BUILDINGS` buildings side by side
+    photographed from across the street in no order (each view sees ~1/10 of the street: the
+    unordered survey whose overlapping pairs retrieval must find)."""
     seed: int = 0
     n_views: int = 12
     width: int = 960
     height: int = 720
+    layout: str = "facade"
+
+
+@dataclass(frozen=True)
+class Street:
+    """The street layout: `plans` side by side along x in the street's frame (facades near y = 0,
+    none turned, the street centred on x = 0), the whole street turned by yaw_deg about the origin
+    (4-10 degrees for an evaluation seed, as a facade seed's building)."""
+    plans: tuple[BuildingPlan, ...]
+    yaw_deg: float
+
+    def _turn(self, points: np.ndarray, sign: float) -> np.ndarray:
+        c, s = np.cos(np.radians(sign * self.yaw_deg)), np.sin(np.radians(sign * self.yaw_deg))
+        points = np.array(points, dtype=np.float64, copy=True)
+        x, y = points[..., 0].copy(), points[..., 1].copy()
+        points[..., 0], points[..., 1] = c * x - s * y, s * x + c * y
+        return points
+
+    def to_world(self, points: np.ndarray) -> np.ndarray:
+        return self._turn(points, 1.0)
+
+    def to_street(self, points: np.ndarray) -> np.ndarray:
+        return self._turn(points, -1.0)
+
+    @property
+    def street_bbox(self) -> tuple[np.ndarray, np.ndarray]:
+        """The region of interest in the street's frame: every building's."""
+        boxes = np.array([plan.bbox for plan in self.plans])
+        return boxes[:, 0].min(0), boxes[:, 1].max(0)
+
+    @property
+    def bbox(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        (x0, y0, z0), (x1, y1, z1) = self.street_bbox
+        corners = self.to_world(np.array([(x, y, z) for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)]))
+        return tuple(map(float, corners.min(0))), tuple(map(float, corners.max(0)))
+
+
+def street(seed: int) -> Street:
+    """A seed's street: its buildings (`building_plan(seed, k)`, unturned) with 7.5-10 m between
+    them, wide enough for the trees beside each facade."""
+    rng = np.random.default_rng([seed, 8])
+    plans, cursor = [], 0.0
+    for k in range(STREET_BUILDINGS):
+        plan = building_plan(seed, k)
+        plans.append(dataclasses.replace(plan, x0=cursor + plan.half_width, yaw_deg=0.0))
+        cursor += 2 * plan.half_width + rng.uniform(7.5, 10.0)
+    shift = (plans[-1].x0 + plans[-1].half_width) / 2
+    plans = tuple(dataclasses.replace(plan, x0=plan.x0 - shift) for plan in plans)
+    yaw = float(rng.choice([-1, 1]) * rng.uniform(4.0, 10.0))
+    return Street(plans, 0.0 if is_training_seed(seed) else yaw)
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,9 +348,8 @@ def _front_openings(plan: BuildingPlan) -> list:
     return openings
 
 
-def build_geometry(rng, plan: BuildingPlan) -> dict:
-    """Everything but the ground is built in the plan's local frame and turned into the world."""
-    b = _Builder(plan.to_world)
+def _building(b: _Builder, plan: BuildingPlan) -> None:
+    """The building of a plan: facade with its openings and decoration, side and back walls, roof."""
     H, x0, y0, w = plan.wall_top, plan.x0, plan.y0, plan.half_width
     xl, xr, y1 = x0 - w, x0 + w, y0 + plan.depth
     # Front facade: bays of windows on every storey, a main door (and maybe a side door).
@@ -334,19 +393,26 @@ def build_geometry(rng, plan: BuildingPlan) -> dict:
         for lo, hi in (((xl, y0), (xr, y0 + 0.25)), ((xl, y1 - 0.25), (xr, y1)),
                        ((xl, y0), (xl + 0.25, y1)), ((xr - 0.25, y0), (xr, y1))):
             b.box((lo[0], lo[1], H), (hi[0], hi[1], plan.ridge_z), BUILDING, STONE)
-    # Ground: the region of interest as one piece (sampled for ground truth), the rest to 1 km.
-    b.to_world = None
-    (gx0, gy0, _), (gx1, gy1, _) = plan.bbox
+
+
+def _ground(b: _Builder, lo, hi, kerb_x) -> None:
+    """The ground plane: the region of interest lo-hi (x, y) as one piece (sampled for ground
+    truth), the rest to 1 km; the kerb along y = -7 over kerb_x."""
+    (gx0, gy0), (gx1, gy1) = lo, hi
     far = 1000.0
     b.quad((gx0, gy0, 0), (gx1, gy0, 0), (gx1, gy1, 0), (gx0, gy1, 0), GROUND, GROUNDMAT)
     for lo, hi in (((-far, -far), (far, gy0)), ((-far, gy1), (far, far)),
                    ((-far, gy0), (gx0, gy1)), ((gx1, gy0), (far, gy1))):
         b.quad((lo[0], lo[1], 0), (hi[0], lo[1], 0), (hi[0], hi[1], 0), (lo[0], hi[1], 0),
                GROUND, GROUNDMAT, sample=False)
-    b.box((-60.0, -7.15, 0.0), (60.0, -7.0, 0.12), GROUND, KERB)
-    # Street furniture in bands before the facade (bushes, bollards, sign, posts, car, trees), so
-    # that no two pieces intersect; turned with the building.
-    b.to_world = plan.to_world
+    b.box((kerb_x[0], -7.15, 0.0), (kerb_x[1], -7.0, 0.12), GROUND, KERB)
+
+
+def _furniture(b: _Builder, rng, plan: BuildingPlan) -> None:
+    """Street furniture in bands before the facade (bushes, bollards, sign, posts, car, trees), so
+    that no two pieces intersect."""
+    x0, y0, w = plan.x0, plan.y0, plan.half_width
+    xl, xr = x0 - w, x0 + w
     cx, cy = x0 + rng.uniform(-0.6, 0.6) * w, y0 - 4.0 + rng.uniform(-0.2, 0.2)
     b.box((cx - 2.1, cy - 0.9, 0.32), (cx + 2.1, cy + 0.9, 1.05), OBSTACLE, CAR_PAINT)
     b.box((cx - 1.2, cy - 0.8, 1.05), (cx + 0.9, cy + 0.8, 1.5), OBSTACLE, CAR_GLASS)
@@ -375,16 +441,65 @@ def build_geometry(rng, plan: BuildingPlan) -> dict:
     for bx in rng.permutation(windows)[:3]:
         _blob(rng, (bx + rng.uniform(-0.3, 0.3), y0 - 0.95, 0.4), (0.9, 0.55, 0.65), 8,
               VEGETATION, FOLIAGE, b)
+
+
+def _soup(b: _Builder, rng, plans, bbox, ground_box, to_local=None, turn=None, detail_reach=0.0) -> dict:
+    """The geometry the renderer takes: triangles (turned by `turn`, where given) with class,
+    material, ground-truth flag, normal and area; the plans (their plaster), the region of
+    interest `bbox` (world), `to_local` (world to the frame the ground is laid out in; None: the
+    world itself) and `to_world` (`turn`, that frame to the world), `ground_box` (the region of
+    interest in that frame, ((x0, y0), (x1, y1)), where the forecourt lies) and `detail_reach`
+    (fine ground detail fades from 40 to 90 m beyond |x| = detail_reach in that frame)."""
     verts, tris, cls, mat, sample = b.arrays()
+    if turn is not None:
+        verts = turn(verts)
     v0, v1, v2 = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
     cross = np.cross(v1 - v0, v2 - v0)
     area2 = np.linalg.norm(cross, axis=1)
     keep = area2 > 1e-12
     normals = cross[keep] / area2[keep, None]
-    return {"verts": verts, "tris": tris[keep], "cls": cls[keep], "mat": mat[keep], "plan": plan,
+    return {"verts": verts, "tris": tris[keep], "cls": cls[keep], "mat": mat[keep], "plans": tuple(plans),
+            "bbox": bbox, "to_local": to_local, "to_world": turn, "ground_box": ground_box, "detail_reach": detail_reach,
             "sample": sample[keep], "normals": normals.astype(np.float32), "areas": area2[keep] / 2,
             "car_colour": rng.choice([[0.55, 0.08, 0.07], [0.1, 0.2, 0.5], [0.75, 0.75, 0.72],
                                       [0.15, 0.35, 0.2]])}
+
+
+def build_geometry(rng, plan: BuildingPlan) -> dict:
+    """The facade layout: the building and its furniture built in the plan's local frame and
+    turned into the world, the ground in the world."""
+    b = _Builder(plan.to_world)
+    _building(b, plan)
+    b.to_world = None
+    (gx0, gy0, _), (gx1, gy1, _) = plan.bbox
+    _ground(b, (gx0, gy0), (gx1, gy1), (-60.0, 60.0))
+    b.to_world = plan.to_world
+    _furniture(b, rng, plan)
+    return _soup(b, rng, [plan], plan.bbox, ((gx0, gy0), (gx1, gy1)))
+
+
+def street_geometry(rng, street: Street) -> dict:
+    """The street layout: every building, the ground and the furniture built in the street's
+    frame, the whole turned into the world."""
+    b = _Builder()
+    for plan in street.plans:
+        _building(b, plan)
+    lo, hi = street.street_bbox
+    _ground(b, lo[:2], hi[:2], (lo[0] - 10.0, hi[0] + 10.0))
+    for plan in street.plans:
+        _furniture(b, rng, plan)
+    return _soup(b, rng, street.plans, street.bbox, (tuple(lo[:2]), tuple(hi[:2])), street.to_street,
+                 street.to_world, detail_reach=float(max(-lo[0], hi[0])))
+
+
+def scene_geometry(seed: int, layout: str = "facade") -> dict:
+    """The geometry of a seed in a layout (`LAYOUTS`); it depends on nothing else."""
+    rng = np.random.default_rng([seed, 2])
+    if layout == "street":
+        return street_geometry(rng, street(seed))
+    if layout == "facade":
+        return build_geometry(rng, building_plan(seed))
+    raise ValueError(f"unknown scene layout {layout!r}: choose one of {', '.join(LAYOUTS)}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -401,14 +516,46 @@ def _look_rotation(heading, pitch, roll):
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ R
 
 
-def camera_path(config: SceneConfig, plan: BuildingPlan, rng) -> dict:
-    W, H, n = config.width, config.height, config.n_views
+def _intrinsics(config: SceneConfig, rng) -> np.ndarray:
+    W, H = config.width, config.height
     f = W * rng.uniform(0.92, 0.96)
-    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
-    half_vfov = np.arctan(H / 2 / f)
-    # An arc in front of the facade, walked from one end to the other: the distance changes
-    # slowly along it (near at one end, far at the other) so that neighbours move mostly
-    # sideways (good for rectified stereo) while the whole set spans ~18-26 m.
+    return np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+
+
+def _aim(C: np.ndarray, target: np.ndarray, plan: BuildingPlan, half_vfov: float, rng) -> np.ndarray:
+    """World-to-camera rotation (local frame) of a camera at C looking at target (x, y on the
+    facade of plan): the ridge (top of the building) a few degrees below the image's top edge, but
+    the foot of the facade kept in view where the field of view allows."""
+    heading = np.arctan2(target[0] - C[0], target[1] - C[1])
+    tops = (np.array([target[0], plan.y0 + plan.depth / 2, plan.ridge_z]),   # ridge or parapet
+            np.array([target[0], plan.y0 - 0.45, plan.wall_top + 0.35]))    # front cornice
+    ridge_elev = max(np.arctan2(top[2] - C[2], np.linalg.norm(top[:2] - C[:2])) for top in tops)
+    base_elev = np.arctan2(-C[2], np.linalg.norm(target - C[:2]))
+    pitch = ridge_elev + np.radians(rng.uniform(4.0, 7.0)) - half_vfov
+    low = base_elev - np.radians(1.5) + half_vfov        # pitch that keeps the facade foot
+    pitch = min(pitch, max(low, ridge_elev + np.radians(2.0) - half_vfov))
+    return _look_rotation(heading, pitch, np.radians(rng.uniform(-1.0, 1.0)))
+
+
+def _turned(R: np.ndarray, C: np.ndarray, yaw_deg: float, to_world) -> tuple[np.ndarray, np.ndarray]:
+    """A local-frame camera (R, C) in the world, turned by yaw_deg:
+    x_cam = R (X_local - C) = R Rz^T (X_world - C_world)."""
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    return R @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]), to_world(C)
+
+
+def _cameras(K, Rs, Cs) -> dict:
+    Rs = np.array(Rs)
+    return {"K": K, "R": Rs, "t": -np.einsum("nij,nj->ni", Rs, np.array(Cs)), "C": np.array(Cs)}
+
+
+def camera_path(config: SceneConfig, plan: BuildingPlan, rng) -> dict:
+    """The facade layout's views: an arc in front of the facade, walked from one end to the
+    other. The distance changes slowly along it (near at one end, far at the other) so that
+    neighbours move mostly sideways (good for rectified stereo) while the whole set spans ~18-26 m."""
+    n = config.n_views
+    K = _intrinsics(config, rng)
+    half_vfov = np.arctan(config.height / 2 / K[0, 0])
     scale = max(plan.half_width / 10.0, plan.ridge_z / 14.0)
     near, far = scale * rng.uniform(17.5, 19.0), scale * rng.uniform(25.0, 27.0)
     sweep = rng.uniform(55.0, 75.0)
@@ -416,32 +563,51 @@ def camera_path(config: SceneConfig, plan: BuildingPlan, rng) -> dict:
         near, far = far, near
     phase_h = rng.uniform(0, 2 * np.pi)
     s = np.linspace(0.0, 1.0, n) if n > 1 else np.array([0.5])
-    Rs, ts, Cs = [], [], []
+    Rs, Cs = [], []
     for i in range(n):
         yaw = np.radians(-sweep / 2 + sweep * s[i] + rng.uniform(-0.5, 0.5))
         dist = near + (far - near) * s[i] + rng.uniform(-0.1, 0.1)
         height = 2.75 + 1.15 * np.sin(2 * np.pi * 0.8 * s[i] + phase_h) + rng.uniform(-0.1, 0.1)
         C = np.array([plan.x0 + dist * np.sin(yaw), plan.y0 - dist * np.cos(yaw), height])
         target = np.array([plan.x0 + rng.uniform(-0.8, 0.8), plan.y0])
-        heading = np.arctan2(target[0] - C[0], target[1] - C[1])
-        # Pitch: the ridge (top of the building) a few degrees below the image's top edge,
-        # but keep the foot of the facade in view where the field of view allows.
-        tops = (np.array([target[0], plan.y0 + plan.depth / 2, plan.ridge_z]),   # ridge or parapet
-                np.array([target[0], plan.y0 - 0.45, plan.wall_top + 0.35]))    # front cornice
-        ridge_elev = max(np.arctan2(top[2] - C[2], np.linalg.norm(top[:2] - C[:2])) for top in tops)
-        base_elev = np.arctan2(-C[2], np.linalg.norm(target - C[:2]))
-        pitch = ridge_elev + np.radians(rng.uniform(4.0, 7.0)) - half_vfov
-        low = base_elev - np.radians(1.5) + half_vfov        # pitch that keeps the facade foot
-        pitch = min(pitch, max(low, ridge_elev + np.radians(2.0) - half_vfov))
-        R = _look_rotation(heading, pitch, np.radians(rng.uniform(-1.0, 1.0)))
-        # into the world, turned with the building: x_cam = R (X_local - C) = R Rz^T (X_world - C_world)
-        c, s_ = np.cos(np.radians(plan.yaw_deg)), np.sin(np.radians(plan.yaw_deg))
-        R = R @ np.array([[c, s_, 0.0], [-s_, c, 0.0], [0.0, 0.0, 1.0]])
-        C = plan.to_world(C)
+        R, C = _turned(_aim(C, target, plan, half_vfov, rng), C, plan.yaw_deg, plan.to_world)
         Rs.append(R)
-        ts.append(-R @ C)
         Cs.append(C)
-    return {"K": K, "R": np.array(Rs), "t": np.array(ts), "C": np.array(Cs)}
+    return _cameras(K, Rs, Cs)
+
+
+def street_camera_path(config: SceneConfig, street: Street, rng) -> dict:
+    """The street layout's views: from across the street (16-18 m from the facades, scaled with
+    the tallest roof so that a facade's foot and top fit), spread evenly along it, each looking
+    at the facade before it up to 5 degrees aside (so that neighbours along the street overlap
+    well: with 15 degrees, two neighbours may look apart and split the survey even with every
+    pair matched), listed in random order: an unordered survey."""
+    n = config.n_views
+    K = _intrinsics(config, rng)
+    half_vfov = np.arctan(config.height / 2 / K[0, 0])
+    plans = street.plans
+    centres = np.array([plan.x0 for plan in plans])
+    scale = max(1.0, max(plan.ridge_z for plan in plans) / 14.0)
+    dist = scale * rng.uniform(16.0, 18.0)
+    x_lo, x_hi = plans[0].x0 - plans[0].half_width + 3.0, plans[-1].x0 + plans[-1].half_width - 3.0
+    Rs, Cs = [], []
+    for x in np.linspace(x_lo, x_hi, n)[rng.permutation(n)]:
+        C = np.array([x + rng.uniform(-0.5, 0.5), -dist + rng.uniform(-1.0, 1.0), 2.75 + rng.uniform(-1.0, 1.0)])
+        aside = C[0] + dist * np.tan(np.radians(rng.uniform(-5.0, 5.0)))
+        plan = plans[int(np.argmin(np.abs(centres - aside)))]
+        target = np.array([aside, plan.y0])
+        R, C = _turned(_aim(C, target, plan, half_vfov, rng), C, street.yaw_deg, street.to_world)
+        Rs.append(R)
+        Cs.append(C)
+    return _cameras(K, Rs, Cs)
+
+
+def scene_cameras(config: SceneConfig) -> dict:
+    """The views of a scene: K, world-to-camera R and t, centres C."""
+    rng = np.random.default_rng([config.seed, 3])
+    if config.layout == "street":
+        return street_camera_path(config, street(config.seed), rng)
+    return camera_path(config, building_plan(config.seed), rng)
 
 
 def quaternion(R: np.ndarray) -> np.ndarray:

@@ -40,8 +40,8 @@ from data.ply import write_ply
 
 from scenes.layout import (  # noqa: F401 (SceneConfig is part of this module's interface)
     BARK, CAR_GLASS, CAR_PAINT, DOORWOOD, FOLIAGE, FRAME, GLASS, GROUNDMAT, GT_SPACING, KERB, METAL, PLASTER,
-    ROOF, SIGN, SKY, STONE, TYRE, SceneConfig, building_plan, build_geometry, camera_path, quat_to_matrix,
-    quaternion)
+    LAYOUTS, ROOF, SIGN, SKY, STONE, TYRE, SceneConfig, quat_to_matrix, quaternion, scene_cameras, scene_geometry,
+    street)
 
 SUN = np.array([-0.45, -0.65, 0.62]) / np.linalg.norm([-0.45, -0.65, 0.62])  # towards the sun
 SUN_RGB = np.array([1.0, 0.96, 0.88]) * 0.85
@@ -150,7 +150,7 @@ class _Shader:
         if m == PLASTER:
             streak = self.look(1, a * 60 + self.offsets[3, 0], b * 2.5 + self.offsets[3, 1])
             v = 1 + 0.15 * fine + 0.10 * coarse + 0.05 * streak
-            return col(self.g["plan"].plaster_rgb) * v[:, None] + 0.03 * coarse[:, None] * col([1.0, 0.6, 0.0])
+            return self.plaster(p) * v[:, None] + 0.03 * coarse[:, None] * col([1.0, 0.6, 0.0])
         if m == STONE:
             row, c, _, joint = self.blocks(a + 0.37 * axis, b, 0.6, 0.3, 0.012)
             tone = 0.85 + 0.3 * _hash01(row, c, 11)
@@ -201,23 +201,35 @@ class _Shader:
             return col([0.30, 0.22, 0.15]) * (1 + 0.25 * grain + 0.1 * fine)[:, None]
         raise ValueError(f"unknown material {m}")
 
+    def plaster(self, p) -> np.ndarray:
+        """Plaster colour: the plan's, on a street the colour of the building nearest in x."""
+        plans = self.g["plans"]
+        if len(plans) == 1:
+            return np.asarray(plans[0].plaster_rgb, np.float32)[None, :]
+        x = self.g["to_local"](p)[:, 0]
+        nearest = np.argmin(np.abs(x[:, None] - np.array([plan.x0 for plan in plans])[None, :]), axis=1)
+        return np.asarray([plan.plaster_rgb for plan in plans], np.float32)[nearest]
+
     def _ground(self, p, fine, coarse):
+        if self.g["to_local"] is not None:
+            p = self.g["to_local"](p)
         x, y = p[:, 0], p[:, 1]
-        fade = np.clip((90.0 - np.hypot(x, y)) / 50.0, 0.0, 1.0)    # no fine detail far away
+        reach = self.g["detail_reach"]
+        fade = np.clip((90.0 - np.hypot(np.maximum(np.abs(x) - reach, 0.0), y)) / 50.0, 0.0, 1.0)  # none far away
         fine = fine * fade
         rgb = np.empty((len(p), 3))
-        plan = self.g["plan"]
-        (bx0, _, _), (bx1, by1, _) = plan.bbox
+        kind = self.g["plans"][0].forecourt
+        (bx0, _), (bx1, by1) = self.g["ground_box"]
         forecourt = (y > -7.0) & (x > bx0 - 3.0) & (x < bx1 + 3.0) & (y < by1 + 1.0)
         road = y <= -7.0
         lawn = ~forecourt & ~road
-        if plan.forecourt == "paving":
+        if kind == "paving":
             row, c, _, joint = self.blocks(x, y, 0.5, 0.5, 0.01)
             joint = 1 - (1 - joint) * fade
             tone = 0.85 + 0.25 * _hash01(row, c, 37)
             v = tone * (1 + 0.12 * fine + 0.05 * coarse) * (0.6 + 0.4 * joint)
             rgb[forecourt] = np.array([0.62, 0.60, 0.56]) * v[forecourt, None]
-        elif plan.forecourt == "gravel":
+        elif kind == "gravel":
             v = 1 + 0.45 * fine + 0.12 * coarse
             rgb[forecourt] = np.array([0.66, 0.60, 0.50]) * v[forecourt, None]
         else:
@@ -325,7 +337,7 @@ def _gt_points(shader: _Shader, cams: dict, width: int, height: int, rng):
     s1 = np.sqrt(r1)
     p = ((1 - s1)[:, None] * verts[tv[:, 0]] + (s1 * (1 - r2))[:, None] * verts[tv[:, 1]]
          + (s1 * r2)[:, None] * verts[tv[:, 2]])
-    bmin, bmax = g["plan"].bbox
+    bmin, bmax = g["bbox"]
     inside = np.all((p >= bmin) & (p <= bmax), axis=1)
     p, tri = p[inside], tri[inside]
     views = np.zeros(len(p), np.int64)
@@ -355,10 +367,10 @@ def _gt_points(shader: _Shader, cams: dict, width: int, height: int, rng):
     return p, rgb, g["cls"][tri], views
 
 
-def raycasting_scene(seed: int = 0) -> tuple[o3d.t.geometry.RaycastingScene, np.ndarray]:
+def raycasting_scene(seed: int = 0, layout: str = "facade") -> tuple[o3d.t.geometry.RaycastingScene, np.ndarray]:
     """The scene of a seed for exact depth/visibility queries, and each triangle's class id
-    (index it with the `primitive_ids` of a hit). The geometry depends on the seed only."""
-    g = build_geometry(np.random.default_rng([seed, 2]), building_plan(seed))
+    (index it with the `primitive_ids` of a hit). The geometry depends on the seed and layout only."""
+    g = scene_geometry(seed, layout)
     return _raycaster(g), g["cls"]
 
 
@@ -390,15 +402,18 @@ def _write_colmap_model(folder: Path, intr: Intrinsics, cams: dict, names: list[
             tmp.write_text("\n".join(lines) + "\n")
 
 
+def _plan_dict(plan) -> dict:
+    return {**dataclasses.asdict(plan), "plaster_rgb": list(plan.plaster_rgb)}
+
+
 def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
     """Render the synthetic scene into the dataset folder out_dir; return the scene.json dict."""
     out_dir = Path(out_dir)
     if config.n_views < 2 or config.width < 16 or config.height < 16:
         raise ValueError(f"synthetic scene needs >= 2 views of at least 16x16 pixels, got {config}")
-    plan = building_plan(config.seed)
-    geometry = build_geometry(np.random.default_rng([config.seed, 2]), plan)
+    geometry = scene_geometry(config.seed, config.layout)  # an unknown layout stops here
     shader = _Shader(geometry, np.random.default_rng([config.seed, 1]))
-    cams = camera_path(config, plan, np.random.default_rng([config.seed, 3]))
+    cams = scene_cameras(config)
     # Pose as pycolmap will read it back (quaternion round trip), so renders and gt agree exactly.
     cams["R"] = np.array([quat_to_matrix(quaternion(R)) for R in cams["R"]])
     cams["t"] = -np.einsum("nij,nj->ni", cams["R"], cams["C"])
@@ -418,18 +433,25 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
     xyz, rgb, labels, views = _gt_points(shader, cams, config.width, config.height,
                                          np.random.default_rng([config.seed, 7]))
     write_ply(out_dir / "gt" / "points.ply", xyz, rgb, labels=labels, views=views.astype(np.uint16))
-    bmin, bmax = (np.array(corner) for corner in plan.bbox)
-    dist = np.linalg.norm(cams["C"][:, :2] - [plan.x0, plan.y0], axis=1)  # from the facade's centre
+    bmin, bmax = (np.array(corner) for corner in geometry["bbox"])
+    plans = geometry["plans"]
+    centres = np.array([(plan.x0, plan.y0, 0.0) for plan in plans])
+    if geometry["to_world"] is not None:
+        centres = geometry["to_world"](centres)
+    dist = np.linalg.norm(cams["C"][:, None, :2] - centres[None, :, :2], axis=2).min(axis=1)  # to the nearest facade's centre
+    facades = [{"plane_y": plan.y0, "x_range": [plan.x0 - plan.half_width, plan.x0 + plan.half_width],
+                "wall_top_z": plan.wall_top, "ridge_z": plan.ridge_z, "depth": plan.depth,
+                "frame": "local: world = turned by yaw_deg about (x0, y0)", "yaw_deg": plan.yaw_deg,
+                "pivot": [plan.x0, plan.y0]} for plan in plans]
     scene = {
-        "seed": config.seed, "n_views": config.n_views, "width": config.width, "height": config.height,
-        "bbox_min": bmin.tolist(), "bbox_max": bmax.tolist(),
+        "seed": config.seed, "layout": config.layout, "n_views": config.n_views, "width": config.width,
+        "height": config.height, "bbox_min": bmin.tolist(), "bbox_max": bmax.tolist(),
         "classes": {CLASS_NAMES[c]: round(float(counts[c] / counts.sum()), 6) for c in range(NUM_CLASSES)},
         "units": "metre", "up": [0.0, 0.0, 1.0], "ground_z": 0.0,
-        "facade": {"plane_y": plan.y0, "x_range": [plan.x0 - plan.half_width, plan.x0 + plan.half_width],
-                   "wall_top_z": plan.wall_top, "ridge_z": plan.ridge_z, "depth": plan.depth,
-                   "frame": "local: world = turned by yaw_deg about (x0, y0)", "yaw_deg": plan.yaw_deg,
-                   "pivot": [plan.x0, plan.y0]},
-        "plan": {**dataclasses.asdict(plan), "plaster_rgb": list(plan.plaster_rgb)},
+        **({"facade": facades[0], "plan": _plan_dict(plans[0])} if config.layout == "facade" else
+           {"street": {"frame": "the facades' frame is the street's: world = turned by yaw_deg about the origin",
+                       "yaw_deg": street(config.seed).yaw_deg, "facades": facades,
+                       "plans": [_plan_dict(plan) for plan in plans]}}),
         "sky": "rays that miss all geometry (at infinity), label sky",
         "sun_direction": SUN.tolist(),
         "focal_px": float(K[0, 0]),
@@ -442,16 +464,18 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description="Render the built-in synthetic facade scene "
-                                                 "into a dataset folder.")
+    parser = argparse.ArgumentParser(description="Render the built-in synthetic scene (a facade, or a "
+                                                 "street of them) into a dataset folder.")
     parser.add_argument("out", type=Path, help="output dataset folder")
     defaults = SceneConfig()
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--views", type=int, default=defaults.n_views)
     parser.add_argument("--width", type=int, default=defaults.width)
     parser.add_argument("--height", type=int, default=defaults.height)
+    parser.add_argument("--layout", choices=LAYOUTS, default=defaults.layout)
     args = parser.parse_args(argv)
-    config = SceneConfig(seed=args.seed, n_views=args.views, width=args.width, height=args.height)
+    config = SceneConfig(seed=args.seed, n_views=args.views, width=args.width, height=args.height,
+                         layout=args.layout)
     start = time.perf_counter()
     scene = generate_scene(args.out, config)
     print(f"wrote {args.out}: {config.n_views} views {config.width}x{config.height}, "

@@ -1,7 +1,7 @@
 """The built-in synthetic scene as a Luigi task: the default dataset, generated on first use.
 
-The scene lives at OUTPUT/builtin/<name>, its name saying what it is (seed, views, size), so each
-configuration has its own results folder OUTPUT/<name>/. The folder is complete when its marker
+The scene lives at OUTPUT/builtin/<name>, its name saying what it is (layout where not the facade,
+seed, views, size), so each configuration has its own results folder OUTPUT/<name>/. The folder is complete when its marker
 carries the current generator id (configuration and generator code); a changed generator
 renders the scene again in place, and the stages see new contents.
 """
@@ -13,7 +13,7 @@ import luigi
 
 from data.io import read_json, write_json
 from tasks.cache import build_folder, code_version, config_digest
-from scenes.layout import SceneConfig
+from scenes.layout import LAYOUTS, SceneConfig
 from tasks.params import at_least, checked, shared_parameter
 
 MARKER = ".builtin_scene.json"
@@ -27,12 +27,17 @@ class BuiltinScene(luigi.Task):
     views = checked(luigi.IntParameter, "BuiltinScene-views", SceneConfig.n_views, at_least(2), "12")
     width = checked(luigi.IntParameter, "BuiltinScene-width", SceneConfig.width, at_least(64), "960")
     height = checked(luigi.IntParameter, "BuiltinScene-height", SceneConfig.height, at_least(64), "720")
+    layout = checked(luigi.ChoiceParameter, "BuiltinScene-layout", SceneConfig.layout, choices=LAYOUTS,
+                     example="street", description="facade: one building seen from an arc; street: "
+                     "buildings side by side seen from across the street, photos in no order")
 
     def scene_config(self) -> SceneConfig:
-        return SceneConfig(seed=self.seed, n_views=self.views, width=self.width, height=self.height)
+        return SceneConfig(seed=self.seed, n_views=self.views, width=self.width, height=self.height,
+                           layout=self.layout)
 
     def scene_name(self) -> str:
-        return f"synthetic-seed{self.seed}-{self.views}views-{self.width}x{self.height}"
+        layout = "" if self.layout == "facade" else f"{self.layout}-"
+        return f"synthetic-{layout}seed{self.seed}-{self.views}views-{self.width}x{self.height}"
 
     def dataset_root(self) -> Path:
         return (Path(self.output_root) / "builtin" / self.scene_name()).resolve()

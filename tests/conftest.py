@@ -66,6 +66,15 @@ def small_scene(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.fixture(scope="session")
+def street_scene(tmp_path_factory) -> Path:
+    """The built-in street (layout "street", evaluation seed 1000) rendered once: 16 views, 320x240."""
+    from scenes.synthetic import SceneConfig, generate_scene
+    root = tmp_path_factory.mktemp("street") / "street"
+    generate_scene(root, SceneConfig(seed=1000, n_views=16, width=320, height=240, layout="street"))
+    return root
+
+
 CHROMIUM = Path("/usr/bin/chromium")
 # headless, no GPU: WebGL on SwiftShader; nothing that reaches for the network
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",

@@ -109,6 +109,26 @@ def test_retrieval_on_rendered_views_pairs_neighbours_on_the_camera_path(small_s
     assert overlap.closest_kept(set(pairs), partners=1) >= 0.5
 
 
+def test_retrieval_on_a_street_finds_the_pairs_that_overlap(street_scene):
+    """On the street (views in no order, most pairs sharing nothing), each view's 3 most similar
+    views hold most of the pairs that truly overlap, at about a quarter of all pairs: retrieval
+    finds overlap, not list order (chance would keep the same share of them as of all pairs)."""
+    from data.dataset import Dataset
+    from data.ply import ply_xyz, read_ply
+    from tasks.features import extract_folder
+    dataset = Dataset(street_scene)
+    features = extract_folder(dataset.images_dir, [p.name for p in dataset.image_paths])
+    names = list(features)
+    global_desc = global_descriptors({n: features[n][1] for n in names}, PairingParams(words=32))
+    pairs = set(retrieval_pairs(names, global_desc, 3))
+    cameras = dataset.gt_cameras()
+    overlap = pair_overlap(ply_xyz(read_ply(dataset.gt_points_path)), cameras.subset([cameras.index(n) for n in names]))
+    overlapping = overlap.pairs()
+    share = len(pairs) / (len(names) * (len(names) - 1) / 2)
+    kept = len(overlapping & pairs) / len(overlapping)
+    assert share < 0.35 and kept > 0.5 and kept > 2 * share, (share, kept)  # measured: 0.26, 0.71
+
+
 def test_pair_overlap_counts_surface_seen_by_both():
     """Three cameras over a plane of points: two side by side, 2 m apart, each seeing 5 m of it at
     5 m (a: 4.5 m, clipped by the plane's end), share 3 m; a third looks away."""

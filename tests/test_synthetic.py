@@ -207,13 +207,13 @@ def test_evaluation_seed_shares_no_building_surface_with_training_seeds():
     assert old_building.mean() < 0.003, old_building.mean()  # measured: 0
 
 
-def _view_labels(seed: int, width: int = 128, height: int = 96, views: int = 12) -> list[np.ndarray]:
+def _view_labels(seed: int, width: int = 128, height: int = 96, views: int = 12,
+                 layout: str = "facade") -> list[np.ndarray]:
     """Class ids seen through each view of a seed's camera path, one ray per pixel (no shading)."""
     import open3d as o3d
-    from scenes.layout import building_plan, camera_path
-    raycaster, classes = raycasting_scene(seed)
-    cams = camera_path(SceneConfig(seed, views, width, height), building_plan(seed),
-                       np.random.default_rng([seed, 3]))
+    from scenes.layout import scene_cameras
+    raycaster, classes = raycasting_scene(seed, layout)
+    cams = scene_cameras(SceneConfig(seed, views, width, height, layout))
     K = cams["K"]
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
     rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
@@ -237,3 +237,37 @@ def test_every_view_of_a_seed_shows_its_building(seed):
         assert np.isin(labels, on_building).mean() > 0.2, (seed, i)
         assert (labels == CLASS_ID["vegetation"]).mean() < 0.3, (seed, i)
         assert np.isin(labels[0], on_building).mean() < 0.5, (seed, i, "the top is cut off")
+
+
+@pytest.mark.parametrize("seed", [0, 7, 1001])
+def test_every_view_of_a_street_shows_a_building(seed):
+    """The street layout frames a facade in every view too, its top inside the image."""
+    on_building = [CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["door"]]
+    for i, labels in enumerate(_view_labels(seed, views=24, layout="street")):
+        assert np.isin(labels, on_building).mean() > 0.2, (seed, i)
+        assert (labels == CLASS_ID["vegetation"]).mean() < 0.3, (seed, i)
+        assert np.isin(labels[0], on_building).mean() < 0.5, (seed, i, "the top is cut off")
+
+
+def test_the_street_is_an_unordered_survey_whose_views_overlap_sparsely(street_scene):
+    """The street layout: its buildings side by side with room between them, turned together for
+    an evaluation seed; the views spread along the whole street in no order; and, unlike the
+    facade's arc (where every pair overlaps), most pairs of views share no surface."""
+    from scenes.layout import STREET_BUILDINGS, street
+    from tasks.builtin_scene import BuiltinScene
+    from tasks.evaluate import pair_overlap
+    scene = json.loads((street_scene / "gt" / "scene.json").read_text())
+    facades = scene["street"]["facades"]
+    assert scene["layout"] == "street" and len(facades) == STREET_BUILDINGS and "facade" not in scene
+    assert all(a["x_range"][1] + 7.5 <= b["x_range"][0] for a, b in zip(facades, facades[1:]))
+    assert 4 <= abs(scene["street"]["yaw_deg"]) <= 10 and street(7).yaw_deg == 0
+    cameras = Dataset(street_scene).gt_cameras()
+    along = street(scene["seed"]).to_street(cameras.centers)[:, 0]
+    assert np.any(np.diff(along) < 0) and np.any(np.diff(along) > 0)  # in no order along the street
+    assert np.ptp(along) > 0.9 * (facades[-1]["x_range"][1] - facades[0]["x_range"][0])
+    overlap = pair_overlap(ply_xyz(read_ply(street_scene / "gt" / "points.ply")), cameras)
+    overlapping = overlap.pairs()
+    assert len(overlapping) < 0.3 * 16 * 15 / 2
+    assert {name for pair in overlapping for name in pair} == set(cameras.names)  # none alone
+    assert BuiltinScene(output_root="out", layout="street").scene_name() == "synthetic-street-seed0-12views-960x720"
+    assert BuiltinScene(output_root="out").scene_name() == "synthetic-seed0-12views-960x720"
