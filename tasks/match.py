@@ -4,7 +4,8 @@
 - `match_pair`: brute-force nearest neighbours with Lowe's ratio test (and, by default, COLMAP's
   mutual cross-check), unconstrained and label-constrained from one exact distance matrix: a
   constrained keypoint is compared only with the keypoints of the other image that carry the same
-  label, and the ratio test is taken among those. Label 0 (unlabeled) only matches label 0.
+  label, and the ratio test is taken among those. Label 0 (unlabeled) only matches label 0, and
+  `--unmatched-classes` (sky: at infinity, it matches any photo facing the same way) nothing.
 - `verify_matches`: writes a COLMAP database (cameras, rigs, frames, images, keypoints, matches)
   and runs COLMAP's geometric verification on the CPU, leaving two-view geometries ready for
   incremental mapping.
@@ -21,9 +22,10 @@ import pyarrow.compute as pc
 from luigi.util import inherits
 
 from data.cameras import Intrinsics
+from data.classes import class_ids
 from data.io import InputError, read_table, write_table
 from tasks.base import Stage, log
-from tasks.params import ParameterError, at_least, checked, fraction, shared_parameter
+from tasks.params import ParameterError, at_least, checked, fraction, known_classes, shared_parameter
 from tasks.features import Features, read_features
 from tasks.gemm import RowDistances, descriptor_metric
 from tasks.ingest import Ingest, IngestedImages
@@ -41,6 +43,19 @@ MATCH_KINDS = ("constrained", "unconstrained")
 RATIO_SCOPES = ("all", "label")
 MATCHERS = ("exact", "colmap")
 MATCHER_CHOICES = ("auto",) + MATCHERS  # the task's: "auto" is COLMAP's where it takes the features, else exact
+
+
+IGNORED_LABEL = 255  # the label of a keypoint whose class constrained matching leaves out (`ignoring`)
+
+
+def same_label(labels1: np.ndarray, labels2: np.ndarray) -> np.ndarray:
+    """Where keypoint labels allow a constrained match: the same label, and not IGNORED_LABEL."""
+    return (labels1 == labels2) & (labels1 != IGNORED_LABEL)
+
+
+def ignoring(labels: Mapping[str, np.ndarray], classes: Iterable[int]) -> dict[str, np.ndarray]:
+    """Keypoint labels with those of `classes` (ids) set to IGNORED_LABEL, which matches nothing."""
+    return {n: np.where(np.isin(lab, list(classes)), IGNORED_LABEL, lab).astype(np.uint8) for n, lab in labels.items()}
 
 
 def resolved_matcher(matcher: str, feature_type: str, ratio_scope: str) -> str:
@@ -168,13 +183,14 @@ def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float,
     also requires the match to be the nearest neighbour in the other direction; in any case each
     keypoint of image 2 keeps only its closest match.
     Constrained: a keypoint matches only a keypoint of the same label in the other image; label 0
-    (unlabeled) only matches label 0. `ratio_scope` says where its ratio test and cross-check
-    look: "all" (default): among every keypoint, as unconstrained, so the constraint only removes
-    matches across labels and never admits one that the ratio test calls ambiguous; "label": among
-    the same-label keypoints only, which finds more matches (ambiguities across labels are ignored)
-    but less reliable ones. Both sets come from one pass over the distance matrix (and, for the
-    cross-check, one over the columns that some row would match): with the keypoints sorted by
-    label, the same-label candidates of a row are one contiguous slice of its distances.
+    (unlabeled) only matches label 0, IGNORED_LABEL nothing (`same_label`). `ratio_scope` says
+    where its ratio test and cross-check look: "all" (default): among every keypoint, as
+    unconstrained, so the constraint only removes matches across labels and never admits one that
+    the ratio test calls ambiguous; "label": among the same-label keypoints only, which finds more
+    matches (ambiguities across labels are ignored) but less reliable ones. Both sets come from one
+    pass over the distance matrix (and, for the cross-check, one over the columns that some row
+    would match): with the keypoints sorted by label, the same-label candidates of a row are one
+    contiguous slice of its distances.
     """
     desc1, desc2 = np.asarray(desc1), np.asarray(desc2)
     if desc1.ndim != 2 or desc2.ndim != 2 or (len(desc1) and len(desc2) and desc1.shape[1] != desc2.shape[1]):
@@ -198,7 +214,7 @@ def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float,
     if labels1 is not None and ratio_scope == "label":
         perm1, perm2 = np.argsort(labels1, kind="stable"), np.argsort(labels2, kind="stable")
         sorted1, sorted2 = labels1[perm1], labels2[perm2]
-        for label in np.intersect1d(sorted1, sorted2):
+        for label in np.setdiff1d(np.intersect1d(sorted1, sorted2), [IGNORED_LABEL]):
             groups.append((*np.searchsorted(sorted1, [label, label + 1]),
                            *np.searchsorted(sorted2, [label, label + 1])))
         desc1, desc2 = desc1[perm1], desc2[perm2]
@@ -234,7 +250,7 @@ def match_pair(desc1: np.ndarray, desc2: np.ndarray, ratio_threshold: float,
     passing = {kind: n.passing(ratio_threshold, cross_check, squared) for kind, n in nearest.items()}
     if "constrained" in kinds and "constrained" not in passing:  # ratio scope "all": the same-label ones
         rows, cols, dist = passing["unconstrained"]
-        same = labels1[rows] == labels2[cols]
+        same = same_label(labels1[rows], labels2[cols])
         passing["constrained"] = rows[same], cols[same], dist[same]
     return {kind: _unique_second(perm1[rows], perm2[cols], dist) for kind, (rows, cols, dist) in passing.items()}
 
@@ -257,9 +273,9 @@ def colmap_match_all(descriptors: Mapping[str, np.ndarray], pairs: list[tuple[st
     test, the cross-check, `max_distance` 0.7 of the unit descriptor): on Herz-Jesu's 1600-px
     images (bench/bench_sparse.py) matching and verification took 4.7 s against the exact
     matcher's 7.7 s. Its per-pair call (`FeatureMatcher.match`) rebuilds both indices every time:
-    29 s a pair there. The constrained
-    set is the unconstrained one less its matches across labels. The scratch database lives in
-    `scratch_dir` (the stage's own folder; None: the system's temporary folder)."""
+    29 s a pair there. The constrained set is the unconstrained one less the matches that
+    `same_label` refuses. The scratch database lives in `scratch_dir` (the stage's own folder;
+    None: the system's temporary folder)."""
     import tempfile
     import pycolmap
     for name, desc in descriptors.items():
@@ -291,7 +307,7 @@ def colmap_match_all(descriptors: Mapping[str, np.ndarray], pairs: list[tuple[st
                 unconstrained[(a, b)] = found[np.argsort(found[:, 0], kind="stable")].astype(np.int32)
     out = {"unconstrained": unconstrained}
     if labels is not None:
-        out["constrained"] = {(a, b): m[labels[a][m[:, 0]] == labels[b][m[:, 1]]] if len(m) else empty
+        out["constrained"] = {(a, b): m[same_label(labels[a][m[:, 0]], labels[b][m[:, 1]])] if len(m) else empty
                               for (a, b), m in unconstrained.items()}
     return out
 
@@ -628,6 +644,9 @@ class ConstrainedMatch(Stage):
     ratio_scope = checked(luigi.ChoiceParameter, "ratio_scope", "all", choices=RATIO_SCOPES, example="all",
                                         description="constrained matching's ratio test among all keypoints (the "
                                                     "label only removes matches) or among same-label ones")
+    unmatched_classes = checked(luigi.ListParameter, "unmatched_classes", ("sky",), known_classes, '["sky"]',
+                                description="classes whose keypoints constrained matching leaves out (the sky is "
+                                            "at infinity: its features match every photo facing the same way)")
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -643,6 +662,8 @@ class ConstrainedMatch(Stage):
     def match(self, descriptors, pairs, labels=None, progress=None,
               scratch_dir: Path | None = None) -> dict[str, dict[tuple[str, str], np.ndarray]]:
         """`match_all` with this task's matching parameters (SfM's add-back matches with them too)."""
+        if labels is not None:
+            labels = ignoring(labels, class_ids(self.unmatched_classes))
         return match_all(descriptors, pairs, self.ratio_threshold, labels, ratio_scope=self.ratio_scope,
                          matcher=self.resolved_matcher(), progress=progress, scratch_dir=scratch_dir)
 

@@ -67,6 +67,11 @@ def test_constraint_never_crosses_labels():
     # a label that the other image lacks matches nothing
     for scope in ("all", "label"):
         assert len(match_descriptors(desc1, desc2, RATIO, np.array([5, 5, 5]), labels2, ratio_scope=scope)) == 0
+    # IGNORED_LABEL (an unmatched class: sky) matches nothing, not even itself
+    for scope in ("all", "label"):
+        ignored = match_descriptors(desc1, desc2, RATIO, np.array([2, 255, 0], np.uint8),
+                                    np.array([1, 255, 0], np.uint8), ratio_scope=scope)
+        np.testing.assert_array_equal(ignored, [[2, 2]])
     with pytest.raises(ValueError, match="both images"):
         match_descriptors(desc1, desc2, RATIO, labels1, None)
     with pytest.raises(ValueError, match="ratio scope"):
@@ -268,6 +273,11 @@ def test_colmap_matcher_finds_the_correspondences_and_filters_labels(tmp_path):
     constrained = set(map(tuple, out["constrained"][("a b", "b")].tolist()))
     assert constrained == {(i, j) for i, j in found if labels1[i] == labels2[j]} and len(found - constrained) >= 38
     assert len(out["unconstrained"][("none", "b")]) == 0 == len(out["constrained"][("none", "b")])
+    from tasks.match import IGNORED_LABEL, ignoring
+    sky = ignoring(labels, [1])
+    assert np.all((sky["b"] == IGNORED_LABEL) == (labels2 == 1)) and np.all(sky["b"][labels2 != 1] == labels2[labels2 != 1])
+    without_sky = match_all(descriptors, [("a b", "b")], RATIO, sky, matcher="colmap")["constrained"][("a b", "b")]
+    assert set(map(tuple, without_sky.tolist())) == {(i, j) for i, j in constrained if labels1[i] != 1}
     reverse = match_all(descriptors, [("b", "a b")], RATIO, matcher="colmap")
     assert list(reverse) == ["unconstrained"]
     assert set(map(tuple, reverse["unconstrained"][("b", "a b")][:, ::-1].tolist())) == found
@@ -275,6 +285,27 @@ def test_colmap_matcher_finds_the_correspondences_and_filters_labels(tmp_path):
         match_all(descriptors, [("a b", "b")], RATIO, matcher="colmap", ratio_scope="label")
     with pytest.raises(ValueError, match="SIFT"):
         match_all({"a": desc1[:, :32], "b": desc2[:, :32]}, [("a", "b")], RATIO, matcher="colmap")
+
+
+def test_the_sky_is_left_unmatched_by_default():
+    """Constrained matching leaves `--unmatched-classes` (sky by default) out: its keypoints lie at
+    infinity, where two photos facing the same way match whether they share a surface or not."""
+    from data.classes import CLASS_ID
+    from tasks.match import ConstrainedMatch
+    from tasks.params import ParameterError
+    rng = np.random.default_rng(5)
+    desc = _sift_like(60, rng)
+    labels = np.repeat(np.array([CLASS_ID["sky"], CLASS_ID["building"], CLASS_ID["window"]], np.uint8), 20)
+    for task in (ConstrainedMatch(matcher="exact"), ConstrainedMatch(matcher="exact", ratio_scope="label")):
+        assert task.unmatched_classes == ("sky",)
+        out = task.match({"a": desc, "b": desc}, [("a", "b")], {"a": labels, "b": labels})
+        np.testing.assert_array_equal(out["unconstrained"][("a", "b")][:, 0], np.arange(60))
+        np.testing.assert_array_equal(out["constrained"][("a", "b")][:, 0], np.arange(20, 60))
+    everything = ConstrainedMatch(matcher="exact", unmatched_classes=[]).match(
+        {"a": desc, "b": desc}, [("a", "b")], {"a": labels, "b": labels})
+    assert len(everything["constrained"][("a", "b")]) == 60
+    with pytest.raises(ParameterError, match="unknown class 'clouds'"):
+        ConstrainedMatch(unmatched_classes=["clouds"])
 
 
 def test_colmap_matcher_is_refused_with_orb_or_label_scope():
