@@ -142,7 +142,8 @@ class _Shader:
 
     def _material(self, m, p, n):
         if m == GROUNDMAT:      # far ground: fine detail fades out, keep texel coordinates small
-            p = np.clip(p, -150.0, 150.0)
+            reach = 150.0 + self.g["detail_reach"]
+            p = np.clip(p, -reach, reach)
         a, b, axis = self.planar(p, n)
         fine = self.noise3(0, p, n, 100.0)
         coarse = self.look(1, a * 9.0 + self.offsets[2, 1], b * 9.0 + self.offsets[2, 0])
@@ -439,10 +440,10 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
     if geometry["to_world"] is not None:
         centres = geometry["to_world"](centres)
     dist = np.linalg.norm(cams["C"][:, None, :2] - centres[None, :, :2], axis=2).min(axis=1)  # to the nearest facade's centre
+    frame = "local: world = turned by yaw_deg about (x0, y0)" if config.layout == "facade" else "the street's"
     facades = [{"plane_y": plan.y0, "x_range": [plan.x0 - plan.half_width, plan.x0 + plan.half_width],
                 "wall_top_z": plan.wall_top, "ridge_z": plan.ridge_z, "depth": plan.depth,
-                "frame": "local: world = turned by yaw_deg about (x0, y0)", "yaw_deg": plan.yaw_deg,
-                "pivot": [plan.x0, plan.y0]} for plan in plans]
+                "frame": frame, "yaw_deg": plan.yaw_deg, "pivot": [plan.x0, plan.y0]} for plan in plans]
     scene = {
         "seed": config.seed, "layout": config.layout, "n_views": config.n_views, "width": config.width,
         "height": config.height, "bbox_min": bmin.tolist(), "bbox_max": bmax.tolist(),

@@ -77,7 +77,7 @@ def matches_picture(image1: np.ndarray, image2: np.ndarray, keypoints1: np.ndarr
     def plain(rows, colour, thickness):
         return rows, np.tile(np.array(colour, np.uint8), (len(rows), 1)), thickness
 
-    top = panel(f"unconstrained: {len(unconstrained)} good matches, {int(removed.sum())} (red) against the labels",
+    top = panel(f"unconstrained: {len(unconstrained)} good matches, {int(removed.sum())} (red) that the labels refuse",
                 [plain(unconstrained[~removed], (60, 220, 60), 1), plain(unconstrained[removed], (255, 30, 30), 2)])
     bottom = panel(f"constrained: {len(constrained)} good matches, coloured by class",
                    [(constrained, PALETTE[labels1[constrained[:, 0]]], 1)])
