@@ -136,7 +136,7 @@ def building_plan(seed: int, index: int = 0) -> BuildingPlan:
 
 
 LAYOUTS = ("facade", "street")
-STREET_BUILDINGS = 7      # buildings along a street, ~200 m: a camera sees one or two of them
+STREET_BUILDINGS = 8      # buildings along a street, ~200 m: a camera sees one or two of them
 
 
 @dataclass(frozen=True)
@@ -156,11 +156,14 @@ class SceneConfig:
 class Street:
     """The street layout: `plans` side by side along x in the street's frame (facades near y = 0,
     none turned, the street centred on x = 0), the whole street turned by yaw_deg about the origin
-    (4-10 degrees for an evaluation seed, as a facade seed's building); the cameras stand about
-    `camera_distance` before the facades."""
+    (4-10 degrees for an evaluation seed, as a facade seed's building)."""
     plans: tuple[BuildingPlan, ...]
     yaw_deg: float
-    camera_distance: float
+
+    @property
+    def camera_scale(self) -> float:
+        """The cameras stand 16-18 m x this from the facades, so that the tallest roof fits."""
+        return max(1.0, max(plan.ridge_z for plan in self.plans) / 14.0)
 
     def _turn(self, points: np.ndarray, sign: float) -> np.ndarray:
         c, s = np.cos(np.radians(sign * self.yaw_deg)), np.sin(np.radians(sign * self.yaw_deg))
@@ -181,7 +184,7 @@ class Street:
         behind the cameras (everything the views see nearby, so that all of it has ground truth)."""
         boxes = np.array([plan.bbox for plan in self.plans])
         lo, hi = boxes[:, 0].min(0), boxes[:, 1].max(0)
-        lo[1] = min(lo[1], -self.camera_distance - 3.0)
+        lo[1] = min(lo[1], -18.0 * self.camera_scale - 4.0)
         return lo, hi
 
     @property
@@ -192,21 +195,19 @@ class Street:
 
 
 def street(seed: int) -> Street:
-    """A seed's street: its buildings (`building_plan(seed, k)`, unturned) with 11-13 m between
-    them, wide enough for the trees beside each facade (crowns up to 2.75 m from trunks that stand
-    up to 2.6 m beyond the walls), and the cameras' distance from the facades (16-18 m, scaled
-    with the tallest roof so that a facade's foot and top fit)."""
+    """A seed's street: its buildings (`building_plan(seed, k)`, unturned) with 7.5-10 m between
+    them. The trees beside two neighbouring facades may touch there, as street trees do (with
+    seven buildings 11-13 m apart, tried once, SfM registered 16 of seed 0's 48 views)."""
     rng = np.random.default_rng([seed, 8])
     plans, cursor = [], 0.0
     for k in range(STREET_BUILDINGS):
         plan = building_plan(seed, k)
         plans.append(dataclasses.replace(plan, x0=cursor + plan.half_width, yaw_deg=0.0))
-        cursor += 2 * plan.half_width + rng.uniform(11.0, 13.0)
+        cursor += 2 * plan.half_width + rng.uniform(7.5, 10.0)
     shift = (plans[-1].x0 + plans[-1].half_width) / 2
     plans = tuple(dataclasses.replace(plan, x0=plan.x0 - shift) for plan in plans)
     yaw = float(rng.choice([-1, 1]) * rng.uniform(4.0, 10.0))
-    distance = max(1.0, max(plan.ridge_z for plan in plans) / 14.0) * rng.uniform(16.0, 18.0)
-    return Street(plans, 0.0 if is_training_seed(seed) else yaw, float(distance))
+    return Street(plans, 0.0 if is_training_seed(seed) else yaw)
 
 
 # --------------------------------------------------------------------------------------------
@@ -585,8 +586,8 @@ def camera_path(config: SceneConfig, plan: BuildingPlan, rng) -> dict:
 
 
 def street_camera_path(config: SceneConfig, street: Street, rng) -> dict:
-    """The street layout's views: from across the street (`Street.camera_distance` from the
-    facades, give or take 1 m), spread evenly along it, each looking
+    """The street layout's views: from across the street (16-18 m x `Street.camera_scale` from the
+    facades), spread evenly along it, each looking
     at the facade before it up to 5 degrees aside (so that neighbours along the street overlap
     well: with 15 degrees, two neighbours may look apart and split the survey even with every
     pair matched), listed in random order: an unordered survey."""
@@ -595,7 +596,7 @@ def street_camera_path(config: SceneConfig, street: Street, rng) -> dict:
     half_vfov = np.arctan(config.height / 2 / K[0, 0])
     plans = street.plans
     centres = np.array([plan.x0 for plan in plans])
-    dist = street.camera_distance
+    dist = street.camera_scale * rng.uniform(16.0, 18.0)
     x_lo, x_hi = plans[0].x0 - plans[0].half_width + 3.0, plans[-1].x0 + plans[-1].half_width - 3.0
     Rs, Cs = [], []
     for x in np.linspace(x_lo, x_hi, n)[rng.permutation(n)]:

@@ -259,7 +259,7 @@ def test_the_street_is_an_unordered_survey_whose_views_overlap_sparsely(street_s
     scene = json.loads((street_scene / "gt" / "scene.json").read_text())
     facades = scene["street"]["facades"]
     assert scene["layout"] == "street" and len(facades) == STREET_BUILDINGS and "facade" not in scene
-    assert all(a["x_range"][1] + 11 <= b["x_range"][0] for a, b in zip(facades, facades[1:]))
+    assert all(a["x_range"][1] + 7.5 <= b["x_range"][0] for a, b in zip(facades, facades[1:]))
     assert 4 <= abs(scene["street"]["yaw_deg"]) <= 10 and street(7).yaw_deg == 0
     cameras = Dataset(street_scene).gt_cameras()
     along = street(scene["seed"]).to_street(cameras.centers)[:, 0]
