@@ -95,9 +95,13 @@ class BuildingPlan:
         stands in front of it."""
         lo = (self.x0 - self.half_width - 5.0, -9.0, -0.1)
         hi = (self.x0 + self.half_width + 5.0, self.y0 + self.depth + 1.0, self.ridge_z + 0.3)
-        corners = self.to_world(np.array([(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                                          for z in (lo[2], hi[2])]))
-        return tuple(map(float, corners.min(0))), tuple(map(float, corners.max(0)))
+        return world_box(lo, hi, self.to_world)
+
+
+def world_box(lo, hi, to_world) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The world's axis-aligned box around the box lo-hi of a frame that `to_world` turns."""
+    corners = to_world(np.array([(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]))
+    return tuple(map(float, corners.min(0))), tuple(map(float, corners.max(0)))
 
 
 PLASTERS = ((0.86, 0.76, 0.62), (0.80, 0.80, 0.78), (0.85, 0.68, 0.55), (0.72, 0.74, 0.66), (0.90, 0.84, 0.70))
@@ -189,9 +193,7 @@ class Street:
 
     @property
     def bbox(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        (x0, y0, z0), (x1, y1, z1) = self.street_bbox
-        corners = self.to_world(np.array([(x, y, z) for x in (x0, x1) for y in (y0, y1) for z in (z0, z1)]))
-        return tuple(map(float, corners.min(0))), tuple(map(float, corners.max(0)))
+        return world_box(*self.street_bbox, self.to_world)
 
 
 def street(seed: int) -> Street:

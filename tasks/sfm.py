@@ -422,8 +422,9 @@ def _registered_cameras(reconstruction) -> CameraSet:
 @functools.lru_cache(maxsize=64)
 def registered_views(sfm_dir: Path) -> tuple[str, ...]:
     """The registered images of a whole SfM folder (`registered_names`, in `SparseModel.cameras`'
-    order), without its points and tracks (a third of the time at 96 views); read once per folder
-    and process, as a whole stage folder never changes (its name is the id of what it holds)."""
+    order): COLMAP's model alone, without our points and tracks tables (a third of the time at 96
+    views); read once per folder and process, as a whole stage folder never changes (its name is
+    the id of what it holds)."""
     return tuple(_registered_cameras(_reconstruction(sfm_dir)).names)
 
 

@@ -6,10 +6,10 @@ depth maps are `MVSBlock` tasks, of `BLOCK_IMAGES` views that workers share wher
 computes them view by view (sgbm), else one of every view; each writes its views' maps to
 `depth_maps/`. The stage then fuses from those files, holding the views that fusion is comparing
 (the `FusionSettings.max_views` that overlap a view most, and others up to `FUSION_HELD_BYTES`),
-not the survey's. A backend's settings are
-Luigi parameters of this task (each backend's `PARAMETERS`); only the chosen backend's settings
-reach the id, so changing another backend's setting reruns nothing. The code of every backend is
-in the id (the task declares their parameters, so it imports them all).
+not the survey's. A backend's settings are Luigi parameters of this task (each backend's
+`PARAMETERS`); only the chosen backend's settings reach the id, so changing another backend's
+setting reruns nothing. The code of every backend is in the id (the task declares their
+parameters, so it imports them all).
 """
 from __future__ import annotations
 
