@@ -4,8 +4,8 @@ Each view count runs `FullPipeline` with the pipeline's defaults (pairing `auto`
 30 images, retrieval beyond) in a child process of its own, after another child has rendered the
 scene, so each peak RSS (`ru_maxrss` of the run's process and of any process it waited for) is that
 run's alone. Prints per view count the seconds per image of every stage, their sum and its ratio to
-the smallest view count's, peak RSS, the pairs matched (and, from ground truth, the share of truly
-overlapping pairs and of each image's 10 most overlapping partners kept), registered images and
+the smallest view count's, peak RSS, the pairs matched (the pairing's and SfM's after its first mapping; and, from ground
+truth, the share of truly overlapping pairs and of each image's 10 most overlapping partners kept), registered images and
 pose errors. With `--exhaustive-at N` it also maps that scene from every pair (`--pairing
 exhaustive`, same cached Ingest, Segment and Features) and prints the same pairing and pose
 figures beside the default's.
@@ -89,7 +89,7 @@ def child(args) -> dict:
     from tasks.evaluate import GroundTruth, pairing_block, sfm_block
     from tasks.ingest import IngestedImages
     from tasks.match import read_pairs
-    from tasks.sfm import SfM, SparseModel
+    from tasks.sfm import SfM, SparseModel, read_added_pairs
     task = SfM(output_root=str(output), segmenter=args.segmenter, pairing="exhaustive")
     ok = luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     if not ok:
@@ -97,11 +97,12 @@ def child(args) -> dict:
     requires = task.requires()
     match_dir = Path(requires["match"].output().path)
     truth = GroundTruth(task.dataset_reader())
-    sfm, _ = sfm_block(IngestedImages(Path(requires["ingest"].output().path)), SparseModel(Path(task.output().path)),
-                       truth)
+    images, sfm_dir = IngestedImages(Path(requires["ingest"].output().path)), Path(task.output().path)
+    sfm, _ = sfm_block(images, SparseModel(sfm_dir), truth)
     return {"ok": True, "peak_rss_gib": peak_rss_gib(), "sfm": sfm,
-            "timings_s": {"match": stage_record(match_dir)["seconds"], "sfm": stage_record(Path(task.output().path))["seconds"]},
-            "matching": pairing_block(stage_record(match_dir)["summary"], read_pairs(match_dir), truth)}
+            "timings_s": {"match": stage_record(match_dir)["seconds"], "sfm": stage_record(sfm_dir)["seconds"]},
+            "matching": pairing_block(stage_record(match_dir)["summary"], read_pairs(match_dir),
+                                      read_added_pairs(sfm_dir), len(images.names), truth)}
 
 
 def run_child(args, step: str, views: int) -> dict:
@@ -124,7 +125,8 @@ def fmt(value, spec: str) -> str:
 def pairing_line(label: str, views: int, r: dict) -> str:
     m, s = r["matching"], r["sfm"]
     share = lambda key: fmt(None if m.get(key) is None else 100 * m[key], ".1f")  # noqa: E731
-    return (f"| {label} | {views} | {m.get('pairing')} | {m.get('pairs')} | {share('pairs_share')} | "
+    return (f"| {label} | {views} | {m.get('pairing')} | {m.get('pairs')} + {m.get('pairs_added_by_sfm')} | "
+            f"{share('pairs_matched_share')} | "
             f"{share('overlapping_pairs_kept')} | {share('closest_partners_kept')} | {r['timings_s'].get('match', 0):.1f} | "
             f"{s.get('registered')}/{s.get('images')} | {fmt(s.get('rotation_error_deg_median'), '.4f')} | "
             f"{fmt(s.get('position_error_median'), '.4f')} |")
@@ -176,7 +178,8 @@ def main(argv=None) -> int:
         print(f"| {v} | " + " | ".join(fmt(per_image[v].get(k), ".2f") for k in stages)
               + f" | {total:.2f} | {ratio:.2f} | {runs[v]['peak_rss_gib']:.2f} | {runs[v]['peak_stage']} |")
     print()
-    print("Pairing and poses (overlap kept: truly overlapping pairs matched; partners kept: each image's 10 most "
+    print("Pairing and poses (pairs: the pairing's + those SfM matched after its first mapping; % of all: both over "
+          "every pair; overlap kept: truly overlapping pairs matched by either; partners kept: each image's 10 most "
           "overlapping partners matched):")
     print()
     print("| run | views | pairing | pairs | % of all | overlap kept % | partners kept % | match s | registered | "

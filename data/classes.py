@@ -4,6 +4,9 @@ from __future__ import annotations
 import numpy as np
 
 UNLABELED = 0
+# A keypoint's label where its class is left out of matching and retrieval (the sky, by default):
+# it matches nothing and describes nothing.
+IGNORED_LABEL = 255
 
 # id -> (name, RGB colour); order is the id.
 FACADE_CLASSES: tuple[tuple[str, tuple[int, int, int]], ...] = (

@@ -33,7 +33,7 @@ from tasks.mesh import MeshResult
 from tasks.mvs import DenseResult
 from tasks.pictures import matches_picture
 from tasks.segment import SegmentedImages
-from tasks.sfm import SparseModel, pose_errors
+from tasks.sfm import SparseModel, pose_errors, read_added_pairs
 
 REPORT = "report.json"
 
@@ -223,16 +223,21 @@ def sfm_block(images: IngestedImages, sparse: SparseModel, truth: GroundTruth) -
     return block, similarity(transform) if transform is not None else None
 
 
-def pairing_block(matching: dict, pairs: dict, truth: GroundTruth) -> dict:
-    """ConstrainedMatch's figures, and with ground-truth cameras and points, the pairs that truly
-    overlap (`PairOverlap.pairs`) and the share of them matched; also the share of
-    each image's `OVERLAP_PARTNERS` most overlapping partners matched (what retrieval should find
-    first, even where nearly every pair overlaps)."""
-    block = {**matching, "pairs_overlapping": None, "overlapping_pairs_kept": None, "closest_partners_count": OVERLAP_PARTNERS,
+def pairing_block(matching: dict, pairs: dict, added: dict, n_images: int, truth: GroundTruth) -> dict:
+    """ConstrainedMatch's figures; the pairs SfM matched beyond them (`added`, its
+    `read_added_pairs`) and the share of all pairs matched in the end; with ground-truth cameras
+    and points, the pairs that truly overlap (`PairOverlap.pairs`) and the share of them matched
+    by either; also the share of each image's `OVERLAP_PARTNERS` most overlapping partners
+    matched (what retrieval should find first, even where nearly every pair overlaps)."""
+    all_pairs = n_images * (n_images - 1) // 2
+    block = {**matching, "pairs_added_by_sfm": len(added["image1"]),
+             "pairs_matched": len(pairs["image1"]) + len(added["image1"]),
+             "pairs_matched_share": (len(pairs["image1"]) + len(added["image1"])) / all_pairs if all_pairs else None,
+             "pairs_overlapping": None, "overlapping_pairs_kept": None, "closest_partners_count": OVERLAP_PARTNERS,
              "closest_partners_kept": None}
     if truth.cameras is None or truth.xyz is None:
         return block
-    matched = {tuple(sorted(pair)) for pair in zip(pairs["image1"], pairs["image2"])}
+    matched = {tuple(sorted(pair)) for table in (pairs, added) for pair in zip(table["image1"], table["image2"])}
     names = sorted(set(pairs["image1"]) | set(pairs["image2"]))
     known = [truth.cameras.names.index(n) for n in names if n in truth.cameras.names]
     if len(known) < 2:
@@ -439,7 +444,8 @@ class Evaluate(Stage):
             "semantic": self.semantic,
             "scene_size": truth.size,
             "segmentation": segmentation_report(confusion),
-            "matching": pairing_block(stage_record(dirs["match"])["summary"], read_pairs(dirs["match"]), truth),
+            "matching": pairing_block(stage_record(dirs["match"])["summary"], read_pairs(dirs["match"]),
+                                      read_added_pairs(dirs["sfm"]), len(images.names), truth),
             "sfm": sfm,
             "mvs": mvs_block(dense_xyz, DenseResult(dirs["mvs"]).stats(), truth, to_truth),
             "label_transfer": {

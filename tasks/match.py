@@ -22,7 +22,7 @@ import pyarrow.compute as pc
 from luigi.util import inherits
 
 from data.cameras import Intrinsics
-from data.classes import class_ids
+from data.classes import IGNORED_LABEL, class_ids
 from data.io import InputError, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import ParameterError, at_least, checked, fraction, known_classes, shared_parameter
@@ -45,7 +45,6 @@ MATCHERS = ("exact", "colmap")
 MATCHER_CHOICES = ("auto",) + MATCHERS  # the task's: "auto" is COLMAP's where it takes the features, else exact
 
 
-IGNORED_LABEL = 255  # the label of a keypoint whose class constrained matching leaves out (`ignoring`)
 
 
 def same_label(labels1: np.ndarray, labels2: np.ndarray) -> np.ndarray:
@@ -645,8 +644,8 @@ class ConstrainedMatch(Stage):
                                         description="constrained matching's ratio test among all keypoints (the "
                                                     "label only removes matches) or among same-label ones")
     unmatched_classes = checked(luigi.ListParameter, "unmatched_classes", ("sky",), known_classes, '["sky"]',
-                                description="classes whose keypoints constrained matching leaves out (the sky is "
-                                            "at infinity: its features match every photo facing the same way)")
+                                description="classes whose keypoints constrained matching and retrieval leave out "
+                                            "(the sky is at infinity: its features match every photo facing the same way)")
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -680,8 +679,9 @@ class ConstrainedMatch(Stage):
         keypoints, descriptors, labels = matching_inputs(self.input_dir("features"), self.input_dir("segment"), names)
         mode = resolved_mode(self.pairing, len(names), self.settings())
         if mode == "retrieval":
-            log.info("match: pairing %d images by retrieval (%d most similar each)", len(names), self.pairing_neighbours)
-        pairs = select_pairs(names, mode, self.pairing_window, descriptors, self.settings())
+            log.info("match: pairing %d images by retrieval (%d most similar each, class by class)", len(names), self.pairing_neighbours)
+        pairs = select_pairs(names, mode, self.pairing_window, descriptors, self.settings(),
+                             ignoring(labels, class_ids(self.unmatched_classes)))
         image_rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1],
                        "file": images.path(n).name} for n in names]
         log.info("match: constrained and unconstrained matching of %d pairs (%s matcher)", len(pairs),

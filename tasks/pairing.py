@@ -8,6 +8,12 @@
   from the dataset itself (nothing is downloaded or trained beforehand): residuals to the nearest
   word summed per word, each word's block normalised (intra-normalisation, Arandjelovic &
   Zisserman 2013), signed square root, L2. Similarity is the dot product.
+  With keypoint labels it is semantic: one VLAD per class, over that class's own vocabulary, the
+  classes' VLADs side by side with equal weight (IGNORED_LABEL, the sky by default, describes
+  nothing). Buildings of one street repeat their materials and windows; the trees, cars and road
+  before each tell the places apart, and no longer drown among the facades' keypoints. On a
+  training street (48 views) that kept 0.853 of the overlapping pairs among each image's 10 most
+  similar, against 0.747 for one VLAD over every keypoint.
 - "auto": exhaustive up to `exhaustive_max` images, else retrieval.
 
 Evaluate scores a pairing against ground truth (`tasks.evaluate.pair_overlap`).
@@ -21,6 +27,7 @@ from typing import Mapping
 import numpy as np
 import scipy.sparse
 
+from data.classes import IGNORED_LABEL
 from tasks.gemm import RowDistances, descriptor_metric
 
 PAIRING_MODES = ("exhaustive", "sequential", "retrieval", "auto")
@@ -34,16 +41,16 @@ class PairingParams:
     exhaustive_max: "auto" matches every pair up to this many images, and retrieves beyond.
     neighbours: most similar images paired with each image (pairs are the union over images, so an
       image may end with more).
-    words: VLAD vocabulary size.
-    sample_per_image, sample_total: local descriptors per image that the vocabulary is clustered
+    words: VLAD vocabulary size (each class's, where retrieval describes class by class).
+    sample_per_image, sample_total: local descriptors per image that a vocabulary is clustered
       from, fewer where the images together would give more than `sample_total` (the clustering's
-      time and memory stay bounded for a survey of any size).
+      time and memory stay bounded for a survey of any size; one vocabulary per class).
     iterations: k-means (Lloyd) iterations.
     seed: the sample's and the initial words' random seed (on one machine, results repeat exactly;
       another CPU's GEMM may break a near tie between two words the other way).
     """
     exhaustive_max: int = 30
-    neighbours: int = 10
+    neighbours: int = 5
     words: int = 64
     sample_per_image: int = 1000
     sample_total: int = 100_000
@@ -131,13 +138,27 @@ def vlad(descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
     return out / max(float(np.linalg.norm(out)), 1e-12)
 
 
-def global_descriptors(descriptors: Mapping[str, np.ndarray], params: PairingParams = PairingParams()
-                       ) -> np.ndarray:
-    """(N, K * D) VLADs of the images of `descriptors` in its order, over one vocabulary built
-    from them all."""
-    local = list(descriptors.values())
-    words = vocabulary(local, params)
-    return np.stack([vlad(desc, words) for desc in local])
+def global_descriptors(descriptors: Mapping[str, np.ndarray], params: PairingParams = PairingParams(),
+                       labels: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+    """(N, C * K * D) unit descriptors of the images of `descriptors` in its order: without
+    `labels` one VLAD over one vocabulary built from them all (C = 1); with each keypoint's label,
+    one VLAD per class present (but IGNORED_LABEL), each over its own class's vocabulary, side by
+    side (an image without keypoints of a class has zeros there)."""
+    names = list(descriptors)
+    if labels is None:
+        words = vocabulary(list(descriptors.values()), params)
+        return np.stack([vlad(descriptors[n], words) for n in names])
+    classes = sorted(set(np.concatenate([np.unique(labels[n]) for n in names]).tolist()) - {IGNORED_LABEL})
+    if not classes:
+        raise ValueError("no local descriptors to build a vocabulary from: every keypoint's class is left out")
+    blocks = []
+    for label in classes:
+        of_class = {n: descriptors[n][labels[n] == label] for n in names}
+        words = vocabulary([d for d in of_class.values() if len(d)], params)
+        blocks.append(np.stack([vlad(d, words) if len(d) else np.zeros(words.size, np.float32)
+                                for d in of_class.values()]))
+    out = np.concatenate(blocks, axis=1)
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
 def retrieval_pairs(names: list[str], global_desc: np.ndarray, neighbours: int) -> list[tuple[str, str]]:
@@ -165,9 +186,11 @@ def resolved_mode(mode: str, n_images: int, params: PairingParams = PairingParam
 
 def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUENTIAL_WINDOW,
                  descriptors: Mapping[str, np.ndarray] | None = None,
-                 params: PairingParams = PairingParams()) -> list[tuple[str, str]]:
+                 params: PairingParams = PairingParams(),
+                 labels: Mapping[str, np.ndarray] | None = None) -> list[tuple[str, str]]:
     """Image pairs to match, (earlier, later) in the order of `names`. Retrieval (and "auto" above
-    `params.exhaustive_max` images) needs every image's local `descriptors`."""
+    `params.exhaustive_max` images) needs every image's local `descriptors`, and describes the
+    images class by class where each keypoint's label is given (`global_descriptors`)."""
     names = list(names)
     if len(set(names)) != len(names):
         raise ValueError("image names must be unique")
@@ -183,4 +206,6 @@ def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUE
         raise ValueError("retrieval pairing needs the images' descriptors")
     if len(names) < 2:
         return []
-    return retrieval_pairs(names, global_descriptors({n: descriptors[n] for n in names}, params), params.neighbours)
+    described = global_descriptors({n: descriptors[n] for n in names}, params,
+                                   None if labels is None else {n: labels[n] for n in names})
+    return retrieval_pairs(names, described, params.neighbours)

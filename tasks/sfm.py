@@ -3,10 +3,11 @@
 - `reconstruct`: pycolmap.incremental_mapping on a database written by `tasks.match.verify_matches`;
   a known calibration (cameras with the prior-focal flag) is held fixed unless `refine_intrinsics`;
   the largest model is kept and written (binary) to `out_dir`.
-- `pairs_to_add`: where the pairing matched only some pairs (retrieval, sequential) and images
-  did not register, those images with every image they were not matched with (at most as many
-  pairs again as the pairing matched); SfM matches, verifies and adds them to its database and
-  maps again, keeping the second model where it registers more.
+- `pairs_to_add`: where the pairing matched only some pairs (retrieval, sequential), the images
+  that did not register with every image they were not matched with, then the unmatched pairs
+  the first model shows overlapping (`overlapping_views`), at most as many pairs again as the
+  pairing matched; SfM matches, verifies and adds them to its database and maps again, keeping
+  the second model where it registers as many images.
 - `reconstruction_tables`: cameras, images, points and tracks as numpy columns, ready for
   `data.io.write_table`.
 - `write_sparse_ply`: the 3D points with their colours, via `data.ply.write_ply`.
@@ -24,6 +25,8 @@ from typing import Iterable
 
 import luigi
 import numpy as np
+import pyarrow as pa
+import scipy.sparse
 from luigi.util import inherits
 
 from data.cameras import CameraSet
@@ -129,12 +132,15 @@ def registered_names(reconstruction) -> set[str]:
 
 
 def pairs_to_add(names: list[str], matched: Iterable[tuple[str, str]], registered: set[str],
-                 limit: int) -> tuple[list[tuple[str, str]], list[str]]:
-    """Each image that did not register paired with every image it was not matched with (each
-    pair once, in `names` order), image by image while the pairs stay within `limit`: retrieval
-    or a sliding window can leave an image without the partners that would place it, and
-    exhaustive pairing leaves nothing to add. Returns the pairs and the images left out by the
-    limit."""
+                 limit: int, overlapping: dict[tuple[str, str], float] | None = None
+                 ) -> tuple[list[tuple[str, str]], list[str]]:
+    """Pairs to match after a first mapping, at most `limit`; exhaustive pairing leaves nothing
+    to add. First each image that did not register with every image it was not matched with
+    (each pair once, in `names` order), image by image while within `limit`: retrieval or a
+    sliding window can leave an image without the partners that would place it. Then, with the
+    room left, the unmatched pairs of `overlapping` ({pair: share}, `overlapping_views`), most
+    overlapping first: the partners the model shows that retrieval missed. Returns the pairs and
+    the unregistered images left out by the limit."""
     done = {frozenset(pair) for pair in matched}
     added, left_out = [], []
     for name in names:
@@ -146,7 +152,58 @@ def pairs_to_add(names: list[str], matched: Iterable[tuple[str, str]], registere
             continue
         done.update(frozenset((name, other)) for other in partners)
         added.extend((name, other) for other in partners)
+    ranked = sorted((overlapping or {}).items(), key=lambda item: (-item[1], item[0]))
+    added.extend([pair for pair, _ in ranked if frozenset(pair) not in done][:max(limit - len(added), 0)])
     return added, left_out
+
+
+def overlapping_views(reconstruction, min_share: float = 0.1, max_angle_deg: float = 60.0
+                      ) -> dict[tuple[str, str], float]:
+    """Pairs of registered images (stems, sorted) that the model says overlap, with how much: the
+    share of one image's 3D points that fall inside the other's frame, in front of it and seen
+    from within `max_angle_deg` of the directions they were seen from (beyond, a facade's far
+    side or a feature too foreshortened to match), the larger of the pair's two shares; at least
+    `min_share` (Evaluate's truth counts a pair as overlapping from 0.1 of the smaller view).
+    Retrieval can miss a partner that a model built from its other pairs places in view; this
+    finds it from the poses, occlusion aside."""
+    image_ids = sorted(reconstruction.reg_image_ids())
+    point_ids = list(reconstruction.point3D_ids())
+    if len(image_ids) < 2 or not point_ids:
+        return {}
+    row = {pid: k for k, pid in enumerate(point_ids)}
+    xyz = np.array([reconstruction.points3D[p].xyz for p in point_ids], np.float64)
+    images = [reconstruction.images[i] for i in image_ids]
+    centres = np.array([im.projection_center() for im in images], np.float64)
+    observed = [np.array([row[p.point3D_id] for p in im.get_observation_points2D()], np.int64) for im in images]
+    # each point's mean direction towards the cameras that see it
+    seen_from = np.zeros_like(xyz)
+    for k, rows in enumerate(observed):
+        rays = centres[k] - xyz[rows]
+        np.add.at(seen_from, rows, rays / np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12))
+    seen_from /= np.maximum(np.linalg.norm(seen_from, axis=1, keepdims=True), 1e-12)
+    n, cos_max = len(images), np.cos(np.radians(max_angle_deg))
+    sees = scipy.sparse.csr_matrix((np.ones(sum(map(len, observed)), np.float32),
+                                    (np.repeat(np.arange(n), [len(r) for r in observed]), np.concatenate(observed))),
+                                   shape=(n, len(xyz)))
+    counts = np.zeros((n, n))  # (i, j): how many of i's points lie in j's frame, facing it
+    for j, im in enumerate(images):
+        camera, pose = reconstruction.cameras[im.camera_id], im.cam_from_world().matrix()
+        local = xyz @ pose[:, :3].T + pose[:, 3]
+        rays = centres[j] - xyz
+        facing = np.einsum("ij,ij->i", rays, seen_from) >= cos_max * np.linalg.norm(rays, axis=1)
+        candidate = np.flatnonzero((local[:, 2] > 0) & facing)
+        if len(candidate):
+            uv = np.asarray(camera.img_from_cam(local[candidate]), np.float64).reshape(-1, 2)
+            within = (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
+            inside = np.zeros(len(xyz), np.float32)
+            inside[candidate[within]] = 1
+            counts[:, j] = sees @ inside
+    own = np.array([max(len(rows), 1) for rows in observed], np.float64)
+    share = counts / own[:, None]
+    share = np.maximum(share, share.T)
+    stems = [_stem(im.name) for im in images]
+    return {tuple(sorted((stems[i], stems[j]))): float(share[i, j])
+            for i, j in zip(*np.nonzero(np.triu(share >= min_share, k=1)))}
 
 
 def _raise_not_registered(names, registered, pair_ids, inliers, id_to_name):
@@ -405,7 +462,15 @@ def pose_errors(estimated: CameraSet, truth: CameraSet, threshold: float | None 
 
 # ----------------------------------------------------------------------------- the Luigi task
 MODEL_DIR, SPARSE_PLY, POINTS_TABLE, TRACKS_TABLE = "model", "sparse.ply", "points.parquet", "tracks.parquet"
-ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it registers more
+ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it registers as many
+ADDED_PAIRS_TABLE = "pairs_added.parquet"  # the pairs SfM matched beyond the pairing's, with their inliers
+ADDED_PAIRS_SCHEMA = pa.schema([("image1", pa.string()), ("image2", pa.string()), ("inliers", pa.int64())])
+
+
+def read_added_pairs(sfm_dir: Path) -> dict[str, np.ndarray]:
+    """The pairs an SfM folder matched beyond ConstrainedMatch's: image1, image2, inliers."""
+    table = read_table(Path(sfm_dir) / ADDED_PAIRS_TABLE)
+    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
 
 
 def _reconstruction(sfm_dir: Path):
@@ -472,10 +537,13 @@ class SfM(Stage):
         shutil.copyfile(database_path(self.input_dir("match"), kind), database)
         reconstruction = self.map(database, images, out_dir / MODEL_DIR, kind)
         registered_first = reconstruction.num_reg_images()
-        added = self.add_pairs(database, images, kind, registered_names(reconstruction), out_dir)
+        added = self.add_pairs(database, images, kind, reconstruction, out_dir)
+        write_table(out_dir / ADDED_PAIRS_TABLE, {"image1": [a for a, _ in added], "image2": [b for _, b in added],
+                                                  "inliers": np.array(list(added.values()), np.int64)},
+                    ADDED_PAIRS_SCHEMA)
         if any(inliers > 0 for inliers in added.values()):
             second = self.map(database, images, out_dir / ADDED_MODEL_DIR, kind)
-            if second.num_reg_images() > registered_first:
+            if second.num_reg_images() >= registered_first:  # as many images, on more tie points
                 shutil.rmtree(out_dir / MODEL_DIR)
                 (out_dir / ADDED_MODEL_DIR).rename(out_dir / MODEL_DIR)
                 reconstruction = second
@@ -497,23 +565,26 @@ class SfM(Stage):
             return reconstruct(database, images.images_dir, model_dir,
                                refine_intrinsics=self.refine_intrinsics, progress=progress)
 
-    def add_pairs(self, database: Path, images: IngestedImages, kind: str, registered: set[str],
-                  out_dir: Path) -> dict:
-        """`pairs_to_add` (at most as many pairs again as the pairing matched) matched as
-        ConstrainedMatch matches and verified into `database`: {pair: inliers} ({} when every
-        image registered or every pair was matched)."""
+    def add_pairs(self, database: Path, images: IngestedImages, kind: str, reconstruction, out_dir: Path) -> dict:
+        """`pairs_to_add` after the first mapping (at most as many pairs again as the pairing
+        matched) matched as ConstrainedMatch matches and verified into `database`: {pair: inliers}
+        ({} when every pair was matched, or every image registered and the model shows no
+        overlapping pair unmatched)."""
         matched = read_pairs(self.input_dir("match"))
-        pairs, left_out = pairs_to_add(images.names, zip(matched["image1"], matched["image2"]), registered,
-                                       limit=max(len(matched["image1"]), len(images.names) - 1))
+        pairs, left_out = pairs_to_add(images.names, zip(matched["image1"], matched["image2"]),
+                                       registered_names(reconstruction),
+                                       limit=max(len(matched["image1"]), len(images.names) - 1),
+                                       overlapping=overlapping_views(reconstruction))
         if left_out:
             log.warning("sfm: %d images that did not register are not matched again (as many pairs again as the "
                         "pairing matched at most): %s; --pairing exhaustive matches every pair",
                         len(left_out), ", ".join(left_out[:5]) + (" ..." if len(left_out) > 5 else ""))
         if not pairs:
             return {}
-        missing = sorted({a for a, _ in pairs})
-        log.info("sfm: matching %d more pairs for the %d images that did not register (%s)", len(pairs),
-                 len(missing), ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
+        missing = sorted(set(images.names) - registered_names(reconstruction))
+        log.info("sfm: matching %d more pairs: those of the %d images that did not register (%s), then those "
+                 "the model shows overlapping", len(pairs), len(missing),
+                 ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
         involved = sorted({n for pair in pairs for n in pair})
         _, descriptors, labels = matching_inputs(self.input_dir("features"), self.input_dir("segment"), involved)
         with self.step("more pairs matched") as progress:

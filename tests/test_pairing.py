@@ -1,8 +1,13 @@
 """Pairing: exhaustive, sequential, retrieval by VLAD, and the ground truth that scores it."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from data.classes import CLASS_ID
+from data.io import read_label_map
 from tasks.evaluate import PairOverlap, pair_overlap
+from tasks.match import ignoring, keypoint_labels
 from tasks.pairing import PairingParams, global_descriptors, resolved_mode, retrieval_pairs, select_pairs, vlad, vocabulary
 
 
@@ -47,6 +52,48 @@ def test_retrieval_pairs_images_of_the_same_place_only():
     within = {(a, b) for a in names for b in names if a < b and place_of[a] == place_of[b]}
     assert set(pairs) == within  # each image's 4 others of its place, nothing across places
     assert all(a < b for a, b in pairs)  # (earlier, later) in the order of the names
+
+
+def _look_alike_street(n_places=4, per_place=5, seed=0):
+    """`_places`, but every place shows the same facades (one pool, 300 keypoints an image) and the
+    same sky (200, labelled IGNORED_LABEL); only the trees before them (60, their own pool per
+    place) tell the places apart."""
+    from data.classes import IGNORED_LABEL
+    rng = np.random.default_rng(seed)
+
+    def draw(pool, n):
+        desc = pool[rng.choice(len(pool), n, replace=False)] * rng.uniform(0.8, 1.2, (n, 128))
+        return np.clip(np.sqrt(desc / desc.sum(axis=1, keepdims=True)) * 512, 0, 255).astype(np.uint8)
+
+    facades, sky = rng.gamma(0.5, 1.0, (400, 128)), rng.gamma(0.5, 1.0, (400, 128))
+    descriptors, labels, place_of = {}, {}, {}
+    order = rng.permutation(n_places * per_place)
+    for place in range(n_places):
+        trees = rng.gamma(0.5, 1.0, (200, 128))
+        for k in range(per_place):
+            name = f"img{order[place * per_place + k]:02d}"
+            parts = [(draw(facades, 300), 1), (draw(trees, 60), 5), (draw(sky, 200), IGNORED_LABEL)]
+            descriptors[name] = np.concatenate([desc for desc, _ in parts])
+            labels[name] = np.concatenate([np.full(len(desc), label, np.uint8) for desc, label in parts])
+            place_of[name] = place
+    names = sorted(descriptors)
+    return names, descriptors, labels, place_of
+
+
+def test_semantic_retrieval_tells_look_alike_places_apart_by_what_differs():
+    """With each keypoint's label, one VLAD per class side by side: the few trees that differ
+    weigh as much as the many facades that repeat, and the sky counts for nothing; one VLAD over
+    every keypoint pairs places that only look alike."""
+    names, descriptors, labels, place_of = _look_alike_street()
+    params = PairingParams(neighbours=4, words=16)
+    within = {(a, b) for a in names for b in names if a < b and place_of[a] == place_of[b]}
+    assert set(select_pairs(names, "retrieval", descriptors=descriptors, params=params, labels=labels)) == within
+    assert set(select_pairs(names, "retrieval", descriptors=descriptors, params=params)) != within
+    described = global_descriptors(descriptors, params, labels)
+    assert described.shape == (len(names), 2 * 16 * 128)  # building and vegetation; the sky left out
+    assert np.allclose(np.linalg.norm(described, axis=1), 1.0)
+    with pytest.raises(ValueError, match="every keypoint's class is left out"):
+        global_descriptors(descriptors, params, {n: np.full(len(labels[n]), 255, np.uint8) for n in names})
 
 
 def test_retrieval_pairs_binary_descriptors():
@@ -112,21 +159,28 @@ def test_retrieval_on_rendered_views_pairs_neighbours_on_the_camera_path(small_s
 def test_retrieval_on_a_street_finds_the_pairs_that_overlap(street_scene):
     """On the street (views in no order, most pairs sharing nothing), each view's 3 most similar
     views hold most of the pairs that truly overlap, at about a quarter of all pairs: retrieval
-    finds overlap, not list order (chance would keep the same share of them as of all pairs)."""
+    finds overlap, not list order (chance would keep the same share of them as of all pairs).
+    Described class by class (ground-truth labels, the sky left out), it finds more of them."""
     from data.dataset import Dataset
     from data.ply import ply_xyz, read_ply
     from tasks.features import extract_folder
     dataset = Dataset(street_scene)
     features = extract_folder(dataset.images_dir, [p.name for p in dataset.image_paths])
     names = list(features)
-    global_desc = global_descriptors({n: features[n][1] for n in names}, PairingParams(words=32))
-    pairs = set(retrieval_pairs(names, global_desc, 3))
+    labels = ignoring({n: keypoint_labels(features[n][0], read_label_map(dataset.label_path(Path(n).stem)))
+                       for n in names}, [CLASS_ID["sky"]])
     cameras = dataset.gt_cameras()
     overlap = pair_overlap(ply_xyz(read_ply(dataset.gt_points_path)), cameras.subset([cameras.index(n) for n in names]))
     overlapping = overlap.pairs()
-    share = len(pairs) / (len(names) * (len(names) - 1) / 2)
-    kept = len(overlapping & pairs) / len(overlapping)
-    assert share < 0.35 and kept > 0.5 and kept > 2 * share, (share, kept)  # measured: 0.26, 0.71
+    kept = {}
+    for described in ("plain", "by class"):
+        global_desc = global_descriptors({n: features[n][1] for n in names}, PairingParams(words=32),
+                                         labels if described == "by class" else None)
+        pairs = set(retrieval_pairs(names, global_desc, 3))
+        share = len(pairs) / (len(names) * (len(names) - 1) / 2)
+        kept[described] = len(overlapping & pairs) / len(overlapping)
+        assert share < 0.35 and kept[described] > 0.5 and kept[described] > 2 * share, (described, share, kept)
+    assert kept["by class"] >= kept["plain"], kept  # measured: 0.71 plain, 0.86 by class
 
 
 def test_pair_overlap_counts_surface_seen_by_both():

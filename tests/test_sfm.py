@@ -10,7 +10,7 @@ from data.ply import read_ply
 from tasks.features import extract_folder, extract_many
 from tasks.match import match_all, verify_matches
 from tasks.pairing import select_pairs
-from tasks.sfm import pose_errors, reconstruct, reconstruction_tables, umeyama, write_sparse_ply
+from tasks.sfm import SparseModel, pose_errors, read_added_pairs, reconstruct, reconstruction_tables, umeyama, write_sparse_ply
 
 SUBSET = ["0000", "0001", "0002", "0003", "0004"]
 SIZE = 800
@@ -191,6 +191,11 @@ def test_pairs_to_add_pair_each_missing_image_with_the_images_it_was_not_matched
     # whole images only, while the pairs stay within the limit
     assert pairs_to_add(names, matched, {"a", "b"}, limit=2) == ([("c", "a"), ("c", "d")], ["d"])
     assert pairs_to_add(names, [], set(), limit=3) == ([("a", "b"), ("a", "c"), ("a", "d")], ["b", "c", "d"])
+    # then, with the room left, the unmatched pairs the model shows overlapping, most overlapping first
+    overlapping = {("a", "b"): 0.9, ("b", "d"): 0.2, ("a", "c"): 0.5, ("c", "d"): 0.3}
+    assert pairs_to_add(names, matched, set(names), limit=2, overlapping=overlapping) == ([("a", "c"), ("c", "d")], [])
+    assert pairs_to_add(names, matched, {"a", "b", "c"}, limit=3, overlapping=overlapping) == (
+        [("d", "b"), ("d", "c"), ("a", "c")], [])
 
 
 def test_sfm_matches_an_image_that_did_not_register_with_the_rest(small_scene, tmp_path, monkeypatch):
@@ -209,7 +214,83 @@ def test_sfm_matches_an_image_that_did_not_register_with_the_rest(small_scene, t
                pairing="retrieval", pairing_neighbours=2)
     assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     summary = stage_record(task.output().path)["summary"]
-    assert summary["registered_before_adding"] == 5 and summary["pairs_added"] == 5
+    assert summary["registered_before_adding"] == 5 and summary["pairs_added"] >= 5
     assert summary["pairs_added_verified"] >= 2 and summary["registered"] == 6
+    added = read_added_pairs(task.output().path)
+    assert sum(lonely in pair for pair in zip(added["image1"], added["image2"])) == 5  # with every other image
     assert sorted(p.name for p in Path(task.output().path).iterdir() if p.is_dir()) == ["model"]
     assert lonely in SparseModel(task.output().path).cameras.names
+
+
+def _write_text_model(folder: Path, poses: dict, points: np.ndarray, observers: list[list[str]]) -> None:
+    """A COLMAP text model: one pinhole camera (f 100, 100x100 px), images named by `poses`
+    ({name: (qvec wxyz, tvec)}), and each point observed by its `observers` where it projects."""
+    folder.mkdir(parents=True)
+    (folder / "cameras.txt").write_text("1 PINHOLE 100 100 100 100 50 50\n")
+    ids = {name: k + 1 for k, name in enumerate(poses)}
+    seen = {name: [] for name in poses}
+    tracks = []
+    for point_id, (xyz, names) in enumerate(zip(points, observers), start=1):
+        track = []
+        for name in names:
+            q, t = poses[name]
+            w, x, y, z = q
+            R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                          [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                          [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+            local = R @ xyz + t
+            track.append(f"{ids[name]} {len(seen[name])}")
+            seen[name].append(f"{50 + 100 * local[0] / local[2]} {50 + 100 * local[1] / local[2]} {point_id}")
+        tracks.append(f"{point_id} {xyz[0]} {xyz[1]} {xyz[2]} 0 0 0 0 " + " ".join(track))
+    (folder / "images.txt").write_text("".join(
+        f"{ids[name]} {' '.join(map(str, q))} {' '.join(map(str, t))} 1 {name}.png\n{' '.join(seen[name])}\n"
+        for name, (q, t) in poses.items()))
+    (folder / "points3D.txt").write_text("\n".join(tracks) + "\n")
+
+
+def test_overlapping_views_from_a_model_s_points_and_poses(tmp_path):
+    """A wall at 5 m seen by a and b, 2.1 m apart (each sees 5 m of it: half of a's points lie in
+    b's frame); c, 5 m further, sees only the wall's last 0.5 m; d stands behind the wall looking
+    back at it, at its own small wall: the main wall fills d's frame but from behind, and d's
+    wall lies in a's and b's frames but faces away from them. Only a and b overlap."""
+    import pycolmap
+    from tasks.sfm import overlapping_views
+    xs, ys = np.meshgrid(np.arange(-3.5, 4.01, 0.5), np.arange(-1, 1.01, 0.5))
+    wall = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 5.0)], axis=1)
+    back_wall = np.stack([xs.ravel() / 4, ys.ravel(), np.full(xs.size, 7.0)], axis=1)
+    front = (1, 0, 0, 0)
+    poses = {"a": (front, (1.05, 0, 0)), "b": (front, (-1.05, 0, 0)), "c": (front, (-6.1, 0, 0)),
+             "d": ((0, 0, 1, 0), (0, 0, 10.0))}  # d: turned 180 degrees about y, centre at z = 10
+    observers = [[name for name, centre in (("a", -1.05), ("b", 1.05), ("c", 6.1)) if abs(x - centre) < 2.5]
+                 for x in wall[:, 0]]
+    _write_text_model(tmp_path / "model", poses, np.concatenate([wall, back_wall]),
+                      observers + [["d"]] * len(back_wall))
+    shown = overlapping_views(pycolmap.Reconstruction(str(tmp_path / "model")))
+    assert set(shown) == {("a", "b")} and shown[("a", "b")] == pytest.approx(0.5)
+    assert set(overlapping_views(pycolmap.Reconstruction(str(tmp_path / "model")), max_angle_deg=180)) >= {
+        ("a", "d"), ("b", "d")}  # in frame: only the angle rules them out
+
+
+def test_sfm_matches_the_pairs_its_first_model_shows_overlapping(small_scene, tmp_path):
+    """Retrieval with two neighbours each: the first model places every view from a few pairs;
+    SfM then matches the pairs it shows overlapping (`overlapping_views`; on this arc every pair
+    does), at most as many again as the pairing matched, and maps again on them."""
+    import luigi
+
+    from data.dataset import Dataset
+    from data.ply import ply_xyz
+    from tasks.base import stage_record
+    from tasks.evaluate import pair_overlap
+    from tasks.match import ConstrainedMatch, read_pairs
+    from tasks.sfm import SfM
+    task = SfM(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320,
+               pairing="retrieval", pairing_neighbours=2)
+    assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+    dataset = Dataset(small_scene)
+    truth = pair_overlap(ply_xyz(read_ply(dataset.gt_points_path)), dataset.gt_cameras()).pairs()
+    paired, added = ({tuple(sorted(p)) for p in zip(t["image1"], t["image2"])}
+                     for t in (read_pairs(task.clone(ConstrainedMatch).output().path), read_added_pairs(task.output().path)))
+    summary = stage_record(task.output().path)["summary"]
+    assert summary["registered_before_adding"] == summary["registered"] == 6
+    assert 0 < len(added) <= len(paired) and not added & paired and added <= truth
+    assert summary["pairs_added_verified"] == len(added)

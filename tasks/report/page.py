@@ -126,7 +126,8 @@ def matching_section(matching: dict) -> str:
              fmt(matching.get(f"inlier_ratio_{kind}")), fmt(matching.get(f"inlier_ratio_same_model_{kind}"))]
             for kind in ("unconstrained", "constrained")]
     pairing = (f"<p>Pairing {fmt(matching.get('pairing'))}: {fmt(matching.get('pairs'))} pairs matched "
-               f"({fmt(matching.get('matcher'))} matcher), {share(matching.get('pairs_share'))} of all pairs")
+               f"({fmt(matching.get('matcher'))} matcher), then {fmt(matching.get('pairs_added_by_sfm'))} more by SfM "
+               f"after its first mapping: {share(matching.get('pairs_matched_share'))} of all pairs")
     if matching.get("pairs_overlapping") is not None:
         pairing += (f"; of the {fmt(matching['pairs_overlapping'])} pairs that truly overlap, "
                     f"{share(matching.get('overlapping_pairs_kept'))} matched; of each image's "
@@ -141,7 +142,8 @@ def matching_section(matching: dict) -> str:
 def sfm_section(sfm: dict) -> str:
     rows = [["images registered", f"{fmt(sfm.get('registered'))} of {fmt(sfm.get('images'))}"],
             ["sparse points", fmt(sfm.get("points3d"))],
-            ["pairs added for images that did not register", fmt(sfm.get("pairs_added"))],
+            ["pairs added after the first mapping (images it left out, pairs it shows overlapping)",
+             fmt(sfm.get("pairs_added"))],
             ["mean reprojection error (px)", fmt(sfm.get("mean_reprojection_error"))],
             ["rotation error, median (deg)", fmt(sfm.get("rotation_error_deg_median"))],
             ["position error, median", fmt(sfm.get("position_error_median"), 4)]]
