@@ -4,9 +4,10 @@ Each view count runs `FullPipeline` with the pipeline's defaults (pairing `auto`
 30 images, retrieval beyond) in a child process of its own, after another child has rendered the
 scene, so each peak RSS (`ru_maxrss` of the run's process and of any process it waited for) is that
 run's alone. Prints per view count the seconds per image of every stage, their sum and its ratio to
-the smallest view count's, peak RSS, the pairs matched (the pairing's and SfM's after its first mapping; and, from ground
-truth, the share of truly overlapping pairs and of each image's 10 most overlapping partners kept), registered images and
-pose errors. With `--exhaustive-at N` it also maps that scene from every pair (`--pairing
+the smallest view count's, peak RSS, the pairs matched (the pairing's and SfM's after its first
+mapping; and, from ground truth, the share of truly overlapping pairs kept by both and by the
+pairing alone, and of each image's 10 most overlapping partners), registered images and pose
+errors. With `--exhaustive-at N` it also maps that scene from every pair (`--pairing
 exhaustive`, same cached Ingest, Segment and Features) and prints the same pairing and pose
 figures beside the default's.
 
@@ -102,7 +103,7 @@ def child(args) -> dict:
     return {"ok": True, "peak_rss_gib": peak_rss_gib(), "sfm": sfm,
             "timings_s": {"match": stage_record(match_dir)["seconds"], "sfm": stage_record(sfm_dir)["seconds"]},
             "matching": pairing_block(stage_record(match_dir)["summary"], read_pairs(match_dir),
-                                      read_added_pairs(sfm_dir), len(images.names), truth)}
+                                      read_added_pairs(sfm_dir), images.names, truth)}
 
 
 def run_child(args, step: str, views: int) -> dict:
@@ -127,7 +128,8 @@ def pairing_line(label: str, views: int, r: dict) -> str:
     share = lambda key: fmt(None if m.get(key) is None else 100 * m[key], ".1f")  # noqa: E731
     return (f"| {label} | {views} | {m.get('pairing')} | {m.get('pairs')} + {m.get('pairs_added_by_sfm')} | "
             f"{share('pairs_matched_share')} | "
-            f"{share('overlapping_pairs_kept')} | {share('closest_partners_kept')} | {r['timings_s'].get('match', 0):.1f} | "
+            f"{share('overlapping_pairs_kept')} | {share('overlapping_pairs_kept_by_pairing')} | "
+            f"{share('closest_partners_kept')} | {r['timings_s'].get('match', 0):.1f} | "
             f"{s.get('registered')}/{s.get('images')} | {fmt(s.get('rotation_error_deg_median'), '.4f')} | "
             f"{fmt(s.get('position_error_median'), '.4f')} |")
 
@@ -179,12 +181,13 @@ def main(argv=None) -> int:
               + f" | {total:.2f} | {ratio:.2f} | {runs[v]['peak_rss_gib']:.2f} | {runs[v]['peak_stage']} |")
     print()
     print("Pairing and poses (pairs: the pairing's + those SfM matched after its first mapping; % of all: both over "
-          "every pair; overlap kept: truly overlapping pairs matched by either; partners kept: each image's 10 most "
-          "overlapping partners matched):")
+          "every pair; overlap kept: truly overlapping pairs matched by either, and by the pairing alone; partners "
+          "kept: each image's 10 most overlapping partners matched; match s: ConstrainedMatch's, SfM's added pairs "
+          "are matched in its own seconds):")
     print()
-    print("| run | views | pairing | pairs | % of all | overlap kept % | partners kept % | match s | registered | "
-          "rotation err deg | position err |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| run | views | pairing | pairs | % of all | overlap kept % | by pairing % | partners kept % | match s | "
+          "registered | rotation err deg | position err |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for v in args.views:
         print(pairing_line("default", v, runs[v]))
     if exhaustive:

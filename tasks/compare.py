@@ -2,7 +2,8 @@
 
 The semantic run and the baseline (`semantic=False`: no label constraint in matching, no masks in
 MVS) share every stage that does not depend on that choice (Ingest, Segment, Features,
-ConstrainedMatch, which already matches and verifies both ways); `Comparison` reads both Evaluate
+ConstrainedMatch, which already matches and verifies both ways, on the same pairs: above 30 images
+retrieval chooses them class by class for both); `Comparison` reads both Evaluate
 runs, per feature type, and writes:
 
 - `pairs.parquet`: per feature type and image pair, good matches (ratio test) unconstrained vs

@@ -223,22 +223,23 @@ def sfm_block(images: IngestedImages, sparse: SparseModel, truth: GroundTruth) -
     return block, similarity(transform) if transform is not None else None
 
 
-def pairing_block(matching: dict, pairs: dict, added: dict, n_images: int, truth: GroundTruth) -> dict:
+def pairing_block(matching: dict, pairs: dict, added: dict, names: list[str], truth: GroundTruth) -> dict:
     """ConstrainedMatch's figures; the pairs SfM matched beyond them (`added`, its
-    `read_added_pairs`) and the share of all pairs matched in the end; with ground-truth cameras
-    and points, the pairs that truly overlap (`PairOverlap.pairs`) and the share of them matched
-    by either; also the share of each image's `OVERLAP_PARTNERS` most overlapping partners
-    matched (what retrieval should find first, even where nearly every pair overlaps)."""
-    all_pairs = n_images * (n_images - 1) // 2
+    `read_added_pairs`) and the share of all pairs of `names` matched in the end; with
+    ground-truth cameras and points, the pairs that truly overlap (`PairOverlap.pairs`) and the
+    share of them matched, by either and by the pairing alone; also the share of each image's
+    `OVERLAP_PARTNERS` most overlapping partners matched by either (what should be found first,
+    even where nearly every pair overlaps)."""
+    all_pairs = len(names) * (len(names) - 1) // 2
     block = {**matching, "pairs_added_by_sfm": len(added["image1"]),
              "pairs_matched": len(pairs["image1"]) + len(added["image1"]),
              "pairs_matched_share": (len(pairs["image1"]) + len(added["image1"])) / all_pairs if all_pairs else None,
-             "pairs_overlapping": None, "overlapping_pairs_kept": None, "closest_partners_count": OVERLAP_PARTNERS,
-             "closest_partners_kept": None}
+             "pairs_overlapping": None, "overlapping_pairs_kept": None, "overlapping_pairs_kept_by_pairing": None,
+             "closest_partners_count": OVERLAP_PARTNERS, "closest_partners_kept": None}
     if truth.cameras is None or truth.xyz is None:
         return block
-    matched = {tuple(sorted(pair)) for table in (pairs, added) for pair in zip(table["image1"], table["image2"])}
-    names = sorted(set(pairs["image1"]) | set(pairs["image2"]))
+    paired = {tuple(sorted(pair)) for pair in zip(pairs["image1"], pairs["image2"])}
+    matched = paired | {tuple(sorted(pair)) for pair in zip(added["image1"], added["image2"])}
     known = [truth.cameras.names.index(n) for n in names if n in truth.cameras.names]
     if len(known) < 2:
         return block
@@ -246,6 +247,7 @@ def pairing_block(matching: dict, pairs: dict, added: dict, n_images: int, truth
     overlapping = overlap.pairs()
     block["pairs_overlapping"] = len(overlapping)
     block["overlapping_pairs_kept"] = len(overlapping & matched) / len(overlapping) if overlapping else None
+    block["overlapping_pairs_kept_by_pairing"] = len(overlapping & paired) / len(overlapping) if overlapping else None
     block["closest_partners_kept"] = overlap.closest_kept(matched, OVERLAP_PARTNERS)
     return block
 
@@ -445,7 +447,7 @@ class Evaluate(Stage):
             "scene_size": truth.size,
             "segmentation": segmentation_report(confusion),
             "matching": pairing_block(stage_record(dirs["match"])["summary"], read_pairs(dirs["match"]),
-                                      read_added_pairs(dirs["sfm"]), len(images.names), truth),
+                                      read_added_pairs(dirs["sfm"]), images.names, truth),
             "sfm": sfm,
             "mvs": mvs_block(dense_xyz, DenseResult(dirs["mvs"]).stats(), truth, to_truth),
             "label_transfer": {

@@ -45,8 +45,6 @@ MATCHERS = ("exact", "colmap")
 MATCHER_CHOICES = ("auto",) + MATCHERS  # the task's: "auto" is COLMAP's where it takes the features, else exact
 
 
-
-
 def same_label(labels1: np.ndarray, labels2: np.ndarray) -> np.ndarray:
     """Where keypoint labels allow a constrained match: the same label, and not IGNORED_LABEL."""
     return (labels1 == labels2) & (labels1 != IGNORED_LABEL)
@@ -635,7 +633,7 @@ class ConstrainedMatch(Stage):
     pairing_window = checked(luigi.IntParameter, "pairing_window", SEQUENTIAL_WINDOW, at_least(1), "10",
                              description="neighbours per image for sequential pairing")
     pairing_neighbours = checked(luigi.IntParameter, "pairing_neighbours", PairingParams.neighbours, at_least(1),
-                                 "10", description="most similar images paired with each image in retrieval pairing")
+                                 "5", description="most similar images paired with each image in retrieval pairing")
     matcher = checked(luigi.ChoiceParameter, "matcher", "auto", choices=MATCHER_CHOICES, example="exact",
                       description="auto: colmap for SIFT with --ratio-scope all, else exact; exact: brute-force "
                                   "nearest neighbours; colmap: COLMAP's own CPU SIFT matcher (its index search, as "
@@ -644,8 +642,9 @@ class ConstrainedMatch(Stage):
                                         description="constrained matching's ratio test among all keypoints (the "
                                                     "label only removes matches) or among same-label ones")
     unmatched_classes = checked(luigi.ListParameter, "unmatched_classes", ("sky",), known_classes, '["sky"]',
-                                description="classes whose keypoints constrained matching and retrieval leave out "
-                                            "(the sky is at infinity: its features match every photo facing the same way)")
+                                description="classes whose keypoints constrained matching and retrieval leave "
+                                            "out (the sky is at infinity: its features match every photo facing "
+                                            "the same way)")
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -679,7 +678,8 @@ class ConstrainedMatch(Stage):
         keypoints, descriptors, labels = matching_inputs(self.input_dir("features"), self.input_dir("segment"), names)
         mode = resolved_mode(self.pairing, len(names), self.settings())
         if mode == "retrieval":
-            log.info("match: pairing %d images by retrieval (%d most similar each, class by class)", len(names), self.pairing_neighbours)
+            log.info("match: pairing %d images by retrieval (%d most similar each, class by class)", len(names),
+                     self.pairing_neighbours)
         pairs = select_pairs(names, mode, self.pairing_window, descriptors, self.settings(),
                              ignoring(labels, class_ids(self.unmatched_classes)))
         image_rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1],

@@ -11,9 +11,9 @@
   With keypoint labels it is semantic: one VLAD per class, over that class's own vocabulary, the
   classes' VLADs side by side with equal weight (IGNORED_LABEL, the sky by default, describes
   nothing). Buildings of one street repeat their materials and windows; the trees, cars and road
-  before each tell the places apart, and no longer drown among the facades' keypoints. On a
-  training street (48 views) that kept 0.853 of the overlapping pairs among each image's 10 most
-  similar, against 0.747 for one VLAD over every keypoint.
+  before each tell the places apart, and weigh as much as the many facade keypoints. On a
+  training street (48 views) each image's 5 most similar held 0.663 of the overlapping pairs,
+  against 0.584 for one VLAD over every keypoint (10 most similar: 0.853 against 0.747).
 - "auto": exhaustive up to `exhaustive_max` images, else retrieval.
 
 Evaluate scores a pairing against ground truth (`tasks.evaluate.pair_overlap`).

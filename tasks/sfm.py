@@ -7,7 +7,7 @@
   that did not register with every image they were not matched with, then the unmatched pairs
   the first model shows overlapping (`overlapping_views`), at most as many pairs again as the
   pairing matched; SfM matches, verifies and adds them to its database and maps again, keeping
-  the second model where it registers as many images.
+  the second model where it registers more images, or as many on more points.
 - `reconstruction_tables`: cameras, images, points and tracks as numpy columns, ready for
   `data.io.write_table`.
 - `write_sparse_ply`: the 3D points with their colours, via `data.ply.write_ply`.
@@ -157,6 +157,12 @@ def pairs_to_add(names: list[str], matched: Iterable[tuple[str, str]], registere
     return added, left_out
 
 
+def frame_points(camera) -> np.ndarray:
+    """(8, 2) pixel positions on a camera's frame: its corners and the middles of its sides."""
+    w, h = float(camera.width), float(camera.height)
+    return np.array([[0, 0], [w / 2, 0], [w, 0], [w, h / 2], [w, h], [w / 2, h], [0, h], [0, h / 2]])
+
+
 def overlapping_views(reconstruction, min_share: float = 0.1, max_angle_deg: float = 60.0
                       ) -> dict[tuple[str, str], float]:
     """Pairs of registered images (stems, sorted) that the model says overlap, with how much: the
@@ -192,6 +198,11 @@ def overlapping_views(reconstruction, min_share: float = 0.1, max_angle_deg: flo
         rays = centres[j] - xyz
         facing = np.einsum("ij,ij->i", rays, seen_from) >= cos_max * np.linalg.norm(rays, axis=1)
         candidate = np.flatnonzero((local[:, 2] > 0) & facing)
+        # within the frame's undistorted extent first: a distortion model bends points far outside
+        # back into the frame
+        extent = np.abs(np.asarray(camera.cam_from_img(frame_points(camera)), np.float64)).max(axis=0)
+        near = np.all(np.abs(local[candidate, :2] / local[candidate, 2:]) <= 1.1 * extent, axis=1)
+        candidate = candidate[near]
         if len(candidate):
             uv = np.asarray(camera.img_from_cam(local[candidate]), np.float64).reshape(-1, 2)
             within = (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
@@ -462,7 +473,7 @@ def pose_errors(estimated: CameraSet, truth: CameraSet, threshold: float | None 
 
 # ----------------------------------------------------------------------------- the Luigi task
 MODEL_DIR, SPARSE_PLY, POINTS_TABLE, TRACKS_TABLE = "model", "sparse.ply", "points.parquet", "tracks.parquet"
-ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it registers as many
+ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it is no smaller
 ADDED_PAIRS_TABLE = "pairs_added.parquet"  # the pairs SfM matched beyond the pairing's, with their inliers
 ADDED_PAIRS_SCHEMA = pa.schema([("image1", pa.string()), ("image2", pa.string()), ("inliers", pa.int64())])
 
@@ -536,14 +547,14 @@ class SfM(Stage):
         database = out_dir / "database.db"
         shutil.copyfile(database_path(self.input_dir("match"), kind), database)
         reconstruction = self.map(database, images, out_dir / MODEL_DIR, kind)
-        registered_first = reconstruction.num_reg_images()
+        first = (reconstruction.num_reg_images(), reconstruction.num_points3D())
         added = self.add_pairs(database, images, kind, reconstruction, out_dir)
         write_table(out_dir / ADDED_PAIRS_TABLE, {"image1": [a for a, _ in added], "image2": [b for _, b in added],
                                                   "inliers": np.array(list(added.values()), np.int64)},
                     ADDED_PAIRS_SCHEMA)
         if any(inliers > 0 for inliers in added.values()):
             second = self.map(database, images, out_dir / ADDED_MODEL_DIR, kind)
-            if second.num_reg_images() >= registered_first:  # as many images, on more tie points
+            if (second.num_reg_images(), second.num_points3D()) >= first:  # more images, or more points
                 shutil.rmtree(out_dir / MODEL_DIR)
                 (out_dir / ADDED_MODEL_DIR).rename(out_dir / MODEL_DIR)
                 reconstruction = second
@@ -558,7 +569,7 @@ class SfM(Stage):
         return {"matches": kind, "images": len(images.names), "registered": registered,
                 "points3d": reconstruction.num_points3D(), "pairs_added": len(added),
                 "pairs_added_verified": sum(1 for inliers in added.values() if inliers > 0),
-                "registered_before_adding": registered_first}
+                "registered_before_adding": first[0], "points3d_before_adding": first[1]}
 
     def map(self, database: Path, images: IngestedImages, model_dir: Path, kind: str):
         with self.step(f"images registered on {kind} matches") as progress:
@@ -570,21 +581,24 @@ class SfM(Stage):
         matched) matched as ConstrainedMatch matches and verified into `database`: {pair: inliers}
         ({} when every pair was matched, or every image registered and the model shows no
         overlapping pair unmatched)."""
-        matched = read_pairs(self.input_dir("match"))
-        pairs, left_out = pairs_to_add(images.names, zip(matched["image1"], matched["image2"]),
-                                       registered_names(reconstruction),
-                                       limit=max(len(matched["image1"]), len(images.names) - 1),
-                                       overlapping=overlapping_views(reconstruction))
+        matched, registered = read_pairs(self.input_dir("match")), registered_names(reconstruction)
+        n = len(images.names)
+        every_pair = len(matched["image1"]) == n * (n - 1) // 2
+        pairs, left_out = pairs_to_add(images.names, zip(matched["image1"], matched["image2"]), registered,
+                                       limit=max(len(matched["image1"]), n - 1),
+                                       overlapping=None if every_pair else overlapping_views(reconstruction))
         if left_out:
             log.warning("sfm: %d images that did not register are not matched again (as many pairs again as the "
                         "pairing matched at most): %s; --pairing exhaustive matches every pair",
                         len(left_out), ", ".join(left_out[:5]) + (" ..." if len(left_out) > 5 else ""))
         if not pairs:
             return {}
-        missing = sorted(set(images.names) - registered_names(reconstruction))
-        log.info("sfm: matching %d more pairs: those of the %d images that did not register (%s), then those "
-                 "the model shows overlapping", len(pairs), len(missing),
-                 ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else ""))
+        missing = sorted({a for a, _ in pairs if a not in registered})
+        for_missing = sum(1 for a, _ in pairs if a not in registered)
+        log.info("sfm: matching %d more pairs: %d for the %d images that did not register%s, %d that the model "
+                 "shows overlapping", len(pairs), for_missing, len(missing),
+                 f" ({', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''})" if missing else "",
+                 len(pairs) - for_missing)
         involved = sorted({n for pair in pairs for n in pair})
         _, descriptors, labels = matching_inputs(self.input_dir("features"), self.input_dir("segment"), involved)
         with self.step("more pairs matched") as progress:

@@ -273,7 +273,8 @@ def test_colmap_matcher_finds_the_correspondences_and_filters_labels(tmp_path):
     constrained = set(map(tuple, out["constrained"][("a b", "b")].tolist()))
     assert constrained == {(i, j) for i, j in found if labels1[i] == labels2[j]} and len(found - constrained) >= 38
     assert len(out["unconstrained"][("none", "b")]) == 0 == len(out["constrained"][("none", "b")])
-    from tasks.match import IGNORED_LABEL, ignoring
+    from data.classes import IGNORED_LABEL
+    from tasks.match import ignoring
     sky = ignoring(labels, [1])
     assert np.all((sky["b"] == IGNORED_LABEL) == (labels2 == 1)) and np.all(sky["b"][labels2 != 1] == labels2[labels2 != 1])
     without_sky = match_all(descriptors, [("a b", "b")], RATIO, sky, matcher="colmap")["constrained"][("a b", "b")]

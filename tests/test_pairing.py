@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data.classes import CLASS_ID
+from data.classes import CLASS_ID, IGNORED_LABEL
 from data.io import read_label_map
 from tasks.evaluate import PairOverlap, pair_overlap
 from tasks.match import ignoring, keypoint_labels
@@ -58,7 +58,6 @@ def _look_alike_street(n_places=4, per_place=5, seed=0):
     """`_places`, but every place shows the same facades (one pool, 300 keypoints an image) and the
     same sky (200, labelled IGNORED_LABEL); only the trees before them (60, their own pool per
     place) tell the places apart."""
-    from data.classes import IGNORED_LABEL
     rng = np.random.default_rng(seed)
 
     def draw(pool, n):
@@ -77,7 +76,7 @@ def _look_alike_street(n_places=4, per_place=5, seed=0):
             labels[name] = np.concatenate([np.full(len(desc), label, np.uint8) for desc, label in parts])
             place_of[name] = place
     names = sorted(descriptors)
-    return names, descriptors, labels, place_of
+    return names, {n: descriptors[n] for n in names}, {n: labels[n] for n in names}, place_of
 
 
 def test_semantic_retrieval_tells_look_alike_places_apart_by_what_differs():
@@ -93,7 +92,15 @@ def test_semantic_retrieval_tells_look_alike_places_apart_by_what_differs():
     assert described.shape == (len(names), 2 * 16 * 128)  # building and vegetation; the sky left out
     assert np.allclose(np.linalg.norm(described, axis=1), 1.0)
     with pytest.raises(ValueError, match="every keypoint's class is left out"):
-        global_descriptors(descriptors, params, {n: np.full(len(labels[n]), 255, np.uint8) for n in names})
+        global_descriptors(descriptors, params, {n: np.full(len(labels[n]), IGNORED_LABEL, np.uint8) for n in names})
+    # a class that an image lacks leaves zeros in its block
+    treeless = {**labels, names[0]: np.where(labels[names[0]] == 5, 1, labels[names[0]]).astype(np.uint8)}
+    described = global_descriptors(descriptors, params, treeless)
+    assert not np.any(described[0, 16 * 128:]) and np.linalg.norm(described[0]) == pytest.approx(1.0, abs=1e-5)
+    # binary descriptors (ORB) are described class by class the same way, by their bits
+    rng = np.random.default_rng(2)
+    bits = {n: rng.integers(0, 256, (len(labels[n]), 32), dtype=np.uint8) for n in names}
+    assert global_descriptors(bits, params, labels).shape == (len(names), 2 * 16 * 256)
 
 
 def test_retrieval_pairs_binary_descriptors():
@@ -180,7 +187,7 @@ def test_retrieval_on_a_street_finds_the_pairs_that_overlap(street_scene):
         share = len(pairs) / (len(names) * (len(names) - 1) / 2)
         kept[described] = len(overlapping & pairs) / len(overlapping)
         assert share < 0.35 and kept[described] > 0.5 and kept[described] > 2 * share, (described, share, kept)
-    assert kept["by class"] >= kept["plain"], kept  # measured: 0.71 plain, 0.86 by class
+    assert kept["by class"] > kept["plain"], kept  # measured: 0.71 plain, 0.86 by class
 
 
 def test_pair_overlap_counts_surface_seen_by_both():

@@ -64,6 +64,7 @@ def test_end_to_end_report(first_run):
     # 8 views: every pair matched, and every pair of views of the facade overlaps
     assert report["matching"]["pairing"] == "exhaustive" and report["matching"]["pairs"] == 28
     assert report["matching"]["pairs_share"] == 1.0 and report["matching"]["pairs_overlapping"] == 28
+    assert report["matching"]["pairs_added_by_sfm"] == 0 and report["matching"]["pairs_matched_share"] == 1.0
     assert report["matching"]["overlapping_pairs_kept"] == report["matching"]["closest_partners_kept"] == 1.0
     assert report["mvs"]["dense_points"] > 190_000                                # measured 239,215
     assert 4 < report["mvs"]["removed_by_mask_pct"] < 12                          # measured 8.8: the sky

@@ -10,7 +10,8 @@ from data.ply import read_ply
 from tasks.features import extract_folder, extract_many
 from tasks.match import match_all, verify_matches
 from tasks.pairing import select_pairs
-from tasks.sfm import SparseModel, pose_errors, read_added_pairs, reconstruct, reconstruction_tables, umeyama, write_sparse_ply
+from tasks.sfm import (SparseModel, pose_errors, read_added_pairs, reconstruct, reconstruction_tables, umeyama,
+                        write_sparse_ply)
 
 SUBSET = ["0000", "0001", "0002", "0003", "0004"]
 SIZE = 800
@@ -205,7 +206,7 @@ def test_sfm_matches_an_image_that_did_not_register_with_the_rest(small_scene, t
 
     import tasks.match
     from tasks.base import stage_record
-    from tasks.sfm import SfM, SparseModel
+    from tasks.sfm import SfM
     chosen = tasks.match.select_pairs
     lonely = "view_005"
     monkeypatch.setattr(tasks.match, "select_pairs",
@@ -265,16 +266,20 @@ def test_overlapping_views_from_a_model_s_points_and_poses(tmp_path):
                  for x in wall[:, 0]]
     _write_text_model(tmp_path / "model", poses, np.concatenate([wall, back_wall]),
                       observers + [["d"]] * len(back_wall))
-    shown = overlapping_views(pycolmap.Reconstruction(str(tmp_path / "model")))
+    model = pycolmap.Reconstruction(str(tmp_path / "model"))
+    shown = overlapping_views(model)
     assert set(shown) == {("a", "b")} and shown[("a", "b")] == pytest.approx(0.5)
-    assert set(overlapping_views(pycolmap.Reconstruction(str(tmp_path / "model")), max_angle_deg=180)) >= {
-        ("a", "d"), ("b", "d")}  # in frame: only the angle rules them out
+    assert overlapping_views(model, min_share=0.6) == {}
+    assert set(overlapping_views(model, max_angle_deg=180)) >= {("a", "d"), ("b", "d")}  # only the angle rules them out
+    _write_text_model(tmp_path / "alone", {"a": poses["a"]}, wall[:3], [["a"]] * 3)
+    assert overlapping_views(pycolmap.Reconstruction(str(tmp_path / "alone"))) == {}
 
 
 def test_sfm_matches_the_pairs_its_first_model_shows_overlapping(small_scene, tmp_path):
     """Retrieval with two neighbours each: the first model places every view from a few pairs;
     SfM then matches the pairs it shows overlapping (`overlapping_views`; on this arc every pair
-    does), at most as many again as the pairing matched, and maps again on them."""
+    does), at most as many again as the pairing matched, maps again on them and keeps that model,
+    which has more points."""
     import luigi
 
     from data.dataset import Dataset
@@ -288,9 +293,11 @@ def test_sfm_matches_the_pairs_its_first_model_shows_overlapping(small_scene, tm
     assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     dataset = Dataset(small_scene)
     truth = pair_overlap(ply_xyz(read_ply(dataset.gt_points_path)), dataset.gt_cameras()).pairs()
-    paired, added = ({tuple(sorted(p)) for p in zip(t["image1"], t["image2"])}
-                     for t in (read_pairs(task.clone(ConstrainedMatch).output().path), read_added_pairs(task.output().path)))
+    tables = read_pairs(task.clone(ConstrainedMatch).output().path), read_added_pairs(task.output().path)
+    paired, added = ({tuple(sorted(p)) for p in zip(t["image1"], t["image2"])} for t in tables)
     summary = stage_record(task.output().path)["summary"]
     assert summary["registered_before_adding"] == summary["registered"] == 6
     assert 0 < len(added) <= len(paired) and not added & paired and added <= truth
     assert summary["pairs_added_verified"] == len(added)
+    assert summary["points3d"] > summary["points3d_before_adding"]
+    assert sorted(p.name for p in Path(task.output().path).iterdir() if p.is_dir()) == ["model"]

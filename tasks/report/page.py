@@ -130,7 +130,8 @@ def matching_section(matching: dict) -> str:
                f"after its first mapping: {share(matching.get('pairs_matched_share'))} of all pairs")
     if matching.get("pairs_overlapping") is not None:
         pairing += (f"; of the {fmt(matching['pairs_overlapping'])} pairs that truly overlap, "
-                    f"{share(matching.get('overlapping_pairs_kept'))} matched; of each image's "
+                    f"{share(matching.get('overlapping_pairs_kept'))} matched "
+                    f"({share(matching.get('overlapping_pairs_kept_by_pairing'))} by the pairing); of each image's "
                     f"{fmt(matching.get('closest_partners_count'))} most overlapping partners, {share(matching.get('closest_partners_kept'))}")
     note = pairing + (f".</p><p>Constrained matching changes the good matches by "
                       f"{fmt(matching.get('good_matches_change_pct'), 1, ' %')}; "
