@@ -7,7 +7,7 @@
   that did not register with every image they were not matched with, then the unmatched pairs
   the first model shows overlapping (`overlapping_views`), at most as many pairs again as the
   pairing matched; SfM matches, verifies and adds them to its database and maps again, keeping
-  the second model where it registers more images, or as many on more points.
+  the second model where it registers at least as many images.
 - `reconstruction_tables`: cameras, images, points and tracks as numpy columns, ready for
   `data.io.write_table`.
 - `write_sparse_ply`: the 3D points with their colours, via `data.ply.write_ply`.
@@ -473,7 +473,7 @@ def pose_errors(estimated: CameraSet, truth: CameraSet, threshold: float | None 
 
 # ----------------------------------------------------------------------------- the Luigi task
 MODEL_DIR, SPARSE_PLY, POINTS_TABLE, TRACKS_TABLE = "model", "sparse.ply", "points.parquet", "tracks.parquet"
-ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it is no smaller
+ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it registers no fewer
 ADDED_PAIRS_TABLE = "pairs_added.parquet"  # the pairs SfM matched beyond the pairing's, with their inliers
 ADDED_PAIRS_SCHEMA = pa.schema([("image1", pa.string()), ("image2", pa.string()), ("inliers", pa.int64())])
 
@@ -547,14 +547,16 @@ class SfM(Stage):
         database = out_dir / "database.db"
         shutil.copyfile(database_path(self.input_dir("match"), kind), database)
         reconstruction = self.map(database, images, out_dir / MODEL_DIR, kind)
-        first = (reconstruction.num_reg_images(), reconstruction.num_points3D())
+        registered_first, points_first = reconstruction.num_reg_images(), reconstruction.num_points3D()
         added = self.add_pairs(database, images, kind, reconstruction, out_dir)
         write_table(out_dir / ADDED_PAIRS_TABLE, {"image1": [a for a, _ in added], "image2": [b for _, b in added],
                                                   "inliers": np.array(list(added.values()), np.int64)},
                     ADDED_PAIRS_SCHEMA)
         if any(inliers > 0 for inliers in added.values()):
             second = self.map(database, images, out_dir / ADDED_MODEL_DIR, kind)
-            if (second.num_reg_images(), second.num_points3D()) >= first:  # more images, or more points
+            # built on every match the first had and more; as many points are not to be asked of it (the
+            # added pairs merge tracks: on the facade at 48 views 27,098 points against 30,151)
+            if second.num_reg_images() >= registered_first:
                 shutil.rmtree(out_dir / MODEL_DIR)
                 (out_dir / ADDED_MODEL_DIR).rename(out_dir / MODEL_DIR)
                 reconstruction = second
@@ -569,7 +571,7 @@ class SfM(Stage):
         return {"matches": kind, "images": len(images.names), "registered": registered,
                 "points3d": reconstruction.num_points3D(), "pairs_added": len(added),
                 "pairs_added_verified": sum(1 for inliers in added.values() if inliers > 0),
-                "registered_before_adding": first[0], "points3d_before_adding": first[1]}
+                "registered_before_adding": registered_first, "points3d_before_adding": points_first}
 
     def map(self, database: Path, images: IngestedImages, model_dir: Path, kind: str):
         with self.step(f"images registered on {kind} matches") as progress:
