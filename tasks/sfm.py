@@ -7,7 +7,9 @@
   that did not register with every image they were not matched with, then the unmatched pairs
   the first model shows overlapping (`overlapping_views`), at most as many pairs again as the
   pairing matched; SfM matches, verifies and adds them to its database and maps again, keeping
-  the second model where it registers at least as many images.
+  the second model where it registers at least as many images. Where the pairing's pairs hold no
+  initial pair (a dense capture's nearest views), the first mapping starts again from a pair seen
+  at most `RELAXED_INIT_ANGLE_DEG` apart.
 - `reconstruction_tables`: cameras, images, points and tracks as numpy columns, ready for
   `data.io.write_table`.
 - `write_sparse_ply`: the 3D points with their colours, via `data.ply.write_ply`.
@@ -64,16 +66,24 @@ def mapping_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: i
     return options
 
 
+# COLMAP starts from a pair whose points are seen 16 degrees apart, halving that twice where no pair
+# allows it. On a dense capture a retrieval's pairs are all closer: 96 views along the built-in arc,
+# 0.8 degrees apart, each with its 5 most similar, span at most 3.8 degrees. From 4 (then 2, 1) the
+# first model starts, and the views further apart give the angles from there.
+RELAXED_INIT_ANGLE_DEG = 4.0
+
+
 def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = False,
                 seed: int | None = 0, num_threads: int = 1, min_registered: int = 2,
-                options=None, progress=None):
+                options=None, progress=None, init_min_tri_angle: float | None = None):
     """Incremental mapping; returns the largest pycolmap.Reconstruction (also written to out_dir).
 
     When the database's cameras carry a known calibration (prior focal flag, as `verify_matches`
     sets from camera.txt) it is held fixed (no focal, principal point or distortion refinement)
     unless `refine_intrinsics`; guessed cameras get COLMAP's default refinement (focal and
     distortion). Fewer than `min_registered` registered images raise `data.io.InputError` naming
-    the images that did not register. `options` (IncrementalPipelineOptions) overrides all that.
+    the images that did not register. `init_min_tri_angle` (degrees) relaxes the initial pair's
+    triangulation angle. `options` (IncrementalPipelineOptions) overrides all that.
     One thread by default: multi-threaded bundle adjustment sums in an order that depends on
     timing, so two runs of the same inputs would differ in the last digits and, through MVS, in
     the dense point count; a cached result must equal a fresh one. `progress(done, total, message)`
@@ -92,6 +102,8 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
     if options is None:
         options = mapping_options(fixed_intrinsics=known and not refine_intrinsics,
                                   seed=seed, num_threads=num_threads)
+        if init_min_tri_angle is not None:
+            options.mapper.init_min_tri_angle = float(init_min_tri_angle)
     out_dir.mkdir(parents=True, exist_ok=True)
     work = out_dir / ".models"
     shutil.rmtree(work, ignore_errors=True)
@@ -546,14 +558,25 @@ class SfM(Stage):
         kind = "constrained" if self.semantic else "unconstrained"
         database = out_dir / "database.db"
         shutil.copyfile(database_path(self.input_dir("match"), kind), database)
-        reconstruction = self.map(database, images, out_dir / MODEL_DIR, kind)
+        matched = read_pairs(self.input_dir("match"))
+        every_pair = len(matched["image1"]) == len(images.names) * (len(images.names) - 1) // 2
+        init_angle = None
+        try:
+            reconstruction = self.map(database, images, out_dir / MODEL_DIR, kind)
+        except InputError:
+            if every_pair:
+                raise
+            init_angle = RELAXED_INIT_ANGLE_DEG
+            log.warning("sfm: no initial pair among the pairing's pairs (views close together?); mapping again "
+                        "from a pair seen %g degrees apart or less", init_angle)
+            reconstruction = self.map(database, images, out_dir / MODEL_DIR, kind, init_angle)
         registered_first, points_first = reconstruction.num_reg_images(), reconstruction.num_points3D()
-        added = self.add_pairs(database, images, kind, reconstruction, out_dir)
+        added = self.add_pairs(database, images, kind, reconstruction, matched, every_pair, out_dir)
         write_table(out_dir / ADDED_PAIRS_TABLE, {"image1": [a for a, _ in added], "image2": [b for _, b in added],
                                                   "inliers": np.array(list(added.values()), np.int64)},
                     ADDED_PAIRS_SCHEMA)
         if any(inliers > 0 for inliers in added.values()):
-            second = self.map(database, images, out_dir / ADDED_MODEL_DIR, kind)
+            second = self.map(database, images, out_dir / ADDED_MODEL_DIR, kind, init_angle)
             # built on every match the first had and more; as many points are not to be asked of it (the
             # added pairs merge tracks: on the facade at 48 views 27,098 points against 30,151)
             if second.num_reg_images() >= registered_first:
@@ -571,23 +594,25 @@ class SfM(Stage):
         return {"matches": kind, "images": len(images.names), "registered": registered,
                 "points3d": reconstruction.num_points3D(), "pairs_added": len(added),
                 "pairs_added_verified": sum(1 for inliers in added.values() if inliers > 0),
-                "registered_before_adding": registered_first, "points3d_before_adding": points_first}
+                "registered_before_adding": registered_first, "points3d_before_adding": points_first,
+                "init_min_tri_angle_deg": init_angle}
 
-    def map(self, database: Path, images: IngestedImages, model_dir: Path, kind: str):
+    def map(self, database: Path, images: IngestedImages, model_dir: Path, kind: str,
+            init_min_tri_angle: float | None = None):
+        """`reconstruct` into `model_dir`; `init_min_tri_angle` relaxes COLMAP's initial pair."""
         with self.step(f"images registered on {kind} matches") as progress:
-            return reconstruct(database, images.images_dir, model_dir,
-                               refine_intrinsics=self.refine_intrinsics, progress=progress)
+            return reconstruct(database, images.images_dir, model_dir, refine_intrinsics=self.refine_intrinsics,
+                               progress=progress, init_min_tri_angle=init_min_tri_angle)
 
-    def add_pairs(self, database: Path, images: IngestedImages, kind: str, reconstruction, out_dir: Path) -> dict:
+    def add_pairs(self, database: Path, images: IngestedImages, kind: str, reconstruction, matched: dict,
+                  every_pair: bool, out_dir: Path) -> dict:
         """`pairs_to_add` after the first mapping (at most as many pairs again as the pairing
         matched) matched as ConstrainedMatch matches and verified into `database`: {pair: inliers}
         ({} when every pair was matched, or every image registered and the model shows no
         overlapping pair unmatched)."""
-        matched, registered = read_pairs(self.input_dir("match")), registered_names(reconstruction)
-        n = len(images.names)
-        every_pair = len(matched["image1"]) == n * (n - 1) // 2
+        registered = registered_names(reconstruction)
         pairs, left_out = pairs_to_add(images.names, zip(matched["image1"], matched["image2"]), registered,
-                                       limit=max(len(matched["image1"]), n - 1),
+                                       limit=max(len(matched["image1"]), len(images.names) - 1),
                                        overlapping=None if every_pair else overlapping_views(reconstruction))
         if left_out:
             log.warning("sfm: %d images that did not register are not matched again (as many pairs again as the "

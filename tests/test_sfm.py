@@ -249,6 +249,39 @@ def _write_text_model(folder: Path, poses: dict, points: np.ndarray, observers: 
     (folder / "points3D.txt").write_text("\n".join(tracks) + "\n")
 
 
+def test_sfm_starts_from_a_closer_initial_pair_where_the_pairing_s_pairs_hold_none(small_scene, tmp_path,
+                                                                                   monkeypatch):
+    """Retrieval on a dense capture pairs only views close together, and COLMAP finds no initial
+    pair at its angles: SfM maps again from a pair seen at most RELAXED_INIT_ANGLE_DEG apart (here
+    the first mapping is made to fail as on such a capture), and the second mapping starts the
+    same way. With every pair matched there is nothing to relax for: the error stands."""
+    import luigi
+
+    import tasks.sfm
+    from tasks.base import stage_record
+    from tasks.sfm import RELAXED_INIT_ANGLE_DEG, SfM
+    mapped = tasks.sfm.reconstruct
+    angles = []
+
+    def reconstruct(*args, init_min_tri_angle=None, **kwargs):
+        angles.append(init_min_tri_angle)
+        if init_min_tri_angle is None:
+            raise InputError("SfM registered 0 of 6 images")
+        return mapped(*args, init_min_tri_angle=init_min_tri_angle, **kwargs)
+
+    monkeypatch.setattr(tasks.sfm, "reconstruct", reconstruct)
+    task = SfM(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320,
+               pairing="retrieval", pairing_neighbours=2)
+    assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+    summary = stage_record(task.output().path)["summary"]
+    assert summary["init_min_tri_angle_deg"] == RELAXED_INIT_ANGLE_DEG and summary["registered"] == 6
+    assert angles == [None, RELAXED_INIT_ANGLE_DEG, RELAXED_INIT_ANGLE_DEG]  # first, again, after adding pairs
+    angles.clear()
+    exhaustive = SfM(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320)
+    assert not luigi.build([exhaustive], local_scheduler=True, workers=1, log_level="CRITICAL")
+    assert angles == [None]
+
+
 def test_overlapping_views_from_a_model_s_points_and_poses(tmp_path):
     """A wall at 5 m seen by a and b, 2.1 m apart (each sees 5 m of it: half of a's points lie in
     b's frame); c, 5 m further, sees only the wall's last 0.5 m; d stands behind the wall looking
