@@ -436,8 +436,8 @@ class Evaluate(Stage):
         if confusion is not None:
             write_confusion(confusion, out_dir / "pictures", title=f"{self.segmenter} on {dataset.name}")
         sfm, to_truth = sfm_block(images, sparse, truth)
-        sfm.update({key: stage_record(dirs["sfm"])["summary"].get(key) for key in ("pairs_added",
-                                                                                  "registered_before_adding")})
+        sfm.update({key: stage_record(dirs["sfm"])["summary"].get(key)
+                    for key in ("pairs_added", "registered_before_adding", "init_min_tri_angle_deg")})
         dense_nearest = nearest_truth(dense_xyz, truth, to_truth)  # one search for its three labellings
         report = {
             "dataset": dataset.name,
