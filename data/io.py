@@ -93,6 +93,12 @@ def read_table(path) -> pa.Table:
     return pq.read_table(path)
 
 
+def read_columns(path) -> dict[str, np.ndarray]:
+    """A table of plain columns as {name: numpy array} (strings as object arrays)."""
+    table = read_table(path)
+    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+
+
 def column_2d(table: pa.Table, name: str) -> np.ndarray:
     """A fixed-size-list column as an (N, k) numpy array."""
     column = table.column(name).combine_chunks()

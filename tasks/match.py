@@ -23,7 +23,7 @@ from luigi.util import inherits
 
 from data.cameras import Intrinsics
 from data.classes import IGNORED_LABEL, class_ids
-from data.io import InputError, read_table, write_table
+from data.io import InputError, read_columns, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import ParameterError, at_least, checked, fraction, known_classes, shared_parameter
 from tasks.features import Features, read_features
@@ -614,8 +614,7 @@ def matching_inputs(features_dir: Path, segment_dir: Path, names: list[str]):
 
 def read_pairs(match_dir: Path) -> dict[str, np.ndarray]:
     """A ConstrainedMatch folder's per-pair table as numpy columns (`pair_table`'s)."""
-    table = read_table(Path(match_dir) / PAIRS_TABLE)
-    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    return read_columns(Path(match_dir) / PAIRS_TABLE)
 
 
 @inherits(Features, Segment)

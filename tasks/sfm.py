@@ -32,7 +32,7 @@ import scipy.sparse
 from luigi.util import inherits
 
 from data.cameras import CameraSet
-from data.io import InputError, column_2d, read_table, write_table
+from data.io import InputError, column_2d, read_columns, read_table, write_table
 from data.ply import write_ply
 from tasks.base import Stage
 from tasks.params import checked, semantic_parameter
@@ -492,8 +492,7 @@ ADDED_PAIRS_SCHEMA = pa.schema([("image1", pa.string()), ("image2", pa.string())
 
 def read_added_pairs(sfm_dir: Path) -> dict[str, np.ndarray]:
     """The pairs an SfM folder matched beyond ConstrainedMatch's: image1, image2, inliers."""
-    table = read_table(Path(sfm_dir) / ADDED_PAIRS_TABLE)
-    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
+    return read_columns(Path(sfm_dir) / ADDED_PAIRS_TABLE)
 
 
 def _reconstruction(sfm_dir: Path):
