@@ -242,14 +242,21 @@ def _ramp(length: int, overlap: int) -> np.ndarray:
     return np.clip(np.minimum(i, length - i) / ramp, 1e-3, 1.0)
 
 
-def _softmax(class_logits: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
-    """(h, w, NUM_CLASSES) float32 probabilities in our class table from (h, w, K) logits of our
-    classes `class_ids` (0 for the classes this model cannot produce)."""
-    top = class_logits.max(axis=2, keepdims=True)
-    exp = np.exp(class_logits - top)
-    probabilities = np.zeros(class_logits.shape[:2] + (NUM_CLASSES,), np.float32)
-    probabilities[..., class_ids] = exp / exp.sum(axis=2, keepdims=True)
-    return probabilities
+def _softmax(planes: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
+    """(H, W, NUM_CLASSES) float32 probabilities in our class table from (K, H, W) logit planes of
+    our classes `class_ids` (0 for the classes this model cannot produce); `planes` is overwritten.
+
+    Plane by plane: reductions across a handful of interleaved channels are slow in numpy (the
+    softmax took 0.35 s of a 1600-px image's 0.7 s in Segment), across whole planes they are not."""
+    top = np.maximum.reduce(planes, axis=0)
+    np.subtract(planes, top, out=planes)
+    np.exp(planes, out=planes)
+    np.divide(planes, np.add.reduce(planes, axis=0), out=planes)
+    zeros = np.zeros(planes.shape[1:], np.float32)
+    by_class = [zeros] * NUM_CLASSES
+    for plane, class_id in zip(planes, class_ids):
+        by_class[class_id] = plane
+    return cv2.merge(by_class) if NUM_CLASSES > 1 else by_class[0][..., None]
 
 
 def labels_and_confidence(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -449,15 +456,16 @@ class OnnxSegmenter:
         return sums
 
     def _class_logits(self, logits: np.ndarray, canvas_hw, valid_hw, image_hw) -> np.ndarray:
-        """Logits of our classes for the image: the part of the model output that covers the
-        image (its top-left `valid_hw` of the input `canvas_hw`), reduced and resized bilinearly."""
+        """(K, H, W) logit planes of our classes for the image: the part of the model output that
+        covers the image (its top-left `valid_hw` of the input `canvas_hw`), reduced and resized
+        bilinearly."""
         oh, ow = logits.shape[:2]
         vh = max(1, min(oh, round(valid_hw[0] * oh / canvas_hw[0])))
         vw = max(1, min(ow, round(valid_hw[1] * ow / canvas_hw[1])))
-        class_logits = self._reduce(logits[:vh, :vw])
+        planes = np.ascontiguousarray(self._reduce(logits[:vh, :vw]).transpose(2, 0, 1))
         if (vh, vw) == tuple(image_hw):
-            return class_logits
-        return _resize_channels(class_logits, image_hw)
+            return planes
+        return _resize_planes(planes, image_hw)
 
     def _predict_tiled(self, rgb: np.ndarray) -> np.ndarray:
         th, tw = self.input_size
@@ -473,21 +481,21 @@ class OnnxSegmenter:
                 canvas[:piece.shape[0], :piece.shape[1]] = piece
                 tile = self._class_logits(self._run(canvas[None])[0], (th, tw), piece.shape[:2], piece.shape[:2])
                 if accum is None:
-                    accum = np.zeros((h, w, tile.shape[2]), np.float32)
-                    weight_sum = np.zeros((h, w, 1), np.float32)
+                    accum = np.zeros((tile.shape[0], h, w), np.float32)
+                    weight_sum = np.zeros((h, w), np.float32)
                 weight = (_ramp(th, overlap)[:piece.shape[0], None] * _ramp(tw, overlap)[None, :piece.shape[1]])
-                accum[y:y + th, x:x + tw] += tile * weight[..., None]
-                weight_sum[y:y + th, x:x + tw] += weight[..., None]
-        return _softmax(accum / weight_sum, self.class_ids)
+                accum[:, y:y + th, x:x + tw] += tile * weight
+                weight_sum[y:y + th, x:x + tw] += weight
+        return _softmax(np.divide(accum, weight_sum, out=accum), self.class_ids)
 
 
-def _resize_channels(array: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
-    """Bilinear resize of an (h, w, K) float32 array (cv2 handles up to 4 channels per call safely)."""
+def _resize_planes(planes: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
+    """Bilinear resize of (K, h, w) float32 planes to (K, H, W)."""
     size = (int(image_hw[1]), int(image_hw[0]))
-    parts = [cv2.resize(np.ascontiguousarray(array[..., k:k + 4]), size, interpolation=cv2.INTER_LINEAR)
-             for k in range(0, array.shape[2], 4)]
-    parts = [p if p.ndim == 3 else p[..., None] for p in parts]
-    return np.concatenate(parts, axis=2)
+    out = np.empty((len(planes), size[1], size[0]), np.float32)
+    for plane, resized in zip(planes, out):
+        cv2.resize(plane, size, dst=resized, interpolation=cv2.INTER_LINEAR)
+    return out
 
 
 # --- the Luigi task -------------------------------------------------------------------------
@@ -505,7 +513,7 @@ def _probability_files(folder: Path, name: str) -> list[Path]:
 def write_probabilities(folder: Path, name: str, probabilities: np.ndarray) -> None:
     """Each class's probability per pixel, quantised to 1/255 (the fusion of many views needs no
     more), four classes per lossless PNG: <name>.0.png holds classes 0-3, <name>.1.png 4-7."""
-    quantised = np.round(np.clip(probabilities, 0, 1) * 255).astype(np.uint8)
+    quantised = cv2.convertScaleAbs(probabilities, alpha=255.0)  # rounded and saturated, as np.round and clip
     for k, path in enumerate(_probability_files(folder, name)):
         write_png(path, np.ascontiguousarray(quantised[..., k * CHANNELS_PER_PNG:(k + 1) * CHANNELS_PER_PNG]))
 

@@ -17,7 +17,7 @@ from data.classes import CLASS_ID
 from data.dataset import resize_image, resize_labels, scaled_size
 from data.io import InputError, read_rgb
 from scoring.segmentation import confusion_matrix, segmentation_scores
-from tasks.segment import MODELS_DIR, ModelConfig, OnnxSegmenter
+from tasks.segment import MODELS_DIR, NUM_CLASSES, ModelConfig, OnnxSegmenter, _softmax
 
 
 def tiny_onnx(path: Path, weights, bias, in_shape, out_shape, input_name="image", output_name="logits",
@@ -167,6 +167,17 @@ def test_probabilities_of_model_classes_are_summed_per_class_of_ours(tiny):
     assert labels.shape == (10, 12) and labels.dtype == np.uint8 and confidence.dtype == np.float32
     assert (labels == BUILDING).all()  # 0.3 + 0.3 beats the single 0.4 of "sky"
     np.testing.assert_allclose(confidence, 0.6, atol=1e-5)
+
+
+def test_softmax_of_logit_planes_fills_our_class_table():
+    logits = np.random.default_rng(3).normal(0, 20, (3, 7, 9)).astype(np.float32)  # large: exp overflows unshifted
+    class_ids = np.array([1, 4, 6])
+    expected = np.exp(logits - logits.max(axis=0)) / np.exp(logits - logits.max(axis=0)).sum(axis=0)
+    probabilities = _softmax(logits.copy(), class_ids)
+    assert probabilities.shape == (7, 9, NUM_CLASSES) and probabilities.dtype == np.float32
+    np.testing.assert_allclose(np.moveaxis(probabilities[..., class_ids], 2, 0), expected, rtol=1e-5, atol=1e-7)
+    others = np.setdiff1d(np.arange(NUM_CLASSES), class_ids)
+    assert (probabilities[..., others] == 0).all()
 
 
 @pytest.mark.parametrize("overrides", [{}, {"keep_aspect": False}, {"resize_mode": "tile", "tile_overlap": 4}])
