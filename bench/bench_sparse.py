@@ -3,17 +3,19 @@
 Plain pycolmap: `extract_features`, `match_exhaustive`, `incremental_mapping`, COLMAP's defaults
 (with `camera.txt`: one shared camera with those parameters, held fixed in bundle adjustment).
 Ours: Ingest, Segment, Features, ConstrainedMatch, SfM through `luigi.build` into a temporary
-output. Both work on the images that our Ingest wrote (downscaled to --max-image-size), so the
-comparison is on identical pixels. Prints wall time per step, the ratio ours / plain on the
-sparse steps (Features + ConstrainedMatch + SfM against extract + match + map; Ingest and Segment
-are shown apart, the plain run needs neither), and pose errors against gt/sparse for both.
+output, with the pipeline's default segmenter unless --segmenter says otherwise. Both work on the
+images that our Ingest wrote (downscaled to --max-image-size), so the comparison is on identical
+pixels. Prints wall time per step and two ratios ours / plain: the sparse stages as issue 15
+counts them (Segment + Features + ConstrainedMatch + SfM against extract + match + map), and the
+same without Segment (the steps plain COLMAP also does); Ingest is shown apart. Then pose errors
+against gt/sparse for both.
 
     .venv/bin/python bench/bench_sparse.py                                  # herzjesu-p8, camera.txt
     .venv/bin/python bench/bench_sparse.py --dataset ../shared/datasets/fountain-p11
     .venv/bin/python bench/bench_sparse.py --no-calibration                 # camera.txt ignored
 
-Our ConstrainedMatch computes both match sets (label-constrained and unconstrained) from one exact
-distance matrix per pair and verifies both (the report compares them); `--baseline` only changes
+Our ConstrainedMatch matches once (COLMAP's matcher for SIFT), takes the constrained set out of
+the unconstrained one, and verifies both (the report compares them); `--baseline` only changes
 which database SfM maps.
 """
 from __future__ import annotations
@@ -48,9 +50,10 @@ def run_ours(dataset: Path, output: Path, args) -> dict:
 
     from tasks.base import stage_record
     from tasks.sfm import SfM, SparseModel
+    chosen = {"segmenter": args.segmenter} if args.segmenter else {}
     task = SfM(dataset=str(dataset), output_root=str(output), max_image_size=args.max_image_size,
-               segmenter=args.segmenter, feature_type=args.feature_type, semantic=not args.baseline,
-               ratio_scope=args.ratio_scope, matcher=args.matcher)
+               feature_type=args.feature_type, semantic=not args.baseline, ratio_scope=args.ratio_scope,
+               matcher=args.matcher, **chosen)
     started = time.perf_counter()
     ok = luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     wall = time.perf_counter() - started
@@ -64,6 +67,7 @@ def run_ours(dataset: Path, output: Path, args) -> dict:
     dirs["segment"] = Path(match_requires["segment"].output().path)
     seconds = {key: stage_record(path)["seconds"] for key, path in dirs.items()}
     return {"seconds": seconds, "wall": wall, "dirs": dirs, "cameras": SparseModel(dirs["sfm"]).cameras,
+            "segmenter": match_requires["segment"].segmenter,
             "matching": stage_record(dirs["match"])["summary"]}
 
 
@@ -130,8 +134,8 @@ def main(argv=None) -> int:
     parser.add_argument("--dataset", default=str(ROOT / ".." / "shared" / "datasets" / "herzjesu-p8"))
     parser.add_argument("--max-image-size", type=int, default=1600)
     parser.add_argument("--no-calibration", action="store_true", help="ignore the dataset's camera.txt (both runs)")
-    parser.add_argument("--segmenter", default="deeplabv3-ade20k",
-                        help="our Segment stage's model (ConstrainedMatch needs labels); 'gt' takes labels/")
+    parser.add_argument("--segmenter", default="",
+                        help="our Segment stage's model (default: the pipeline's, luigi.cfg); 'gt' takes labels/")
     parser.add_argument("--feature-type", default="sift", choices=["sift", "orb"])
     parser.add_argument("--baseline", action="store_true", help="map our unconstrained matches (--semantic false)")
     parser.add_argument("--ratio-scope", default="all", choices=["all", "label"], help="ConstrainedMatch's ratio_scope")
@@ -165,6 +169,7 @@ def main(argv=None) -> int:
         o, p = ours["seconds"], plain["seconds"]
         ours_sparse = o["features"] + o["match"] + o["sfm"]
         plain_total = p["extract"] + p["match"] + p["map"]
+        with_segment = ours_sparse + o["segment"]
         e_ours, e_plain = errors(ours["cameras"], truth), errors(plain["cameras"], truth)
         n = len(images.names)
         from tasks.match import resolved_matcher
@@ -174,19 +179,19 @@ def main(argv=None) -> int:
                 else f"semantic (label-constrained, ratio scope {args.ratio_scope})") + f", matcher {matcher}"
         print(f"# bench_sparse: {source.name}, {n} images at {args.max_image_size} px, "
               f"{'camera.txt held fixed' if calibration else 'no calibration'}, ours: {args.feature_type}, "
-              f"{kind} matches, segmenter {args.segmenter}")
+              f"{kind} matches, segmenter {ours['segmenter']}")
         print()
         print("| step | ours (s) | plain pycolmap (s) | ours / plain |")
         print("|---|---|---|---|")
         print(f"| features / extract | {o['features']:.1f} | {p['extract']:.1f} | {o['features'] / p['extract']:.2f} |")
         print(f"| matching + verification | {o['match']:.1f} | {p['match']:.1f} | {o['match'] / p['match']:.2f} |")
         print(f"| mapping | {o['sfm']:.1f} | {p['map']:.1f} | {o['sfm'] / p['map']:.2f} |")
-        print(f"| **sparse total** | **{ours_sparse:.1f}** | **{plain_total:.1f}** | **{ours_sparse / plain_total:.2f}** |")
+        print(f"| segment | {o['segment']:.1f} | - | - |")
+        print(f"| **sparse stages with Segment** | **{with_segment:.1f}** | **{plain_total:.1f}** | "
+              f"**{with_segment / plain_total:.2f}** |")
+        print(f"| sparse stages without Segment | {ours_sparse:.1f} | {plain_total:.1f} | "
+              f"{ours_sparse / plain_total:.2f} |")
         print(f"| (ours only) ingest | {o['ingest']:.1f} | - | - |")
-        print(f"| (ours only) segment | {o['segment']:.1f} | - | - |")
-        with_segment = ours_sparse + o["segment"]
-        print(f"| (ours) sparse total and segment | {with_segment:.1f} | {plain_total:.1f} | "
-              f"{with_segment / plain_total:.2f} |")
         print(f"| (ours) luigi.build wall, all of it | {ours['wall']:.1f} | {plain_total:.1f} | {ours['wall'] / plain_total:.2f} |")
         print()
         print("| accuracy vs gt/sparse | ours | plain pycolmap |")
@@ -205,12 +210,14 @@ def main(argv=None) -> int:
               f"{m['good_matches_constrained']} ({fmt(m.get('good_matches_change_pct'), '+.1f')} %), inlier ratio "
               f"{fmt(m['inlier_ratio_unconstrained'], '.3f')} -> {fmt(m['inlier_ratio_constrained'], '.3f')}")
         print(f"plain: {plain['points3d']} points, mean reprojection error {fmt(plain['reprojection'], '.3f')} px")
-        print(f"ratio ours/plain (sparse steps) = {ours_sparse / plain_total:.2f} (target <= 1.0)")
+        print(f"ratio ours/plain: sparse stages with Segment {with_segment / plain_total:.2f}, without "
+              f"{ours_sparse / plain_total:.2f} (target <= 1.0)")
         if args.json:
             Path(args.json).write_text(json.dumps({
                 "dataset": source.name, "calibration": calibration, "images": n,
                 "ours_seconds": o, "plain_seconds": p, "ours_sparse_s": ours_sparse, "plain_s": plain_total,
-                "ratio": ours_sparse / plain_total, "ours_errors": e_ours, "plain_errors": e_plain,
+                "ratio_with_segment": with_segment / plain_total,
+                "ratio_without_segment": ours_sparse / plain_total, "ours_errors": e_ours, "plain_errors": e_plain,
                 "matching": m}, indent=2, default=str))
     finally:
         if not args.keep:

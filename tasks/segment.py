@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -528,11 +529,19 @@ SEGMENT_SCHEMA = pa.schema([
 ])
 
 
+IMAGES_IN_FLIGHT = 2  # images segmented at once: most of an image's time is numpy and PNG work on one core
+
+
 def segment_images(images: IngestedImages, names: Sequence[str], dataset: Dataset, segmenter: str, out_dir: Path,
                    progress=None) -> dict:
     """Label the ingested images `names`: labels/<name>.png, confidence/<name>.png (value/255), each
-    class's probability (`write_probabilities`) and the segment table's columns. `segmenter` "gt"
-    takes the dataset's labels/ (confidence 1; the probabilities are those labels, one-hot)."""
+    class's probability (`write_probabilities`) and the segment table's columns (`seconds`: from an
+    image's start to its end, `IMAGES_IN_FLIGHT` images at a time). `segmenter` "gt" takes the
+    dataset's labels/ (confidence 1; the probabilities are those labels, one-hot).
+
+    The network itself is a tenth of an image's time on a 1600-px photo; upsampling, softmax and
+    PNG encoding release the GIL, so two images in threads keep both cores busy (Herz-Jesu's 8
+    photos: 3.2 s one at a time)."""
     if segmenter == GT_SEGMENTER:
         if not dataset.has_labels:
             raise InputError(f"--segmenter gt needs ground-truth label maps in {dataset.labels_dir}; "
@@ -541,8 +550,8 @@ def segment_images(images: IngestedImages, names: Sequence[str], dataset: Datase
         model = None
     else:
         model = OnnxSegmenter(ModelConfig.load(segmenter))
-    rows = {name: [] for name in SEGMENT_SCHEMA.names}
-    for i, name in enumerate(names):
+
+    def label(name: str) -> tuple[float, float, np.ndarray]:
         started = time.perf_counter()
         if model is None:
             labels = dataset.read_labels(name, images.original_size(name), images.size(name))
@@ -553,12 +562,18 @@ def segment_images(images: IngestedImages, names: Sequence[str], dataset: Datase
             write_probabilities(out_dir / PROBABILITIES_DIR, name, probabilities)
         write_label_map(out_dir / LABELS_DIR / f"{name}.png", labels)
         write_png(out_dir / CONFIDENCE_DIR / f"{name}.png", np.round(confidence * 255).astype(np.uint8))
-        rows["name"].append(name)
-        rows["seconds"].append(time.perf_counter() - started)
-        rows["mean_confidence"].append(float(confidence.mean()))
-        rows["class_fractions"].append(np.bincount(labels.ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES] / labels.size)
-        if progress:
-            progress(i + 1, len(names), name)
+        fractions = np.bincount(labels.ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES] / labels.size
+        return time.perf_counter() - started, float(confidence.mean()), fractions
+
+    rows = {name: [] for name in SEGMENT_SCHEMA.names}
+    with ThreadPoolExecutor(IMAGES_IN_FLIGHT) as pool:
+        for i, (name, (seconds, mean_confidence, fractions)) in enumerate(zip(names, pool.map(label, names))):
+            rows["name"].append(name)
+            rows["seconds"].append(seconds)
+            rows["mean_confidence"].append(mean_confidence)
+            rows["class_fractions"].append(fractions)
+            if progress:
+                progress(i + 1, len(names), name)
     return rows
 
 
