@@ -529,15 +529,19 @@ SEGMENT_SCHEMA = pa.schema([
 ])
 
 
-IMAGES_IN_FLIGHT = 2  # images segmented at once: most of an image's time is numpy and PNG work on one core
+# images segmented at once (most of an image's time is numpy and PNG work on one core), where the
+# largest is at most TWO_IN_FLIGHT_PIXELS: an image in flight holds ~70 bytes per pixel (1.7 GB at 24 MP)
+IMAGES_IN_FLIGHT = 2
+TWO_IN_FLIGHT_PIXELS = 8_000_000
 
 
 def segment_images(images: IngestedImages, names: Sequence[str], dataset: Dataset, segmenter: str, out_dir: Path,
                    progress=None) -> dict:
     """Label the ingested images `names`: labels/<name>.png, confidence/<name>.png (value/255), each
     class's probability (`write_probabilities`) and the segment table's columns (`seconds`: from an
-    image's start to its end, `IMAGES_IN_FLIGHT` images at a time). `segmenter` "gt" takes the
-    dataset's labels/ (confidence 1; the probabilities are those labels, one-hot).
+    image's start to its end, `IMAGES_IN_FLIGHT` images at a time up to `TWO_IN_FLIGHT_PIXELS`, one
+    beyond). `segmenter` "gt" takes the dataset's labels/ (confidence 1; the probabilities are those
+    labels, one-hot).
 
     The network itself is a tenth of an image's time on a 1600-px photo; upsampling, softmax and
     PNG encoding release the GIL, so two images in threads keep both cores busy (Herz-Jesu's 8
@@ -566,7 +570,8 @@ def segment_images(images: IngestedImages, names: Sequence[str], dataset: Datase
         return time.perf_counter() - started, float(confidence.mean()), fractions
 
     rows = {name: [] for name in SEGMENT_SCHEMA.names}
-    with ThreadPoolExecutor(IMAGES_IN_FLIGHT) as pool:
+    largest = max((w * h for w, h in map(images.size, names)), default=0)
+    with ThreadPoolExecutor(IMAGES_IN_FLIGHT if largest <= TWO_IN_FLIGHT_PIXELS else 1) as pool:
         for i, (name, (seconds, mean_confidence, fractions)) in enumerate(zip(names, pool.map(label, names))):
             rows["name"].append(name)
             rows["seconds"].append(seconds)

@@ -305,3 +305,33 @@ def test_segment_stage_defaults_to_the_shipped_model_on_photos_without_labels(tm
     top = np.take_along_axis(probabilities, labels[..., None].astype(int), axis=2)[..., 0]
     assert np.all(top >= probabilities.max(axis=2) - 1) and np.all(np.abs(top / 255 - confidence) <= 1 / 255)
     assert read_json(f"{task.output().path}/stage.json")["params"]["segmenter"] != "gt"
+
+
+def test_images_in_flight_give_the_files_of_one_at_a_time(tmp_path, monkeypatch):
+    """Two images segmented at once in threads write what one at a time writes, rows in order."""
+    import luigi
+
+    import tasks.segment as segment
+    from data.dataset import Dataset
+    from data.io import write_png
+    from tasks.ingest import Ingest, IngestedImages
+    dataset = tmp_path / "photos"
+    (dataset / "images").mkdir(parents=True)
+    rng = np.random.default_rng(5)
+    for name in ("c", "a", "d", "b", "e"):
+        write_png(dataset / "images" / f"{name}.png", rng.integers(0, 256, (40, 56, 3), dtype=np.uint8))
+    ingest = Ingest(dataset=str(dataset), output_root=str(tmp_path / "out"))
+    assert luigi.build([ingest], local_scheduler=True, workers=1, log_level="WARNING")
+    images = IngestedImages(ingest.output().path)
+    written = {}
+    for pixels in (segment.TWO_IN_FLIGHT_PIXELS, 0):  # 0: every image too large for two at a time
+        monkeypatch.setattr(segment, "TWO_IN_FLIGHT_PIXELS", pixels)
+        out = tmp_path / f"segment-{pixels}"
+        rows = segment.segment_images(images, images.names, Dataset(dataset), "facade-deeplab", out)
+        assert rows["name"] == images.names
+        written[pixels] = ({p.relative_to(out): cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in out.rglob("*.png")},
+                           rows["mean_confidence"])
+    (two, two_confidence), (one, one_confidence) = written.values()
+    assert sorted(two) == sorted(one) and len(one) == 5 * 4
+    assert all(np.array_equal(two[path], one[path]) for path in one)
+    assert two_confidence == one_confidence
