@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 import tempfile
 import threading
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -29,7 +28,7 @@ import pyarrow as pa
 from luigi.util import inherits
 
 from data.io import InputError, read_rgb, read_table, write_table
-from tasks.base import log, stage_record
+from tasks.base import log, map_in_threads, stage_record
 from tasks.blocks import BLOCK_IMAGES, BlockedStage, ImageBlock
 from tasks.params import at_least, shared_parameter
 from tasks.ingest import Ingest, IngestedImages
@@ -117,7 +116,7 @@ def extract_many(load: Callable[[str], np.ndarray], names: Iterable[str], method
                  max_features: int = COLMAP_SIFT_BUDGET, num_threads: int = 2,
                  progress=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """`extract_features` over many images from a loader; returns {name: (keypoints, descriptors)}
-    in the order of `names`; `progress(done, total, name)` as each image finishes.
+    in the order of `names`; `progress(done, total, name)` as each image is taken, in that order.
 
     `load(name)` returns the RGB image of `name`, called inside the worker so that only
     `num_threads` images are in memory at once. ORB runs in parallel threads (OpenCV releases the
@@ -130,20 +129,12 @@ def extract_many(load: Callable[[str], np.ndarray], names: Iterable[str], method
     def work(name):
         return extract_features(load(name), method=method, max_features=max_features)
 
-    def finished(name, features):
+    threads = 1 if method.lower() == "sift" else num_threads
+    for name, features in zip(names, map_in_threads(work, names, threads)):
         out[name] = features
         if progress:
             progress(len(out), len(names), name)
-
-    if num_threads <= 1 or len(names) <= 1 or method.lower() == "sift":
-        for name in names:
-            finished(name, work(name))
-    else:
-        with ThreadPoolExecutor(max_workers=num_threads) as pool:
-            jobs = {pool.submit(work, name): name for name in names}
-            for job in as_completed(jobs):
-                finished(jobs[job], job.result())
-    return {name: out[name] for name in names}
+    return out
 
 
 def affine_to_keypoints(affine: np.ndarray) -> np.ndarray:

@@ -23,7 +23,6 @@ import hashlib
 import json
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -37,6 +36,7 @@ from luigi.util import inherits
 from data.classes import CLASS_ID, CLASS_NAMES, NUM_CLASSES
 from data.dataset import Dataset
 from data.io import InputError, read_label_map, read_table, write_label_map, write_png, write_table
+from tasks.base import map_in_threads
 from tasks.blocks import BlockedStage, ImageBlock
 from tasks.cache import file_digest
 from tasks.params import shared_parameter
@@ -571,14 +571,15 @@ def segment_images(images: IngestedImages, names: Sequence[str], dataset: Datase
 
     rows = {name: [] for name in SEGMENT_SCHEMA.names}
     largest = max((w * h for w, h in map(images.size, names)), default=0)
-    with ThreadPoolExecutor(IMAGES_IN_FLIGHT if largest <= TWO_IN_FLIGHT_PIXELS else 1) as pool:
-        for i, (name, (seconds, mean_confidence, fractions)) in enumerate(zip(names, pool.map(label, names))):
-            rows["name"].append(name)
-            rows["seconds"].append(seconds)
-            rows["mean_confidence"].append(mean_confidence)
-            rows["class_fractions"].append(fractions)
-            if progress:
-                progress(i + 1, len(names), name)
+    in_flight = IMAGES_IN_FLIGHT if largest <= TWO_IN_FLIGHT_PIXELS else 1
+    for i, (name, (seconds, mean_confidence, fractions)) in enumerate(zip(names, map_in_threads(label, names,
+                                                                                              in_flight))):
+        rows["name"].append(name)
+        rows["seconds"].append(seconds)
+        rows["mean_confidence"].append(mean_confidence)
+        rows["class_fractions"].append(fractions)
+        if progress:
+            progress(i + 1, len(names), name)
     return rows
 
 
