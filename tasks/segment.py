@@ -280,6 +280,10 @@ class OnnxSegmenter:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or default_threads()
         options.inter_op_num_threads = 1
+        # idle threads sleep instead of spinning: with two images in flight the spinning threads took
+        # the cores from the other image (Herz-Jesu's 8 photos: 2.0-2.3 s -> 1.8-2.05 s; one image at a
+        # time is as fast either way)
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         options.log_severity_level = 3  # converted models warn about unused initializers
         try:
             self.session = ort.InferenceSession(str(model), sess_options=options,
