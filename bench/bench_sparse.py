@@ -14,9 +14,10 @@ against gt/sparse for both.
     .venv/bin/python bench/bench_sparse.py --dataset ../shared/datasets/fountain-p11
     .venv/bin/python bench/bench_sparse.py --no-calibration                 # camera.txt ignored
 
-Our ConstrainedMatch matches once (COLMAP's matcher for SIFT), takes the constrained set out of
-the unconstrained one, and verifies both (the report compares them); `--baseline` only changes
-which database SfM maps.
+Our ConstrainedMatch matches once (with the default `--matcher auto` and ratio scope "all", COLMAP's
+matcher for SIFT; the exact matcher otherwise), takes the constrained set out of the
+unconstrained one, and verifies both (the report compares them); `--baseline` only changes which
+database SfM maps. `--json` writes `ratio_with_segment` and `ratio_without_segment`.
 """
 from __future__ import annotations
 

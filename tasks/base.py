@@ -17,9 +17,7 @@ import os
 import resource
 import socket
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
 
 import luigi
 
@@ -31,24 +29,6 @@ from tasks.params import shared_parameter
 from tasks.progress import Progress, terminal
 
 log = logging.getLogger("semantic_photogrammetry")
-
-
-def map_in_threads(function: Callable, items: Iterable, threads: int) -> Iterator:
-    """`function(item)` for each item, `threads` at a time, yielded in the order of `items`. An
-    error, Ctrl-C or a consumer that stops early cancels the items not yet started: the caller
-    waits for the ones running, not for the whole list."""
-    items = list(items)
-    if threads <= 1 or len(items) <= 1:
-        yield from map(function, items)
-        return
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        futures = [pool.submit(function, item) for item in items]
-        try:
-            for future in futures:
-                yield future.result()
-        finally:
-            for future in futures:
-                future.cancel()
 
 # Parameters that locate results but do not change them (the dataset counts by its contents).
 UNHASHED_PARAMS = frozenset({"output_root", "dataset"})

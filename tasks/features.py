@@ -28,9 +28,10 @@ import pyarrow as pa
 from luigi.util import inherits
 
 from data.io import InputError, read_rgb, read_table, write_table
-from tasks.base import log, map_in_threads, stage_record
+from tasks.base import log, stage_record
 from tasks.blocks import BLOCK_IMAGES, BlockedStage, ImageBlock
 from tasks.params import at_least, shared_parameter
+from tasks.threads import map_in_threads
 from tasks.ingest import Ingest, IngestedImages
 
 METHODS = ("sift", "orb")

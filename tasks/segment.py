@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,10 +37,11 @@ from luigi.util import inherits
 from data.classes import CLASS_ID, CLASS_NAMES, NUM_CLASSES
 from data.dataset import Dataset
 from data.io import InputError, read_label_map, read_table, write_label_map, write_png, write_table
-from tasks.base import map_in_threads
+from tasks.base import stage_record
 from tasks.blocks import BlockedStage, ImageBlock
 from tasks.cache import file_digest
 from tasks.params import shared_parameter
+from tasks.threads import map_in_threads
 from tasks.ingest import Ingest, IngestedImages
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -253,11 +255,10 @@ def _softmax(planes: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
     np.subtract(planes, top, out=planes)
     np.exp(planes, out=planes)
     np.divide(planes, np.add.reduce(planes, axis=0), out=planes)
-    zeros = np.zeros(planes.shape[1:], np.float32)
-    by_class = [zeros] * NUM_CLASSES
+    by_class = [np.zeros(planes.shape[1:], np.float32)] * NUM_CLASSES
     for plane, class_id in zip(planes, class_ids):
         by_class[class_id] = plane
-    return cv2.merge(by_class) if NUM_CLASSES > 1 else by_class[0][..., None]
+    return cv2.merge(by_class)
 
 
 def labels_and_confidence(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -292,6 +293,7 @@ class OnnxSegmenter:
             raise InputError(f"cannot load ONNX model {model}{where}: {error}; replace it with a valid "
                              "ONNX file") from None
         self.input_size, self.num_classes, self.batch_dim = self._validate(model, where)
+        self._reduction_lock = threading.Lock()
         self._build_class_reduction()
 
     # -- validation ---------------------------------------------------------------------------
@@ -344,12 +346,13 @@ class OnnxSegmenter:
     def _build_class_reduction(self, num_classes: int | None = None):
         """Membership matrix (model classes, our active classes) used for the log-sum-exp."""
         n = num_classes or self.num_classes
-        self._membership = None
         if n is None:
+            self._membership = None
             return
         ours = np.array([self.config.class_map.get(c, self.config.default_class) for c in range(n)])
-        self.class_ids = np.unique(ours).astype(np.uint8)  # our classes this model can produce
-        self._membership = (ours[:, None] == self.class_ids[None, :]).astype(np.float32)
+        class_ids = np.unique(ours).astype(np.uint8)  # our classes this model can produce
+        # whole before it is seen: another image in flight may be reducing with the reduction
+        self.class_ids, self._membership = class_ids, (ours[:, None] == class_ids[None, :]).astype(np.float32)
         self.num_classes = n
 
     # -- prediction ---------------------------------------------------------------------------
@@ -436,16 +439,21 @@ class OnnxSegmenter:
                              "expected rank 4: a model with the wrong outputs")
         if self.config.output_layout == "NCHW":
             out = np.ascontiguousarray(out.transpose(0, 2, 3, 1))
-        if self._membership is None or out.shape[3] != self.num_classes:
-            if self.config.num_classes is not None and out.shape[3] != self.config.num_classes:
-                raise InputError(f"ONNX model {self.config.onnx_path} returned {out.shape[3]} classes but its "
+        with self._reduction_lock:  # a model of any output size: the first image builds the reduction
+            self._check_reduction(out.shape[3])
+        return out
+
+    def _check_reduction(self, channels: int) -> None:
+        """Build the class reduction for a model output of `channels` classes, once."""
+        if self._membership is None or channels != self.num_classes:
+            if self.config.num_classes is not None and channels != self.config.num_classes:
+                raise InputError(f"ONNX model {self.config.onnx_path} returned {channels} classes but its "
                                  f"config says num_classes {self.config.num_classes}: a model with the wrong outputs")
-            if self.config.class_map and max(self.config.class_map) >= out.shape[3]:
-                raise InputError(f"ONNX model {self.config.onnx_path} returned {out.shape[3]} classes but its "
+            if self.config.class_map and max(self.config.class_map) >= channels:
+                raise InputError(f"ONNX model {self.config.onnx_path} returned {channels} classes but its "
                                  f"config maps model class {max(self.config.class_map)}: a model with the "
                                  "wrong outputs, or fix class_map")
-            self._build_class_reduction(out.shape[3])
-        return out
+            self._build_class_reduction(channels)
 
     def _reduce(self, logits: np.ndarray) -> np.ndarray:
         """(h, w, C) model logits -> (h, w, K) logits of our classes (log-sum-exp over members).
@@ -498,7 +506,7 @@ def _resize_planes(planes: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
     """Bilinear resize of (K, h, w) float32 planes to (K, H, W)."""
     size = (int(image_hw[1]), int(image_hw[0]))
     out = np.empty((len(planes), size[1], size[0]), np.float32)
-    for plane, resized in zip(planes, out):
+    for plane, resized in zip(planes, out):  # float32 planes, so OpenCV writes into `resized` itself
         cv2.resize(plane, size, dst=resized, interpolation=cv2.INTER_LINEAR)
     return out
 
@@ -575,7 +583,7 @@ def segment_images(images: IngestedImages, names: Sequence[str], dataset: Datase
 
     rows = {name: [] for name in SEGMENT_SCHEMA.names}
     largest = max((w * h for w, h in map(images.size, names)), default=0)
-    in_flight = IMAGES_IN_FLIGHT if largest <= TWO_IN_FLIGHT_PIXELS else 1
+    in_flight = min(IMAGES_IN_FLIGHT, default_threads()) if largest <= TWO_IN_FLIGHT_PIXELS else 1
     for i, (name, (seconds, mean_confidence, fractions)) in enumerate(zip(names, map_in_threads(label, names,
                                                                                               in_flight))):
         rows["name"].append(name)
@@ -665,8 +673,8 @@ class Segment(BlockedStage):
     def combine_blocks(self, out_dir: Path, block_dirs: list[Path]) -> dict:
         table = pa.concat_tables([read_table(block / SEGMENT_TABLE) for block in block_dirs])
         write_table(out_dir / SEGMENT_TABLE, table, SEGMENT_SCHEMA)
-        seconds = table.column("seconds").to_numpy()
-        return {"images": table.num_rows, "seconds_per_image": float(seconds.mean()) if len(seconds) else 0.0}
+        seconds = sum(stage_record(block)["seconds"] for block in block_dirs)  # images overlap in a block
+        return {"images": table.num_rows, "seconds_per_image": seconds / table.num_rows if table.num_rows else 0.0}
 
 
 @inherits(Segment)

@@ -195,28 +195,3 @@ def test_an_assistant_in_another_process_takes_blocks(small_scene, tmp_path, mon
     builders = {b["built"]["pid"] for stage in ("features", "segment") for b in _blocks(stages[0].run_dir(), stage)}
     assert assistant.pid in builders, f"the assistant built no block: {builders}"
 
-
-def test_map_in_threads_keeps_the_order_and_stops_at_an_error():
-    """Results come in the order of the items; an error cancels the items not yet started instead of
-    waiting for the whole list (a Ctrl-C or a full disk stops a stage within an image or two)."""
-    import threading
-    import time
-
-    from tasks.base import map_in_threads
-    started = []
-    lock = threading.Lock()
-
-    def work(item):
-        with lock:
-            started.append(item)
-        time.sleep(0.02 * (item % 3))
-        if item == 3:
-            raise OSError("No space left on device")
-        return item * item
-
-    assert list(map_in_threads(work, range(3), 2)) == [0, 1, 4]
-    assert list(map_in_threads(work, [2, 1], 1)) == [4, 1]
-    started.clear()
-    with pytest.raises(OSError, match="No space"):
-        list(map_in_threads(work, range(40), 2))
-    assert len(started) < 10  # not all 40

@@ -170,9 +170,10 @@ def test_probabilities_of_model_classes_are_summed_per_class_of_ours(tiny):
 
 
 def test_softmax_of_logit_planes_fills_our_class_table():
-    logits = np.random.default_rng(3).normal(0, 20, (3, 7, 9)).astype(np.float32)  # large: exp overflows unshifted
+    logits = np.random.default_rng(3).normal(200, 20, (3, 7, 9)).astype(np.float32)  # exp(200) overflows float32
     class_ids = np.array([1, 4, 6])
-    expected = np.exp(logits - logits.max(axis=0)) / np.exp(logits - logits.max(axis=0)).sum(axis=0)
+    shifted = np.exp(logits.astype(np.float64) - logits.max(axis=0))
+    expected = shifted / shifted.sum(axis=0)
     probabilities = _softmax(logits.copy(), class_ids)
     assert probabilities.shape == (7, 9, NUM_CLASSES) and probabilities.dtype == np.float32
     np.testing.assert_allclose(np.moveaxis(probabilities[..., class_ids], 2, 0), expected, rtol=1e-5, atol=1e-7)
@@ -323,6 +324,15 @@ def test_images_in_flight_give_the_files_of_one_at_a_time(tmp_path, monkeypatch)
     ingest = Ingest(dataset=str(dataset), output_root=str(tmp_path / "out"))
     assert luigi.build([ingest], local_scheduler=True, workers=1, log_level="WARNING")
     images = IngestedImages(ingest.output().path)
+    in_flight = []
+
+    def map_in_threads(function, items, threads):
+        in_flight.append(threads)
+        return threads_map(function, items, threads)
+
+    threads_map = segment.map_in_threads
+    monkeypatch.setattr(segment, "map_in_threads", map_in_threads)
+    monkeypatch.setattr(segment, "default_threads", lambda: 2)
     written = {}
     for pixels in (segment.TWO_IN_FLIGHT_PIXELS, 0):  # 0: every image too large for two at a time
         monkeypatch.setattr(segment, "TWO_IN_FLIGHT_PIXELS", pixels)
@@ -331,6 +341,7 @@ def test_images_in_flight_give_the_files_of_one_at_a_time(tmp_path, monkeypatch)
         assert rows["name"] == images.names
         written[pixels] = ({p.relative_to(out): cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in out.rglob("*.png")},
                            rows["mean_confidence"])
+    assert in_flight == [2, 1]
     (two, two_confidence), (one, one_confidence) = written.values()
     assert sorted(two) == sorted(one) and len(one) == 5 * 4
     assert all(np.array_equal(two[path], one[path]) for path in one)
