@@ -37,7 +37,6 @@ from luigi.util import inherits
 from data.classes import CLASS_ID, CLASS_NAMES, NUM_CLASSES
 from data.dataset import Dataset
 from data.io import InputError, read_label_map, read_table, write_label_map, write_png, write_table
-from tasks.base import stage_record
 from tasks.blocks import BlockedStage, ImageBlock
 from tasks.cache import file_digest
 from tasks.params import shared_parameter
@@ -673,7 +672,7 @@ class Segment(BlockedStage):
     def combine_blocks(self, out_dir: Path, block_dirs: list[Path]) -> dict:
         table = pa.concat_tables([read_table(block / SEGMENT_TABLE) for block in block_dirs])
         write_table(out_dir / SEGMENT_TABLE, table, SEGMENT_SCHEMA)
-        seconds = sum(stage_record(block)["seconds"] for block in block_dirs)  # images overlap in a block
+        seconds = self.work_seconds()  # not the rows' sum: images overlap in a block
         return {"images": table.num_rows, "seconds_per_image": seconds / table.num_rows if table.num_rows else 0.0}
 
 

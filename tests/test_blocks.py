@@ -194,4 +194,3 @@ def test_an_assistant_in_another_process_takes_blocks(small_scene, tmp_path, mon
         assistant.wait(30)
     builders = {b["built"]["pid"] for stage in ("features", "segment") for b in _blocks(stages[0].run_dir(), stage)}
     assert assistant.pid in builders, f"the assistant built no block: {builders}"
-
