@@ -51,8 +51,17 @@ RESIZE_MODES = ("resize", "tile")
 
 
 def available_models(models_dir: Path = MODELS_DIR) -> list[str]:
-    """Names of the model configs shipped in `models/` (usable as --segmenter NAME)."""
-    return sorted(p.stem for p in Path(models_dir).glob("*.json"))
+    """Names of the model configs shipped in `models/` (usable as --segmenter NAME): the JSON files
+    there that name an ONNX file (not, say, a model's pinned training splits)."""
+    names = []
+    for path in sorted(Path(models_dir).glob("*.json")):
+        try:
+            config = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(config, dict) and "onnx_path" in config:
+            names.append(path.stem)
+    return names
 
 
 def _class_id(value, source, what: str) -> int:

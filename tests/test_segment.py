@@ -94,6 +94,7 @@ def test_unknown_name_lists_the_shipped_models():
         ModelConfig.load("no-such-model")
     message = str(error.value)
     assert "no-such-model" in message and "deeplabv3-ade20k" in message and str(MODELS_DIR) in message
+    assert (MODELS_DIR / "facade-deeplab.splits.json").is_file() and "facade-deeplab.splits" not in message
 
 
 def test_missing_json_path_is_named(tmp_path):
