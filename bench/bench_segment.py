@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from data.io import read_rgb  # noqa: E402
-from tasks.segment import ModelConfig, OnnxSegmenter, default_threads  # noqa: E402
+from tasks.segment.model import ModelConfig, OnnxSegmenter, default_threads  # noqa: E402
 
 DEFAULT_IMAGES = Path(__file__).resolve().parents[2] / "shared" / "segmentation" / "labelmefacade" / "images"
 

@@ -11,7 +11,7 @@ import pytest
 from converters import labelmefacade as lmf
 from data.classes import CLASS_ID, NUM_CLASSES, UNLABELED
 from data.io import read_label_map
-from tasks.segment import MODELS_DIR, ModelConfig, OnnxSegmenter
+from tasks.segment.model import MODELS_DIR, ModelConfig, OnnxSegmenter
 
 HAVE_TORCH = importlib.util.find_spec("torch") is not None
 

@@ -17,7 +17,7 @@ from data.classes import CLASS_ID
 from data.dataset import resize_image, resize_labels, scaled_size
 from data.io import InputError, read_rgb
 from scoring.segmentation import confusion_matrix, segmentation_scores
-from tasks.segment import MODELS_DIR, NUM_CLASSES, ModelConfig, OnnxSegmenter, _softmax
+from tasks.segment.model import MODELS_DIR, NUM_CLASSES, ClassProbabilities, ModelConfig, OnnxSegmenter
 
 
 def tiny_onnx(path: Path, weights, bias, in_shape, out_shape, input_name="image", output_name="logits",
@@ -161,7 +161,7 @@ def test_corrupt_onnx_file(tmp_path):
 
 def test_probabilities_of_model_classes_are_summed_per_class_of_ours(tiny):
     segmenter = OnnxSegmenter(ModelConfig.load(tiny[0]), threads=1)
-    probabilities = segmenter.probabilities(np.zeros((10, 12, 3), np.uint8))
+    probabilities = segmenter.probabilities(np.zeros((10, 12, 3), np.uint8)).table()
     np.testing.assert_allclose(probabilities[..., BUILDING], 0.6, atol=1e-5)
     np.testing.assert_allclose(probabilities.sum(axis=2), 1.0, atol=1e-5)
     labels, confidence = segmenter.predict(np.zeros((10, 12, 3), np.uint8))
@@ -172,14 +172,22 @@ def test_probabilities_of_model_classes_are_summed_per_class_of_ours(tiny):
 
 def test_softmax_of_logit_planes_fills_our_class_table():
     logits = np.random.default_rng(3).normal(200, 20, (3, 7, 9)).astype(np.float32)  # exp(200) overflows float32
+    logits[:, 0, 0] = [5.0, 7.0, 7.0]  # a tie: the first of the most probable, as argmax
     class_ids = np.array([1, 4, 6])
     shifted = np.exp(logits.astype(np.float64) - logits.max(axis=0))
     expected = shifted / shifted.sum(axis=0)
-    probabilities = _softmax(logits.copy(), class_ids)
-    assert probabilities.shape == (7, 9, NUM_CLASSES) and probabilities.dtype == np.float32
-    np.testing.assert_allclose(np.moveaxis(probabilities[..., class_ids], 2, 0), expected, rtol=1e-5, atol=1e-7)
+    probabilities = ClassProbabilities(logits.copy(), class_ids)
+    table = probabilities.table()
+    assert table.shape == (7, 9, NUM_CLASSES) and table.dtype == np.float32
+    np.testing.assert_allclose(np.moveaxis(table[..., class_ids], 2, 0), expected, rtol=1e-5, atol=1e-7)
     others = np.setdiff1d(np.arange(NUM_CLASSES), class_ids)
-    assert (probabilities[..., others] == 0).all()
+    assert (table[..., others] == 0).all()
+    np.testing.assert_array_equal(probabilities.labels, class_ids[table[..., class_ids].argmax(axis=2)])
+    assert probabilities.labels[0, 0] == 4
+    np.testing.assert_array_equal(probabilities.confidence, table.max(axis=2))
+    # quantised as np.round and clip would (to even at halves)
+    quantised = np.stack(probabilities.quantised(), axis=2)
+    np.testing.assert_array_equal(quantised, np.round(np.clip(table, 0, 1) * 255).astype(np.uint8))
 
 
 @pytest.mark.parametrize("overrides", [{}, {"keep_aspect": False}, {"resize_mode": "tile", "tile_overlap": 4}])
@@ -310,7 +318,8 @@ def test_segment_stage_defaults_to_the_shipped_model_on_photos_without_labels(tm
 
 
 def test_images_in_flight_give_the_files_of_one_at_a_time(tmp_path, monkeypatch):
-    """Two images segmented at once in threads write what one at a time writes, rows in order."""
+    """Two images segmented at once in threads, each network on its share of the CPUs, write what
+    one at a time writes, rows in order."""
     import luigi
 
     import tasks.segment as segment
@@ -325,14 +334,19 @@ def test_images_in_flight_give_the_files_of_one_at_a_time(tmp_path, monkeypatch)
     ingest = Ingest(dataset=str(dataset), output_root=str(tmp_path / "out"))
     assert luigi.build([ingest], local_scheduler=True, workers=1, log_level="WARNING")
     images = IngestedImages(ingest.output().path)
-    in_flight = []
+    in_flight, network_threads = [], []
 
     def map_in_threads(function, items, threads):
         in_flight.append(threads)
         return threads_map(function, items, threads)
 
-    threads_map = segment.map_in_threads
+    def onnx_segmenter(config, threads=None):
+        network_threads.append(threads)
+        return segmenter_class(config, threads)
+
+    threads_map, segmenter_class = segment.map_in_threads, segment.OnnxSegmenter
     monkeypatch.setattr(segment, "map_in_threads", map_in_threads)
+    monkeypatch.setattr(segment, "OnnxSegmenter", onnx_segmenter)
     monkeypatch.setattr(segment, "default_threads", lambda: 2)
     written = {}
     for pixels in (segment.TWO_IN_FLIGHT_PIXELS, 0):  # 0: every image too large for two at a time
@@ -342,7 +356,7 @@ def test_images_in_flight_give_the_files_of_one_at_a_time(tmp_path, monkeypatch)
         assert rows["name"] == images.names
         written[pixels] = ({p.relative_to(out): cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in out.rglob("*.png")},
                            rows["mean_confidence"])
-    assert in_flight == [2, 1]
+    assert in_flight == [2, 1] and network_threads == [1, 2]
     (two, two_confidence), (one, one_confidence) = written.values()
     assert sorted(two) == sorted(one) and len(one) == 5 * 4
     assert all(np.array_equal(two[path], one[path]) for path in one)

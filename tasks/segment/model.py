@@ -1,21 +1,22 @@
-"""Segment stage core: run an ONNX semantic-segmentation model and map its classes to ours.
+"""Segment's core: run an ONNX semantic-segmentation model and map its classes to ours.
 
 A model is described by a small JSON file (`models/<name>.json`, see `models/README.md`) read into
 `ModelConfig`; `OnnxSegmenter` runs it with onnxruntime on the CPU.
 
-How a prediction is made (`OnnxSegmenter.predict`):
+How a prediction is made (`OnnxSegmenter.probabilities`):
 1. The RGB image goes to the model's input as a whole (`resize_mode: "resize"`: scaled to the
    fixed input size, keeping its aspect ratio and padding with the mean colour, or stretched when
    `keep_aspect` is false; a model of any input size gets the image as it is, padded to a multiple
    of `size_divisor`) or in overlapping tiles at its own resolution (`"tile"`).
 2. The model's logits are reduced to one logit per class of ours: the log-sum-exp of the logits of
-   the model classes mapped to it. The softmax of these is exactly the summed probability of those
-   model classes, and 8 channels instead of (say) 151 keep upsampling and blending cheap
-   (a 1024-px image would need ~0.5 GB for the full logits). Measured on 1024-px photos, labels
-   agree with upsampling all 151 logits first on 99.99 % of pixels.
+   the model classes mapped to it (a model whose classes are ours one to one keeps its logits).
+   The softmax of these is exactly the summed probability of those model classes, and 8 channels
+   instead of (say) 151 keep upsampling and blending cheap (a 1024-px image would need ~0.5 GB for
+   the full logits). Measured on 1024-px photos, labels agree with upsampling all 151 logits first
+   on 99.99 % of pixels.
 3. These class logits are upsampled bilinearly to the image size (tiles: blended with weights that
-   ramp down over the overlap) and soft-maxed; the label is the most probable class of ours and the
-   confidence its probability.
+   ramp down over the overlap) and soft-maxed (`ClassProbabilities`); the label is the most
+   probable class of ours and the confidence its probability.
 """
 from __future__ import annotations
 
@@ -23,27 +24,18 @@ import hashlib
 import json
 import os
 import threading
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import cv2
-import luigi
 import numpy as np
-import pyarrow as pa
-from luigi.util import inherits
 
 from data.classes import CLASS_ID, CLASS_NAMES, NUM_CLASSES
-from data.dataset import Dataset
-from data.io import InputError, read_label_map, read_table, write_label_map, write_png, write_table
-from tasks.blocks import BlockedStage, ImageBlock
+from data.io import InputError
 from tasks.cache import file_digest
-from tasks.params import shared_parameter
-from tasks.threads import map_in_threads
-from tasks.ingest import Ingest, IngestedImages
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 MODELS_DIR = REPO_ROOT / "models"
 
 LAYOUTS = ("NHWC", "NCHW")
@@ -253,26 +245,49 @@ def _ramp(length: int, overlap: int) -> np.ndarray:
     return np.clip(np.minimum(i, length - i) / ramp, 1e-3, 1.0)
 
 
-def _softmax(planes: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
-    """(H, W, NUM_CLASSES) float32 probabilities in our class table from (K, H, W) logit planes of
-    our classes `class_ids` (0 for the classes this model cannot produce); `planes` is overwritten.
+class ClassProbabilities:
+    """Each pixel's probability of every class a model can produce, as (K, H, W) float32 planes
+    (plane k: our class `class_ids[k]`), with the most probable class (`labels`, uint8; the first
+    of equals, as argmax) and its probability (`confidence`, float32).
 
-    Plane by plane: reductions across a handful of interleaved channels are slow in numpy (the
-    softmax took 0.35 s of a 1600-px image's 0.7 s in Segment), across whole planes they are not."""
-    top = np.maximum.reduce(planes, axis=0)
-    np.subtract(planes, top, out=planes)
-    np.exp(planes, out=planes)
-    np.divide(planes, np.add.reduce(planes, axis=0), out=planes)
-    by_class = [np.zeros(planes.shape[1:], np.float32)] * NUM_CLASSES
-    for plane, class_id in zip(planes, class_ids):
-        by_class[class_id] = plane
-    return cv2.merge(by_class)
+    Planes, not an (H, W, NUM_CLASSES) table: work across a handful of interleaved channels is slow
+    (softmax, argmax, quantisation: 0.11 s of a 1600-px photo's 0.16 s after the network); plane by
+    plane, OpenCV does it at memory speed (0.05 s)."""
 
+    def __init__(self, logit_planes: np.ndarray, class_ids: np.ndarray):
+        """The softmax of (K, H, W) float32 logit planes of our classes `class_ids`; the planes are
+        overwritten (they become the probabilities)."""
+        planes = logit_planes
+        top = planes.max(axis=0)
+        total = np.zeros_like(top)
+        for plane in planes:
+            cv2.subtract(plane, top, dst=plane)  # exp(l - top): no overflow
+            cv2.exp(plane, dst=plane)
+            cv2.add(total, plane, dst=total)
+        inverse = cv2.divide(1.0, total)
+        for plane in planes:
+            cv2.multiply(plane, inverse, dst=plane)
+        self.planes, self.class_ids = planes, np.asarray(class_ids, np.uint8)
+        self.confidence = planes.max(axis=0)
+        self.labels = np.zeros(top.shape, np.uint8)
+        for plane, class_id in zip(planes[::-1], self.class_ids[::-1]):  # the first most probable class last
+            self.labels[plane == self.confidence] = class_id
 
-def labels_and_confidence(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The most probable class (uint8) and its probability (float32) per pixel."""
-    labels = probabilities.argmax(axis=2).astype(np.uint8)
-    return labels, np.take_along_axis(probabilities, labels[..., None].astype(np.intp), axis=2)[..., 0]
+    def _by_class(self, planes: Sequence[np.ndarray], absent: np.ndarray) -> list[np.ndarray]:
+        """`planes` (one per class of the model) at their places in our class table, `absent` elsewhere."""
+        by_class = [absent] * NUM_CLASSES
+        for plane, class_id in zip(planes, self.class_ids):
+            by_class[class_id] = plane
+        return by_class
+
+    def table(self) -> np.ndarray:
+        """(H, W, NUM_CLASSES) float32 in our class table: 0 for the classes the model cannot produce."""
+        return cv2.merge(self._by_class(self.planes, np.zeros(self.labels.shape, np.float32)))
+
+    def quantised(self) -> list[np.ndarray]:
+        """NUM_CLASSES (H, W) uint8 planes, our class table's: round(255 * probability)."""
+        return self._by_class([cv2.convertScaleAbs(plane, alpha=255.0) for plane in self.planes],
+                              np.zeros(self.labels.shape, np.uint8))
 
 
 class OnnxSegmenter:
@@ -352,32 +367,37 @@ class OnnxSegmenter:
         return input_size, num_classes, batch_dim
 
     def _build_class_reduction(self, num_classes: int | None = None):
-        """Membership matrix (model classes, our active classes) used for the log-sum-exp."""
+        """Membership matrix (model classes, our active classes) used for the log-sum-exp, and the
+        model class of each of ours where the classes map one to one (their log-sum-exp is the
+        logit itself), else None."""
         n = num_classes or self.num_classes
         if n is None:
-            self._membership = None
+            self._membership = self._one_to_one = None
             return
         ours = np.array([self.config.class_map.get(c, self.config.default_class) for c in range(n)])
         class_ids = np.unique(ours).astype(np.uint8)  # our classes this model can produce
+        one_to_one = np.argsort(ours, kind="stable") if len(class_ids) == n else None
         # whole before it is seen: another image in flight may be reducing with the reduction
-        self.class_ids, self._membership = class_ids, (ours[:, None] == class_ids[None, :]).astype(np.float32)
+        self.class_ids, self._membership, self._one_to_one = (
+            class_ids, (ours[:, None] == class_ids[None, :]).astype(np.float32), one_to_one)
         self.num_classes = n
 
     # -- prediction ---------------------------------------------------------------------------
     def predict(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(labels uint8 HxW in our class ids, confidence float32 HxW in [0, 1]) for an RGB image."""
-        return labels_and_confidence(self.probabilities(rgb))
+        probabilities = self.probabilities(rgb)
+        return probabilities.labels, probabilities.confidence
 
     def predict_batch(self, images: Iterable[np.ndarray], batch_size: int = 4
                       ) -> list[tuple[np.ndarray, np.ndarray]]:
         """`predict` for several images (see `probabilities_batch`)."""
-        return [labels_and_confidence(p) for p in self.probabilities_batch(images, batch_size)]
+        return [(p.labels, p.confidence) for p in self.probabilities_batch(images, batch_size)]
 
-    def probabilities(self, rgb: np.ndarray) -> np.ndarray:
-        """(H, W, NUM_CLASSES) float32: each class's probability per pixel, in our class table."""
+    def probabilities(self, rgb: np.ndarray) -> ClassProbabilities:
+        """Each class's probability per pixel of an RGB image, with its labels and confidence."""
         return self.probabilities_batch([rgb])[0]
 
-    def probabilities_batch(self, images: Iterable[np.ndarray], batch_size: int = 4) -> list[np.ndarray]:
+    def probabilities_batch(self, images: Iterable[np.ndarray], batch_size: int = 4) -> list[ClassProbabilities]:
         """`probabilities` for several images; whole-image inputs of one size run as batches where
         the model's batch dimension allows it (tiles and any-size inputs run one by one)."""
         images = [self._check_image(im) for im in images]
@@ -392,7 +412,7 @@ class OnnxSegmenter:
             for k, (_, valid) in enumerate(chunk):
                 im = images[start + k]
                 class_logits = self._class_logits(logits[k], chunk[k][0].shape[:2], valid, im.shape[:2])
-                results[start + k] = _softmax(class_logits, self.class_ids)
+                results[start + k] = ClassProbabilities(class_logits, self.class_ids)
         return results
 
     @staticmethod
@@ -467,6 +487,8 @@ class OnnxSegmenter:
         """(h, w, C) model logits -> (h, w, K) logits of our classes (log-sum-exp over members).
 
         Works in place: `logits` (a fresh model output) is overwritten."""
+        if self._one_to_one is not None:
+            return logits[..., self._one_to_one]
         top = logits.max(axis=2, keepdims=True)
         np.subtract(logits, top, out=logits)
         np.exp(logits, out=logits)
@@ -488,7 +510,7 @@ class OnnxSegmenter:
             return planes
         return _resize_planes(planes, image_hw)
 
-    def _predict_tiled(self, rgb: np.ndarray) -> np.ndarray:
+    def _predict_tiled(self, rgb: np.ndarray) -> ClassProbabilities:
         th, tw = self.input_size
         h, w = rgb.shape[:2]
         overlap = self.config.tile_overlap
@@ -507,7 +529,7 @@ class OnnxSegmenter:
                 weight = (_ramp(th, overlap)[:piece.shape[0], None] * _ramp(tw, overlap)[None, :piece.shape[1]])
                 accum[:, y:y + th, x:x + tw] += tile * weight
                 weight_sum[y:y + th, x:x + tw] += weight
-        return _softmax(np.divide(accum, weight_sum, out=accum), self.class_ids)
+        return ClassProbabilities(np.divide(accum, weight_sum, out=accum), self.class_ids)
 
 
 def _resize_planes(planes: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
@@ -517,178 +539,3 @@ def _resize_planes(planes: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
     for plane, resized in zip(planes, out):  # float32 planes, so OpenCV writes into `resized` itself
         cv2.resize(plane, size, dst=resized, interpolation=cv2.INTER_LINEAR)
     return out
-
-
-# --- the Luigi task -------------------------------------------------------------------------
-
-GT_SEGMENTER = "gt"
-LABELS_DIR, CONFIDENCE_DIR, SEGMENT_TABLE = "labels", "confidence", "segment.parquet"
-PROBABILITIES_DIR = "probabilities"
-CHANNELS_PER_PNG = 4
-
-
-def _probability_files(folder: Path, name: str) -> list[Path]:
-    return [Path(folder) / f"{name}.{k // CHANNELS_PER_PNG}.png" for k in range(0, NUM_CLASSES, CHANNELS_PER_PNG)]
-
-
-def write_probabilities(folder: Path, name: str, probabilities: np.ndarray) -> None:
-    """Each class's probability per pixel, quantised to 1/255 (the fusion of many views needs no
-    more), four classes per lossless PNG: <name>.0.png holds classes 0-3, <name>.1.png 4-7."""
-    quantised = cv2.convertScaleAbs(probabilities, alpha=255.0)  # rounded and saturated, as np.round and clip
-    for k, path in enumerate(_probability_files(folder, name)):
-        write_png(path, np.ascontiguousarray(quantised[..., k * CHANNELS_PER_PNG:(k + 1) * CHANNELS_PER_PNG]))
-
-
-def read_probabilities(folder: Path, name: str) -> np.ndarray:
-    """(H, W, NUM_CLASSES) uint8: `write_probabilities`' maps (value/255 = probability)."""
-    parts = [cv2.imread(str(path), cv2.IMREAD_UNCHANGED) for path in _probability_files(folder, name)]
-    return np.concatenate([p if p.ndim == 3 else p[..., None] for p in parts], axis=2)[..., :NUM_CLASSES]
-SEGMENT_SCHEMA = pa.schema([
-    ("name", pa.string()), ("seconds", pa.float32()), ("mean_confidence", pa.float32()),
-    ("class_fractions", pa.list_(pa.float32(), NUM_CLASSES)),
-])
-
-
-# images segmented at once (most of an image's time is numpy and PNG work on one core), where the
-# largest is at most TWO_IN_FLIGHT_PIXELS: an image in flight holds ~70 bytes per pixel (1.7 GB at 24 MP)
-IMAGES_IN_FLIGHT = 2
-TWO_IN_FLIGHT_PIXELS = 8_000_000
-
-
-def segment_images(images: IngestedImages, names: Sequence[str], dataset: Dataset, segmenter: str, out_dir: Path,
-                   progress=None) -> dict:
-    """Label the ingested images `names`: labels/<name>.png, confidence/<name>.png (value/255), each
-    class's probability (`write_probabilities`) and the segment table's columns (`seconds`: from an
-    image's start to its end, `IMAGES_IN_FLIGHT` images at a time up to `TWO_IN_FLIGHT_PIXELS`, one
-    beyond). `segmenter` "gt" takes the dataset's labels/ (confidence 1; the probabilities are those
-    labels, one-hot).
-
-    The network itself is a tenth of an image's time on a 1600-px photo; upsampling, softmax and
-    PNG encoding release the GIL, so two images in threads keep both cores busy (Herz-Jesu's 8
-    photos: 3.2 s one at a time)."""
-    if segmenter == GT_SEGMENTER:
-        if not dataset.has_labels:
-            raise InputError(f"--segmenter gt needs ground-truth label maps in {dataset.labels_dir}; "
-                             "that folder does not exist: pass a model instead, e.g. --segmenter facade-deeplab "
-                             "(shipped in models/)")
-        model = None
-    else:
-        model = OnnxSegmenter(ModelConfig.load(segmenter))
-
-    def label(name: str) -> tuple[float, float, np.ndarray]:
-        started = time.perf_counter()
-        if model is None:
-            labels = dataset.read_labels(name, images.original_size(name), images.size(name))
-            confidence = np.ones(labels.shape, np.float32)
-        else:
-            probabilities = model.probabilities(images.read(name))
-            labels, confidence = labels_and_confidence(probabilities)
-            write_probabilities(out_dir / PROBABILITIES_DIR, name, probabilities)
-        write_label_map(out_dir / LABELS_DIR / f"{name}.png", labels)
-        write_png(out_dir / CONFIDENCE_DIR / f"{name}.png", np.round(confidence * 255).astype(np.uint8))
-        fractions = np.bincount(labels.ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES] / labels.size
-        return time.perf_counter() - started, float(confidence.mean()), fractions
-
-    rows = {name: [] for name in SEGMENT_SCHEMA.names}
-    largest = max((w * h for w, h in map(images.size, names)), default=0)
-    in_flight = min(IMAGES_IN_FLIGHT, default_threads()) if largest <= TWO_IN_FLIGHT_PIXELS else 1
-    for i, (name, (seconds, mean_confidence, fractions)) in enumerate(zip(names, map_in_threads(label, names,
-                                                                                              in_flight))):
-        rows["name"].append(name)
-        rows["seconds"].append(seconds)
-        rows["mean_confidence"].append(mean_confidence)
-        rows["class_fractions"].append(fractions)
-        if progress:
-            progress(i + 1, len(names), name)
-    return rows
-
-
-class SegmentedImages:
-    """Read access to a Segment folder: label maps and confidences by image name."""
-
-    def __init__(self, segment_dir: Path):
-        self.dir = Path(segment_dir)
-        self.names: list[str] = read_table(self.dir / SEGMENT_TABLE).column("name").to_pylist()
-
-    @property
-    def labels_dir(self) -> Path:
-        return self.dir / LABELS_DIR
-
-    def labels(self, name: str) -> np.ndarray:
-        return read_label_map(self.labels_dir / f"{name}.png")
-
-    def confidence(self, name: str) -> np.ndarray:
-        return cv2.imread(str(self.dir / CONFIDENCE_DIR / f"{name}.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255
-
-    def probability_maps(self, names: Sequence[str]) -> Sequence[np.ndarray]:
-        """`probabilities` of each name, read when indexed (a survey's maps need not all be in memory)."""
-        segmented = self
-
-        class Maps(Sequence):
-            def __len__(self):
-                return len(names)
-
-            def __getitem__(self, i):
-                return segmented.probabilities(names[i])
-
-        return Maps()
-
-    def probabilities(self, name: str) -> np.ndarray:
-        """(H, W, NUM_CLASSES) uint8, value/255 = the class's probability; for ground-truth label
-        maps (no probabilities stored) the labels one-hot."""
-        folder = self.dir / PROBABILITIES_DIR
-        if folder.is_dir():
-            return read_probabilities(folder, name)
-        labels = self.labels(name)
-        one_hot = np.zeros(labels.shape + (NUM_CLASSES,), np.uint8)
-        np.put_along_axis(one_hot, labels[..., None].astype(np.intp), 255, axis=2)
-        return one_hot
-
-
-def segmenter_fingerprint(segmenter: str) -> str:
-    """What identifies a segmenter's results: "gt", or the digest of its config and ONNX file, so
-    that a retrained model reruns Segment and everything after it."""
-    return GT_SEGMENTER if segmenter == GT_SEGMENTER else ModelConfig.load(segmenter).digest()
-
-
-@inherits(Ingest)
-class Segment(BlockedStage):
-    """Label maps, confidences and class probabilities of every image, in blocks of images that
-    workers share."""
-    stage = "segment"
-    publishes = {"labels_dir": LABELS_DIR, "confidence_dir": CONFIDENCE_DIR}
-    block_tables = (SEGMENT_TABLE,)
-    segmenter = shared_parameter(luigi.Parameter, "segmenter",
-                                 description="a model name (models/<name>.json), the path of a model "
-                                 "config, or gt: the dataset's labels/")
-
-    def requires(self):
-        return {"ingest": self.clone(Ingest)}
-
-    def config_params(self) -> dict:
-        return {**super().config_params(), "segmenter": segmenter_fingerprint(self.segmenter)}
-
-    def dataset_inputs(self) -> list[Path]:
-        return [self.dataset_reader().labels_dir] if self.segmenter == GT_SEGMENTER else []
-
-    def build_block(self, names: list[str], out_dir: Path) -> dict:
-        images = IngestedImages(self.input_dir("ingest"))
-        with self.step("images segmented") as progress:
-            rows = segment_images(images, names, self.dataset_reader(), self.segmenter, out_dir, progress)
-        write_table(out_dir / SEGMENT_TABLE, rows, SEGMENT_SCHEMA)
-        return {"images": len(names)}
-
-    def combine_blocks(self, out_dir: Path, block_dirs: list[Path]) -> dict:
-        table = pa.concat_tables([read_table(block / SEGMENT_TABLE) for block in block_dirs])
-        write_table(out_dir / SEGMENT_TABLE, table, SEGMENT_SCHEMA)
-        seconds = self.work_seconds()  # not the rows' sum: images overlap in a block
-        return {"images": table.num_rows, "seconds_per_image": seconds / table.num_rows if table.num_rows else 0.0}
-
-
-@inherits(Segment)
-class SegmentBlock(ImageBlock):
-    stage = "segment_block"
-    stage_class = Segment
-
-
-Segment.block_class = SegmentBlock
