@@ -7,6 +7,7 @@ import ast
 from pathlib import Path
 
 import luigi
+import pytest
 from luigi.util import inherits
 
 from data.io import read_json
@@ -106,6 +107,18 @@ def test_no_module_over_700_lines():
     long = {str(path.relative_to(REPO_ROOT)): n for path in project_modules().values()
             if (n := len(path.read_text().splitlines())) > 700}
     assert not long, long
+
+
+def test_an_installed_copy_holds_every_package():
+    """pyproject's packages are found with their subpackages: a list of the top-level names left
+    tasks/mvs, tasks/report and tasks/segment out of a wheel."""
+    import tomllib
+    setuptools = pytest.importorskip("setuptools")
+    find = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    installed = set(setuptools.find_packages(str(REPO_ROOT), include=find["include"]))
+    packages = {".".join(path.parent.relative_to(REPO_ROOT).parts)
+                for top in LAYERS for path in (REPO_ROOT / top).rglob("__init__.py")}
+    assert "tasks.segment" in packages and packages <= installed, sorted(packages - installed)
 
 
 def test_every_stage_runs_on_its_own_with_luigi_cfg_defaults(tmp_path):
