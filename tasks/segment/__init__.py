@@ -54,7 +54,7 @@ SEGMENT_SCHEMA = pa.schema([
 
 
 # images segmented at once (most of an image's time is numpy and PNG work on one core), where the
-# largest is at most TWO_IN_FLIGHT_PIXELS: an image in flight holds ~70 bytes per pixel (1.7 GB at 24 MP)
+# largest is at most TWO_IN_FLIGHT_PIXELS: an image in flight holds ~55 bytes per pixel (1.3 GB at 24 MP)
 IMAGES_IN_FLIGHT = 2
 TWO_IN_FLIGHT_PIXELS = 8_000_000
 
