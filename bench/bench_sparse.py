@@ -17,7 +17,9 @@ against gt/sparse for both.
 Our ConstrainedMatch matches once (with the default `--matcher auto` and ratio scope "all", COLMAP's
 matcher for SIFT; the exact matcher otherwise), takes the constrained set out of the
 unconstrained one, and verifies both (the report compares them); `--baseline` only changes which
-database SfM maps. `--json` writes `ratio_with_segment` and `ratio_without_segment`.
+database SfM maps. `--repeats N` runs both N times, alternating, and prints each step's median
+and the median of the runs' ratios (each run's too). `--json` writes `ratio_with_segment` and
+`ratio_without_segment` (those medians) and every run's seconds.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from statistics import median
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -126,6 +129,16 @@ def errors(cameras, truth) -> dict:
     return result
 
 
+def sparse_ratios(ours: dict, plain: dict) -> dict:
+    """One run's seconds per step and its ratios ours / plain, with Segment and without."""
+    o, p = ours["seconds"], plain["seconds"]
+    ours_sparse = o["features"] + o["match"] + o["sfm"]
+    plain_total = p["extract"] + p["match"] + p["map"]
+    return {"ours_seconds": o, "plain_seconds": p, "ours_wall": ours["wall"],
+            "ratio_with_segment": (ours_sparse + o["segment"]) / plain_total,
+            "ratio_without_segment": ours_sparse / plain_total}
+
+
 def fmt(value, spec):
     return "n/a" if value is None else format(value, spec)
 
@@ -142,6 +155,9 @@ def main(argv=None) -> int:
     parser.add_argument("--ratio-scope", default="all", choices=["all", "label"], help="ConstrainedMatch's ratio_scope")
     parser.add_argument("--matcher", default="auto", choices=["auto", "exact", "colmap"],
                         help="ConstrainedMatch's matcher (auto: colmap for SIFT with ratio scope all)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="run both this many times, alternating, and report each step's median (this "
+                             "machine's timings vary by 5-10 %% from run to run)")
     parser.add_argument("--keep", default="", help="keep the work folder here instead of a temporary one")
     parser.add_argument("--json", default="", help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
@@ -158,19 +174,25 @@ def main(argv=None) -> int:
         dataset = link_dataset(source, work / "data" / source.name, calibration)
         truth = Dataset(dataset).gt_cameras()
 
-        ours = run_ours(dataset, work / "ours", args)
-        images = IngestedImages(ours["dirs"]["ingest"])
-        intrinsics = None
-        if calibration:
-            w, h = images.size(images.names[0])
-            intrinsics = images.intrinsics.scaled(w, h)
-        (work / "plain").mkdir()
-        plain = run_plain(images.dir / "images", work / "plain", intrinsics, len(images.names))
+        runs = []
+        for k in range(max(1, args.repeats)):  # each of ours from scratch, into an output of its own
+            ours = run_ours(dataset, work / f"ours-{k}", args)
+            images = IngestedImages(ours["dirs"]["ingest"])
+            intrinsics = None
+            if calibration:
+                w, h = images.size(images.names[0])
+                intrinsics = images.intrinsics.scaled(w, h)
+            (work / f"plain-{k}").mkdir()
+            plain = run_plain(images.dir / "images", work / f"plain-{k}", intrinsics, len(images.names))
+            runs.append(sparse_ratios(ours, plain))
 
-        o, p = ours["seconds"], plain["seconds"]
+        o = {key: median(run["ours_seconds"][key] for run in runs) for key in runs[0]["ours_seconds"]}
+        p = {key: median(run["plain_seconds"][key] for run in runs) for key in runs[0]["plain_seconds"]}
         ours_sparse = o["features"] + o["match"] + o["sfm"]
         plain_total = p["extract"] + p["match"] + p["map"]
         with_segment = ours_sparse + o["segment"]
+        ratio_with = median(run["ratio_with_segment"] for run in runs)
+        ratio_without = median(run["ratio_without_segment"] for run in runs)
         e_ours, e_plain = errors(ours["cameras"], truth), errors(plain["cameras"], truth)
         n = len(images.names)
         from tasks.match import resolved_matcher
@@ -182,6 +204,9 @@ def main(argv=None) -> int:
               f"{'camera.txt held fixed' if calibration else 'no calibration'}, ours: {args.feature_type}, "
               f"{kind} matches, segmenter {ours['segmenter']}")
         print()
+        if len(runs) > 1:
+            print(f"Medians of {len(runs)} runs of each, alternating; the last run's accuracy and matches.")
+            print()
         print("| step | ours (s) | plain pycolmap (s) | ours / plain |")
         print("|---|---|---|---|")
         print(f"| features / extract | {o['features']:.1f} | {p['extract']:.1f} | {o['features'] / p['extract']:.2f} |")
@@ -189,11 +214,11 @@ def main(argv=None) -> int:
         print(f"| mapping | {o['sfm']:.1f} | {p['map']:.1f} | {o['sfm'] / p['map']:.2f} |")
         print(f"| segment | {o['segment']:.1f} | - | - |")
         print(f"| **sparse stages with Segment** | **{with_segment:.1f}** | **{plain_total:.1f}** | "
-              f"**{with_segment / plain_total:.2f}** |")
-        print(f"| sparse stages without Segment | {ours_sparse:.1f} | {plain_total:.1f} | "
-              f"{ours_sparse / plain_total:.2f} |")
+              f"**{ratio_with:.2f}** |")
+        print(f"| sparse stages without Segment | {ours_sparse:.1f} | {plain_total:.1f} | {ratio_without:.2f} |")
         print(f"| (ours only) ingest | {o['ingest']:.1f} | - | - |")
-        print(f"| (ours) luigi.build wall, all of it | {ours['wall']:.1f} | {plain_total:.1f} | {ours['wall'] / plain_total:.2f} |")
+        wall = median(run["ours_wall"] for run in runs)
+        print(f"| (ours) luigi.build wall, all of it | {wall:.1f} | {plain_total:.1f} | {wall / plain_total:.2f} |")
         print()
         print("| accuracy vs gt/sparse | ours | plain pycolmap |")
         print("|---|---|---|")
@@ -211,15 +236,17 @@ def main(argv=None) -> int:
               f"{m['good_matches_constrained']} ({fmt(m.get('good_matches_change_pct'), '+.1f')} %), inlier ratio "
               f"{fmt(m['inlier_ratio_unconstrained'], '.3f')} -> {fmt(m['inlier_ratio_constrained'], '.3f')}")
         print(f"plain: {plain['points3d']} points, mean reprojection error {fmt(plain['reprojection'], '.3f')} px")
-        print(f"ratio ours/plain: sparse stages with Segment {with_segment / plain_total:.2f}, without "
-              f"{ours_sparse / plain_total:.2f} (target <= 1.0)")
+        if len(runs) > 1:
+            print("each run's ratio with Segment: " + ", ".join(f"{run['ratio_with_segment']:.2f}" for run in runs)
+                  + "; without: " + ", ".join(f"{run['ratio_without_segment']:.2f}" for run in runs))
+        print(f"ratio ours/plain{' (median of the runs)' if len(runs) > 1 else ''}: sparse stages with Segment "
+              f"{ratio_with:.2f}, without {ratio_without:.2f} (target <= 1.0)")
         if args.json:
             Path(args.json).write_text(json.dumps({
                 "dataset": source.name, "calibration": calibration, "images": n,
                 "ours_seconds": o, "plain_seconds": p, "ours_sparse_s": ours_sparse, "plain_s": plain_total,
-                "ratio_with_segment": with_segment / plain_total,
-                "ratio_without_segment": ours_sparse / plain_total, "ours_errors": e_ours, "plain_errors": e_plain,
-                "matching": m}, indent=2, default=str))
+                "ratio_with_segment": ratio_with, "ratio_without_segment": ratio_without, "runs": runs,
+                "ours_errors": e_ours, "plain_errors": e_plain, "matching": m}, indent=2, default=str))
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
