@@ -176,15 +176,6 @@ class Stage(luigi.Task):
     def output(self, params: dict | None = None) -> StageTarget:
         return StageTarget(str(self.run_dir() / f"{self.stage}-{self.config_id(params)}"))
 
-    def complete(self) -> bool:
-        """Done when its folder is whole. A user's mistake that leaves no id to look for (an
-        unknown --segmenter, say) is not done: run() then raises it, as one line, where Luigi
-        would print a traceback from scheduling (the entry tasks' CheckInputs names it before)."""
-        try:
-            return super().complete()
-        except USER_FACING_ERRORS:
-            return False
-
     def input_dir(self, key: str) -> Path:
         return Path(self.input()[key].path)
 

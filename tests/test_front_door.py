@@ -164,22 +164,18 @@ def test_changed_dataset_reruns_in_the_same_process(small_scene, tmp_path):
     report = read_json(output / "site" / "report.json")
     assert report["sfm"]["images"] == 6 and report["dataset_path"] == str(dataset.resolve())
     assert len(list((output / "site").glob("ingest-*"))) == 2
-    # a finished run asked again with an unknown model: the front door names it (no id to compare)
-    assert not run(FullPipeline(dataset=str(dataset), output=str(output), segmenter="nosuch", max_image_size=320))
-    failure = read_json(output / "site" / "failure.json")
-    assert failure["stage"] == "inputs" and "nosuch" in failure["error"]
 
 
-def test_a_stage_on_its_own_with_an_unknown_segmenter_fails_in_one_line(small_scene, tmp_path, caplog):
-    """Without the front door (a stage run on its own) the model that does not exist is the
-    stage's failure, its message alone, not a traceback from Luigi's scheduling."""
-    from tasks.segment import Segment
-    output = tmp_path / "out"
-    with caplog.at_level("WARNING"):
-        assert not run(Segment(dataset=str(small_scene), output_root=str(output), segmenter="nosuch"))
-    assert "Traceback" not in caplog.text and "error in complete()" not in caplog.text
-    failure = read_json(output / small_scene.name / "failure.json")
-    assert failure["stage"] == "segment_block" and "no model config" in failure["error"]
+@pytest.mark.parametrize("task", ["Segment", "SfM", "FullPipeline"])
+def test_an_unknown_model_stops_any_task_that_takes_it_before_it_exists(small_scene, tmp_path, task):
+    """A stage run on its own has no front door: the model's config is checked with the
+    parameter, so an unknown --segmenter is one line and nothing runs (it was a traceback from
+    Luigi's scheduling, or a failure once Ingest and Features had run)."""
+    import workflow
+    where = {"output": str(tmp_path / "out")} if task == "FullPipeline" else {"output_root": str(tmp_path / "out")}
+    with pytest.raises(ParameterError, match="^--segmenter 'nosuch': no model config .*e.g. --segmenter "):
+        getattr(workflow, task)(dataset=str(small_scene), segmenter="nosuch", **where)
+    assert not (tmp_path / "out").exists()
 
 
 def test_bad_scoring_labels_still_land_the_reconstruction(small_scene, tmp_path):
