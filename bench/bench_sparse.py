@@ -136,7 +136,7 @@ def sparse_ratios(ours: dict, plain: dict) -> dict:
     plain_total = p["extract"] + p["match"] + p["map"]
     return {"ours_seconds": o, "plain_seconds": p, "ours_wall": ours["wall"],
             "ratio_with_segment": (ours_sparse + o["segment"]) / plain_total,
-            "ratio_without_segment": ours_sparse / plain_total}
+            "ratio_without_segment": ours_sparse / plain_total, "ratio_wall": ours["wall"] / plain_total}
 
 
 def fmt(value, spec):
@@ -205,7 +205,9 @@ def main(argv=None) -> int:
               f"{kind} matches, segmenter {ours['segmenter']}")
         print()
         if len(runs) > 1:
-            print(f"Medians of {len(runs)} runs of each, alternating; the last run's accuracy and matches.")
+            print(f"Medians of {len(runs)} runs of each, alternating: each step's seconds, and of the totals and "
+                  "the wall time the median of the runs' ratios (not the ratio of the medians beside them); the "
+                  "last run's accuracy and matches.")
             print()
         print("| step | ours (s) | plain pycolmap (s) | ours / plain |")
         print("|---|---|---|---|")
@@ -217,8 +219,8 @@ def main(argv=None) -> int:
               f"**{ratio_with:.2f}** |")
         print(f"| sparse stages without Segment | {ours_sparse:.1f} | {plain_total:.1f} | {ratio_without:.2f} |")
         print(f"| (ours only) ingest | {o['ingest']:.1f} | - | - |")
-        wall = median(run["ours_wall"] for run in runs)
-        print(f"| (ours) luigi.build wall, all of it | {wall:.1f} | {plain_total:.1f} | {wall / plain_total:.2f} |")
+        wall, wall_ratio = median(run["ours_wall"] for run in runs), median(run["ratio_wall"] for run in runs)
+        print(f"| (ours) luigi.build wall, all of it | {wall:.1f} | {plain_total:.1f} | {wall_ratio:.2f} |")
         print()
         print("| accuracy vs gt/sparse | ours | plain pycolmap |")
         print("|---|---|---|")

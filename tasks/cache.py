@@ -131,7 +131,7 @@ def _module_file(name: str) -> Path | None:
     """The source file of a project module by its dotted name (nothing is imported), or of a
     module already loaded from elsewhere (a stage defined outside the project); else None."""
     base = REPO_ROOT.joinpath(*name.split("."))
-    for path in (base.with_suffix(".py"), base / "__init__.py"):
+    for path in (base / "__init__.py", base.with_suffix(".py")):  # Python's order: a package first
         if path.is_file():
             return path
     origin = getattr(sys.modules.get(name), "__file__", None)

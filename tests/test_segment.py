@@ -5,6 +5,7 @@ package: input -> [Transpose] -> MatMul(W) -> Add(B) -> [Transpose] -> logits.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from data.classes import CLASS_ID
 from data.dataset import resize_image, resize_labels, scaled_size
 from data.io import InputError, read_rgb
 from scoring.segmentation import confusion_matrix, segmentation_scores
-from tasks.segment.model import MODELS_DIR, NUM_CLASSES, ClassProbabilities, ModelConfig, OnnxSegmenter
+from tasks.segment.model import MODELS_DIR, NUM_CLASSES, ClassProbabilities, ClassReduction, ModelConfig, OnnxSegmenter
 
 
 def tiny_onnx(path: Path, weights, bias, in_shape, out_shape, input_name="image", output_name="logits",
@@ -161,33 +162,59 @@ def test_corrupt_onnx_file(tmp_path):
 
 def test_probabilities_of_model_classes_are_summed_per_class_of_ours(tiny):
     segmenter = OnnxSegmenter(ModelConfig.load(tiny[0]), threads=1)
-    probabilities = segmenter.probabilities(np.zeros((10, 12, 3), np.uint8)).table()
-    np.testing.assert_allclose(probabilities[..., BUILDING], 0.6, atol=1e-5)
-    np.testing.assert_allclose(probabilities.sum(axis=2), 1.0, atol=1e-5)
+    probabilities = segmenter.probabilities(np.zeros((10, 12, 3), np.uint8))
+    np.testing.assert_allclose(probabilities.planes[list(probabilities.class_ids).index(BUILDING)], 0.6, atol=1e-5)
+    np.testing.assert_allclose(probabilities.planes.sum(axis=0), 1.0, atol=1e-5)
     labels, confidence = segmenter.predict(np.zeros((10, 12, 3), np.uint8))
     assert labels.shape == (10, 12) and labels.dtype == np.uint8 and confidence.dtype == np.float32
     assert (labels == BUILDING).all()  # 0.3 + 0.3 beats the single 0.4 of "sky"
     np.testing.assert_allclose(confidence, 0.6, atol=1e-5)
 
 
-def test_softmax_of_logit_planes_fills_our_class_table():
-    logits = np.random.default_rng(3).normal(200, 20, (3, 7, 9)).astype(np.float32)  # exp(200) overflows float32
-    logits[:, 0, 0] = [5.0, 7.0, 7.0]  # a tie: the first of the most probable, as argmax
+@pytest.mark.parametrize("shape", [(7, 9), (1, 1), (1, 2), (4, 1)])
+def test_softmax_of_logit_planes_fills_our_class_table(shape):
+    """Probabilities, labels (argmax over our whole class table: the first of equals), confidence
+    and quantised maps as an (H, W, 8) table would give them, for any image size (OpenCV takes a
+    small array for a scalar where it can)."""
+    logits = np.random.default_rng(3).normal(200, 20, (3, *shape)).astype(np.float32)  # exp(200) overflows float32
+    logits[:, 0, 0] = [5.0, 7.0, 7.0]  # a tie
     class_ids = np.array([1, 4, 6])
     shifted = np.exp(logits.astype(np.float64) - logits.max(axis=0))
     expected = shifted / shifted.sum(axis=0)
     probabilities = ClassProbabilities(logits.copy(), class_ids)
-    table = probabilities.table()
-    assert table.shape == (7, 9, NUM_CLASSES) and table.dtype == np.float32
-    np.testing.assert_allclose(np.moveaxis(table[..., class_ids], 2, 0), expected, rtol=1e-5, atol=1e-7)
-    others = np.setdiff1d(np.arange(NUM_CLASSES), class_ids)
-    assert (table[..., others] == 0).all()
-    np.testing.assert_array_equal(probabilities.labels, class_ids[table[..., class_ids].argmax(axis=2)])
+    assert probabilities.planes.shape == (3, *shape) and probabilities.planes.dtype == np.float32
+    np.testing.assert_allclose(probabilities.planes, expected, rtol=1e-5, atol=1e-7)
+    table = np.zeros((*shape, NUM_CLASSES))
+    table[..., class_ids] = np.moveaxis(expected, 0, 2)
+    np.testing.assert_array_equal(probabilities.labels, table.argmax(axis=2))
     assert probabilities.labels[0, 0] == 4
-    np.testing.assert_array_equal(probabilities.confidence, table.max(axis=2))
-    # quantised as np.round and clip would (to even at halves)
+    np.testing.assert_allclose(probabilities.confidence, table.max(axis=2), rtol=1e-5)
+    # quantised as np.round and clip would (to even at halves); 0 for the classes the model cannot produce
     quantised = np.stack(probabilities.quantised(), axis=2)
-    np.testing.assert_array_equal(quantised, np.round(np.clip(table, 0, 1) * 255).astype(np.uint8))
+    expected_quantised = np.zeros((*shape, NUM_CLASSES), np.uint8)
+    expected_quantised[..., class_ids] = np.round(np.clip(np.moveaxis(probabilities.planes, 0, 2), 0, 1) * 255)
+    np.testing.assert_array_equal(quantised, expected_quantised)
+
+
+def test_logits_that_are_not_numbers_give_the_first_class_and_no_confidence():
+    logits = np.zeros((3, 2, 2), np.float32)
+    logits[1, 0, 0] = np.nan
+    probabilities = ClassProbabilities(logits, np.array([2, 3, 5]))
+    assert probabilities.labels[0, 0] == 2 and probabilities.confidence[0, 0] == 0
+    assert (probabilities.labels.ravel()[1:] == 2).all()  # ties elsewhere: the first class
+    np.testing.assert_allclose(probabilities.confidence.ravel()[1:], 1 / 3, rtol=1e-6)
+
+
+def test_classes_mapped_one_to_one_keep_their_logits_as_the_log_sum_exp_would():
+    config = ModelConfig.load(MODELS_DIR / "facade-deeplab.json")  # its classes are ours
+    reduction = ClassReduction.of(config, 8)
+    assert reduction.one_to_one is not None and list(reduction.class_ids) == list(range(8))
+    logits = np.random.default_rng(0).normal(0, 5, (6, 5, 8)).astype(np.float32)
+    summed = dataclasses.replace(reduction, one_to_one=None)
+    np.testing.assert_allclose(reduction(logits.copy()), summed(logits.copy()), atol=1e-5)
+    shuffled = dataclasses.replace(config, class_map={7 - k: v for k, v in config.class_map.items()})
+    reversed_reduction = ClassReduction.of(shuffled, 8)
+    np.testing.assert_allclose(reversed_reduction(logits.copy()), logits[..., ::-1], atol=1e-6)
 
 
 @pytest.mark.parametrize("overrides", [{}, {"keep_aspect": False}, {"resize_mode": "tile", "tile_overlap": 4}])
@@ -356,7 +383,7 @@ def test_images_in_flight_give_the_files_of_one_at_a_time(tmp_path, monkeypatch)
         assert rows["name"] == images.names
         written[pixels] = ({p.relative_to(out): cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in out.rglob("*.png")},
                            rows["mean_confidence"])
-    assert in_flight == [2, 1] and network_threads == [1, 2]
+    assert in_flight == [2, 1] and network_threads == [1, 1, 2]  # a session per image in flight
     (two, two_confidence), (one, one_confidence) = written.values()
     assert sorted(two) == sorted(one) and len(one) == 5 * 4
     assert all(np.array_equal(two[path], one[path]) for path in one)

@@ -6,6 +6,7 @@ tasks. `--segmenter gt` takes the dataset's own label maps instead of a model.
 """
 from __future__ import annotations
 
+import queue
 import time
 from pathlib import Path
 from typing import Sequence
@@ -53,8 +54,9 @@ SEGMENT_SCHEMA = pa.schema([
 ])
 
 
-# images segmented at once (most of an image's time is numpy and PNG work on one core), where the
-# largest is at most TWO_IN_FLIGHT_PIXELS: an image in flight holds ~55 bytes per pixel (1.3 GB at 24 MP)
+# images segmented at once (most of an image's time is reading, OpenCV and PNG work on one core),
+# where the largest is at most TWO_IN_FLIGHT_PIXELS: an image in flight holds ~55 bytes per pixel
+# (1.3 GB at 24 MP)
 IMAGES_IN_FLIGHT = 2
 TWO_IN_FLIGHT_PIXELS = 8_000_000
 
@@ -69,8 +71,9 @@ def segment_images(images: IngestedImages, names: Sequence[str], dataset: Datase
 
     The network itself is a fifth of an image's time on a 1600-px photo; reading, upsampling,
     softmax and PNG encoding release the GIL, so two images in threads keep both cores busy, each
-    image's network on its share of the CPUs (Herz-Jesu's 8 photos on 2 CPUs: 1.5-1.6 s; 2.4-2.5 s
-    one at a time; 1.7-1.8 s with each network on both CPUs, whose threads wait on each other)."""
+    image's network in a session of its own on its share of the CPUs (Herz-Jesu's 8 photos on 2
+    CPUs: 1.5-1.6 s; 2.4-2.5 s one at a time; 1.7-1.8 s with both networks on both CPUs, whose
+    threads wait on each other)."""
     largest = max((w * h for w, h in map(images.size, names)), default=0)
     in_flight = min(IMAGES_IN_FLIGHT, default_threads()) if largest <= TWO_IN_FLIGHT_PIXELS else 1
     if segmenter == GT_SEGMENTER:
@@ -78,17 +81,24 @@ def segment_images(images: IngestedImages, names: Sequence[str], dataset: Datase
             raise InputError(f"--segmenter gt needs ground-truth label maps in {dataset.labels_dir}; "
                              "that folder does not exist: pass a model instead, e.g. --segmenter facade-deeplab "
                              "(shipped in models/)")
-        model = None
+        models = None
     else:
-        model = OnnxSegmenter(ModelConfig.load(segmenter), threads=max(1, default_threads() // in_flight))
+        config = ModelConfig.load(segmenter)
+        models = queue.SimpleQueue()  # a session per image in flight: one session's runs share its threads
+        for _ in range(in_flight):
+            models.put(OnnxSegmenter(config, threads=max(1, default_threads() // in_flight)))
 
     def label(name: str) -> tuple[float, float, np.ndarray]:
         started = time.perf_counter()
-        if model is None:
+        if models is None:
             labels = dataset.read_labels(name, images.original_size(name), images.size(name))
             confidence = np.ones(labels.shape, np.float32)
         else:
-            probabilities = model.probabilities(images.read(name))
+            model = models.get()
+            try:
+                probabilities = model.probabilities(images.read(name))
+            finally:
+                models.put(model)
             labels, confidence = probabilities.labels, probabilities.confidence
             write_probabilities(out_dir / PROBABILITIES_DIR, name, probabilities)
         write_label_map(out_dir / LABELS_DIR / f"{name}.png", labels)
@@ -150,6 +160,18 @@ class SegmentedImages:
         return one_hot
 
 
+def segmenter_problem(segmenter: str) -> str | None:
+    """Why `--segmenter` cannot run (no such model, its config or ONNX file missing or unreadable),
+    or None: checked when a task is created, so that nothing runs with a model that is not there."""
+    if segmenter == GT_SEGMENTER:
+        return None
+    try:
+        ModelConfig.load(segmenter)
+    except InputError as err:
+        return str(err)
+    return None
+
+
 def segmenter_fingerprint(segmenter: str) -> str:
     """What identifies a segmenter's results: "gt", or the digest of its config and ONNX file, so
     that a retrained model reruns Segment and everything after it."""
@@ -163,7 +185,7 @@ class Segment(BlockedStage):
     stage = "segment"
     publishes = {"labels_dir": LABELS_DIR, "confidence_dir": CONFIDENCE_DIR}
     block_tables = (SEGMENT_TABLE,)
-    segmenter = shared_parameter(luigi.Parameter, "segmenter",
+    segmenter = shared_parameter(luigi.Parameter, "segmenter", check=segmenter_problem, example="facade-deeplab",
                                  description="a model name (models/<name>.json), the path of a model "
                                  "config, or gt: the dataset's labels/")
 

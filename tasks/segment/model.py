@@ -245,49 +245,74 @@ def _ramp(length: int, overlap: int) -> np.ndarray:
     return np.clip(np.minimum(i, length - i) / ramp, 1e-3, 1.0)
 
 
+@dataclass(frozen=True, eq=False)
+class ClassReduction:
+    """How a model's `channels` output classes become logits of ours: `class_ids` (ascending) the
+    classes of ours it can produce, `membership` (channels, K) the model classes each one sums,
+    `one_to_one` the model class of each of ours where they map one to one, else None."""
+    channels: int
+    class_ids: np.ndarray
+    membership: np.ndarray
+    one_to_one: np.ndarray | None
+
+    @classmethod
+    def of(cls, config: ModelConfig, channels: int) -> "ClassReduction":
+        ours = np.array([config.class_map.get(c, config.default_class) for c in range(channels)])
+        class_ids = np.unique(ours).astype(np.uint8)
+        one_to_one = np.argsort(ours, kind="stable") if len(class_ids) == channels else None
+        return cls(channels, class_ids, (ours[:, None] == class_ids[None, :]).astype(np.float32), one_to_one)
+
+    def __call__(self, logits: np.ndarray) -> np.ndarray:
+        """(h, w, channels) model logits -> (h, w, K) logits of our classes: the log-sum-exp of
+        each one's members (`logits`, a fresh model output, is overwritten), or where the classes
+        map one to one the logits themselves, gathered (the log-sum-exp of one member, without its
+        floor at 1e-30 of the top class's probability)."""
+        if self.one_to_one is not None:
+            return logits[..., self.one_to_one]
+        top = logits.max(axis=2, keepdims=True)
+        np.subtract(logits, top, out=logits)
+        np.exp(logits, out=logits)
+        sums = np.matmul(logits, self.membership)
+        np.maximum(sums, 1e-30, out=sums)
+        np.log(sums, out=sums)
+        sums += top
+        return sums
+
+
 class ClassProbabilities:
     """Each pixel's probability of every class a model can produce, as (K, H, W) float32 planes
-    (plane k: our class `class_ids[k]`), with the most probable class (`labels`, uint8; the first
-    of equals, as argmax) and its probability (`confidence`, float32).
+    (plane k: our class `class_ids[k]`, ascending), with the most probable class (`labels`, uint8;
+    the first of equals, as argmax) and its probability (`confidence`, float32; 0 and the first
+    class where the logits are not numbers).
 
     Planes, not an (H, W, NUM_CLASSES) table: work across a handful of interleaved channels is slow
     (softmax, argmax, quantisation: 0.11 s of a 1600-px photo's 0.16 s after the network); plane by
     plane, OpenCV does it at memory speed (0.05 s)."""
 
-    def __init__(self, logit_planes: np.ndarray, class_ids: np.ndarray):
-        """The softmax of (K, H, W) float32 logit planes of our classes `class_ids`; the planes are
-        overwritten (they become the probabilities)."""
-        planes = logit_planes
+    def __init__(self, planes: np.ndarray, class_ids: np.ndarray):
+        """The softmax of (K, H, W) float32 logit `planes` of our classes `class_ids`; the planes
+        are overwritten (they become the probabilities)."""
         top = planes.max(axis=0)
         total = np.zeros_like(top)
         for plane in planes:
             cv2.subtract(plane, top, dst=plane)  # exp(l - top): no overflow
             cv2.exp(plane, dst=plane)
             cv2.add(total, plane, dst=total)
-        inverse = cv2.divide(1.0, total)
+        inverse = np.reciprocal(total)
         for plane in planes:
             cv2.multiply(plane, inverse, dst=plane)
         self.planes, self.class_ids = planes, np.asarray(class_ids, np.uint8)
-        self.confidence = planes.max(axis=0)
-        self.labels = np.zeros(top.shape, np.uint8)
+        self.confidence = np.nan_to_num(planes.max(axis=0), nan=0.0)
+        self.labels = np.full(top.shape, self.class_ids[0], np.uint8)
         for plane, class_id in zip(planes[::-1], self.class_ids[::-1]):  # the first most probable class last
             self.labels[plane == self.confidence] = class_id
 
-    def _by_class(self, planes: Sequence[np.ndarray], absent: np.ndarray) -> list[np.ndarray]:
-        """`planes` (one per class of the model) at their places in our class table, `absent` elsewhere."""
-        by_class = [absent] * NUM_CLASSES
-        for plane, class_id in zip(planes, self.class_ids):
-            by_class[class_id] = plane
-        return by_class
-
-    def table(self) -> np.ndarray:
-        """(H, W, NUM_CLASSES) float32 in our class table: 0 for the classes the model cannot produce."""
-        return cv2.merge(self._by_class(self.planes, np.zeros(self.labels.shape, np.float32)))
-
     def quantised(self) -> list[np.ndarray]:
-        """NUM_CLASSES (H, W) uint8 planes, our class table's: round(255 * probability)."""
-        return self._by_class([cv2.convertScaleAbs(plane, alpha=255.0) for plane in self.planes],
-                              np.zeros(self.labels.shape, np.uint8))
+        """NUM_CLASSES (H, W) uint8 planes, our class table's: round(255 * probability), 0 for the
+        classes the model cannot produce."""
+        planes = dict(zip(self.class_ids.tolist(), self.planes))
+        return [cv2.convertScaleAbs(planes[c], alpha=255.0) if c in planes else np.zeros(self.labels.shape, np.uint8)
+                for c in range(NUM_CLASSES)]
 
 
 class OnnxSegmenter:
@@ -304,9 +329,9 @@ class OnnxSegmenter:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or default_threads()
         options.inter_op_num_threads = 1
-        # idle threads sleep instead of spinning: with two images in flight the spinning threads took
-        # the cores from the other image (Herz-Jesu's 8 photos: 2.0-2.3 s -> 1.8-2.05 s; one image at a
-        # time is as fast either way)
+        # idle threads sleep instead of spinning: with two images in flight, each network on two
+        # threads, the spinning threads took the cores from the other image (Herz-Jesu's 8 photos on
+        # 2 CPUs: 2.0-2.3 s -> 1.8-2.05 s; one image at a time is as fast either way)
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         options.log_severity_level = 3  # converted models warn about unused initializers
         try:
@@ -315,9 +340,9 @@ class OnnxSegmenter:
         except Exception as error:  # onnxruntime raises its own exception types
             raise InputError(f"cannot load ONNX model {model}{where}: {error}; replace it with a valid "
                              "ONNX file") from None
-        self.input_size, self.num_classes, self.batch_dim = self._validate(model, where)
-        self._reduction_lock = threading.Lock()
-        self._build_class_reduction()
+        self.input_size, num_classes, self.batch_dim = self._validate(model, where)
+        self._reduction_lock = threading.Lock()  # two images in flight may find a model's output size at once
+        self._reduction = ClassReduction.of(config, num_classes) if num_classes else None
 
     # -- validation ---------------------------------------------------------------------------
     def _validate(self, model: Path, where: str):
@@ -366,22 +391,6 @@ class OnnxSegmenter:
         batch_dim = batch if isinstance(batch, int) and batch > 0 else None  # None: any batch size
         return input_size, num_classes, batch_dim
 
-    def _build_class_reduction(self, num_classes: int | None = None):
-        """Membership matrix (model classes, our active classes) used for the log-sum-exp, and the
-        model class of each of ours where the classes map one to one (their log-sum-exp is the
-        logit itself), else None."""
-        n = num_classes or self.num_classes
-        if n is None:
-            self._membership = self._one_to_one = None
-            return
-        ours = np.array([self.config.class_map.get(c, self.config.default_class) for c in range(n)])
-        class_ids = np.unique(ours).astype(np.uint8)  # our classes this model can produce
-        one_to_one = np.argsort(ours, kind="stable") if len(class_ids) == n else None
-        # whole before it is seen: another image in flight may be reducing with the reduction
-        self.class_ids, self._membership, self._one_to_one = (
-            class_ids, (ours[:, None] == class_ids[None, :]).astype(np.float32), one_to_one)
-        self.num_classes = n
-
     # -- prediction ---------------------------------------------------------------------------
     def predict(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(labels uint8 HxW in our class ids, confidence float32 HxW in [0, 1]) for an RGB image."""
@@ -408,11 +417,11 @@ class OnnxSegmenter:
         step = batch_size if self.batch_dim is None and self.input_size is not None else 1
         for start in range(0, len(images), step):
             chunk = prepared[start:start + step]
-            logits = self._run(np.stack([c[0] for c in chunk]))
+            logits, reduction = self._run(np.stack([c[0] for c in chunk]))
             for k, (_, valid) in enumerate(chunk):
                 im = images[start + k]
-                class_logits = self._class_logits(logits[k], chunk[k][0].shape[:2], valid, im.shape[:2])
-                results[start + k] = ClassProbabilities(class_logits, self.class_ids)
+                class_logits = self._class_logits(logits[k], reduction, chunk[k][0].shape[:2], valid, im.shape[:2])
+                results[start + k] = ClassProbabilities(class_logits, reduction.class_ids)
         return results
 
     @staticmethod
@@ -457,8 +466,9 @@ class OnnxSegmenter:
         shrink = size[0] < rgb.shape[1] or size[1] < rgb.shape[0]
         return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
-    def _run(self, batch_hwc: np.ndarray) -> np.ndarray:
-        """Model logits as (n, h, w, C) float32 for an (n, h, w, 3) model-space batch."""
+    def _run(self, batch_hwc: np.ndarray) -> tuple[np.ndarray, ClassReduction]:
+        """Model logits as (n, h, w, C) float32 for an (n, h, w, 3) model-space batch, and the
+        class reduction for C classes (a model of any output size: built by the first image)."""
         x = batch_hwc if self.config.layout == "NHWC" else batch_hwc.transpose(0, 3, 1, 2)
         (out,) = self.session.run([self.config.output_name], {self.config.input_name: np.ascontiguousarray(x)})
         out = np.asarray(out, dtype=np.float32)
@@ -467,13 +477,12 @@ class OnnxSegmenter:
                              "expected rank 4: a model with the wrong outputs")
         if self.config.output_layout == "NCHW":
             out = np.ascontiguousarray(out.transpose(0, 2, 3, 1))
-        with self._reduction_lock:  # a model of any output size: the first image builds the reduction
-            self._check_reduction(out.shape[3])
-        return out
+        with self._reduction_lock:
+            return out, self._checked_reduction(out.shape[3])
 
-    def _check_reduction(self, channels: int) -> None:
-        """Build the class reduction for a model output of `channels` classes, once."""
-        if self._membership is None or channels != self.num_classes:
+    def _checked_reduction(self, channels: int) -> ClassReduction:
+        """The class reduction for a model output of `channels` classes, built once (under the lock)."""
+        if self._reduction is None or channels != self._reduction.channels:
             if self.config.num_classes is not None and channels != self.config.num_classes:
                 raise InputError(f"ONNX model {self.config.onnx_path} returned {channels} classes but its "
                                  f"config says num_classes {self.config.num_classes}: a model with the wrong outputs")
@@ -481,31 +490,18 @@ class OnnxSegmenter:
                 raise InputError(f"ONNX model {self.config.onnx_path} returned {channels} classes but its "
                                  f"config maps model class {max(self.config.class_map)}: a model with the "
                                  "wrong outputs, or fix class_map")
-            self._build_class_reduction(channels)
+            self._reduction = ClassReduction.of(self.config, channels)
+        return self._reduction
 
-    def _reduce(self, logits: np.ndarray) -> np.ndarray:
-        """(h, w, C) model logits -> (h, w, K) logits of our classes (log-sum-exp over members).
-
-        Works in place: `logits` (a fresh model output) is overwritten."""
-        if self._one_to_one is not None:
-            return logits[..., self._one_to_one]
-        top = logits.max(axis=2, keepdims=True)
-        np.subtract(logits, top, out=logits)
-        np.exp(logits, out=logits)
-        sums = np.matmul(logits, self._membership)
-        np.maximum(sums, 1e-30, out=sums)
-        np.log(sums, out=sums)
-        sums += top
-        return sums
-
-    def _class_logits(self, logits: np.ndarray, canvas_hw, valid_hw, image_hw) -> np.ndarray:
+    @staticmethod
+    def _class_logits(logits: np.ndarray, reduction: ClassReduction, canvas_hw, valid_hw, image_hw) -> np.ndarray:
         """(K, H, W) logit planes of our classes for the image: the part of the model output that
         covers the image (its top-left `valid_hw` of the input `canvas_hw`), reduced and resized
         bilinearly."""
         oh, ow = logits.shape[:2]
         vh = max(1, min(oh, round(valid_hw[0] * oh / canvas_hw[0])))
         vw = max(1, min(ow, round(valid_hw[1] * ow / canvas_hw[1])))
-        planes = np.ascontiguousarray(self._reduce(logits[:vh, :vw]).transpose(2, 0, 1))
+        planes = np.ascontiguousarray(reduction(logits[:vh, :vw]).transpose(2, 0, 1))
         if (vh, vw) == tuple(image_hw):
             return planes
         return _resize_planes(planes, image_hw)
@@ -522,14 +518,15 @@ class OnnxSegmenter:
                 piece = normalised[y:y + th, x:x + tw]
                 canvas = np.zeros((th, tw, 3), np.float32)
                 canvas[:piece.shape[0], :piece.shape[1]] = piece
-                tile = self._class_logits(self._run(canvas[None])[0], (th, tw), piece.shape[:2], piece.shape[:2])
+                logits, reduction = self._run(canvas[None])
+                tile = self._class_logits(logits[0], reduction, (th, tw), piece.shape[:2], piece.shape[:2])
                 if accum is None:
                     accum = np.zeros((tile.shape[0], h, w), np.float32)
                     weight_sum = np.zeros((h, w), np.float32)
                 weight = (_ramp(th, overlap)[:piece.shape[0], None] * _ramp(tw, overlap)[None, :piece.shape[1]])
                 accum[:, y:y + th, x:x + tw] += tile * weight
                 weight_sum[y:y + th, x:x + tw] += weight
-        return ClassProbabilities(np.divide(accum, weight_sum, out=accum), self.class_ids)
+        return ClassProbabilities(np.divide(accum, weight_sum, out=accum), reduction.class_ids)
 
 
 def _resize_planes(planes: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
