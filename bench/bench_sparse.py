@@ -129,11 +129,15 @@ def errors(cameras, truth) -> dict:
     return result
 
 
+def sparse_seconds(o: dict, p: dict) -> tuple[float, float]:
+    """Our sparse stages' seconds without Segment (Features, ConstrainedMatch, SfM), and plain's."""
+    return o["features"] + o["match"] + o["sfm"], p["extract"] + p["match"] + p["map"]
+
+
 def sparse_ratios(ours: dict, plain: dict) -> dict:
     """One run's seconds per step and its ratios ours / plain, with Segment and without."""
     o, p = ours["seconds"], plain["seconds"]
-    ours_sparse = o["features"] + o["match"] + o["sfm"]
-    plain_total = p["extract"] + p["match"] + p["map"]
+    ours_sparse, plain_total = sparse_seconds(o, p)
     return {"ours_seconds": o, "plain_seconds": p, "ours_wall": ours["wall"],
             "ratio_with_segment": (ours_sparse + o["segment"]) / plain_total,
             "ratio_without_segment": ours_sparse / plain_total, "ratio_wall": ours["wall"] / plain_total}
@@ -188,8 +192,7 @@ def main(argv=None) -> int:
 
         o = {key: median(run["ours_seconds"][key] for run in runs) for key in runs[0]["ours_seconds"]}
         p = {key: median(run["plain_seconds"][key] for run in runs) for key in runs[0]["plain_seconds"]}
-        ours_sparse = o["features"] + o["match"] + o["sfm"]
-        plain_total = p["extract"] + p["match"] + p["map"]
+        ours_sparse, plain_total = sparse_seconds(o, p)
         with_segment = ours_sparse + o["segment"]
         ratio_with = median(run["ratio_with_segment"] for run in runs)
         ratio_without = median(run["ratio_without_segment"] for run in runs)

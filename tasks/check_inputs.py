@@ -15,7 +15,7 @@ from data.classes import NUM_CLASSES
 from data.dataset import Dataset
 from data.io import InputError, image_file_problem, read_label_map
 from tasks.evaluate import GroundTruth
-from tasks.segment import GT_SEGMENTER, ModelConfig
+from tasks.segment import GT_SEGMENTER, segmenter_problem
 
 MIN_IMAGES = 2
 
@@ -102,11 +102,9 @@ def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False) 
     exact = dataset.has_labels  # label maps must match their photo's size to the pixel
     sizes = _check_images(dataset, problems, exact)
     _check_camera(dataset, sizes, exact, problems)
-    if segmenter != GT_SEGMENTER:
-        try:
-            ModelConfig.load(segmenter)
-        except InputError as err:
-            problems.append(f"--segmenter {segmenter}: {err}")
+    problem = segmenter_problem(segmenter)
+    if problem:
+        problems.append(f"--segmenter {segmenter}: {problem}")
     if segmenter == GT_SEGMENTER or needs_labels:
         if not dataset.has_labels:
             why = "--segmenter gt needs" if segmenter == GT_SEGMENTER else "scoring a segmenter needs"
