@@ -27,9 +27,16 @@ def pipeline_args(dataset: Path, output: Path, *extra: str) -> list[str]:
             "--segmenter", "gt", "--max-image-size", "320", *extra]
 
 
+def default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start(args: list[str], log: Path) -> subprocess.Popen:
+    """The run in a session of its own, with Ctrl-C at its default: a suite started in the
+    background by a shell without job control inherits SIGINT ignored, and Python then leaves it
+    ignored, so a Ctrl-C test would see a run that nothing can interrupt."""
     return subprocess.Popen(args, cwd=REPO_ROOT, stdout=log.open("w"), stderr=subprocess.STDOUT,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=default_sigint)
 
 
 def finish(args: list[str], log: Path, timeout: float = 300) -> tuple[int, str]:
