@@ -18,7 +18,8 @@ from data.classes import CLASS_ID
 from data.dataset import resize_image, resize_labels, scaled_size
 from data.io import InputError, read_rgb
 from scoring.segmentation import confusion_matrix, segmentation_scores
-from tasks.segment.model import MODELS_DIR, NUM_CLASSES, ClassProbabilities, ClassReduction, ModelConfig, OnnxSegmenter
+from tasks.segment.model import (MODELS_DIR, NUM_CLASSES, ClassProbabilities, ClassReduction, ModelConfig, OnnxSegmenter,
+                                 upsample_probabilities)
 
 
 def tiny_onnx(path: Path, weights, bias, in_shape, out_shape, input_name="image", output_name="logits",
@@ -163,37 +164,51 @@ def test_corrupt_onnx_file(tmp_path):
 def test_probabilities_of_model_classes_are_summed_per_class_of_ours(tiny):
     segmenter = OnnxSegmenter(ModelConfig.load(tiny[0]), threads=1)
     probabilities = segmenter.probabilities(np.zeros((10, 12, 3), np.uint8))
-    np.testing.assert_allclose(probabilities.planes[list(probabilities.class_ids).index(BUILDING)], 0.6, atol=1e-5)
-    np.testing.assert_allclose(probabilities.planes.sum(axis=0), 1.0, atol=1e-5)
+    assert probabilities.planes[list(probabilities.class_ids).index(BUILDING)].tolist() == [[153] * 12] * 10  # 0.6
+    assert np.all(np.abs(np.sum(probabilities.planes, axis=0, dtype=int) - 255) <= len(probabilities.class_ids))
     labels, confidence = segmenter.predict(np.zeros((10, 12, 3), np.uint8))
     assert labels.shape == (10, 12) and labels.dtype == np.uint8 and confidence.dtype == np.float32
     assert (labels == BUILDING).all()  # 0.3 + 0.3 beats the single 0.4 of "sky"
-    np.testing.assert_allclose(confidence, 0.6, atol=1e-5)
+    np.testing.assert_allclose(confidence, 0.6, atol=1 / 255)
 
 
 @pytest.mark.parametrize("shape", [(7, 9), (1, 1), (1, 2), (4, 1)])
 def test_softmax_of_logit_planes_fills_our_class_table(shape):
-    """Probabilities, labels (argmax over our whole class table: the first of equals), confidence
-    and quantised maps as an (H, W, 8) table would give them, for any image size (OpenCV takes a
-    small array for a scalar where it can)."""
+    """Probabilities quantised as np.round would (to even at halves), labels (argmax over our
+    whole class table: the first of equals) and confidence as an (H, W, 8) table would give them,
+    for any grid size (OpenCV takes a small array for a scalar where it can)."""
     logits = np.random.default_rng(3).normal(200, 20, (3, *shape)).astype(np.float32)  # exp(200) overflows float32
     logits[:, 0, 0] = [5.0, 7.0, 7.0]  # a tie
     class_ids = np.array([1, 4, 6])
     shifted = np.exp(logits.astype(np.float64) - logits.max(axis=0))
-    expected = shifted / shifted.sum(axis=0)
+    expected = np.round(shifted / shifted.sum(axis=0) * 255)
     probabilities = ClassProbabilities(logits.copy(), class_ids)
-    assert probabilities.planes.shape == (3, *shape) and probabilities.planes.dtype == np.float32
-    np.testing.assert_allclose(probabilities.planes, expected, rtol=1e-5, atol=1e-7)
-    table = np.zeros((*shape, NUM_CLASSES))
-    table[..., class_ids] = np.moveaxis(expected, 0, 2)
+    assert probabilities.grid.shape == (3, *shape) and probabilities.grid.dtype == np.uint8
+    assert np.abs(probabilities.grid - expected).max() <= 1  # float32 softmax: a half may round either way
+    np.testing.assert_array_equal(np.asarray(probabilities.planes), probabilities.grid)  # no resizing asked for
+    table = np.zeros((*shape, NUM_CLASSES), np.uint8)
+    table[..., class_ids] = np.moveaxis(probabilities.grid, 0, 2)
+    np.testing.assert_array_equal(np.stack(probabilities.grid_table(), axis=2), table)  # 0: classes it cannot produce
     np.testing.assert_array_equal(probabilities.labels, table.argmax(axis=2))
     assert probabilities.labels[0, 0] == 4
-    np.testing.assert_allclose(probabilities.confidence, table.max(axis=2), rtol=1e-5)
-    # quantised as np.round and clip would (to even at halves); 0 for the classes the model cannot produce
-    quantised = np.stack(probabilities.quantised(), axis=2)
-    expected_quantised = np.zeros((*shape, NUM_CLASSES), np.uint8)
-    expected_quantised[..., class_ids] = np.round(np.clip(np.moveaxis(probabilities.planes, 0, 2), 0, 1) * 255)
-    np.testing.assert_array_equal(quantised, expected_quantised)
+    np.testing.assert_array_equal(probabilities.confidence, table.max(axis=2).astype(np.float32) / np.float32(255))
+
+
+def test_probabilities_resized_to_the_image_give_its_labels_and_segments_reader_the_same():
+    """The grid resized bilinearly to the image, each class as `upsample_probabilities` resizes
+    it (what Segment's reader does), in any group of channels; the labels are those planes' argmax."""
+    logits = np.random.default_rng(5).normal(0, 3, (6, 5, 7)).astype(np.float32)
+    class_ids = np.array([0, 1, 2, 3, 5, 7])
+    probabilities = ClassProbabilities(logits, class_ids, (23, 31))
+    planes = np.stack(probabilities.planes, axis=2)
+    assert planes.shape == (23, 31, 6) and planes.dtype == np.uint8
+    table = np.zeros((23, 31, NUM_CLASSES), np.uint8)
+    table[..., class_ids] = planes
+    np.testing.assert_array_equal(probabilities.labels, table.argmax(axis=2))
+    grid = np.stack(probabilities.grid_table(), axis=2)
+    for k in range(0, NUM_CLASSES, 4):  # four classes at a time, as the reader resizes them
+        np.testing.assert_array_equal(upsample_probabilities(np.ascontiguousarray(grid[..., k:k + 4]), (23, 31)),
+                                      table[..., k:k + 4])
 
 
 def test_logits_that_are_not_numbers_give_the_first_class_and_no_confidence():
@@ -339,8 +354,8 @@ def test_segment_stage_defaults_to_the_shipped_model_on_photos_without_labels(tm
     probabilities = out.probabilities("a")
     assert probabilities.shape == (48, 64, 8) and probabilities.dtype == np.uint8
     assert np.all(np.abs(probabilities.astype(int).sum(axis=2) - 255) <= 4)
-    top = np.take_along_axis(probabilities, labels[..., None].astype(int), axis=2)[..., 0]
-    assert np.all(top >= probabilities.max(axis=2) - 1) and np.all(np.abs(top / 255 - confidence) <= 1 / 255)
+    np.testing.assert_array_equal(labels, probabilities.argmax(axis=2))  # as Segment's own, resized alike
+    np.testing.assert_array_equal(np.round(confidence * 255), probabilities.max(axis=2))
     assert read_json(f"{task.output().path}/stage.json")["params"]["segmenter"] != "gt"
 
 

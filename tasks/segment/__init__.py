@@ -23,7 +23,7 @@ from data.io import InputError, read_label_map, read_table, write_label_map, wri
 from tasks.blocks import BlockedStage, ImageBlock
 from tasks.ingest import Ingest, IngestedImages
 from tasks.params import shared_parameter
-from tasks.segment.model import ClassProbabilities, ModelConfig, OnnxSegmenter, default_threads
+from tasks.segment.model import ClassProbabilities, ModelConfig, OnnxSegmenter, default_threads, upsample_probabilities
 from tasks.threads import map_in_threads
 
 GT_SEGMENTER = "gt"
@@ -37,26 +37,36 @@ def _probability_files(folder: Path, name: str) -> list[Path]:
 
 
 def write_probabilities(folder: Path, name: str, probabilities: ClassProbabilities) -> None:
-    """Each class's probability per pixel, quantised to 1/255 (the fusion of many views needs no
-    more), four classes per lossless PNG: <name>.0.png holds classes 0-3, <name>.1.png 4-7."""
-    planes = probabilities.quantised()
+    """Each class's probability on the model's grid (`ClassProbabilities.grid`: a whole-image
+    model's output, 512 x 341 for a 3:2 photo, a tenth of the pixels of a 1600-px one), quantised
+    to 1/255, four classes per lossless PNG: <name>.0.png holds classes 0-3, <name>.1.png 4-7."""
+    planes = probabilities.grid_table()
     for k, path in enumerate(_probability_files(folder, name)):
         write_png(path, cv2.merge(planes[k * CHANNELS_PER_PNG:(k + 1) * CHANNELS_PER_PNG]))
 
 
-def read_probabilities(folder: Path, name: str) -> np.ndarray:
-    """(H, W, NUM_CLASSES) uint8: `write_probabilities`' maps (value/255 = probability)."""
-    parts = [cv2.imread(str(path), cv2.IMREAD_UNCHANGED) for path in _probability_files(folder, name)]
-    return np.concatenate([p if p.ndim == 3 else p[..., None] for p in parts], axis=2)[..., :NUM_CLASSES]
+def read_probabilities(folder: Path, name: str, image_hw: Sequence[int]) -> np.ndarray:
+    """(H, W, NUM_CLASSES) uint8 for an image of `image_hw`: `write_probabilities`' grids
+    (value/255 = probability) resized as Segment resized them for its labels."""
+    parts = []
+    for path in _probability_files(folder, name):
+        grid = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if grid is None:
+            raise InputError(f"cannot read {path}: run Segment again (delete its folder)")
+        part = upsample_probabilities(grid, image_hw)
+        parts.append(part if part.ndim == 3 else part[..., None])
+    return np.concatenate(parts, axis=2)[..., :NUM_CLASSES]
+
+
 SEGMENT_SCHEMA = pa.schema([
     ("name", pa.string()), ("seconds", pa.float32()), ("mean_confidence", pa.float32()),
     ("class_fractions", pa.list_(pa.float32(), NUM_CLASSES)),
 ])
 
 
-# images segmented at once (most of an image's time is reading, OpenCV and PNG work on one core),
-# where the largest is at most TWO_IN_FLIGHT_PIXELS: an image in flight holds ~55 bytes per pixel
-# (1.3 GB at 24 MP)
+# images segmented at once (each network on one core, reading and PNG work beside it), where the
+# largest is at most TWO_IN_FLIGHT_PIXELS: an image in flight holds up to ~55 bytes per pixel (a
+# tiled model's full-size float logits: 1.3 GB at 24 MP)
 IMAGES_IN_FLIGHT = 2
 TWO_IN_FLIGHT_PIXELS = 8_000_000
 
@@ -69,11 +79,12 @@ def segment_images(images: IngestedImages, names: Sequence[str], dataset: Datase
     beyond). `segmenter` "gt" takes the dataset's labels/ (confidence 1; the probabilities are those
     labels, one-hot).
 
-    The network itself is a fifth of an image's time on a 1600-px photo; reading, upsampling,
-    softmax and PNG encoding release the GIL, so two images in threads keep both cores busy, each
-    image's network in a session of its own on its share of the CPUs (Herz-Jesu's 8 photos on 2
-    CPUs: 1.5-1.6 s; 2.4-2.5 s one at a time; 1.7-1.8 s with both networks on both CPUs, whose
-    threads wait on each other)."""
+    The network is three fifths of an image's CPU time on a 1600-px photo (0.16 of 0.27 s; reading
+    the photo 0.04 s); reading, resizing and PNG encoding release the GIL, so two images in threads
+    keep both cores busy, each image's network in a session of its own on its share of the CPUs
+    (Herz-Jesu's 8 photos on 2 CPUs: 1.3 s; with the softmax and resizing of float maps at full
+    size, before the maps were kept on the model's grid, 1.5-1.6 s; 1.7-1.8 s with both networks
+    on both CPUs, whose threads wait on each other)."""
     largest = max((w * h for w, h in map(images.size, names)), default=0)
     in_flight = min(IMAGES_IN_FLIGHT, default_threads()) if largest <= TWO_IN_FLIGHT_PIXELS else 1
     if segmenter == GT_SEGMENTER:
@@ -152,9 +163,9 @@ class SegmentedImages:
         """(H, W, NUM_CLASSES) uint8, value/255 = the class's probability; for ground-truth label
         maps (no probabilities stored) the labels one-hot."""
         folder = self.dir / PROBABILITIES_DIR
-        if folder.is_dir():
-            return read_probabilities(folder, name)
         labels = self.labels(name)
+        if folder.is_dir():
+            return read_probabilities(folder, name, labels.shape)
         one_hot = np.zeros(labels.shape + (NUM_CLASSES,), np.uint8)
         np.put_along_axis(one_hot, labels[..., None].astype(np.intp), 255, axis=2)
         return one_hot

@@ -14,8 +14,9 @@ How a prediction is made (`OnnxSegmenter.probabilities`):
    instead of (say) 151 keep upsampling and blending cheap (a 1024-px image would need ~0.5 GB for
    the full logits). Measured on 1024-px photos, labels agree with upsampling all 151 logits first
    on 99.99 % of pixels.
-3. These class logits are upsampled bilinearly to the image size (tiles: blended with weights that
-   ramp down over the overlap) and soft-maxed (`ClassProbabilities`); the label is the most
+3. These class logits are soft-maxed on the model's output grid and quantised to 1/255, and the
+   probabilities upsampled bilinearly to the image size (`ClassProbabilities`; tiles: their logits
+   blended at full size with weights that ramp down over the overlap); the label is the most
    probable class of ours and the confidence its probability.
 """
 from __future__ import annotations
@@ -280,39 +281,60 @@ class ClassReduction:
 
 
 class ClassProbabilities:
-    """Each pixel's probability of every class a model can produce, as (K, H, W) float32 planes
-    (plane k: our class `class_ids[k]`, ascending), with the most probable class (`labels`, uint8;
-    the first of equals, as argmax) and its probability (`confidence`, float32; 0 and the first
-    class where the logits are not numbers).
+    """Each pixel's probability of every class a model can produce, quantised to 1/255 (the fusion
+    of many views needs no more), with the most probable class (`labels`, uint8; the first of
+    equals) and its probability (`confidence`, float32; 0 and the first class where the logits are
+    not numbers).
 
-    Planes, not an (H, W, NUM_CLASSES) table: work across a handful of interleaved channels is slow
-    (softmax, argmax, quantisation: 0.11 s of a 1600-px photo's 0.16 s after the network); plane by
-    plane, OpenCV does it at memory speed (0.05 s)."""
+    The softmax is taken on the grid of the logits given (a whole-image model's output, cropped to
+    the image) and quantised there: `grid`, (K, h, w) uint8, plane k our class `class_ids[k]`,
+    ascending, is what Segment stores. `planes` are the grid resized to the image
+    (`upsample_probabilities`, as Segment's reader resizes it), and the labels are their argmax.
+    Softmax, argmax and bilinear resizing of float planes at the full size of a 1600-px photo took
+    0.11 s per image, most of Segment's work after the network; on the model's 512 x 341 grid, with
+    the resizing in uint8, 0.02 s. Labels agree with the argmax of the resized float logits on
+    99.98 % of Herz-Jesu's pixels (the rest: near-equal classes at borders)."""
 
-    def __init__(self, planes: np.ndarray, class_ids: np.ndarray):
-        """The softmax of (K, H, W) float32 logit `planes` of our classes `class_ids`; the planes
-        are overwritten (they become the probabilities)."""
-        top = planes.max(axis=0)
+    def __init__(self, logits: np.ndarray, class_ids: np.ndarray, image_hw: Sequence[int] | None = None):
+        """The softmax of (K, h, w) float32 logit planes of our classes `class_ids` (overwritten),
+        resized to `image_hw` (default: the planes' own size)."""
+        top = logits.max(axis=0)
         total = np.zeros_like(top)
-        for plane in planes:
+        for plane in logits:
             cv2.subtract(plane, top, dst=plane)  # exp(l - top): no overflow
             cv2.exp(plane, dst=plane)
             cv2.add(total, plane, dst=total)
         inverse = np.reciprocal(total)
-        for plane in planes:
+        for plane in logits:
             cv2.multiply(plane, inverse, dst=plane)
-        self.planes, self.class_ids = planes, np.asarray(class_ids, np.uint8)
-        self.confidence = np.nan_to_num(planes.max(axis=0), nan=0.0)
-        self.labels = np.full(top.shape, self.class_ids[0], np.uint8)
-        for plane, class_id in zip(planes[::-1], self.class_ids[::-1]):  # the first most probable class last
-            self.labels[plane == self.confidence] = class_id
+            cv2.patchNaNs(plane, 0.0)  # logits that are not numbers: no class
+        self.class_ids = np.asarray(class_ids, np.uint8)
+        self.grid = np.stack([cv2.convertScaleAbs(plane, alpha=255.0) for plane in logits])
+        image_hw = tuple(image_hw) if image_hw is not None else self.grid.shape[1:]
+        self.planes = [upsample_probabilities(plane, image_hw) for plane in self.grid]
+        top_probability = self.planes[0].copy()
+        for plane in self.planes[1:]:
+            cv2.max(top_probability, plane, dst=top_probability)
+        self.labels = np.full(top_probability.shape, self.class_ids[0], np.uint8)
+        for plane, class_id in zip(reversed(self.planes), self.class_ids[::-1]):  # the first most probable class last
+            self.labels[plane == top_probability] = class_id
+        self.confidence = top_probability.astype(np.float32) / np.float32(255)
 
-    def quantised(self) -> list[np.ndarray]:
-        """NUM_CLASSES (H, W) uint8 planes, our class table's: round(255 * probability), 0 for the
-        classes the model cannot produce."""
-        planes = dict(zip(self.class_ids.tolist(), self.planes))
-        return [cv2.convertScaleAbs(planes[c], alpha=255.0) if c in planes else np.zeros(self.labels.shape, np.uint8)
-                for c in range(NUM_CLASSES)]
+    def grid_table(self) -> list[np.ndarray]:
+        """NUM_CLASSES (h, w) uint8 grid planes, our class table's: round(255 * probability), 0 for
+        the classes the model cannot produce."""
+        planes = dict(zip(self.class_ids.tolist(), self.grid))
+        return [planes[c] if c in planes else np.zeros(self.grid.shape[1:], np.uint8) for c in range(NUM_CLASSES)]
+
+
+def upsample_probabilities(grid: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
+    """(h, w) or (h, w, <= 4) uint8 quantised probabilities resized bilinearly to `image_hw`.
+    OpenCV's fixed-point resize gives a class the same values alone or beside three others, so
+    Segment's labels (from single planes) and its reader's probabilities (four classes per PNG)
+    agree exactly."""
+    if grid.shape[:2] == tuple(image_hw):
+        return grid
+    return cv2.resize(grid, (int(image_hw[1]), int(image_hw[0])), interpolation=cv2.INTER_LINEAR)
 
 
 class OnnxSegmenter:
@@ -420,8 +442,8 @@ class OnnxSegmenter:
             logits, reduction = self._run(np.stack([c[0] for c in chunk]))
             for k, (_, valid) in enumerate(chunk):
                 im = images[start + k]
-                class_logits = self._class_logits(logits[k], reduction, chunk[k][0].shape[:2], valid, im.shape[:2])
-                results[start + k] = ClassProbabilities(class_logits, reduction.class_ids)
+                class_logits = self._class_logits(logits[k], reduction, chunk[k][0].shape[:2], valid)
+                results[start + k] = ClassProbabilities(class_logits, reduction.class_ids, im.shape[:2])
         return results
 
     @staticmethod
@@ -494,15 +516,16 @@ class OnnxSegmenter:
         return self._reduction
 
     @staticmethod
-    def _class_logits(logits: np.ndarray, reduction: ClassReduction, canvas_hw, valid_hw, image_hw) -> np.ndarray:
-        """(K, H, W) logit planes of our classes for the image: the part of the model output that
-        covers the image (its top-left `valid_hw` of the input `canvas_hw`), reduced and resized
-        bilinearly."""
+    def _class_logits(logits: np.ndarray, reduction: ClassReduction, canvas_hw, valid_hw,
+                      image_hw: Sequence[int] | None = None) -> np.ndarray:
+        """(K, h, w) logit planes of our classes for the image: the part of the model output that
+        covers the image (its top-left `valid_hw` of the input `canvas_hw`), reduced, on the model's
+        grid or resized bilinearly to `image_hw` (a tile's, blended at full size)."""
         oh, ow = logits.shape[:2]
         vh = max(1, min(oh, round(valid_hw[0] * oh / canvas_hw[0])))
         vw = max(1, min(ow, round(valid_hw[1] * ow / canvas_hw[1])))
         planes = np.ascontiguousarray(reduction(logits[:vh, :vw]).transpose(2, 0, 1))
-        if (vh, vw) == tuple(image_hw):
+        if image_hw is None or (vh, vw) == tuple(image_hw):
             return planes
         return _resize_planes(planes, image_hw)
 
