@@ -1,6 +1,6 @@
 """SfM: COLMAP incremental mapping on the verified matches, tables of the model, pose errors (pure core).
 
-- `reconstruct`: pycolmap.incremental_mapping on a database written by `tasks.match.verify_matches`;
+- `reconstruct`: pycolmap.incremental_mapping on a database written by `tasks.match.verification.verify_matches`;
   a known calibration (cameras with the prior-focal flag) is held fixed unless `refine_intrinsics`;
   the largest model is kept and written (binary) to `out_dir`.
 - `pairs_to_add`: where the pairing matched only some pairs (retrieval, sequential), the images
@@ -38,7 +38,8 @@ from tasks.base import Stage
 from tasks.params import checked, semantic_parameter
 from tasks.ingest import Ingest, IngestedImages
 from tasks.features import Features
-from tasks.match import ConstrainedMatch, add_verified_matches, database_path, matching_inputs, read_pairs
+from tasks.match import ConstrainedMatch, database_path, matching_inputs, read_pairs
+from tasks.match.verification import add_verified_matches
 from tasks.segment import Segment
 
 log = logging.getLogger("semantic_photogrammetry")

@@ -4,8 +4,8 @@ import pytest
 
 from data.cameras import Intrinsics
 from tasks.gemm import descriptor_metric
-from tasks.match import (keypoint_labels, match_all, match_descriptors, match_pair,
-                         verify_matches, write_database)
+from tasks.match import keypoint_labels, match_all, match_descriptors, match_pair
+from tasks.match.verification import verify_matches, verify_subset, write_database
 
 RATIO = 0.65  # the paper's Lowe ratio, luigi.cfg's default
 
@@ -216,6 +216,41 @@ def test_verify_matches_writes_database(tmp_path):
         assert len(cameras) == 1 and cameras[0].model.name == "SIMPLE_RADIAL"
         assert not cameras[0].has_prior_focal_length and db.num_descriptors_for_image(2) == 300
         np.testing.assert_allclose(cameras[0].params, [768, 320, 240, 0])
+
+
+def test_a_subset_keeps_the_verified_model_and_its_inliers_among_the_subset(tmp_path):
+    """`verify_subset`: the constrained matches of a verified unconstrained set get each pair's
+    model and, as inliers, its inliers among them: the inliers a verification of their own finds
+    (the true correspondences, not the wrong matches), given in either pair order; a pair left
+    with fewer than 15 inliers fails as COLMAP's verification fails it."""
+    import pycolmap
+    _, kps = _synthetic_views()
+    rng = np.random.default_rng(1)
+    true = np.stack([np.arange(300), np.arange(300)], 1)
+    wrong = np.stack([np.arange(0, 300, 5), rng.permutation(300)[:60]], 1)
+    wrong = wrong[np.abs(kps["a"][wrong[:, 0], 1] - kps["b"][wrong[:, 1], 1]) > 20]  # off the (horizontal) epipolar lines
+    images = [{"name": "a", "width": 640, "height": 480}, {"name": "b", "width": 640, "height": 480}]
+    intr = Intrinsics("PINHOLE", 640, 480, (400.0, 400.0, 320.0, 240.0))
+    full = verify_matches(tmp_path / "all.db", images, kps, {("a", "b"): np.vstack([true, wrong])}, intr)
+    assert full["config"] == ["CALIBRATED"] and 295 <= full["inliers"][0] < len(true) + len(wrong)
+    subset = np.vstack([true[::2], wrong[::2]])
+    table = verify_subset(tmp_path / "sub.db", images, kps, {("b", "a"): subset[:, ::-1]}, tmp_path / "all.db", intr)
+    alone = verify_matches(tmp_path / "alone.db", images, kps, {("a", "b"): subset}, intr)
+    assert table["matches"] == [len(subset)] and table["config"] == ["CALIBRATED"]
+    with pycolmap.Database.open(str(tmp_path / "sub.db")) as db, pycolmap.Database.open(str(tmp_path / "all.db")) as a, \
+            pycolmap.Database.open(str(tmp_path / "alone.db")) as b:
+        kept = set(map(tuple, np.asarray(db.read_two_view_geometry(1, 2).inlier_matches).tolist()))
+        verified = set(map(tuple, np.asarray(a.read_two_view_geometry(1, 2).inlier_matches).tolist()))
+        own = set(map(tuple, np.asarray(b.read_two_view_geometry(1, 2).inlier_matches).tolist()))
+        assert len(db.read_matches(1, 2)) == len(subset)  # the subset's own tentative matches
+    assert kept == verified & set(map(tuple, subset.tolist())) == own and table["inliers"] == [len(kept)]
+    assert kept == set(map(tuple, true[::2].tolist()))
+    few = verify_subset(tmp_path / "few.db", images, kps, {("a", "b"): true[:14]}, tmp_path / "all.db", intr)
+    assert few["inliers"] == [0] and few["config"] == ["UNDEFINED"]  # as verify_matches reads a failed pair
+    with pycolmap.Database.open(str(tmp_path / "few.db")) as db:
+        assert db.read_two_view_geometry(1, 2).config == pycolmap.TwoViewGeometryConfiguration.DEGENERATE
+    with pytest.raises(ValueError, match="other images"):
+        verify_subset(tmp_path / "other.db", images[::-1], kps, {("a", "b"): true}, tmp_path / "all.db", intr)
 
 
 def test_write_database_rejects_bad_input(tmp_path):

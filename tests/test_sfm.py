@@ -8,7 +8,8 @@ from data.cameras import CameraSet
 from data.io import InputError, read_table, write_png, write_table
 from data.ply import read_ply
 from tasks.features import extract_folder, extract_many
-from tasks.match import match_all, verify_matches
+from tasks.match import match_all
+from tasks.match.verification import verify_matches
 from tasks.pairing import select_pairs
 from tasks.sfm import (SparseModel, pose_errors, read_added_pairs, reconstruct, reconstruction_tables, umeyama,
                         write_sparse_ply)

@@ -6,9 +6,12 @@
   constrained keypoint is compared only with the keypoints of the other image that carry the same
   label, and the ratio test is taken among those. Label 0 (unlabeled) only matches label 0, and
   `--unmatched-classes` (sky: at infinity, it matches any photo facing the same way) nothing.
-- `verify_matches`: writes a COLMAP database (cameras, rigs, frames, images, keypoints, matches)
-  and runs COLMAP's geometric verification on the CPU, leaving two-view geometries ready for
-  incremental mapping.
+- `colmap_match_all`: the same sets from COLMAP's own matcher (SIFT, ratio scope "all").
+- The stage verifies both sets into COLMAP databases (`tasks.match.verification`): with ratio scope
+  "all" the constrained set is a subset of the unconstrained one, so the unconstrained set is
+  verified, as plain COLMAP verifies its matches, and the constrained set keeps each pair's model
+  and its inliers among the constrained matches (`verify_subset`); with ratio scope "label" each
+  set is verified on its own.
 """
 from __future__ import annotations
 
@@ -21,14 +24,14 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from luigi.util import inherits
 
-from data.cameras import Intrinsics
 from data.classes import IGNORED_LABEL, class_ids
-from data.io import InputError, read_columns, read_table, write_table
+from data.io import read_columns, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import ParameterError, at_least, checked, fraction, known_classes, shared_parameter
 from tasks.features import Features, read_features
 from tasks.gemm import RowDistances, descriptor_metric
 from tasks.ingest import Ingest, IngestedImages
+from tasks.match.verification import match_keys, verify_matches, verify_subset, write_database
 from tasks.pairing import PAIRING_MODES, SEQUENTIAL_WINDOW, PairingParams, resolved_mode, select_pairs
 from tasks.segment import Segment, SegmentedImages
 
@@ -37,8 +40,6 @@ from tasks.segment import Segment, SegmentedImages
 # 10k x 10k SIFT pair it took 2.6x the time of 420-row ones).
 _BLOCK_ELEMENTS = {"onnxruntime-int8": 1024 * 1024}
 _NUMPY_BLOCK_ELEMENTS = 4 * 1024 * 1024
-# COLMAP's default focal length guess when nothing is known: 1.2 x the longest side.
-DEFAULT_FOCAL_FACTOR = 1.2
 MATCH_KINDS = ("constrained", "unconstrained")
 RATIO_SCOPES = ("all", "label")
 MATCHERS = ("exact", "colmap")
@@ -347,189 +348,6 @@ def match_all(descriptors: Mapping[str, np.ndarray], pairs: Iterable[tuple[str, 
     return out
 
 
-# ----------------------------------------------------------------------------- verification
-def _camera_for(intrinsics: Intrinsics | None, width: int, height: int, name: str):
-    import pycolmap
-    if intrinsics is not None:
-        if abs(width / height - intrinsics.width / intrinsics.height) > 0.01 * intrinsics.width / intrinsics.height:
-            raise InputError(
-                f"image {name} is {width}x{height} but camera.txt describes a "
-                f"{intrinsics.width}x{intrinsics.height} camera (another aspect ratio): all images must "
-                "come from that camera at its orientation; remove camera.txt or the odd images")
-        scaled = intrinsics.scaled(width, height)
-        camera = pycolmap.Camera.create_from_model_name(1, scaled.model, 1.0, width, height)
-        camera.params = np.asarray(scaled.params, dtype=np.float64)
-        camera.has_prior_focal_length = True
-    else:
-        focal = DEFAULT_FOCAL_FACTOR * max(width, height)
-        camera = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", focal, width, height)
-        camera.has_prior_focal_length = False
-    return camera
-
-
-def two_view_geometry_options(seed: int | None = 0, **overrides):
-    """COLMAP's TwoViewGeometryOptions (defaults), seeded for repeatable runs.
-
-    `overrides` set attributes by name; names starting with `ransac_` set `options.ransac.<rest>`.
-    """
-    import pycolmap
-    options = pycolmap.TwoViewGeometryOptions()
-    if seed is not None:
-        options.ransac.random_seed = int(seed)
-    for key, value in overrides.items():
-        if key.startswith("ransac_"):
-            setattr(options.ransac, key[len("ransac_"):], value)
-        else:
-            setattr(options, key, value)
-    return options
-
-
-def write_database(database_path, images: list[dict], keypoints: Mapping[str, np.ndarray],
-                   matches: Mapping[tuple[str, str], np.ndarray], intrinsics: Intrinsics | None = None,
-                   descriptors: Mapping[str, np.ndarray] | None = None) -> dict[str, int]:
-    """Write a fresh COLMAP database; returns {name: image_id}.
-
-    `images`: dicts with `name` (stem), `width`, `height` and optional `file` (the file name under the
-    image folder that mapping reads colours from; default `<name>.png`). One camera per distinct
-    image size, shared by those images: `intrinsics` scaled to the size (prior focal flag set), or a
-    SIMPLE_RADIAL guess (f = 1.2 x longest side, centred principal point). One trivial rig per
-    camera and one frame per image, as COLMAP 3.12+ expects.
-    """
-    import pycolmap
-    database_path = Path(database_path)
-    database_path.parent.mkdir(parents=True, exist_ok=True)
-    for suffix in ("", "-wal", "-shm", "-journal"):
-        p = Path(str(database_path) + suffix)
-        if p.exists():
-            p.unlink()
-    names = [im["name"] for im in images]
-    if len(set(names)) != len(names):
-        raise ValueError("image names must be unique")
-    ids: dict[str, int] = {}
-    with pycolmap.Database.open(str(database_path)) as db:
-        cameras: dict[tuple[int, int], int] = {}
-        for im in images:
-            size = (int(im["width"]), int(im["height"]))
-            if size not in cameras:
-                camera = _camera_for(intrinsics, *size, im["name"])
-                camera_id = db.write_camera(camera)
-                camera = db.read_camera(camera_id)
-                rig = pycolmap.Rig()
-                rig.add_ref_sensor(camera.sensor_id)
-                rig_id = db.write_rig(rig)
-                cameras[size] = (camera_id, rig_id)
-            camera_id, rig_id = cameras[size]
-            image = pycolmap.Image(name=im.get("file", f"{im['name']}.png"), camera_id=camera_id)
-            image_id = db.write_image(image)
-            image = db.read_image(image_id)
-            frame = pycolmap.Frame()
-            frame.rig_id = rig_id
-            frame.add_data_id(image.data_id)
-            db.write_frame(frame)
-            ids[im["name"]] = image_id
-            kp = np.ascontiguousarray(keypoints[im["name"]], dtype=np.float32).reshape(-1, 4)
-            db.write_keypoints(image_id, kp)
-            if descriptors is not None:
-                desc = np.ascontiguousarray(descriptors[im["name"]], np.uint8)
-                kind = (pycolmap.FeatureExtractorType.SIFT if desc.shape[1] == 128
-                        else pycolmap.FeatureExtractorType.UNDEFINED)
-                db.write_descriptors(image_id, pycolmap.FeatureDescriptors(kind, desc))
-        seen = set()
-        for (a, b), m in matches.items():
-            m = np.asarray(m, dtype=np.int64).reshape(-1, 2)
-            ia, ib = ids[a], ids[b]
-            if ia == ib:
-                raise ValueError(f"pair ({a}, {b}) matches an image with itself")
-            key = (min(ia, ib), max(ia, ib))
-            if key in seen:
-                raise ValueError(f"pair ({a}, {b}) is given twice")
-            seen.add(key)
-            if len(m) and (m.min() < 0 or m[:, 0].max() >= len(keypoints[a])
-                           or m[:, 1].max() >= len(keypoints[b])):
-                raise ValueError(f"pair ({a}, {b}): match indices out of range of the keypoints")
-            _write_matches(db, ia, ib, m)
-    return ids
-
-
-def _write_matches(db, image_id1: int, image_id2: int, matches: np.ndarray) -> None:
-    """One pair's (M, 2) matches into an open database, the smaller image id first."""
-    if image_id1 > image_id2:
-        image_id1, image_id2, matches = image_id2, image_id1, matches[:, ::-1]
-    db.write_matches(image_id1, image_id2, np.ascontiguousarray(matches, dtype=np.uint32))
-
-
-def _config_name(config) -> str:
-    import pycolmap
-    if hasattr(config, "name"):
-        return config.name
-    return pycolmap.TwoViewGeometryConfiguration(int(config)).name
-
-
-def _verify_database(database_path, num_threads: int = -1, seed: int | None = 0, two_view_options=None) -> None:
-    """COLMAP's geometric verification of every matched pair of the database that has no
-    two-view geometry yet (those verified already are left as they are)."""
-    import pycolmap
-    verifier = pycolmap.GeometricVerifierOptions()
-    verifier.num_threads = int(num_threads)
-    pycolmap.geometric_verification(str(database_path), verifier_options=verifier,
-                                    two_view_geometry_options=two_view_options or two_view_geometry_options(seed))
-
-
-def add_verified_matches(database_path, files: Mapping[str, str], matches: Mapping[tuple[str, str], np.ndarray],
-                         num_threads: int = -1, seed: int | None = 0) -> dict[tuple[str, str], int]:
-    """Matches of pairs the database does not hold yet, written into it (images by name:
-    `files[name]` is the image's name in the database) and verified as `verify_matches` verifies,
-    the pairs already there untouched. Returns each added pair's inliers."""
-    import pycolmap
-    with pycolmap.Database.open(str(database_path)) as db:
-        ids = {name: db.read_image_with_name(files[name]).image_id for pair in matches for name in pair}
-        for (a, b), m in matches.items():
-            if db.exists_matches(ids[a], ids[b]):
-                raise ValueError(f"pair ({a}, {b}) is in {database_path} already")
-            _write_matches(db, ids[a], ids[b], np.asarray(m, np.int64).reshape(-1, 2))
-    _verify_database(database_path, num_threads, seed)
-    with pycolmap.Database.open(str(database_path)) as db:
-        return {(a, b): (len(db.read_two_view_geometry(ids[a], ids[b]).inlier_matches)
-                         if db.exists_two_view_geometry(ids[a], ids[b]) else 0) for a, b in matches}
-
-
-def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np.ndarray],
-                   matches: Mapping[tuple[str, str], np.ndarray], intrinsics: Intrinsics | None = None,
-                   num_threads: int = -1, seed: int | None = 0, two_view_options=None,
-                   descriptors: Mapping[str, np.ndarray] | None = None, progress=None) -> dict[str, list]:
-    """Write the database (see `write_database`) and run COLMAP's geometric verification on it;
-    `progress(done, total, message)` when verification ends (COLMAP's one call says nothing on the way).
-
-    Returns a per-pair table as columns: image1, image2 (names, in the order of `matches`),
-    matches (tentative), inliers (verified), config (COLMAP's two-view configuration name, e.g.
-    CALIBRATED, UNCALIBRATED, PLANAR; UNDEFINED/DEGENERATE when verification failed).
-    """
-    import pycolmap
-    ids = write_database(database_path, images, keypoints, matches, intrinsics, descriptors)
-    _verify_database(database_path, num_threads, seed, two_view_options)
-    if progress:
-        progress(len(matches), len(matches), "")
-    with pycolmap.Database.open(str(database_path)) as db:
-        pair_ids, geometries = db.read_two_view_geometries()
-    by_pair = {}
-    for pair_id, geometry in zip(pair_ids, geometries):
-        by_pair[tuple(pycolmap.pair_id_to_image_pair(pair_id))] = geometry
-    table = {"image1": [], "image2": [], "matches": [], "inliers": [], "config": []}
-    for (a, b), m in matches.items():
-        key = (min(ids[a], ids[b]), max(ids[a], ids[b]))
-        geometry = by_pair.get(key)
-        table["image1"].append(a)
-        table["image2"].append(b)
-        table["matches"].append(int(len(m)))
-        if geometry is None:
-            table["inliers"].append(0)
-            table["config"].append("UNDEFINED")
-        else:
-            table["inliers"].append(int(len(geometry.inlier_matches)))
-            table["config"].append(_config_name(geometry.config))
-    return table
-
-
 # ----------------------------------------------------------------------------- the Luigi task
 MATCHES_SCHEMA = pa.schema([("image1", pa.string()), ("image2", pa.string()),
                             ("idx1", pa.int32()), ("idx2", pa.int32())])
@@ -543,6 +361,14 @@ def matches_table(matches: Mapping[tuple[str, str], np.ndarray]) -> dict:
     return {"image1": np.repeat([a for a, _ in pairs], counts).tolist(),
             "image2": np.repeat([b for _, b in pairs], counts).tolist(),
             "idx1": stacked[:, 0], "idx2": stacked[:, 1]}
+
+
+def within(subset: Mapping[tuple[str, str], np.ndarray], superset: Mapping[tuple[str, str], np.ndarray]) -> bool:
+    """Whether every match of `subset` is a match of the same pair in `superset`."""
+    for pair, matches in subset.items():
+        if len(matches) and not np.isin(match_keys(matches), match_keys(superset.get(pair, np.zeros((0, 2))))).all():
+            return False
+    return True
 
 
 def matches_path(match_dir: Path, kind: str) -> Path:
@@ -690,6 +516,11 @@ class ConstrainedMatch(Stage):
         verified = {}
         for kind in MATCH_KINDS:
             write_table(matches_path(out_dir, kind), matches_table(matches[kind]), MATCHES_SCHEMA)
+        for kind in ("unconstrained", "constrained"):
+            if kind == "constrained" and within(matches["constrained"], matches["unconstrained"]):
+                verified[kind] = verify_subset(database_path(out_dir, kind), image_rows, keypoints, matches[kind],
+                                               database_path(out_dir, "unconstrained"), images.intrinsics)
+                continue
             with self.step(f"pairs verified, {kind} matches") as progress:
                 verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints, matches[kind],
                                                 images.intrinsics, progress=progress)
