@@ -152,6 +152,14 @@ def _project_imports(source: str) -> set[str]:
 
 
 @lru_cache(maxsize=None)
+def _imports_of(name: str) -> frozenset[str]:
+    """`_project_imports` of a project module, parsed once per process as `code_version` is taken
+    once: the stages share most of their imports (13 stage modules took 1.5-3 s parsing each
+    other's sources again)."""
+    return frozenset(_project_imports(_module_file(name).read_text()))
+
+
+@lru_cache(maxsize=None)
 def code_version(module: str) -> str:
     """Digest of a module's source and of every project module it imports, transitively."""
     seen, todo, h = set(), [module], hashlib.sha256()
@@ -160,8 +168,7 @@ def code_version(module: str) -> str:
         if name in seen:
             continue
         seen.add(name)
-        source = _module_file(name).read_text()
-        todo.extend(_project_imports(source) - seen)
+        todo.extend(_imports_of(name) - seen)
     for name in sorted(seen):
         h.update(f"{name}\0{_module_file(name).read_text()}\0".encode())
     return h.hexdigest()[:ID_LENGTH]
