@@ -1,7 +1,8 @@
 """Benchmark of segmentation speed: seconds per image (and images per second) at a given size,
 one process, onnxruntime on the CPU, through the pipeline's own `OnnxSegmenter.predict` (resize or
-tiles, class reduction, bilinear upsampling of the logits, softmax confidence: everything Segment does
-per image except reading and writing files).
+tiles, class reduction, softmax on the model's grid, bilinear resizing of the quantised
+probabilities, labels and confidence: everything Segment does per image except reading and writing
+files).
 
     .venv/bin/python bench/bench_segment.py [--segmenter facade-deeplab] [--size 1024] [--images DIR]
         [--count 8] [--repeats 2] [--threads N]

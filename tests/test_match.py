@@ -218,39 +218,56 @@ def test_verify_matches_writes_database(tmp_path):
         np.testing.assert_allclose(cameras[0].params, [768, 320, 240, 0])
 
 
-def test_a_subset_keeps_the_verified_model_and_its_inliers_among_the_subset(tmp_path):
-    """`verify_subset`: the constrained matches of a verified unconstrained set get each pair's
-    model and, as inliers, its inliers among them: the inliers a verification of their own finds
-    (the true correspondences, not the wrong matches), given in either pair order; a pair left
-    with fewer than 15 inliers fails as COLMAP's verification fails it."""
+def test_a_subset_keeps_the_verified_model_where_it_accepts_most_of_it_else_is_verified_on_its_own(tmp_path):
+    """`verify_subset`: the constrained matches of a verified unconstrained set keep each pair's
+    model where it accepts most of them, with its inliers among them: the inliers a verification
+    of their own finds (the true correspondences), given in either pair order. A pair the
+    unconstrained set's model misses (one carried by matches the labels removed, as the sky's
+    rotation can be) is verified on its own, and one with fewer than 15 matches fails as COLMAP's
+    verification fails it."""
     import pycolmap
     _, kps = _synthetic_views()
+    kps["c"] = kps["b"]
     rng = np.random.default_rng(1)
     true = np.stack([np.arange(300), np.arange(300)], 1)
-    wrong = np.stack([np.arange(0, 300, 5), rng.permutation(300)[:60]], 1)
+    wrong = np.stack([np.repeat(np.arange(300), 3), rng.integers(0, 300, 900)], 1)
     wrong = wrong[np.abs(kps["a"][wrong[:, 0], 1] - kps["b"][wrong[:, 1], 1]) > 20]  # off the (horizontal) epipolar lines
-    images = [{"name": "a", "width": 640, "height": 480}, {"name": "b", "width": 640, "height": 480}]
+    images = [{"name": n, "width": 640, "height": 480} for n in "abc"]
     intr = Intrinsics("PINHOLE", 640, 480, (400.0, 400.0, 320.0, 240.0))
-    full = verify_matches(tmp_path / "all.db", images, kps, {("a", "b"): np.vstack([true, wrong])}, intr)
-    assert full["config"] == ["CALIBRATED"] and 295 <= full["inliers"][0] < len(true) + len(wrong)
-    subset = np.vstack([true[::2], wrong[::2]])
-    table = verify_subset(tmp_path / "sub.db", images, kps, {("b", "a"): subset[:, ::-1]}, tmp_path / "all.db", intr)
-    alone = verify_matches(tmp_path / "alone.db", images, kps, {("a", "b"): subset}, intr)
-    assert table["matches"] == [len(subset)] and table["config"] == ["CALIBRATED"]
-    with pycolmap.Database.open(str(tmp_path / "sub.db")) as db, pycolmap.Database.open(str(tmp_path / "all.db")) as a, \
-            pycolmap.Database.open(str(tmp_path / "alone.db")) as b:
-        kept = set(map(tuple, np.asarray(db.read_two_view_geometry(1, 2).inlier_matches).tolist()))
-        verified = set(map(tuple, np.asarray(a.read_two_view_geometry(1, 2).inlier_matches).tolist()))
-        own = set(map(tuple, np.asarray(b.read_two_view_geometry(1, 2).inlier_matches).tolist()))
-        assert len(db.read_matches(1, 2)) == len(subset)  # the subset's own tentative matches
-    assert kept == verified & set(map(tuple, subset.tolist())) == own and table["inliers"] == [len(kept)]
-    assert kept == set(map(tuple, true[::2].tolist()))
-    few = verify_subset(tmp_path / "few.db", images, kps, {("a", "b"): true[:14]}, tmp_path / "all.db", intr)
-    assert few["inliers"] == [0] and few["config"] == ["UNDEFINED"]  # as verify_matches reads a failed pair
-    with pycolmap.Database.open(str(tmp_path / "few.db")) as db:
-        assert db.read_two_view_geometry(1, 2).config == pycolmap.TwoViewGeometryConfiguration.DEGENERATE
+    full = verify_matches(tmp_path / "all.db", images, kps, {("a", "b"): np.vstack([true, wrong[:60]]),
+                                                             ("a", "c"): true}, intr)
+    assert full["config"] == ["CALIBRATED"] * 2 and full["inliers"][0] >= 295
+    with pycolmap.Database.open(str(tmp_path / "all.db")) as db:  # (a, c): a model of matches the labels remove
+        other = db.read_two_view_geometry(1, 3)
+        other.inlier_matches = np.ascontiguousarray(true[100:], np.uint32)
+        db.update_two_view_geometry(1, 3, other)
+    subset = {("b", "a"): np.vstack([true[::2], wrong[:60:2]])[:, ::-1], ("a", "c"): true[:30]}
+    table, apart = verify_subset(tmp_path / "sub.db", images, kps, subset, tmp_path / "all.db", intr)
+    assert apart == 1 and table["matches"] == [180, 30] and table["config"] == ["CALIBRATED", "CALIBRATED"]
+    alone = verify_matches(tmp_path / "alone.db", images, kps, {("a", "b"): subset[("b", "a")][:, ::-1]}, intr)
+
+    def inliers(path, pair):
+        with pycolmap.Database.open(str(tmp_path / path)) as db:
+            return set(map(tuple, np.asarray(db.read_two_view_geometry(*pair).inlier_matches).tolist()))
+    kept = inliers("sub.db", (1, 2))
+    assert kept == inliers("all.db", (1, 2)) & set(map(tuple, subset[("b", "a")][:, ::-1].tolist()))
+    assert kept == inliers("alone.db", (1, 2)) == set(map(tuple, true[::2].tolist())) and table["inliers"][0] == 150
+    assert inliers("sub.db", (1, 3)) == set(map(tuple, true[:30].tolist())) and table["inliers"][1] == 30
+    with pycolmap.Database.open(str(tmp_path / "sub.db")) as db:
+        assert len(db.read_matches(1, 2)) == 180  # the subset's own tentative matches
+    few, apart = verify_subset(tmp_path / "few.db", images, kps, {("a", "b"): true[:14]}, tmp_path / "all.db", intr)
+    assert apart == 1 and few["inliers"] == [0] and few["config"] == ["UNDEFINED"]  # as verify_matches reads a failed pair
     with pytest.raises(ValueError, match="other images"):
         verify_subset(tmp_path / "other.db", images[::-1], kps, {("a", "b"): true}, tmp_path / "all.db", intr)
+    assert not (tmp_path / "other.db").exists()
+
+
+def test_within_finds_a_match_set_inside_another():
+    from tasks.match import within
+    superset = {("a", "b"): np.array([[0, 1], [2, 3], [4, 5]]), ("a", "c"): np.array([[1, 1]])}
+    assert within({("a", "b"): np.array([[2, 3]]), ("a", "c"): np.zeros((0, 2), int)}, superset)
+    assert not within({("a", "b"): np.array([[2, 5]])}, superset)  # a match that is not one of the pair's
+    assert not within({("b", "c"): np.array([[0, 1]])}, superset)  # a pair the superset lacks
 
 
 def test_write_database_rejects_bad_input(tmp_path):

@@ -18,8 +18,7 @@ from data.classes import CLASS_ID
 from data.dataset import resize_image, resize_labels, scaled_size
 from data.io import InputError, read_rgb
 from scoring.segmentation import confusion_matrix, segmentation_scores
-from tasks.segment.model import (MODELS_DIR, NUM_CLASSES, ClassProbabilities, ClassReduction, ModelConfig, OnnxSegmenter,
-                                 upsample_probabilities)
+from tasks.segment.model import MODELS_DIR, NUM_CLASSES, ClassProbabilities, ClassReduction, ModelConfig, OnnxSegmenter
 
 
 def tiny_onnx(path: Path, weights, bias, in_shape, out_shape, input_name="image", output_name="logits",
@@ -183,32 +182,33 @@ def test_softmax_of_logit_planes_fills_our_class_table(shape):
     shifted = np.exp(logits.astype(np.float64) - logits.max(axis=0))
     expected = np.round(shifted / shifted.sum(axis=0) * 255)
     probabilities = ClassProbabilities(logits.copy(), class_ids)
-    assert probabilities.grid.shape == (3, *shape) and probabilities.grid.dtype == np.uint8
-    assert np.abs(probabilities.grid - expected).max() <= 1  # float32 softmax: a half may round either way
-    np.testing.assert_array_equal(np.asarray(probabilities.planes), probabilities.grid)  # no resizing asked for
-    table = np.zeros((*shape, NUM_CLASSES), np.uint8)
-    table[..., class_ids] = np.moveaxis(probabilities.grid, 0, 2)
-    np.testing.assert_array_equal(np.stack(probabilities.grid_table(), axis=2), table)  # 0: classes it cannot produce
+    table = np.concatenate(probabilities.groups, axis=2)  # the grid of our whole class table, as stored
+    assert table.shape == (*shape, NUM_CLASSES) and table.dtype == np.uint8
+    assert np.abs(table[..., class_ids] - np.moveaxis(expected, 0, 2)).max() <= 1  # float32 softmax: halves round either way
+    assert not table[..., [0, 2, 3, 5, 7]].any()  # the classes it cannot produce
+    np.testing.assert_array_equal(np.stack(probabilities.planes, axis=2), table[..., class_ids])  # no resizing asked for
     np.testing.assert_array_equal(probabilities.labels, table.argmax(axis=2))
     assert probabilities.labels[0, 0] == 4
     np.testing.assert_array_equal(probabilities.confidence, table.max(axis=2).astype(np.float32) / np.float32(255))
 
 
-def test_probabilities_resized_to_the_image_give_its_labels_and_segments_reader_the_same():
-    """The grid resized bilinearly to the image, each class as `upsample_probabilities` resizes
-    it (what Segment's reader does), in any group of channels; the labels are those planes' argmax."""
-    logits = np.random.default_rng(5).normal(0, 3, (6, 5, 7)).astype(np.float32)
+def test_segments_reader_gives_the_probabilities_its_labels_come_from(tmp_path):
+    """A 512 x 341 grid (a 3:2 photo's) written and read back for a 1600 x 1067 image: the
+    reader's maps are the planes Segment took its labels from, byte for byte, with 0 for the
+    classes the model cannot produce, and the labels are their argmax (the first of equals)."""
+    from tasks.segment import read_probabilities, write_probabilities
+    logits = np.random.default_rng(5).normal(0, 3, (6, 341, 512)).astype(np.float32)
     class_ids = np.array([0, 1, 2, 3, 5, 7])
-    probabilities = ClassProbabilities(logits, class_ids, (23, 31))
-    planes = np.stack(probabilities.planes, axis=2)
-    assert planes.shape == (23, 31, 6) and planes.dtype == np.uint8
-    table = np.zeros((23, 31, NUM_CLASSES), np.uint8)
-    table[..., class_ids] = planes
-    np.testing.assert_array_equal(probabilities.labels, table.argmax(axis=2))
-    grid = np.stack(probabilities.grid_table(), axis=2)
-    for k in range(0, NUM_CLASSES, 4):  # four classes at a time, as the reader resizes them
-        np.testing.assert_array_equal(upsample_probabilities(np.ascontiguousarray(grid[..., k:k + 4]), (23, 31)),
-                                      table[..., k:k + 4])
+    probabilities = ClassProbabilities(logits, class_ids, (1067, 1600))
+    write_probabilities(tmp_path, "view", probabilities)
+    read = read_probabilities(tmp_path, "view", (1067, 1600))
+    assert read.shape == (1067, 1600, NUM_CLASSES) and read.dtype == np.uint8
+    np.testing.assert_array_equal(read[..., class_ids], np.stack(probabilities.planes, axis=2))
+    assert not read[..., [4, 6]].any()
+    np.testing.assert_array_equal(probabilities.labels, read.argmax(axis=2))
+    np.testing.assert_array_equal(np.round(probabilities.confidence * 255), read.max(axis=2))
+    small = read_probabilities(tmp_path, "view", (341, 512))  # the grid itself, as stored
+    np.testing.assert_array_equal(small, np.concatenate(probabilities.groups, axis=2))
 
 
 def test_logits_that_are_not_numbers_give_the_first_class_and_no_confidence():

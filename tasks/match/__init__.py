@@ -10,8 +10,9 @@
 - The stage verifies both sets into COLMAP databases (`tasks.match.verification`): with ratio scope
   "all" the constrained set is a subset of the unconstrained one, so the unconstrained set is
   verified, as plain COLMAP verifies its matches, and the constrained set keeps each pair's model
-  and its inliers among the constrained matches (`verify_subset`); with ratio scope "label" each
-  set is verified on its own.
+  where it accepts most of the pair's constrained matches, its inliers those among them
+  (`verify_subset`; other pairs are verified on their own); with ratio scope "label" each set is
+  verified on its own.
 """
 from __future__ import annotations
 
@@ -516,14 +517,20 @@ class ConstrainedMatch(Stage):
         verified = {}
         for kind in MATCH_KINDS:
             write_table(matches_path(out_dir, kind), matches_table(matches[kind]), MATCHES_SCHEMA)
+        verified_apart = None
         for kind in ("unconstrained", "constrained"):
-            if kind == "constrained" and within(matches["constrained"], matches["unconstrained"]):
-                verified[kind] = verify_subset(database_path(out_dir, kind), image_rows, keypoints, matches[kind],
-                                               database_path(out_dir, "unconstrained"), images.intrinsics)
-                continue
             with self.step(f"pairs verified, {kind} matches") as progress:
-                verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints, matches[kind],
-                                                images.intrinsics, progress=progress)
+                if kind == "constrained" and self.ratio_scope == "all" and within(matches[kind], matches["unconstrained"]):
+                    verified[kind], verified_apart = verify_subset(
+                        database_path(out_dir, kind), image_rows, keypoints, matches[kind],
+                        database_path(out_dir, "unconstrained"), images.intrinsics)
+                    log.info("match: %d pairs' constrained matches verified on their own, the others' kept the "
+                             "unconstrained set's model", verified_apart)
+                    progress(len(pairs), len(pairs), "")
+                else:
+                    verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints,
+                                                    matches[kind], images.intrinsics, progress=progress)
         rows = pair_table(verified)
         write_table(out_dir / PAIRS_TABLE, rows)
-        return {"pairing": mode, "matcher": self.resolved_matcher(), **matching_summary(rows, len(names))}
+        return {"pairing": mode, "matcher": self.resolved_matcher(), "constrained_pairs_verified_apart": verified_apart,
+                **matching_summary(rows, len(names))}

@@ -4,7 +4,8 @@
 - `verify_matches`: COLMAP's geometric verification on the CPU, leaving two-view geometries ready
   for incremental mapping.
 - `verify_subset`: a subset of a verified set (the label-constrained matches of the unconstrained
-  ones), each pair's inliers taken from that set's verification instead of estimated again.
+  ones): each pair keeps that set's model where it accepts most of the subset, its inliers those
+  among the subset, and the other pairs are verified on their own.
 - `add_verified_matches`: pairs added to a verified database (SfM's pairs found after a first model).
 """
 from __future__ import annotations
@@ -186,37 +187,43 @@ def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np
 
 def verify_subset(database_path, images: list[dict], keypoints: Mapping[str, np.ndarray],
                   matches: Mapping[tuple[str, str], np.ndarray], verified_database,
-                  intrinsics: Intrinsics | None = None) -> dict[str, list]:
+                  intrinsics: Intrinsics | None = None, num_threads: int = -1, seed: int | None = 0,
+                  two_view_options=None) -> tuple[dict[str, list], int]:
     """`verify_matches` for matches that are a subset of those of `verified_database` (written by
     `verify_matches` with the same `images`): the label-constrained matches of the unconstrained
-    ones, with ratio scope "all". Nothing is estimated again: each pair keeps that database's
-    two-view model (configuration and matrices), its inliers those of the model's inliers that are
-    in `matches`, and a pair left with fewer than COLMAP's `min_num_inliers` is degenerate, as
-    COLMAP calls a pair that few inliers support. On Herz-Jesu and the built-in scene these are
-    exactly the inliers that a verification of their own finds; it saves that verification (0.4 s
-    of Herz-Jesu's 4.3 s of matching). Returns `verify_matches`' table."""
+    ones, with ratio scope "all". A pair whose verified model accepts most of its matches here,
+    and at least COLMAP's `min_num_inliers`, keeps that model (configuration and matrices), its
+    inliers those of the model's among `matches`: a model that disagreed with it could not have
+    more of them. Every other pair (no model, or one carried by matches the labels removed, such
+    as the sky's pure rotation) is verified on its own, as `verify_matches` verifies. On Herz-Jesu
+    and the built-in scene every pair keeps its model, with exactly the inliers a verification of
+    its own finds, and the second verification is saved (0.4 s of Herz-Jesu's 4.3 s of matching).
+    Returns `verify_matches`' table and the number of pairs verified on their own."""
     import pycolmap
+    options = two_view_options or two_view_geometry_options(seed)
+    with pycolmap.Database.open(str(verified_database)) as source:
+        verified_files = [im.name for im in sorted(source.read_all_images(), key=lambda im: im.image_id)]
+    if verified_files != [im.get("file", f"{im['name']}.png") for im in images]:
+        raise ValueError(f"{verified_database} holds other images than those given")
     ids = write_database(database_path, images, keypoints, matches, intrinsics)
-    min_inliers = two_view_geometry_options().min_num_inliers
+    kept_models = 0
     with pycolmap.Database.open(str(verified_database)) as source, pycolmap.Database.open(str(database_path)) as db:
-        if {im.name: im.image_id for im in source.read_all_images()} != {im.name: im.image_id
-                                                                          for im in db.read_all_images()}:
-            raise ValueError(f"{verified_database} holds other images than {database_path}")
         for (a, b), m in matches.items():
             id1, id2 = sorted((ids[a], ids[b]))
             if not len(m) or not source.exists_two_view_geometry(id1, id2):
-                continue  # as verification leaves a pair without matches
+                continue
             m = np.asarray(m, np.int64).reshape(-1, 2)
             geometry = source.read_two_view_geometry(id1, id2)
             inliers = np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2)
             kept = inliers[np.isin(match_keys(inliers), match_keys(m if ids[a] < ids[b] else m[:, ::-1]))]
-            if len(kept) < min_inliers:
-                geometry = pycolmap.TwoViewGeometry()
-                geometry.config = pycolmap.TwoViewGeometryConfiguration.DEGENERATE
-            else:
+            if len(kept) >= options.min_num_inliers and 2 * len(kept) > len(m):
                 geometry.inlier_matches = np.ascontiguousarray(kept, np.uint32)
-            db.write_two_view_geometry(id1, id2, geometry)
-    return _verified_table(database_path, ids, matches)
+                db.write_two_view_geometry(id1, id2, geometry)
+                kept_models += 1
+    with_matches = sum(1 for m in matches.values() if len(m))
+    if kept_models < with_matches:  # the pairs left without a model; those that have one stay as they are
+        _verify_database(database_path, num_threads, seed, options)
+    return _verified_table(database_path, ids, matches), with_matches - kept_models
 
 
 def match_keys(matches: np.ndarray) -> np.ndarray:

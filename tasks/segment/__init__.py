@@ -23,26 +23,26 @@ from data.io import InputError, read_label_map, read_table, write_label_map, wri
 from tasks.blocks import BlockedStage, ImageBlock
 from tasks.ingest import Ingest, IngestedImages
 from tasks.params import shared_parameter
-from tasks.segment.model import ClassProbabilities, ModelConfig, OnnxSegmenter, default_threads, upsample_probabilities
+from tasks.segment.model import (CLASSES_PER_GROUP, ClassProbabilities, ModelConfig, OnnxSegmenter, default_threads,
+                                 upsample_probabilities)
 from tasks.threads import map_in_threads
 
 GT_SEGMENTER = "gt"
 LABELS_DIR, CONFIDENCE_DIR, SEGMENT_TABLE = "labels", "confidence", "segment.parquet"
 PROBABILITIES_DIR = "probabilities"
-CHANNELS_PER_PNG = 4
 
 
 def _probability_files(folder: Path, name: str) -> list[Path]:
-    return [Path(folder) / f"{name}.{k // CHANNELS_PER_PNG}.png" for k in range(0, NUM_CLASSES, CHANNELS_PER_PNG)]
+    return [Path(folder) / f"{name}.{k}.png" for k in range(NUM_CLASSES // CLASSES_PER_GROUP)]
 
 
 def write_probabilities(folder: Path, name: str, probabilities: ClassProbabilities) -> None:
-    """Each class's probability on the model's grid (`ClassProbabilities.grid`: a whole-image
-    model's output, 512 x 341 for a 3:2 photo, a tenth of the pixels of a 1600-px one), quantised
-    to 1/255, four classes per lossless PNG: <name>.0.png holds classes 0-3, <name>.1.png 4-7."""
-    planes = probabilities.grid_table()
-    for k, path in enumerate(_probability_files(folder, name)):
-        write_png(path, cv2.merge(planes[k * CHANNELS_PER_PNG:(k + 1) * CHANNELS_PER_PNG]))
+    """Each class's probability on the grid of the model's logits (`ClassProbabilities.groups`: a
+    whole-image model's output cropped to the image, 512 x 341 for a 3:2 photo of any size; a
+    tiled model's, the image's size), quantised to 1/255, four classes per lossless PNG:
+    <name>.0.png holds classes 0-3, <name>.1.png 4-7."""
+    for group, path in zip(probabilities.groups, _probability_files(folder, name)):
+        write_png(path, group)
 
 
 def read_probabilities(folder: Path, name: str, image_hw: Sequence[int]) -> np.ndarray:
@@ -50,12 +50,12 @@ def read_probabilities(folder: Path, name: str, image_hw: Sequence[int]) -> np.n
     (value/255 = probability) resized as Segment resized them for its labels."""
     parts = []
     for path in _probability_files(folder, name):
-        grid = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if grid is None:
-            raise InputError(f"cannot read {path}: run Segment again (delete its folder)")
-        part = upsample_probabilities(grid, image_hw)
-        parts.append(part if part.ndim == 3 else part[..., None])
-    return np.concatenate(parts, axis=2)[..., :NUM_CLASSES]
+        group = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if group is None or group.ndim != 3 or group.shape[2] != CLASSES_PER_GROUP:
+            raise InputError(f"cannot read {path} as {CLASSES_PER_GROUP} classes' probabilities: run Segment again "
+                             "(delete its folder)")
+        parts.append(upsample_probabilities(group, image_hw))
+    return np.concatenate(parts, axis=2)
 
 
 SEGMENT_SCHEMA = pa.schema([
@@ -82,7 +82,7 @@ def segment_images(images: IngestedImages, names: Sequence[str], dataset: Datase
     The network is three fifths of an image's CPU time on a 1600-px photo (0.16 of 0.27 s; reading
     the photo 0.04 s); reading, resizing and PNG encoding release the GIL, so two images in threads
     keep both cores busy, each image's network in a session of its own on its share of the CPUs
-    (Herz-Jesu's 8 photos on 2 CPUs: 1.3 s; with the softmax and resizing of float maps at full
+    (Herz-Jesu's 8 photos on 2 CPUs: 1.1-1.2 s; with the softmax and resizing of float maps at full
     size, before the maps were kept on the model's grid, 1.5-1.6 s; 1.7-1.8 s with both networks
     on both CPUs, whose threads wait on each other)."""
     largest = max((w * h for w, h in map(images.size, names)), default=0)

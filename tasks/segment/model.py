@@ -280,6 +280,11 @@ class ClassReduction:
         return sums
 
 
+# classes kept together, four to an (h, w, 4) uint8 image: resized as one and stored as one PNG
+CLASSES_PER_GROUP = 4
+assert NUM_CLASSES % CLASSES_PER_GROUP == 0, "the class table fills whole groups"
+
+
 class ClassProbabilities:
     """Each pixel's probability of every class a model can produce, quantised to 1/255 (the fusion
     of many views needs no more), with the most probable class (`labels`, uint8; the first of
@@ -287,13 +292,15 @@ class ClassProbabilities:
     not numbers).
 
     The softmax is taken on the grid of the logits given (a whole-image model's output, cropped to
-    the image) and quantised there: `grid`, (K, h, w) uint8, plane k our class `class_ids[k]`,
-    ascending, is what Segment stores. `planes` are the grid resized to the image
-    (`upsample_probabilities`, as Segment's reader resizes it), and the labels are their argmax.
-    Softmax, argmax and bilinear resizing of float planes at the full size of a 1600-px photo took
-    0.11 s per image, most of Segment's work after the network; on the model's 512 x 341 grid, with
-    the resizing in uint8, 0.02 s. Labels agree with the argmax of the resized float logits on
-    99.98 % of Herz-Jesu's pixels (the rest: near-equal classes at borders)."""
+    the image) and quantised there: `groups` hold our whole class table's grid planes (0 for the
+    classes the model cannot produce), `CLASSES_PER_GROUP` to an (h, w, 4) uint8 image, which is
+    what Segment stores. `planes` (plane k: our class `class_ids[k]`, ascending) are those groups
+    resized to the image (`upsample_probabilities`) exactly as Segment's reader resizes them, so
+    the labels are the argmax of what the reader gives. Softmax, argmax and bilinear resizing of
+    float planes at the full size of a 1600-px photo took 0.11 s per image, most of Segment's work
+    after the network; on the model's 512 x 341 grid, with the resizing in uint8, 0.02 s. Labels
+    agree with the argmax of the resized float logits on 99.98 % of Herz-Jesu's pixels (the rest:
+    near-equal classes at borders)."""
 
     def __init__(self, logits: np.ndarray, class_ids: np.ndarray, image_hw: Sequence[int] | None = None):
         """The softmax of (K, h, w) float32 logit planes of our classes `class_ids` (overwritten),
@@ -309,9 +316,12 @@ class ClassProbabilities:
             cv2.multiply(plane, inverse, dst=plane)
             cv2.patchNaNs(plane, 0.0)  # logits that are not numbers: no class
         self.class_ids = np.asarray(class_ids, np.uint8)
-        self.grid = np.stack([cv2.convertScaleAbs(plane, alpha=255.0) for plane in logits])
-        image_hw = tuple(image_hw) if image_hw is not None else self.grid.shape[1:]
-        self.planes = [upsample_probabilities(plane, image_hw) for plane in self.grid]
+        grid = dict(zip(self.class_ids.tolist(), (cv2.convertScaleAbs(plane, alpha=255.0) for plane in logits)))
+        table = [grid.get(c, np.zeros(top.shape, np.uint8)) for c in range(NUM_CLASSES)]
+        self.groups = [cv2.merge(table[k:k + CLASSES_PER_GROUP]) for k in range(0, NUM_CLASSES, CLASSES_PER_GROUP)]
+        image_hw = tuple(image_hw) if image_hw is not None else top.shape
+        resized = [plane for group in self.groups for plane in cv2.split(upsample_probabilities(group, image_hw))]
+        self.planes = [resized[c] for c in self.class_ids]
         top_probability = self.planes[0].copy()
         for plane in self.planes[1:]:
             cv2.max(top_probability, plane, dst=top_probability)
@@ -320,21 +330,13 @@ class ClassProbabilities:
             self.labels[plane == top_probability] = class_id
         self.confidence = top_probability.astype(np.float32) / np.float32(255)
 
-    def grid_table(self) -> list[np.ndarray]:
-        """NUM_CLASSES (h, w) uint8 grid planes, our class table's: round(255 * probability), 0 for
-        the classes the model cannot produce."""
-        planes = dict(zip(self.class_ids.tolist(), self.grid))
-        return [planes[c] if c in planes else np.zeros(self.grid.shape[1:], np.uint8) for c in range(NUM_CLASSES)]
 
-
-def upsample_probabilities(grid: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
-    """(h, w) or (h, w, <= 4) uint8 quantised probabilities resized bilinearly to `image_hw`.
-    OpenCV's fixed-point resize gives a class the same values alone or beside three others, so
-    Segment's labels (from single planes) and its reader's probabilities (four classes per PNG)
-    agree exactly."""
-    if grid.shape[:2] == tuple(image_hw):
-        return grid
-    return cv2.resize(grid, (int(image_hw[1]), int(image_hw[0])), interpolation=cv2.INTER_LINEAR)
+def upsample_probabilities(group: np.ndarray, image_hw: Sequence[int]) -> np.ndarray:
+    """An (h, w, CLASSES_PER_GROUP) uint8 group of quantised probabilities resized bilinearly to
+    `image_hw` (OpenCV's fixed-point resize: the same bytes wherever it runs)."""
+    if group.shape[:2] == tuple(image_hw):
+        return group
+    return cv2.resize(group, (int(image_hw[1]), int(image_hw[0])), interpolation=cv2.INTER_LINEAR)
 
 
 class OnnxSegmenter:
