@@ -514,22 +514,22 @@ class ConstrainedMatch(Stage):
                  self.resolved_matcher())
         with self.step("pairs matched") as progress:
             matches = self.match(descriptors, pairs, labels, progress, scratch_dir=out_dir)
-        verified = {}
         for kind in MATCH_KINDS:
             write_table(matches_path(out_dir, kind), matches_table(matches[kind]), MATCHES_SCHEMA)
-        verified_apart = None
-        for kind in ("unconstrained", "constrained"):
-            with self.step(f"pairs verified, {kind} matches") as progress:
-                if kind == "constrained" and self.ratio_scope == "all" and within(matches[kind], matches["unconstrained"]):
-                    verified[kind], verified_apart = verify_subset(
-                        database_path(out_dir, kind), image_rows, keypoints, matches[kind],
-                        database_path(out_dir, "unconstrained"), images.intrinsics)
-                    log.info("match: %d pairs' constrained matches verified on their own, the others' kept the "
-                             "unconstrained set's model", verified_apart)
-                    progress(len(pairs), len(pairs), "")
-                else:
-                    verified[kind] = verify_matches(database_path(out_dir, kind), image_rows, keypoints,
-                                                    matches[kind], images.intrinsics, progress=progress)
+        verified, verified_apart = {}, None
+        with self.step("pairs verified, unconstrained matches") as progress:
+            verified["unconstrained"] = verify_matches(database_path(out_dir, "unconstrained"), image_rows, keypoints,
+                                                       matches["unconstrained"], images.intrinsics, progress=progress)
+        with self.step("pairs verified, constrained matches") as progress:
+            if self.ratio_scope == "all" and within(matches["constrained"], matches["unconstrained"]):
+                verified["constrained"], verified_apart = verify_subset(
+                    database_path(out_dir, "constrained"), image_rows, keypoints, matches["constrained"],
+                    database_path(out_dir, "unconstrained"), images.intrinsics, progress=progress)
+                log.info("match: %d pairs' constrained matches verified on their own, the others' kept the "
+                         "unconstrained set's model", verified_apart)
+            else:
+                verified["constrained"] = verify_matches(database_path(out_dir, "constrained"), image_rows, keypoints,
+                                                         matches["constrained"], images.intrinsics, progress=progress)
         rows = pair_table(verified)
         write_table(out_dir / PAIRS_TABLE, rows)
         return {"pairing": mode, "matcher": self.resolved_matcher(), "constrained_pairs_verified_apart": verified_apart,

@@ -188,7 +188,7 @@ def verify_matches(database_path, images: list[dict], keypoints: Mapping[str, np
 def verify_subset(database_path, images: list[dict], keypoints: Mapping[str, np.ndarray],
                   matches: Mapping[tuple[str, str], np.ndarray], verified_database,
                   intrinsics: Intrinsics | None = None, num_threads: int = -1, seed: int | None = 0,
-                  two_view_options=None) -> tuple[dict[str, list], int]:
+                  two_view_options=None, progress=None) -> tuple[dict[str, list], int]:
     """`verify_matches` for matches that are a subset of those of `verified_database` (written by
     `verify_matches` with the same `images`): the label-constrained matches of the unconstrained
     ones, with ratio scope "all". A pair whose verified model accepts most of its matches here,
@@ -198,7 +198,8 @@ def verify_subset(database_path, images: list[dict], keypoints: Mapping[str, np.
     as the sky's pure rotation) is verified on its own, as `verify_matches` verifies. On Herz-Jesu
     and the built-in scene every pair keeps its model, with exactly the inliers a verification of
     its own finds, and the second verification is saved (0.4 s of Herz-Jesu's 4.3 s of matching).
-    Returns `verify_matches`' table and the number of pairs verified on their own."""
+    `progress` as `verify_matches` calls it. Returns `verify_matches`' table and the number of
+    pairs verified on their own."""
     import pycolmap
     options = two_view_options or two_view_geometry_options(seed)
     with pycolmap.Database.open(str(verified_database)) as source:
@@ -223,6 +224,8 @@ def verify_subset(database_path, images: list[dict], keypoints: Mapping[str, np.
     with_matches = sum(1 for m in matches.values() if len(m))
     if kept_models < with_matches:  # the pairs left without a model; those that have one stay as they are
         _verify_database(database_path, num_threads, seed, options)
+    if progress:
+        progress(len(matches), len(matches), "")
     return _verified_table(database_path, ids, matches), with_matches - kept_models
 
 
