@@ -10,12 +10,13 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from luigi.util import inherits
 
 from data.cameras import CameraSet
-from data.classes import NUM_CLASSES, UNLABELED, colourise
+from data.classes import CLASS_NAMES, NUM_CLASSES, UNLABELED, colourise
 from data.dataset import Dataset
 from data.io import InputError, read_json, write_json, write_png
 from data.ply import ply_rgb, ply_xyz, read_ply
@@ -27,7 +28,7 @@ from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import CONFUSION_PNG, score_against_labels, segmentation_report, write_confusion
 from tasks.features import read_features
 from tasks.ingest import IngestedImages
-from tasks.label_transfer import LabelledClouds, TransferParams, visible_points
+from tasks.label_transfer import LabelledClouds, LabelTransfer, TransferParams, visible_points
 from tasks.match import keypoint_labels, read_matches, read_pairs
 from tasks.mesh import MeshResult
 from tasks.mvs import DenseResult
@@ -320,6 +321,46 @@ def transfer_block(nearest: tuple[np.ndarray, np.ndarray] | None, clouds: Labell
             **scored_labels(nearest, clouds.column(kind, column), truth)}
 
 
+def nearest_labels(nearest: tuple[np.ndarray, np.ndarray] | None, truth: GroundTruth) -> np.ndarray | None:
+    """Each point's ground-truth label: its nearest labelled ground-truth point's, within tau
+    (`nearest`: `nearest_truth`); 0 (not scored) farther away; None without labelled truth."""
+    if nearest is None:
+        return None
+    distance, index = nearest
+    return np.where(distance <= truth.tau, truth.labels[index], UNLABELED).astype(np.uint8)
+
+
+def views_block(true_labels: np.ndarray | None, points: np.ndarray, cameras: CameraSet,
+                label_map: Callable[[str], np.ndarray], params: TransferParams) -> dict | None:
+    """What the label maps alone allow on a cloud, seen through LabelTransfer's z-buffer: of the
+    scored points (`true_labels` not 0) that some view sees with a label (`label_map(name)`), the
+    share that no view labels right and the share that most views label wrong, overall and per
+    true class. A labelling that gives each point one of its views' labels (votes, any weighting
+    of them) is wrong where no view is right, so its accuracy is at most `accuracy_ceiling`; fused
+    probabilities can be right there only where the true class was every view's second guess, and
+    diffusion only from the point's neighbours (on the built-in scene with the shipped model: 2 and
+    98 of the 44,877 such points). So an error that every view repeats shows here, apart from the
+    errors that fusion makes."""
+    if true_labels is None:
+        return None
+    seen = np.zeros(len(points), np.int32)
+    right = np.zeros(len(points), np.int32)
+    for i, ids, pixel in visible_points(points, cameras, params):
+        label = label_map(cameras.names[i]).reshape(-1).take(pixel)
+        labelled = label != UNLABELED
+        seen[ids] += labelled      # a camera sees a point at one pixel: no id repeats
+        right[ids] += labelled & (label == true_labels[ids])
+    scored = (true_labels != UNLABELED) & (seen > 0)
+    if not scored.any():
+        return None
+    none_right = (right == 0)[scored]
+    truth = true_labels[scored]
+    per_class = {CLASS_NAMES[c]: 100 * float(none_right[truth == c].mean()) for c in np.unique(truth)}
+    return {"points": int(scored.sum()), "no_view_right_pct": 100 * float(none_right.mean()),
+            "most_views_wrong_pct": 100 * float(np.mean(2 * right[scored] < seen[scored])),
+            "accuracy_ceiling": 1 - float(none_right.mean()), "no_view_right_pct_per_class": per_class}
+
+
 def mesh_block(mesh: MeshResult, truth: GroundTruth, to_truth) -> dict:
     """LabeledMesh's counts, and its face labels scored, each face's centroid as a point."""
     vertices, triangles, face_labels = mesh.mesh()
@@ -455,7 +496,9 @@ class Evaluate(Stage):
                                          truth),
                 "dense": transfer_block(dense_nearest, diffused, "dense", truth),
                 "dense_fused": transfer_block(dense_nearest, transferred, "dense", truth),
-                "dense_votes": transfer_block(dense_nearest, transferred, "dense", truth, "label_votes", "dense_votes")},
+                "dense_votes": transfer_block(dense_nearest, transferred, "dense", truth, "label_votes", "dense_votes"),
+                "dense_views": views_block(nearest_labels(dense_nearest, truth), dense_xyz, sparse.cameras,
+                                           segmentation.labels, self.clone(LabelTransfer).settings())},
             "mesh": mesh_block(mesh, truth, to_truth),
             "rendered_labels": rendered_block(dataset, images, segmentation, mesh),
             "timings_s": {key: stage_record(path)["seconds"] for key, path in dirs.items()},

@@ -4,7 +4,8 @@ import pytest
 
 from data.cameras import CameraSet
 from scoring.clouds import class_borders, cloud_scores, inside_box, label_confusion
-from tasks.evaluate import label_overlay, render_points
+from tasks.evaluate import label_overlay, render_points, views_block
+from tasks.label_transfer import TransferParams
 
 
 def test_cloud_scores_exact():
@@ -135,3 +136,22 @@ def test_per_class_scores_exact():
     assert per["ground"]["completeness"] == pytest.approx(0.5) and per["ground"]["accuracy"] == pytest.approx(0.5)
     assert per["ground"]["points"] == 2 and per["ground"]["truth_points"] == 2
     assert score["completeness"] == pytest.approx(0.4)
+
+
+def test_views_block_counts_the_views_that_label_each_point_right():
+    """Two cameras on the same pose, four points at four pixels and one hidden behind the first:
+    per point the views that see it with a label, and those whose label is its true one."""
+    K = np.tile([[10.0, 0, 2], [0, 10, 0.5], [0, 0, 1]], (2, 1, 1))
+    pose = np.tile(np.concatenate([np.eye(3), np.zeros((3, 1))], axis=1), (2, 1, 1))
+    cams = CameraSet(["a", "b"], K, np.zeros((2, 5)), pose, np.array([4, 4]), np.array([1, 1]))
+    points = np.array([[-0.15, 0, 1], [-0.05, 0, 1], [0.05, 0, 1], [0.15, 0, 1], [-0.3, 0, 2], [0.1, 0, 2]])
+    maps = {"a": np.array([[1, 1, 2, 2]], np.uint8), "b": np.array([[1, 2, 2, 0]], np.uint8)}
+    truth = np.array([1, 2, 1, 3, 2, 0], np.uint8)   # the hidden 5th point would be wrong; the 6th is not scored
+    block = views_block(truth, points, cams, maps.__getitem__, TransferParams(splat_radius=0))
+    # right / seen: 2/2, 1/2, 0/2, 0/1 (b's pixel is unlabelled)
+    assert block["points"] == 4
+    assert block["no_view_right_pct"] == pytest.approx(50.0) and block["accuracy_ceiling"] == pytest.approx(0.5)
+    assert block["most_views_wrong_pct"] == pytest.approx(50.0)
+    assert block["no_view_right_pct_per_class"] == pytest.approx({"building": 50.0, "window": 0.0, "door": 100.0})
+    assert views_block(None, points, cams, maps.__getitem__, TransferParams()) is None
+    assert views_block(np.zeros(6, np.uint8), points, cams, maps.__getitem__, TransferParams()) is None

@@ -65,3 +65,16 @@ def test_noisy_labels_are_outvoted_in_3d(runs):
     assert dense["labeled_pct"] > fused["labeled_pct"] + 2
     assert dense["accuracy"] > 0.86                                         # measured 0.888
     assert reports["corrupted"]["mesh"]["face_accuracy"] > 0.86              # measured 0.884 (clean 0.960)
+
+
+def test_the_grown_windows_are_an_error_that_every_view_repeats(runs):
+    """What the maps allow: the grown windows cover building in every view that sees it, so no
+    view is right there and the best labelling taken from the views' labels falls; fusion, which
+    takes the one-hot maps' labels, stays under that ceiling."""
+    reports, _ = runs
+    clean, noisy = (reports[name]["label_transfer"]["dense_views"] for name in ("clean", "corrupted"))
+    assert noisy["no_view_right_pct_per_class"]["building"] > clean["no_view_right_pct_per_class"]["building"] + 4
+    assert noisy["accuracy_ceiling"] < clean["accuracy_ceiling"] - 0.04     # measured 0.923 against 0.982
+    assert noisy["most_views_wrong_pct"] > noisy["no_view_right_pct"]      # measured 19.7, 7.7
+    fused = reports["corrupted"]["label_transfer"]["dense_fused"]
+    assert fused["accuracy"] < noisy["accuracy_ceiling"]                  # measured 0.890

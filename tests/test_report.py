@@ -90,7 +90,8 @@ def test_report_page_shows_missing_figures_as_such_and_escapes_names():
               "matching": {"pairs": 3, "good_matches_constrained": 10, "good_matches_unconstrained": 12},
               "sfm": {"images": 4, "registered": 4, "points3d": 100, "rotation_error_deg_median": None},
               "mvs": {"dense_points": 1000, "fscore": None, "at_tau": None},
-              "label_transfer": {"dense": {"points": 1000, "labeled_pct": 99.0, "ambiguous_pct": 0.5, "accuracy": None}},
+              "label_transfer": {"dense": {"points": 1000, "labeled_pct": 99.0, "ambiguous_pct": 0.5, "accuracy": None},
+                                 "dense_views": None},
               "timings_s": {"sfm": 2.0}, "warnings": ["gt/scene.json <odd>"], "artefacts": {"dense_ply": "mvs/dense.ply"}}
     page = report_page(report, {}, None, None)
     assert "<b>site</b>" not in page and "&lt;b&gt;site&lt;/b&gt;" in page
@@ -101,6 +102,15 @@ def test_report_page_shows_missing_figures_as_such_and_escapes_names():
             "mesh": {"faces": 0, "total_faces": 0, "vertices": 0, "classes": []}}
     page = report_page(report, {}, (meta, "", ""), "console.log('</script>')")
     assert json.dumps(meta) in page and page.count("</script>") == 4, "the inlined script cannot end early"
+
+
+def test_report_page_says_what_the_label_maps_allow():
+    views = {"points": 900, "no_view_right_pct": 6.12, "most_views_wrong_pct": 9.5, "accuracy_ceiling": 0.9388,
+             "no_view_right_pct_per_class": {"building": 8.25, "window": 0.1}}
+    page = report_page({"label_transfer": {"dense": {"points": 1000, "accuracy": 0.9}, "dense_views": views}}, {},
+                       None, None)
+    assert "no view labels 6.1 %" in page and "exceeds an accuracy of 0.939" in page and "8.2 %" in page
+    assert page.count("<td>dense_views</td>") == 0, "the ceiling is not a labelling of its own"
 
 
 def test_summary_page_links_reports_and_names_errors():

@@ -172,15 +172,24 @@ def mvs_section(mvs: dict) -> str:
 
 
 def transfer_section(transfer: dict) -> str:
+    clouds = {kind: block for kind, block in transfer.items() if kind != "dense_views" and block}
     rows = [[kind] + [fmt(block.get(k), 2 if k.endswith("pct") else 3) for k in
                       ("points", "labeled_pct", "ambiguous_pct", "accuracy", "border_accuracy")]
-            for kind, block in transfer.items()]
+            for kind, block in clouds.items()]
     out = table(["cloud", "points", "labelled %", "ambiguous %", "label accuracy", "at class borders"], rows)
-    scored = {kind: block["per_class"] for kind, block in transfer.items() if block.get("per_class")}
+    scored = {kind: block["per_class"] for kind, block in clouds.items() if block.get("per_class")}
     if scored:
         names = list(next(iter(scored.values())))
         out += table(["class (F1)"] + list(scored), [[class_cell(name)] + [fmt((per.get(name) or {}).get("f1"))
                                                                        for per in scored.values()] for name in names])
+    views = transfer.get("dense_views")
+    if views:
+        out += (f"<p>What the label maps allow: no view labels {fmt(views['no_view_right_pct'], 1, ' %')} of the "
+                "scored dense points right, so no labelling that takes one of a point's views' labels exceeds "
+                f"an accuracy of {fmt(views['accuracy_ceiling'])}; most views are wrong on "
+                f"{fmt(views['most_views_wrong_pct'], 1, ' %')}.</p>")
+        out += table(["true class", "no view right"], [[class_cell(name), fmt(pct, 1, " %")] for name, pct in
+                                                       views["no_view_right_pct_per_class"].items()])
     return out
 
 
