@@ -107,7 +107,7 @@ class GroundTruth:
             except Exception as err:
                 warnings.append(f"cannot read the ground-truth points {dataset.gt_points_path} ({err}); "
                                 "dense and label scores are null")
-        if self.labels is not None and np.any(self.labels >= NUM_CLASSES):
+        if self.labels is not None and np.any((self.labels < 0) | (self.labels >= NUM_CLASSES)):
             warnings.append(f"{dataset.gt_points_path} has labels outside the class table "
                             f"(0..{NUM_CLASSES - 1}); label accuracies are null")
             self.labels = None
@@ -331,34 +331,39 @@ def nearest_labels(nearest: tuple[np.ndarray, np.ndarray] | None, truth: GroundT
 
 
 def views_block(true_labels: np.ndarray | None, points: np.ndarray, cameras: CameraSet,
-                label_map: Callable[[str], np.ndarray], params: TransferParams) -> dict | None:
+                label_map: Callable[[str], np.ndarray], params: TransferParams, progress=None) -> dict | None:
     """What the label maps alone allow on a cloud, seen through LabelTransfer's z-buffer: of the
     scored points (`true_labels` not 0) that some view sees with a label (`label_map(name)`), the
     share that no view labels right and the share that most views label wrong, overall and per
-    true class. A labelling that gives each point one of its views' labels (votes, any weighting
-    of them) is wrong where no view is right, so its accuracy is at most `accuracy_ceiling`; fused
-    probabilities can be right there only where the true class was every view's second guess, and
-    diffusion only from the point's neighbours (on the built-in scene with the shipped model: 2 and
-    98 of the 44,877 such points). So an error that every view repeats shows here, apart from the
-    errors that fusion makes."""
+    true class; `progress(done, total, name)` after each camera that sees a point.
+
+    A labelling that gives each of these points one of its views' labels (votes, any weighting of
+    them) is right on at most `accuracy_ceiling` of them. Fused probabilities can be right where
+    no view's label is only where the true class's summed probability beats every view's own top
+    class, and diffusion only by a neighbour's label: of the 44,877 such points of the built-in
+    scene with the shipped model, fusion labelled 2 right and diffusion 98. So an error that every
+    view repeats shows here, apart from the errors that fusion makes."""
     if true_labels is None:
         return None
     seen = np.zeros(len(points), np.int32)
     right = np.zeros(len(points), np.int32)
     for i, ids, pixel in visible_points(points, cameras, params):
         label = label_map(cameras.names[i]).reshape(-1).take(pixel)
-        labelled = label != UNLABELED
+        labelled = (label != UNLABELED) & (label < NUM_CLASSES)   # as LabelTransfer reads a map
         seen[ids] += labelled      # a camera sees a point at one pixel: no id repeats
         right[ids] += labelled & (label == true_labels[ids])
+        if progress:
+            progress(i + 1, len(cameras), cameras.names[i])
     scored = (true_labels != UNLABELED) & (seen > 0)
     if not scored.any():
         return None
     none_right = (right == 0)[scored]
     truth = true_labels[scored]
-    per_class = {CLASS_NAMES[c]: 100 * float(none_right[truth == c].mean()) for c in np.unique(truth)}
+    per_class = {CLASS_NAMES[c]: {"no_view_right_pct": 100 * float(none_right[truth == c].mean())}
+                 for c in np.unique(truth)}
     return {"points": int(scored.sum()), "no_view_right_pct": 100 * float(none_right.mean()),
             "most_views_wrong_pct": 100 * float(np.mean(2 * right[scored] < seen[scored])),
-            "accuracy_ceiling": 1 - float(none_right.mean()), "no_view_right_pct_per_class": per_class}
+            "accuracy_ceiling": 1 - float(none_right.mean()), "per_class": per_class}
 
 
 def mesh_block(mesh: MeshResult, truth: GroundTruth, to_truth) -> dict:
@@ -480,6 +485,9 @@ class Evaluate(Stage):
         sfm.update({key: stage_record(dirs["sfm"])["summary"].get(key)
                     for key in ("pairs_added", "registered_before_adding", "init_min_tri_angle_deg")})
         dense_nearest = nearest_truth(dense_xyz, truth, to_truth)  # one search for its three labellings
+        with self.step("views' labels checked against the truth of the dense points") as progress:
+            dense_views = views_block(nearest_labels(dense_nearest, truth), dense_xyz, sparse.cameras,
+                                      segmentation.labels, self.clone(LabelTransfer).settings(), progress)
         report = {
             "dataset": dataset.name,
             "config_id": self.config_id(),
@@ -497,8 +505,7 @@ class Evaluate(Stage):
                 "dense": transfer_block(dense_nearest, diffused, "dense", truth),
                 "dense_fused": transfer_block(dense_nearest, transferred, "dense", truth),
                 "dense_votes": transfer_block(dense_nearest, transferred, "dense", truth, "label_votes", "dense_votes"),
-                "dense_views": views_block(nearest_labels(dense_nearest, truth), dense_xyz, sparse.cameras,
-                                           segmentation.labels, self.clone(LabelTransfer).settings())},
+                "dense_views": dense_views},
             "mesh": mesh_block(mesh, truth, to_truth),
             "rendered_labels": rendered_block(dataset, images, segmentation, mesh),
             "timings_s": {key: stage_record(path)["seconds"] for key, path in dirs.items()},

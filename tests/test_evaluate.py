@@ -152,6 +152,7 @@ def test_views_block_counts_the_views_that_label_each_point_right():
     assert block["points"] == 4
     assert block["no_view_right_pct"] == pytest.approx(50.0) and block["accuracy_ceiling"] == pytest.approx(0.5)
     assert block["most_views_wrong_pct"] == pytest.approx(50.0)
-    assert block["no_view_right_pct_per_class"] == pytest.approx({"building": 50.0, "window": 0.0, "door": 100.0})
+    assert {name: per["no_view_right_pct"] for name, per in block["per_class"].items()} == pytest.approx(
+        {"building": 50.0, "window": 0.0, "door": 100.0})
     assert views_block(None, points, cams, maps.__getitem__, TransferParams()) is None
     assert views_block(np.zeros(6, np.uint8), points, cams, maps.__getitem__, TransferParams()) is None

@@ -69,12 +69,13 @@ def test_noisy_labels_are_outvoted_in_3d(runs):
 
 def test_the_grown_windows_are_an_error_that_every_view_repeats(runs):
     """What the maps allow: the grown windows cover building in every view that sees it, so no
-    view is right there and the best labelling taken from the views' labels falls; fusion, which
-    takes the one-hot maps' labels, stays under that ceiling."""
+    view is right there and the share a labelling taken from the views' labels can get right falls
+    (measured: fusion's accuracy, on its own points, stays under it)."""
     reports, _ = runs
     clean, noisy = (reports[name]["label_transfer"]["dense_views"] for name in ("clean", "corrupted"))
-    assert noisy["no_view_right_pct_per_class"]["building"] > clean["no_view_right_pct_per_class"]["building"] + 4
+    building = [views["per_class"]["building"]["no_view_right_pct"] for views in (clean, noisy)]
+    assert building[1] > building[0] + 4                                   # measured 8.6 against 1.2 %
     assert noisy["accuracy_ceiling"] < clean["accuracy_ceiling"] - 0.04     # measured 0.923 against 0.982
-    assert noisy["most_views_wrong_pct"] > noisy["no_view_right_pct"]      # measured 19.7, 7.7
+    assert noisy["most_views_wrong_pct"] > 15 and clean["most_views_wrong_pct"] < 6  # measured 19.7, 3.7
     fused = reports["corrupted"]["label_transfer"]["dense_fused"]
     assert fused["accuracy"] < noisy["accuracy_ceiling"]                  # measured 0.890

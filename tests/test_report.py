@@ -106,10 +106,10 @@ def test_report_page_shows_missing_figures_as_such_and_escapes_names():
 
 def test_report_page_says_what_the_label_maps_allow():
     views = {"points": 900, "no_view_right_pct": 6.12, "most_views_wrong_pct": 9.5, "accuracy_ceiling": 0.9388,
-             "no_view_right_pct_per_class": {"building": 8.25, "window": 0.1}}
+             "per_class": {"building": {"no_view_right_pct": 8.25}, "window": {"no_view_right_pct": 0.1}}}
     page = report_page({"label_transfer": {"dense": {"points": 1000, "accuracy": 0.9}, "dense_views": views}}, {},
                        None, None)
-    assert "no view labels 6.1 %" in page and "exceeds an accuracy of 0.939" in page and "8.2 %" in page
+    assert "no view labels 6.1 % right" in page and "right on at most 93.9 %" in page and "8.2 %" in page
     assert page.count("<td>dense_views</td>") == 0, "the ceiling is not a labelling of its own"
 
 

@@ -184,12 +184,12 @@ def transfer_section(transfer: dict) -> str:
                                                                        for per in scored.values()] for name in names])
     views = transfer.get("dense_views")
     if views:
-        out += (f"<p>What the label maps allow: no view labels {fmt(views['no_view_right_pct'], 1, ' %')} of the "
-                "scored dense points right, so no labelling that takes one of a point's views' labels exceeds "
-                f"an accuracy of {fmt(views['accuracy_ceiling'])}; most views are wrong on "
-                f"{fmt(views['most_views_wrong_pct'], 1, ' %')}.</p>")
-        out += table(["true class", "no view right"], [[class_cell(name), fmt(pct, 1, " %")] for name, pct in
-                                                       views["no_view_right_pct_per_class"].items()])
+        out += (f"<p>What the label maps allow: of the {fmt(views['points'])} scored dense points that views see "
+                f"labelled, no view labels {fmt(views['no_view_right_pct'], 1, ' %')} right, so a labelling that "
+                f"takes one of a point's views' labels is right on at most {share(views['accuracy_ceiling'])} of "
+                f"them; most views are wrong on {fmt(views['most_views_wrong_pct'], 1, ' %')}.</p>")
+        out += table(["true class", "no view right"], [[class_cell(name), fmt(per.get("no_view_right_pct"), 1, " %")]
+                                                       for name, per in (views.get("per_class") or {}).items()])
     return out
 
 
