@@ -3,7 +3,8 @@
 Plain pycolmap: `extract_features`, `match_exhaustive`, `incremental_mapping`, COLMAP's defaults
 (with `camera.txt`: one shared camera with those parameters, held fixed in bundle adjustment).
 Ours: Ingest, Segment, Features, ConstrainedMatch, SfM through `luigi.build` into a temporary
-output, with the pipeline's default segmenter unless --segmenter says otherwise. Both work on the
+output, with the pipeline's default segmenter and feature type unless --segmenter or --feature-type say
+otherwise. Both work on the
 images that our Ingest wrote (downscaled to --max-image-size), so the comparison is on identical
 pixels. Prints wall time per step and two ratios ours / plain: the sparse stages as issue 15
 counts them (Segment + Features + ConstrainedMatch + SfM against extract + match + map), and the
@@ -54,10 +55,10 @@ def run_ours(dataset: Path, output: Path, args) -> dict:
 
     from tasks.base import stage_record
     from tasks.sfm import SfM, SparseModel
-    chosen = {"segmenter": args.segmenter} if args.segmenter else {}
+    chosen = {name: value for name, value in (("segmenter", args.segmenter), ("feature_type", args.feature_type))
+              if value}
     task = SfM(dataset=str(dataset), output_root=str(output), max_image_size=args.max_image_size,
-               feature_type=args.feature_type, semantic=not args.baseline, ratio_scope=args.ratio_scope,
-               matcher=args.matcher, **chosen)
+               semantic=not args.baseline, ratio_scope=args.ratio_scope, matcher=args.matcher, **chosen)
     started = time.perf_counter()
     ok = luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     wall = time.perf_counter() - started
@@ -71,7 +72,7 @@ def run_ours(dataset: Path, output: Path, args) -> dict:
     dirs["segment"] = Path(match_requires["segment"].output().path)
     seconds = {key: stage_record(path)["seconds"] for key, path in dirs.items()}
     return {"seconds": seconds, "wall": wall, "dirs": dirs, "cameras": SparseModel(dirs["sfm"]).cameras,
-            "segmenter": match_requires["segment"].segmenter,
+            "segmenter": match_requires["segment"].segmenter, "feature_type": task.feature_type,
             "matching": stage_record(dirs["match"])["summary"]}
 
 
@@ -148,13 +149,15 @@ def fmt(value, spec):
 
 
 def main(argv=None) -> int:
+    from tasks.features import METHODS
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dataset", default=str(ROOT / ".." / "shared" / "datasets" / "herzjesu-p8"))
     parser.add_argument("--max-image-size", type=int, default=1600)
     parser.add_argument("--no-calibration", action="store_true", help="ignore the dataset's camera.txt (both runs)")
     parser.add_argument("--segmenter", default="",
                         help="our Segment stage's model (default: the pipeline's, luigi.cfg); 'gt' takes labels/")
-    parser.add_argument("--feature-type", default="sift", choices=["sift", "orb"])
+    parser.add_argument("--feature-type", default="", choices=("",) + METHODS,
+                        help="our Features stage's (default: the pipeline's, luigi.cfg)")
     parser.add_argument("--baseline", action="store_true", help="map our unconstrained matches (--semantic false)")
     parser.add_argument("--ratio-scope", default="all", choices=["all", "label"], help="ConstrainedMatch's ratio_scope")
     parser.add_argument("--matcher", default="auto", choices=["auto", "exact", "colmap"],
@@ -199,12 +202,12 @@ def main(argv=None) -> int:
         e_ours, e_plain = errors(ours["cameras"], truth), errors(plain["cameras"], truth)
         n = len(images.names)
         from tasks.match import resolved_matcher
-        matcher = resolved_matcher(args.matcher, args.feature_type, args.ratio_scope)
+        matcher = resolved_matcher(args.matcher, ours["feature_type"], args.ratio_scope)
         print()
         kind = ("baseline (unconstrained)" if args.baseline
                 else f"semantic (label-constrained, ratio scope {args.ratio_scope})") + f", matcher {matcher}"
         print(f"# bench_sparse: {source.name}, {n} images at {args.max_image_size} px, "
-              f"{'camera.txt held fixed' if calibration else 'no calibration'}, ours: {args.feature_type}, "
+              f"{'camera.txt held fixed' if calibration else 'no calibration'}, ours: {ours['feature_type']}, "
               f"{kind} matches, segmenter {ours['segmenter']}")
         print()
         if len(runs) > 1:

@@ -298,8 +298,8 @@ def feature_type_list(names) -> str | None:
 class Comparison(Stage):
     """Semantic run vs baseline, per feature type: tables, markdown and pictures in one folder."""
     stage = "comparison"
-    feature_types = checked(luigi.ListParameter, "feature_types", ["sift", "orb"], feature_type_list, """'["sift"]'""",
-                            description='feature types to compare, e.g. ["sift"]')
+    feature_types = checked(luigi.ListParameter, "feature_types", ["opencv-sift", "orb"], feature_type_list,
+                            """'["opencv-sift"]'""", description='feature types to compare, e.g. ["opencv-sift"]')
     sky_border_px = checked(luigi.FloatParameter, "sky_border_px", 3.0, at_least(0), "3",
                             description="near a sky border: within this many pixels")
 

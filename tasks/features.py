@@ -9,6 +9,16 @@ top-left pixel's centre is at (0.5, 0.5)), ready for `pycolmap.Database.write_ke
   scales first) *before* a detection is given up to two orientations, so an image has up to
   twice as many rows. All are kept, as COLMAP keeps them: the finest scales locate best, and
   dropping them cost pose accuracy (Herz-Jesu: 0.138 deg against 0.120 deg with all rows).
+- "opencv-sift" (the default): OpenCV's SIFT (`cv2.SIFT_create`) with its precise upscaling of
+  the first octave (no half-pixel localisation bias), descriptors made RootSIFT rows as COLMAP
+  stores its own (L1-normalised, square root, x 512 as uint8), so that COLMAP's matcher, mapper
+  and retrieval take them as they take "sift". Its contrast threshold is half COLMAP's peak
+  threshold (OpenCV's and COLMAP's are on the same scale), and an image keeps its
+  `2 x max_features` rows of highest contrast (COLMAP's bound: two orientations per detection).
+  About a third of "sift"'s extraction time, as OpenCV's SIFT runs on every core: on the
+  built-in scene's seeds 3, 5 and 8 (12 views), where these settings were chosen, the poses'
+  median rotation errors summed 0.250 deg against "sift"'s 0.280 and position errors 10.3 against
+  10.8 mm (at COLMAP's threshold: 0.291 deg, 11.4 mm).
 - "orb": OpenCV's ORB (as in the semantic photogrammetry paper), 32-byte binary descriptors,
   coordinates shifted by +0.5 from OpenCV's integer pixel centres; scale is OpenCV's keypoint
   `size` / 2 (radius of the described patch), orientation in radians.
@@ -34,13 +44,15 @@ from tasks.params import at_least, shared_parameter
 from tasks.threads import map_in_threads
 from tasks.ingest import Ingest, IngestedImages
 
-METHODS = ("sift", "orb")
+METHODS = ("opencv-sift", "sift", "orb")
+SIFT_METHODS = ("opencv-sift", "sift")  # 128-byte RootSIFT rows, which COLMAP's matcher takes
 # images per COLMAP extraction call, at least: a whole block in one call (each call opens its
 # database and starts its threads: calls of 4 images took 5 % longer than one of 8 on Herz-Jesu)
 SIFT_CHUNK_IMAGES = BLOCK_IMAGES
 SIFT_PROGRESS_STEPS = 20   # and at most this many calls per stage
 COLMAP_SIFT_BUDGET = 8192  # COLMAP's SiftExtractionOptions.max_num_features, its detection budget
 SIFT_DIM = 128
+OPENCV_SIFT_CONTRAST = 0.01  # cv2's contrastThreshold: COLMAP's is 0.02 (its peak threshold 0.02 / 3 layers)
 ORB_DIM = 32
 
 _local = threading.local()
@@ -75,13 +87,26 @@ def _as_uint8_image(rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
+def _opencv_sift(grey: np.ndarray, max_features: int) -> tuple[np.ndarray, np.ndarray]:
+    """"opencv-sift" keypoints and descriptors of a grey image (see the module's docstring)."""
+    sift = cv2.SIFT_create(nfeatures=2 * max_features, contrastThreshold=OPENCV_SIFT_CONTRAST,
+                           enable_precise_upscale=True)
+    cv_keypoints, descriptors = sift.detectAndCompute(grey, None)
+    if descriptors is None or len(cv_keypoints) == 0:
+        return np.zeros((0, 4), np.float32), np.zeros((0, SIFT_DIM), np.uint8)
+    kp = np.array([(k.pt[0] + 0.5, k.pt[1] + 0.5, k.size / 2.0, np.deg2rad(k.angle))
+                   for k in cv_keypoints], dtype=np.float32).reshape(-1, 4)
+    root = np.sqrt(descriptors / np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-12))
+    return kp, np.minimum(np.rint(root * 512.0), 255).astype(np.uint8)
+
+
 def extract_features(rgb: np.ndarray, method: str = "sift",
                      max_features: int = COLMAP_SIFT_BUDGET) -> tuple[np.ndarray, np.ndarray]:
     """Keypoints (N, 4) float32 [x, y, scale, orientation] and descriptors (N, D) uint8.
 
-    `rgb` is an (H, W, 3) RGB or (H, W) grey uint8 image. SIFT: D = 128 (COLMAP CPU SIFT);
-    ORB: D = 32 (cv2.ORB_create). At most `max_features` detections (<= 0: no limit for SIFT beyond
-    COLMAP's default detection budget).
+    `rgb` is an (H, W, 3) RGB or (H, W) grey uint8 image. SIFT (either): D = 128; ORB: D = 32
+    (cv2.ORB_create). At most `max_features` detections (<= 0: no limit for ORB, COLMAP's default
+    detection budget for SIFT).
     """
     method = method.lower()
     image = _as_uint8_image(rgb)
@@ -98,8 +123,10 @@ def extract_features(rgb: np.ndarray, method: str = "sift",
         if len(kp) == 0:
             return np.zeros((0, 4), np.float32), np.zeros((0, SIFT_DIM), np.uint8)
         return kp, desc
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    if method == "opencv-sift":
+        return _opencv_sift(grey, max_features if max_features > 0 else COLMAP_SIFT_BUDGET)
     if method == "orb":
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
         orb = cv2.ORB_create(nfeatures=max(int(max_features), 1) if max_features > 0 else 100000)
         cv_keypoints, descriptors = orb.detectAndCompute(grey, None)
         if descriptors is None or len(cv_keypoints) == 0:
@@ -120,9 +147,10 @@ def extract_many(load: Callable[[str], np.ndarray], names: Iterable[str], method
     in the order of `names`; `progress(done, total, name)` as each image is taken, in that order.
 
     `load(name)` returns the RGB image of `name`, called inside the worker so that only
-    `num_threads` images are in memory at once. ORB runs in parallel threads (OpenCV releases the
-    GIL); pycolmap's SIFT holds the GIL, so for SIFT over files prefer `extract_folder`, which
-    runs COLMAP's own multi-threaded extractor.
+    `num_threads` images are in memory at once. OpenCV's extractors run in parallel threads (they
+    release the GIL; on Sceaux Castle two threads took 0.74 x one's time although OpenCV's SIFT is
+    itself parallel); pycolmap's SIFT holds the GIL, so for it over files prefer `extract_folder`,
+    which runs COLMAP's own multi-threaded extractor.
     """
     names = list(names)
     out = {}
@@ -156,7 +184,7 @@ def extract_folder(image_dir, files: Iterable[str], method: str = "sift", max_fe
 
     SIFT runs `pycolmap.extract_features` (COLMAP's multi-threaded CPU extractor, the same
     features as `extract_features` gives per image) into a scratch database and reads them back;
-    ORB runs `extract_features` in threads. Same conventions and `max_features` cap as
+    OpenCV's extractors run `extract_features` in threads. Same conventions and `max_features` cap as
     `extract_features`. `progress(done, total, message)` as images finish (for SIFT, after each
     chunk of images COLMAP extracts in one call).
     """

@@ -78,12 +78,12 @@ def tiny_scene_config(builtin_scene_size):
 
 def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_path, tiny_scene_config):
     from workflow import CompareSemantics
-    task = CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt", feature_types=["sift"])
+    task = CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt", feature_types=["opencv-sift"])
     assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
     assert task.complete()
     run_dir = task.stage_task().run_dir()
     index = read_json(run_dir / "comparison.json")
-    for key in ("pairs_table", "runs_table", "markdown", "matches_sift_png", "dense_sift_png"):
+    for key in ("pairs_table", "runs_table", "markdown", "matches_opencv-sift_png", "dense_opencv-sift_png"):
         assert (run_dir / index["artefacts"][key]).is_file(), key
     runs = {r["semantic"]: r for r in index["runs"]}
     assert set(runs) == {False, True}
@@ -99,19 +99,19 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
     good = pairs.select(["good_constrained", "good_unconstrained"]).to_pydict()
     assert all(c <= u for c, u in zip(good["good_constrained"], good["good_unconstrained"]))
     markdown = (run_dir / index["artefacts"]["markdown"]).read_text()
-    assert "near a sky border" in markdown and "sift baseline" in markdown
+    assert "near a sky border" in markdown and "opencv-sift baseline" in markdown
     # the two runs shared every stage that does not depend on the choice
     for stage in ("ingest", "segment", "features", "match"):
         assert len(list(run_dir.glob(f"{stage}-*"))) == 1, stage
     for stage in ("mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate"):
         assert len(list(run_dir.glob(f"{stage}-*"))) == 2, stage
-    assert CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt", feature_types=["sift"]).complete()
+    assert CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt", feature_types=["opencv-sift"]).complete()
     # the run's report.html shows the comparison: its table and both of its pictures
     report = read_json(run_dir / "report.json")
     assert report["semantic"] is True and report["artefacts"]["report_html"] == "report.html"
     page = (run_dir / "report.html").read_text()
-    assert "Semantics against the no-semantics baseline" in page and "sift baseline" in page
-    assert page.count('alt="matches_sift_png"') == 1 and page.count('alt="dense_sift_png"') == 1
+    assert "Semantics against the no-semantics baseline" in page and "opencv-sift baseline" in page
+    assert page.count('alt="matches_opencv-sift_png"') == 1 and page.count('alt="dense_opencv-sift_png"') == 1
     # FullPipeline of the same run takes that page as its own (it holds FullPipeline's and more)
     from workflow import FullPipeline
     assert FullPipeline(output=str(tmp_path), max_image_size=320, segmenter="gt").complete()
@@ -120,5 +120,5 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
 def test_compare_semantics_refuses_a_report_run_outside_its_comparison(tmp_path):
     from tasks.params import ParameterError
     from workflow import CompareSemantics
-    with pytest.raises(ParameterError, match="--feature-type sift is not one of --feature-types"):
+    with pytest.raises(ParameterError, match="--feature-type opencv-sift is not one of --feature-types"):
         CompareSemantics(output=str(tmp_path), feature_types=["orb"])

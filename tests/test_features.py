@@ -1,10 +1,10 @@
-"""Features: shapes, dtypes and COLMAP's pixel convention for SIFT and ORB."""
+"""Features: shapes, dtypes and COLMAP's pixel convention for both SIFTs and ORB."""
 import cv2
 import numpy as np
 import pytest
 
 from data.io import write_png
-from tasks.features import affine_to_keypoints, extract_features, extract_folder, extract_many
+from tasks.features import OPENCV_SIFT_CONTRAST, affine_to_keypoints, extract_features, extract_folder, extract_many
 
 
 def _blob_image(h=200, w=300, centre=(100, 60), sigma=4.0):
@@ -100,3 +100,43 @@ def test_affine_to_keypoints():
     a = scale * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
     affine = np.array([[10.5, 20.5, a[0, 0], a[0, 1], a[1, 0], a[1, 1]]])
     np.testing.assert_allclose(affine_to_keypoints(affine), [[10.5, 20.5, scale, angle]], rtol=1e-6)
+
+
+def test_opencv_sift_pixel_convention_and_root_sift_rows():
+    kp, desc = extract_features(_blob_image(), "opencv-sift")
+    assert kp.dtype == np.float32 and kp.shape[1] == 4 and desc.dtype == np.uint8 and desc.shape == (len(kp), 128)
+    # the precise upscale: the blob's centre pixel at (100.5, 60.5), as COLMAP's SIFT puts it
+    nearest = np.argmin(np.hypot(kp[:, 0] - 100.5, kp[:, 1] - 60.5))
+    np.testing.assert_allclose(kp[nearest, :2], [100.5, 60.5], atol=0.05)
+    assert kp[nearest, 2] > 1.0
+    # OpenCV's rows made RootSIFT as COLMAP stores it: unit vectors x 512, as its matcher assumes
+    image = _texture()
+    kp, desc = extract_features(image, "opencv-sift")
+    norms = np.linalg.norm(desc.astype(np.float64), axis=1)
+    assert len(kp) > 50 and np.all(np.abs(norms - 512) < 6)
+    sift = cv2.SIFT_create(nfeatures=2 * 8192, contrastThreshold=OPENCV_SIFT_CONTRAST, enable_precise_upscale=True)
+    ref, ref_desc = sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
+    np.testing.assert_allclose(kp[:, :2], np.array([k.pt for k in ref]) + 0.5, atol=1e-4)
+    root = 512 * np.sqrt(ref_desc / ref_desc.sum(axis=1, keepdims=True))
+    assert np.abs(desc - root).max() <= 0.5 + 1e-3
+
+
+def test_opencv_sift_keeps_the_strongest_rows_within_twice_the_budget():
+    image = _texture()
+    every, _ = extract_features(image, "opencv-sift", max_features=100000)
+    kept, _ = extract_features(image, "opencv-sift", max_features=40)
+    assert len(every) > 80 and 40 < len(kept) <= 80
+    # the kept rows are rows of the unlimited extraction
+    distance = np.hypot(*(kept[:, None, :2] - every[None, :, :2]).transpose(2, 0, 1)).min(axis=1)
+    assert np.all(distance < 1e-3)
+
+
+def test_opencv_sift_matches_with_colmaps_matcher():
+    from tasks.match import match_all
+    image = _texture(h=320, w=400, seed=4)
+    shifted = np.roll(image, (7, 11), axis=(0, 1))
+    (kp1, d1), (kp2, d2) = extract_features(image, "opencv-sift"), extract_features(shifted, "opencv-sift")
+    matches = match_all({"a": d1, "b": d2}, [("a", "b")], 0.8, matcher="colmap")["unconstrained"][("a", "b")]
+    assert len(matches) > 50
+    offset = kp2[matches[:, 1], :2] - kp1[matches[:, 0], :2]
+    assert np.mean(np.all(np.abs(offset - [11, 7]) < 0.5, axis=1)) > 0.9

@@ -56,28 +56,28 @@ def test_end_to_end_report(first_run):
         assert (run_dir / path).exists(), f"artefact {key} missing: {path}"
     # Thresholds: the figures measured on this scene (8 views, 480x360, seed 0) less a stated margin.
     assert report["sfm"]["registered"] == report["sfm"]["images"] == 8
-    assert report["sfm"]["rotation_error_deg_median"] < 0.6                       # measured 0.374
-    assert report["sfm"]["position_error_median"] < 0.0015 * report["scene_size"]  # measured 0.00046 x
+    assert report["sfm"]["rotation_error_deg_median"] < 0.6                       # measured 0.161 (sift: 0.374)
+    assert report["sfm"]["position_error_median"] < 0.0015 * report["scene_size"]  # measured 0.00048 x
     assert 0.88 < report["segmentation"]["accuracy"] < 0.99                       # measured 0.934
-    assert report["matching"]["good_matches_constrained"] > 9000                  # measured 12,314
-    assert report["matching"]["inlier_ratio_constrained"] > 0.98                  # measured 0.995
+    assert report["matching"]["good_matches_constrained"] > 6000                  # measured 8,224 (sift: 12,314)
+    assert report["matching"]["inlier_ratio_constrained"] > 0.98                  # measured 0.997
     # 8 views: every pair matched, and every pair of views of the facade overlaps
     assert report["matching"]["pairing"] == "exhaustive" and report["matching"]["pairs"] == 28
     assert report["matching"]["pairs_share"] == 1.0 and report["matching"]["pairs_overlapping"] == 28
     assert report["matching"]["pairs_added_by_sfm"] == 0 and report["matching"]["pairs_matched_share"] == 1.0
     assert report["matching"]["overlapping_pairs_kept"] == report["matching"]["closest_partners_kept"] == 1.0
-    assert report["mvs"]["dense_points"] > 190_000                                # measured 239,215
-    assert 4 < report["mvs"]["removed_by_mask_pct"] < 12                          # measured 8.8: the sky
-    assert report["mvs"]["fscore"] > 0.75                                         # measured 0.841 at 1 %
+    assert report["mvs"]["dense_points"] > 190_000                                # measured 238,629
+    assert 4 < report["mvs"]["removed_by_mask_pct"] < 12                          # measured 8.7: the sky
+    assert report["mvs"]["fscore"] > 0.75                                         # measured 0.851 at 1 %
     assert set(report["mvs"]["per_class"]) >= {"building", "window", "ground"}
     at_tau = {score["basis"]: score["fscore"] for score in report["mvs"]["at_tau"]}
-    assert at_tau["0.25 % of the object's size"] > 0.2                          # measured 0.323
+    assert at_tau["0.25 % of the object's size"] > 0.2                          # measured 0.516 (sift: 0.323)
     assert at_tau["0.25 % of the object's size"] < at_tau["1 % of the object's size"] - 0.2
     dense, fused = report["label_transfer"]["dense"], report["label_transfer"]["dense_fused"]
-    assert dense["accuracy"] > 0.93 and dense["ambiguous_pct"] < 0.01            # measured 0.946, 0 (diffused)
+    assert dense["accuracy"] > 0.93 and dense["ambiguous_pct"] < 0.01            # measured 0.947, 0 (diffused)
     # diffusion labels what fusion left unlabelled or tied, loses nothing, and bleeds nothing at
-    # class borders (measured: 100 against 97.3 % labelled; 0.9462 against 0.9454; at borders 0.693
-    # against 0.688)
+    # class borders (measured: 100 against 97.4 % labelled; 0.9472 against 0.9482; at borders 0.764
+    # against 0.767)
     assert dense["labeled_pct"] > fused["labeled_pct"] + 2 and dense["ambiguous_pct"] <= fused["ambiguous_pct"]
     assert dense["accuracy"] > fused["accuracy"] - 0.002
     assert dense["border_accuracy"] > fused["border_accuracy"] - 0.01
@@ -90,15 +90,15 @@ def test_end_to_end_report(first_run):
     np.testing.assert_array_equal(las["votes"], cloud["votes"])
     assert set(report["timings_s"]) >= set(STAGES)
     # the labelled mesh, and its labels rendered back into the views
-    # fusion must not lose to voting by more than half a point (measured 0.9454 against 0.9448)
+    # fusion must not lose to voting by more than half a point (measured 0.9482 against 0.9477)
     assert report["label_transfer"]["dense_fused"]["accuracy"] > report["label_transfer"]["dense_votes"]["accuracy"] - 0.005
-    assert report["mesh"]["face_accuracy"] > 0.92 and report["mesh"]["faces"] > 100_000              # measured 0.934, 254,343
+    assert report["mesh"]["face_accuracy"] > 0.92 and report["mesh"]["faces"] > 100_000              # measured 0.932, 222,397
     rendered = report["rendered_labels"]
     # With the fine-tuned model the CNN's own maps are the better ones on this small scene (8 views,
-    # 480x360: measured 0.946 rendered back, 0.947 CNN); on the built-in 12 views at 960x720 the
+    # 480x360: measured 0.946 rendered back, 0.946 CNN); on the built-in 12 views at 960x720 the
     # rendered-back maps still win (0.947, 0.946). Rendering back must cost at most a point here.
     assert rendered["pixel_accuracy"] > rendered["segmenter_pixel_accuracy"] - 0.01
-    assert 40 < rendered["covered_pct"] < 80                                                          # measured 57: sky is not covered
+    assert 40 < rendered["covered_pct"] < 80                                                          # measured 65: sky is not covered
     mesh = o3d.io.read_triangle_mesh(str(run_dir / report["artefacts"]["labeled_mesh_ply"]))
     vertices, triangles, face_labels = read_mesh_ply(run_dir / report["artefacts"]["labeled_mesh_ply"])
     assert len(mesh.triangles) == len(triangles) == report["mesh"]["faces"] and len(mesh.vertices) == len(vertices["x"])

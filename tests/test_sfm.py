@@ -331,6 +331,7 @@ def test_sfm_matches_the_pairs_its_first_model_shows_overlapping(small_scene, tm
     summary = stage_record(task.output().path)["summary"]
     assert summary["registered_before_adding"] == summary["registered"] == 6
     assert 0 < len(added) <= len(paired) and not added & paired and added <= truth
-    assert summary["pairs_added_verified"] == len(added)
+    # an added pair may fail verification (on this 320-px arc one of seven did with opencv-sift)
+    assert 0 < summary["pairs_added_verified"] <= len(added)
     assert summary["points3d"] != summary["points3d_before_adding"]  # the second model
     assert sorted(p.name for p in Path(task.output().path).iterdir() if p.is_dir()) == ["model"]

@@ -29,7 +29,7 @@ from data.classes import IGNORED_LABEL, class_ids
 from data.io import read_columns, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import ParameterError, at_least, checked, fraction, known_classes, shared_parameter
-from tasks.features import Features, read_features
+from tasks.features import SIFT_METHODS, Features, read_features
 from tasks.gemm import RowDistances, descriptor_metric
 from tasks.ingest import Ingest, IngestedImages
 from tasks.match.verification import match_keys, verify_matches, verify_subset, write_database
@@ -59,10 +59,11 @@ def ignoring(labels: Mapping[str, np.ndarray], classes: Iterable[int]) -> dict[s
 
 def resolved_matcher(matcher: str, feature_type: str, ratio_scope: str) -> str:
     """The matcher that "auto" stands for: COLMAP's own (as plain COLMAP matches, about twice as
-    fast as exact on 1600-px photos) for SIFT with ratio scope "all", the exact one otherwise."""
+    fast as exact on 1600-px photos) for SIFT (either kind) with ratio scope "all", the exact one
+    otherwise."""
     if matcher != "auto":
         return matcher
-    return "colmap" if feature_type == "sift" and ratio_scope == "all" else "exact"
+    return "colmap" if feature_type in SIFT_METHODS and ratio_scope == "all" else "exact"
 
 
 # ----------------------------------------------------------------------------- labels
@@ -474,11 +475,11 @@ class ConstrainedMatch(Stage):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
-        if self.matcher == "colmap" and (self.ratio_scope != "all" or self.feature_type != "sift"):
+        if self.matcher == "colmap" and (self.ratio_scope != "all" or self.feature_type not in SIFT_METHODS):
             raise ParameterError(f"--matcher colmap with --feature-type {self.feature_type} --ratio-scope "
                                  f"{self.ratio_scope}: COLMAP's matcher takes SIFT features and the ratio test among "
-                                 "all keypoints (e.g. --matcher colmap --feature-type sift --ratio-scope all; "
-                                 "CompareSemantics: --feature-types '[\"sift\"]')")
+                                 f"all keypoints (e.g. --matcher colmap --feature-type {SIFT_METHODS[0]} --ratio-scope "
+                                 f"all; CompareSemantics: --feature-types '[\"{SIFT_METHODS[0]}\"]')")
 
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment)}
