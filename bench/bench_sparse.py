@@ -3,10 +3,9 @@
 Plain pycolmap: `extract_features`, `match_exhaustive`, `incremental_mapping`, COLMAP's defaults
 (with `camera.txt`: one shared camera with those parameters, held fixed in bundle adjustment).
 Ours: Ingest, Segment, Features, ConstrainedMatch, SfM through `luigi.build` into a temporary
-output, with the pipeline's default segmenter and feature type unless --segmenter or --feature-type say
-otherwise. Both work on the
-images that our Ingest wrote (downscaled to --max-image-size), so the comparison is on identical
-pixels. Prints wall time per step and two ratios ours / plain: the sparse stages as issue 15
+output, with the pipeline's default segmenter and feature type unless --segmenter or
+--feature-type say otherwise. Both work on the images that our Ingest wrote (downscaled to
+--max-image-size), so the comparison is on identical pixels. Prints wall time per step and two ratios ours / plain: the sparse stages as issue 15
 counts them (Segment + Features + ConstrainedMatch + SfM against extract + match + map), and the
 same without Segment (the steps plain COLMAP also does); Ingest is shown apart. Then pose errors
 against gt/sparse for both.

@@ -87,15 +87,22 @@ def _as_uint8_image(rgb: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
+def _opencv_features(detector, grey: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """An OpenCV detector's keypoints in COLMAP's convention (+0.5; scale: `size` / 2; radians)
+    and its descriptors as it gives them, (0, width) uint8 where it finds none."""
+    cv_keypoints, descriptors = detector.detectAndCompute(grey, None)
+    if descriptors is None or len(cv_keypoints) == 0:
+        return np.zeros((0, 4), np.float32), np.zeros((0, width), np.uint8)
+    kp = np.array([(k.pt[0] + 0.5, k.pt[1] + 0.5, k.size / 2.0, np.deg2rad(k.angle))
+                   for k in cv_keypoints], dtype=np.float32).reshape(-1, 4)
+    return kp, descriptors
+
+
 def _opencv_sift(grey: np.ndarray, max_features: int) -> tuple[np.ndarray, np.ndarray]:
     """"opencv-sift" keypoints and descriptors of a grey image (see the module's docstring)."""
     sift = cv2.SIFT_create(nfeatures=2 * max_features, contrastThreshold=OPENCV_SIFT_CONTRAST,
                            enable_precise_upscale=True)
-    cv_keypoints, descriptors = sift.detectAndCompute(grey, None)
-    if descriptors is None or len(cv_keypoints) == 0:
-        return np.zeros((0, 4), np.float32), np.zeros((0, SIFT_DIM), np.uint8)
-    kp = np.array([(k.pt[0] + 0.5, k.pt[1] + 0.5, k.size / 2.0, np.deg2rad(k.angle))
-                   for k in cv_keypoints], dtype=np.float32).reshape(-1, 4)
+    kp, descriptors = _opencv_features(sift, grey, SIFT_DIM)
     root = np.sqrt(descriptors / np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-12))
     return kp, np.minimum(np.rint(root * 512.0), 255).astype(np.uint8)
 
@@ -110,14 +117,14 @@ def extract_features(rgb: np.ndarray, method: str = "sift",
     """
     method = method.lower()
     image = _as_uint8_image(rgb)
+    sift_budget = max_features if max_features > 0 else COLMAP_SIFT_BUDGET
     if method == "sift":
         import pycolmap
-        budget = max_features if max_features > 0 else COLMAP_SIFT_BUDGET
         # COLMAP's own RGB -> grey conversion, as in pycolmap.extract_features
         bitmap = pycolmap.Bitmap.from_array(image)
         if not bitmap.is_grey:
             bitmap = bitmap.clone_as_grey()
-        keypoints, descriptors = _sift_extractor(budget).extract(bitmap)
+        keypoints, descriptors = _sift_extractor(sift_budget).extract(bitmap)
         kp = pycolmap.keypoints_to_matrix(keypoints).astype(np.float32, copy=False)
         desc = np.asarray(descriptors.todict()["data"], dtype=np.uint8)
         if len(kp) == 0:
@@ -125,15 +132,11 @@ def extract_features(rgb: np.ndarray, method: str = "sift",
         return kp, desc
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     if method == "opencv-sift":
-        return _opencv_sift(grey, max_features if max_features > 0 else COLMAP_SIFT_BUDGET)
+        return _opencv_sift(grey, sift_budget)
     if method == "orb":
         orb = cv2.ORB_create(nfeatures=max(int(max_features), 1) if max_features > 0 else 100000)
-        cv_keypoints, descriptors = orb.detectAndCompute(grey, None)
-        if descriptors is None or len(cv_keypoints) == 0:
-            return np.zeros((0, 4), np.float32), np.zeros((0, ORB_DIM), np.uint8)
-        kp = np.array([(k.pt[0] + 0.5, k.pt[1] + 0.5, k.size / 2.0, np.deg2rad(k.angle))
-                       for k in cv_keypoints], dtype=np.float32).reshape(-1, 4)
-        kp, desc = kp, np.ascontiguousarray(descriptors, dtype=np.uint8)
+        kp, desc = _opencv_features(orb, grey, ORB_DIM)
+        desc = np.ascontiguousarray(desc, dtype=np.uint8)
         if max_features > 0 and len(kp) > max_features:
             kp, desc = kp[:max_features], desc[:max_features]
         return kp, desc
@@ -256,7 +259,7 @@ def read_features(features_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray
 class Features(BlockedStage):
     """Keypoints and descriptors of every image, in blocks of images that workers share."""
     stage = "features"
-    feature_type = shared_parameter(luigi.ChoiceParameter, "feature_type", choices=METHODS, example="sift",
+    feature_type = shared_parameter(luigi.ChoiceParameter, "feature_type", choices=METHODS, example="opencv-sift",
                                     description="keypoint detector and descriptor")
     max_features = shared_parameter(luigi.IntParameter, "max_features", check=at_least(0), example="8192",
                                     description="most detections per image (0: no limit)")
