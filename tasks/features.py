@@ -14,11 +14,13 @@ top-left pixel's centre is at (0.5, 0.5)), ready for `pycolmap.Database.write_ke
   stores its own (L1-normalised, square root, x 512 as uint8), so that COLMAP's matcher, mapper
   and retrieval take them as they take "sift". Its contrast threshold is half COLMAP's peak
   threshold (OpenCV's and COLMAP's are on the same scale), and an image keeps its
-  `2 x max_features` rows of highest contrast (COLMAP's bound: two orientations per detection).
-  About a third of "sift"'s extraction time, as OpenCV's SIFT runs on every core: on the
-  built-in scene's seeds 3, 5 and 8 (12 views), where these settings were chosen, the poses'
-  median rotation errors summed 0.250 deg against "sift"'s 0.280 and position errors 10.3 against
-  10.8 mm (at COLMAP's threshold: 0.291 deg, 11.4 mm).
+  `1.25 x max_features` rows of highest contrast (10,240 by default; "sift" keeps 11,000-14,000
+  on Fountain's 1600-px photos). About a third of "sift"'s extraction time, as OpenCV's SIFT
+  runs on every core. Both settings were chosen on the built-in scene's training seeds 3, 5 and 8
+  (12 views; docs/ARCHITECTURE.md, Features): the threshold at 960x720, the budget rendered at
+  1600x1200, where more rows locate better but match and map slower; at 1.25 x matching and
+  mapping take as long as with "sift", and the poses' summed errors are still smaller than
+  "sift"'s.
 - "orb": OpenCV's ORB (as in the semantic photogrammetry paper), 32-byte binary descriptors,
   coordinates shifted by +0.5 from OpenCV's integer pixel centres; scale is OpenCV's keypoint
   `size` / 2 (radius of the described patch), orientation in radians.
@@ -53,6 +55,7 @@ SIFT_PROGRESS_STEPS = 20   # and at most this many calls per stage
 COLMAP_SIFT_BUDGET = 8192  # COLMAP's SiftExtractionOptions.max_num_features, its detection budget
 SIFT_DIM = 128
 OPENCV_SIFT_CONTRAST = 0.01  # cv2's contrastThreshold: COLMAP's is 0.02 (its peak threshold 0.02 / 3 layers)
+OPENCV_SIFT_BUDGET_FACTOR = 1.25  # rows kept per unit of max_features (chosen: module docstring)
 ORB_DIM = 32
 
 _local = threading.local()
@@ -98,9 +101,14 @@ def _opencv_features(detector, grey: np.ndarray, width: int) -> tuple[np.ndarray
     return kp, descriptors
 
 
+def opencv_sift_rows(max_features: int) -> int:
+    """The rows "opencv-sift" keeps an image (OpenCV keeps ties with the last, a few more)."""
+    return round(OPENCV_SIFT_BUDGET_FACTOR * max_features)
+
+
 def _opencv_sift(grey: np.ndarray, max_features: int) -> tuple[np.ndarray, np.ndarray]:
     """"opencv-sift" keypoints and descriptors of a grey image (see the module's docstring)."""
-    sift = cv2.SIFT_create(nfeatures=2 * max_features, contrastThreshold=OPENCV_SIFT_CONTRAST,
+    sift = cv2.SIFT_create(nfeatures=opencv_sift_rows(max_features), contrastThreshold=OPENCV_SIFT_CONTRAST,
                            enable_precise_upscale=True)
     kp, descriptors = _opencv_features(sift, grey, SIFT_DIM)
     root = np.sqrt(descriptors / np.maximum(descriptors.sum(axis=1, keepdims=True), 1e-12))

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from data.io import write_png
-from tasks.features import OPENCV_SIFT_CONTRAST, affine_to_keypoints, extract_features, extract_folder, extract_many
+from tasks.features import (OPENCV_SIFT_CONTRAST, affine_to_keypoints, extract_features, extract_folder, extract_many,
+                            opencv_sift_rows)
 
 
 def _blob_image(h=200, w=300, centre=(100, 60), sigma=4.0):
@@ -114,18 +115,21 @@ def test_opencv_sift_pixel_convention_and_root_sift_rows():
     kp, desc = extract_features(image, "opencv-sift")
     norms = np.linalg.norm(desc.astype(np.float64), axis=1)
     assert len(kp) > 50 and np.all(np.abs(norms - 512) < 6)
-    sift = cv2.SIFT_create(nfeatures=2 * 8192, contrastThreshold=OPENCV_SIFT_CONTRAST, enable_precise_upscale=True)
+    sift = cv2.SIFT_create(nfeatures=opencv_sift_rows(8192), contrastThreshold=OPENCV_SIFT_CONTRAST,
+                           enable_precise_upscale=True)
     ref, ref_desc = sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
     np.testing.assert_allclose(kp[:, :2], np.array([k.pt for k in ref]) + 0.5, atol=1e-4)
     root = 512 * np.sqrt(ref_desc / ref_desc.sum(axis=1, keepdims=True))
     assert np.abs(desc - root).max() <= 0.5 + 1e-3
 
 
-def test_opencv_sift_keeps_the_strongest_rows_within_twice_the_budget():
+def test_opencv_sift_keeps_its_budget_of_rows():
     image = _texture()
     every, _ = extract_features(image, "opencv-sift", max_features=100000)
     kept, _ = extract_features(image, "opencv-sift", max_features=40)
-    assert len(every) > 80 and 40 < len(kept) <= 80
+    budget = opencv_sift_rows(40)
+    # OpenCV keeps the rows that tie with the last one kept: a second orientation has its response
+    assert 40 < budget < len(every) and budget <= len(kept) <= budget + 3
     # the kept rows are rows of the unlimited extraction
     distance = np.hypot(*(kept[:, None, :2] - every[None, :, :2]).transpose(2, 0, 1)).min(axis=1)
     assert np.all(distance < 1e-3)
