@@ -5,10 +5,10 @@ Plain pycolmap: `extract_features`, `match_exhaustive`, `incremental_mapping`, C
 Ours: Ingest, Segment, Features, ConstrainedMatch, SfM through `luigi.build` into a temporary
 output, with the pipeline's default segmenter and feature type unless --segmenter or
 --feature-type say otherwise. Both work on the images that our Ingest wrote (downscaled to
---max-image-size), so the comparison is on identical pixels. Prints wall time per step and two ratios ours / plain: the sparse stages as issue 15
-counts them (Segment + Features + ConstrainedMatch + SfM against extract + match + map), and the
-same without Segment (the steps plain COLMAP also does); Ingest is shown apart. Then pose errors
-against gt/sparse for both.
+--max-image-size), so the comparison is on identical pixels. Prints wall time per step and two
+ratios ours / plain: the sparse stages as issue 15 counts them (Segment + Features +
+ConstrainedMatch + SfM against extract + match + map), and the same without Segment (the steps
+plain COLMAP also does); Ingest is shown apart. Then pose errors against gt/sparse for both.
 
     .venv/bin/python bench/bench_sparse.py                                  # herzjesu-p8, camera.txt
     .venv/bin/python bench/bench_sparse.py --dataset ../shared/datasets/fountain-p11

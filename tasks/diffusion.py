@@ -51,6 +51,8 @@ from tasks.label_transfer import (FusedLabels, LabelTransfer, LabelledClouds, fu
 from tasks.mvs import MVS, DenseResult
 from tasks.params import at_least, checked
 
+CHUNK_POINTS = 65_536  # points per step of the graph's build and of the anchor's addition: temporaries stay small
+
 
 @dataclass(frozen=True)
 class DiffusionParams:
@@ -115,7 +117,7 @@ def morton_order(xyz: np.ndarray, bits: int = 10) -> np.ndarray:
 
 
 def diffusion_graph(xyz: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray | None,
-                    params: DiffusionParams = DiffusionParams(), chunk: int = 65_536) -> DiffusionGraph:
+                    params: DiffusionParams = DiffusionParams(), chunk: int = CHUNK_POINTS) -> DiffusionGraph:
     """The bilateral graph of a cloud (module docstring, step 1): each point's `neighbours`
     nearest other points (fewer in a cloud of fewer points), found and weighed `chunk` points at
     a time (an (chunk, neighbours, 3) gather at most), so that the graph's memory is its own."""
@@ -161,7 +163,8 @@ def diffusion_graph(xyz: np.ndarray, normals: np.ndarray | None, rgb: np.ndarray
 
 
 def diffuse_labels(probabilities: np.ndarray, views: np.ndarray, graph: DiffusionGraph,
-                   params: DiffusionParams = DiffusionParams(), progress=None, chunk: int = 65_536) -> FusedLabels:
+                   params: DiffusionParams = DiffusionParams(), progress=None,
+                   chunk: int = CHUNK_POINTS) -> FusedLabels:
     """The fused (N, C) probabilities (rows sum to 1, or 0 where no view saw the point) diffused
     over `graph` (module docstring, step 2), `progress(done, total, message)` after each step;
     `views` (views that saw each point) is carried into the result."""

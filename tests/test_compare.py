@@ -105,7 +105,8 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
         assert len(list(run_dir.glob(f"{stage}-*"))) == 1, stage
     for stage in ("mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate"):
         assert len(list(run_dir.glob(f"{stage}-*"))) == 2, stage
-    assert CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt", feature_types=["opencv-sift"]).complete()
+    assert CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt",
+                            feature_types=["opencv-sift"]).complete()
     # the run's report.html shows the comparison: its table and both of its pictures
     report = read_json(run_dir / "report.json")
     assert report["semantic"] is True and report["artefacts"]["report_html"] == "report.html"
