@@ -440,7 +440,7 @@ def export(args) -> int:
                                     "logits": {0: "batch", 2: "height", 3: "width"}})
     size_mb = out.stat().st_size / 1e6
     print(f"wrote {out} ({size_mb:.1f} MB, opset {args.opset}) from {args.checkpoint} "
-          f"(step {ck['state']['step']}, validation F1 {ck['state']['best_f1']:.4f})")
+          f"(step {ck['state']['step']}, the run's best validation F1 {ck['state']['best_f1']:.4f})")
     # Check against torch on real images (working size, padded to the size divisor).
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     seen = set(val_stems)
