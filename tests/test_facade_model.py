@@ -212,3 +212,22 @@ def test_export_offsets_name_a_class_and_a_number():
     for bad in ("windows=-1", "unlabeled=2", "window=", "window"):
         with pytest.raises(argparse.ArgumentTypeError):
             class_offset(bad)
+
+
+@pytest.mark.skipif(not HAVE_TORCH, reason="torch is a training extra (pip install .[train])")
+def test_a_missing_empty_or_damaged_checkpoint_is_named(tmp_path):
+    import torch
+    from training.train_segmenter import read_checkpoint
+    good = tmp_path / "last.pt"
+    torch.save({"model": {}, "state": {"step": 3}, "args": {}}, good)
+    assert read_checkpoint(good)["state"]["step"] == 3
+    (tmp_path / "empty.pt").write_bytes(b"")
+    (tmp_path / "cut.pt").write_bytes(good.read_bytes()[:200])
+    (tmp_path / "text.pt").write_text("not a checkpoint\n")
+    torch.save([1, 2], tmp_path / "list.pt")
+    for name, message in (("absent.pt", "no such checkpoint"), ("empty.pt", "not a readable checkpoint"),
+                          ("cut.pt", "not a readable checkpoint"), ("text.pt", "not a readable checkpoint"),
+                          ("list.pt", "holds no model")):
+        with pytest.raises(SystemExit, match=message) as stop:
+            read_checkpoint(tmp_path / name)
+        assert name in str(stop.value)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pickle
 import sys
 import time
 from pathlib import Path
@@ -311,7 +312,7 @@ def train(args) -> int:
     state = {"step": 0, "elapsed": 0.0, "best_f1": -1.0, "history": []}
     last = out / "last.pt"
     if args.resume and last.is_file():
-        ck = torch.load(last, map_location="cpu", weights_only=False)
+        ck = read_checkpoint(last)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         state = ck["state"]
@@ -393,11 +394,23 @@ def train(args) -> int:
 # ---------------------------------------------------------------------------------------------
 # Export
 # ---------------------------------------------------------------------------------------------
-def load_checkpoint(path: Path):
+def read_checkpoint(path: Path) -> dict:
+    """A checkpoint as train saved it; a missing or unreadable file stops with its name."""
     import torch
     if not Path(path).is_file():
         raise SystemExit(f"{path}: no such checkpoint (train writes RUN/last.pt and RUN/best.pt)")
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except (EOFError, RuntimeError, pickle.UnpicklingError) as error:
+        raise SystemExit(f"{path}: not a readable checkpoint ({error.__class__.__name__}); it is empty or "
+                         f"damaged: take the run's other checkpoint or train again") from None
+    if not isinstance(ck, dict) or "model" not in ck:
+        raise SystemExit(f"{path}: not a checkpoint that train wrote (it holds no model)")
+    return ck
+
+
+def load_checkpoint(path: Path):
+    ck = read_checkpoint(path)
     if "output_stride" not in ck.get("args", {}):
         raise SystemExit(f"{path}: a checkpoint of another network (the model trained from scratch before "
                          f"2026-12-15?); train a new one with this module")
