@@ -13,7 +13,7 @@ import pytest
 from data.cameras import CameraSet
 from data.classes import CLASS_ID
 from tasks.mvs.backends.sgbm import SGBMSettings, compute_depth_map
-from tasks.mvs.core import MVSParams, run_mvs
+from tasks.mvs.core import PER_VIEW_STATS, MVSParams, run_mvs, view_figures
 from tasks.mvs.fusion import FusionSettings, WorldMaps, fuse_depth_maps, fuse_depth_maps_colmap
 from tasks.mvs.views import ViewSelection, depth_range, select_neighbours
 
@@ -625,3 +625,16 @@ def test_a_damaged_depth_map_names_the_folder_to_remove(tmp_path):
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(InputError, match=r"view_000\.npz cannot be read.*remove its folder .*mvs_block-x and run"):
         read_depth_map(path)
+
+
+def test_a_view_without_a_depth_map_counts_zero_in_the_stage_figures():
+    """A registered view with no neighbour or no sparse point gets an empty depth map whose
+    statistics lack the agreement figures (the Lund street's 2-view model summed None there)."""
+    from tasks.mvs.backends.sgbm import depth_maps
+    cameras = CameraSet(["a"], np.array([[[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]]]), np.zeros((1, 5)),
+                        np.concatenate([np.eye(3), np.zeros((3, 1))], axis=1)[None], np.array([64]), np.array([48]))
+    image = np.zeros((48, 64, 3), np.uint8)
+    sparse = (np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    [result] = depth_maps(cameras, [image], None, None, sparse, [[]], SGBMSettings())
+    figures = view_figures(result.stats)
+    assert list(figures) == list(PER_VIEW_STATS) and all(value == 0 for value in figures.values())

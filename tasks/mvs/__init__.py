@@ -31,7 +31,7 @@ from tasks.mask import Mask, MaskSet
 from tasks.mvs.backends import BACKENDS, DEFAULT_BACKEND, backend
 from tasks.mvs.backends.patchmatch_cuda import PatchMatchSettings
 from tasks.mvs.backends.sgbm import SGBMSettings
-from tasks.mvs.core import (PER_VIEW_STATS, MVSParams, ViewArrays, fuse_views, mvs_stats, per_view_backend,
+from tasks.mvs.core import (MVSParams, ViewArrays, fuse_views, mvs_stats, per_view_backend, view_figures,
                             plan_views, scaled_view, view_depth_maps, view_neighbours)
 from tasks.mvs.depth import DepthResult
 from tasks.mvs.fusion import FUSION_METHODS, FusionSettings
@@ -192,7 +192,7 @@ class MVS(BlockedStage):
         for name, result in zip(names, results):
             write_depth_map(out_dir / DEPTH_MAPS_DIR / f"{name}.npz", result)
         neighbours = view_neighbours(plan)
-        return {"per_view": {name: {k: r.stats.get(k) for k in PER_VIEW_STATS} for name, r in zip(names, results)},
+        return {"per_view": {name: view_figures(r.stats) for name, r in zip(names, results)},
                 "neighbours": {name: neighbours[name] for name in names}}
 
     def combine_blocks(self, out_dir: Path, block_dirs: list[Path]) -> dict:

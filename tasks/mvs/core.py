@@ -69,6 +69,12 @@ PER_VIEW_STATS = ("pairs", "valid", "removed_by_mask", "rejected_by_label", "rej
                   "lone_pair_pixels", "depth_pixels", "seconds")
 
 
+def view_figures(stats: dict) -> dict:
+    """One view's PER_VIEW_STATS from its depth map's statistics: a figure that the backend does not
+    count, or that a view without a depth map (no neighbour, no sparse point) lacks, is 0."""
+    return {k: stats.get(k) or 0 for k in PER_VIEW_STATS}
+
+
 class ViewArrays(Sequence):
     """Each view's arrays (a dict per view, from `load(k)`) loaded when asked for, the `capacity`
     most recently used kept (None: every one): so that a block's depth maps and fusion hold the
@@ -231,6 +237,7 @@ def mvs_stats(plan: ViewPlan, per_view: list[dict], neighbours: dict[str, list[s
     """The stage's statistics (see `run_mvs`) from each view's depth-map figures, every view's
     neighbours (by name) and the cloud."""
     cams = plan.cameras
+    per_view = [view_figures(s) for s in per_view]
     valid = sum(s["valid"] for s in per_view)
     removed = sum(s["removed_by_mask"] for s in per_view)
     return {
@@ -244,10 +251,10 @@ def mvs_stats(plan: ViewPlan, per_view: list[dict], neighbours: dict[str, list[s
         "removed_by_mask_pct": 100.0 * removed / max(valid, 1),
         "rejected_by_label": sum(s["rejected_by_label"] for s in per_view),
         "rejected_by_label_fusion": cloud.stats.get("rejected_by_label", 0),
-        "rejected_by_agreement": sum(s.get("rejected_by_agreement", 0) for s in per_view),
-        "lone_pair_pixels": sum(s.get("lone_pair_pixels", 0) for s in per_view),
+        "rejected_by_agreement": sum(s["rejected_by_agreement"] for s in per_view),
+        "lone_pair_pixels": sum(s["lone_pair_pixels"] for s in per_view),
         "depth_pixels": sum(s["depth_pixels"] for s in per_view),
-        "per_view": {cams.names[i]: {k: s.get(k) for k in PER_VIEW_STATS} for i, s in enumerate(per_view)},
+        "per_view": dict(zip(cams.names, per_view)),
         "fusion": cloud.stats,
         "depth_seconds": depth_seconds,
         "fusion_seconds": cloud.stats["seconds"],
