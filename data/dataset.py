@@ -26,6 +26,11 @@ def scaled_size(width: int, height: int, max_image_size: int) -> tuple[int, int]
     return max(1, round(width * scale)), max(1, round(height * scale))
 
 
+def is_resource_fork(path: Path) -> bool:
+    """macOS's AppleDouble companion `._NAME` of a file copied from a Mac."""
+    return path.name.startswith("._")
+
+
 def find_child(folder: Path, name: str) -> Path:
     """folder/name, or the sub-folder whose name is `name` in another letter case (`Images/`)."""
     exact = folder / name
@@ -78,18 +83,32 @@ class Dataset:
         if not self.images_dir.is_dir():
             raise InputError(f"dataset {self.root} has no images/ folder: put the photos in "
                              f"{self.images_dir}")
-        paths = sorted(p for p in self.images_dir.iterdir()
-                       if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+        entries = sorted(p for p in self.images_dir.iterdir()
+                         if p.suffix.lower() in IMAGE_EXTENSIONS and not is_resource_fork(p))
+        dangling = [p.name for p in entries if p.is_symlink() and not p.exists()]
+        if dangling:
+            raise InputError(f"{', '.join(dangling)} in {self.images_dir}: a symbolic link to a file that does not "
+                             "exist; restore what it points to or remove the link")
+        paths = [p for p in entries if p.is_file()]
         if not paths:
             raise InputError(f"{self.images_dir} holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))}, "
                              "any letter case): add the photos there")
-        stems: dict[str, Path] = {}
+        stems: dict[str, list[str]] = {}
         for path in paths:
-            if path.stem in stems:
-                raise InputError(f"{path.name} and {stems[path.stem].name} in {self.images_dir} share the "
-                                 "name stem; rename one, images are matched to labels by stem")
-            stems[path.stem] = path
+            stems.setdefault(path.stem, []).append(path.name)
+        shared = [" and ".join(names) for names in stems.values() if len(names) > 1]
+        if shared:
+            raise InputError(f"{'; '.join(shared)} in {self.images_dir} share a name stem; rename all but one "
+                             "of each, images are matched to labels by stem")
         return paths
+
+    @cached_property
+    def resource_forks(self) -> list[Path]:
+        """macOS's `._NAME` companions of photos in images/ (AppleDouble metadata, not images),
+        which a copy from a Mac leaves behind: skipped, and named once by the front door."""
+        if not self.images_dir.is_dir():
+            return []
+        return sorted(p for p in self.images_dir.iterdir() if is_resource_fork(p))
 
     def photo_inputs(self) -> list[Path]:
         """What a cache id covers of images/: its photos (not other files there), or the folder
@@ -120,8 +139,21 @@ class Dataset:
     def has_labels(self) -> bool:
         return self.labels_dir.is_dir()
 
+    @cached_property
+    def _label_files(self) -> dict[str, Path]:
+        """Label maps by image name: `NAME.png` in any letter case, as photos are."""
+        if not self.labels_dir.is_dir():
+            return {}
+        return {p.stem: p for p in sorted(self.labels_dir.iterdir())
+                if p.suffix.lower() == ".png" and p.is_file() and not is_resource_fork(p)}
+
     def label_path(self, name: str) -> Path:
-        return self.labels_dir / f"{name}.png"
+        return self._label_files.get(name, self.labels_dir / f"{name}.png")
+
+    def orphan_label_maps(self) -> list[Path]:
+        """Label maps in labels/ with no photo of their name in images/."""
+        names = set(self.image_names)
+        return [p for stem, p in self._label_files.items() if stem not in names]
 
     def read_labels(self, name: str, original_size: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
         """Ground-truth label map of an image (checked against its original size), resized to size."""

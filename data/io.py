@@ -199,6 +199,8 @@ def image_file_problem(path) -> str | None:
     if suffix not in (".jpg", ".jpeg", ".png"):
         return None
     data = path.read_bytes()
+    if not data:
+        return "it is empty (0 bytes): copy it again"
     return _jpeg_problem(data) if suffix in (".jpg", ".jpeg") else _png_problem(data)
 
 

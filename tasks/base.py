@@ -25,7 +25,7 @@ from data.dataset import Dataset
 from data.io import USER_FACING_ERRORS, InputError, read_json, write_json
 from tasks.cache import (RESULT_LIBRARIES, build_folder, code_version, config_digest, files_digest, library_versions,
                          writing_into)
-from tasks.params import shared_parameter
+from tasks.params import output_folder, shared_parameter
 from tasks.progress import Progress, terminal
 
 log = logging.getLogger("semantic_photogrammetry")
@@ -112,7 +112,7 @@ class Stage(luigi.Task):
 
     dataset = shared_parameter(luigi.Parameter, "dataset",
                                description="dataset folder; empty: the built-in synthetic scene")
-    output_root = shared_parameter(luigi.Parameter, "output",
+    output_root = shared_parameter(luigi.Parameter, "output", check=output_folder,
                                    description="folder that receives OUTPUT/<dataset name>/...")
 
     def __init__(self, *args, **kwargs):

@@ -118,5 +118,14 @@ def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False) 
             label_warnings: list[str] = []
             _check_labels(dataset, sizes, exact, label_warnings)
             warnings += [f"{w}; it is left out of the segmentation scores" for w in label_warnings]
+    if dataset.resource_forks:
+        forks = dataset.resource_forks
+        warnings.append(f"{len(forks)} macOS metadata file(s) in {dataset.images_dir} (e.g. {forks[0].name}) are "
+                        "not photos and are skipped; delete them to silence this")
+    if dataset.has_labels and not problems:
+        orphans = dataset.orphan_label_maps()
+        if orphans:
+            warnings.append(f"{len(orphans)} label map(s) in {dataset.labels_dir} have no photo of their name in "
+                            f"{dataset.images_dir} (e.g. {orphans[0].name}) and are not used")
     GroundTruth(dataset, warnings)  # what Evaluate will not be able to score, said now
     return problems, warnings

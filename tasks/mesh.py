@@ -36,7 +36,7 @@ from tasks.base import Stage, log
 from tasks.diffusion import LabelDiffusion
 from tasks.label_transfer import LabelledClouds, winning_class
 from tasks.mvs import MVS, DenseResult
-from tasks.params import at_least, checked
+from tasks.params import between, checked
 from tasks.sfm import SfM, SparseModel
 
 
@@ -163,7 +163,8 @@ class LabeledMesh(Stage):
     back into every view."""
     stage = "mesh"
     publishes = {"labeled_mesh_ply": MESH_PLY, "rendered_labels_dir": RENDERED_DIR}
-    mesh_depth = checked(luigi.IntParameter, "mesh_depth", MeshParams.depth, at_least(5), "9",
+    mesh_depth = checked(luigi.IntParameter, "mesh_depth", MeshParams.depth,
+                         between(5, 12, " (each step 4 x the faces and memory: 12 is 4096 x those of 6)"), "9",
                          description="Poisson octree depth of the labelled mesh (one more: 4 x the faces)")
 
     def requires(self):

@@ -126,6 +126,10 @@ def at_least(low):
     return lambda v: None if v >= low else f"must be at least {low}"
 
 
+def between(low, high, why: str = ""):
+    return lambda v: None if low <= v <= high else f"must lie in {low}..{high}{why}"
+
+
 def positive(v):
     return None if v > 0 else "must be positive"
 
@@ -148,5 +152,11 @@ def semantic_parameter() -> luigi.BoolParameter:
                             description="false: the no-semantics baseline (no label constraint, no masks)")
 
 
+def output_folder(path) -> str | None:
+    """--output must be a folder or not exist yet (it is made): a file there cannot hold results."""
+    return "is a file, not a folder: pass the folder that holds (or will hold) the results" \
+        if Path(path).expanduser().is_file() else None
+
+
 def output_parameter() -> luigi.Parameter:
-    return shared_parameter(luigi.Parameter, "output", description="output folder")
+    return shared_parameter(luigi.Parameter, "output", check=output_folder, description="output folder")

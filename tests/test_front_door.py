@@ -117,7 +117,8 @@ def test_one_image_and_a_bare_onnx_are_refused(small_scene, tmp_path):
     ({"mask_classes": ["skyy"]}, "--mask-classes"), ({"mask_dilation": -1}, "--mask-dilation"),
     ({"mvs_neighbours": 0}, "--mvs-neighbours"), ({"depth_tolerance": -0.1}, "--depth-tolerance"),
     ({"splat_radius": -1}, "--splat-radius"), ({"pairing_window": 0}, "--pairing-window"),
-    ({"pairing_neighbours": 0}, "--pairing-neighbours"),
+    ({"pairing_neighbours": 0}, "--pairing-neighbours"), ({"mesh_depth": 40}, "--mesh-depth"),
+    ({"mesh_depth": 4}, "--mesh-depth"),
     ({"diffusion_neighbours": 0}, "--diffusion-neighbours"), ({"diffusion_iterations": -1}, "--diffusion-iterations"),
     ({"diffusion_anchor": -0.5}, "--diffusion-anchor"), ({"diffusion_sure_margin": -1.0}, "--diffusion-sure-margin"),
 ])
@@ -292,3 +293,40 @@ def test_damaged_cache_files_are_misses(tmp_path):
     for damaged in ("garbage", "[]"):
         (scene.dataset_root() / ".builtin_scene.json").write_text(damaged)
         assert not scene.complete(), "a damaged marker renders the scene again"
+
+
+def test_photo_folder_oddities_are_named_or_skipped(small_scene, tmp_path):
+    """A dangling link is named, not dropped; every stem shared is listed; macOS's `._` files are
+    skipped with a warning; an empty photo is called empty; label maps match in any letter case,
+    and one without a photo is a warning."""
+    dataset = _copy(small_scene, tmp_path / "site")
+    images, labels = dataset / "images", dataset / "labels"
+    (images / "lost.jpg").symlink_to(tmp_path / "nowhere.jpg")
+    problems, _ = check_dataset(Dataset(dataset), "gt")
+    assert len(problems) == 1 and "lost.jpg" in problems[0] and "symbolic link" in problems[0]
+    (images / "lost.jpg").unlink()
+    shutil.copyfile(images / "view_001.png", images / "view_001.jpg")
+    shutil.copyfile(images / "view_002.png", images / "view_002.tif")
+    problems, _ = check_dataset(Dataset(dataset), "gt")
+    assert len(problems) == 1 and "view_001.jpg and view_001.png" in problems[0] \
+        and "view_002.png and view_002.tif" in problems[0]
+    (images / "view_001.jpg").unlink()
+    (images / "view_002.tif").unlink()
+    (images / "._view_001.png").write_bytes(b"\x00\x05\x16\x07AppleDouble")
+    (labels / "view_003.png").rename(labels / "view_003.PNG")
+    (labels / "extra.png").write_bytes((labels / "view_004.png").read_bytes())
+    problems, warnings = check_dataset(Dataset(dataset), "gt")
+    assert problems == []
+    assert any("._view_001.png" in w and "skipped" in w for w in warnings)
+    assert any("extra.png" in w and "no photo" in w for w in warnings)
+    assert Dataset(dataset).label_path("view_003").name == "view_003.PNG"
+    (images / "view_005.png").write_bytes(b"")
+    problems, _ = check_dataset(Dataset(dataset), "gt")
+    assert len(problems) == 1 and "view_005.png" in problems[0] and "empty (0 bytes)" in problems[0]
+
+
+def test_an_output_that_is_a_file_is_refused_in_one_line(tmp_path):
+    from workflow import FullPipeline
+    (tmp_path / "results").write_text("not a folder")
+    with pytest.raises(ParameterError, match="^--output .*results.*is a file, not a folder"):
+        FullPipeline(output=str(tmp_path / "results"))

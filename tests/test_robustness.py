@@ -86,6 +86,9 @@ def test_stopped_mid_stage_then_rerun(dataset, reference, tmp_path, stage, sig):
     os.killpg(process.pid, sig)
     process.wait(60)
     assert process.returncode != 0
+    if sig == signal.SIGINT:
+        first = (tmp_path / "first.txt").read_text()
+        assert "interrupted (Ctrl-C)" in first and "Traceback" not in first, first[-3000:]
     assert not list(run_dir.glob(f"{stage}-*")), f"a stopped {stage} must not look finished"
     before = finished_stages(run_dir)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sys
 
 import luigi
 
@@ -44,7 +45,19 @@ class CleanErrors(logging.Filter):
         return True
 
 
+def _interrupted_in_one_line(kind, error, trace, default=sys.excepthook) -> None:
+    """Ctrl-C is what a person does, not a fault: one line instead of Python's traceback (the
+    interpreter still exits as interrupted, status 130). Every other error keeps the default."""
+    if issubclass(kind, KeyboardInterrupt):
+        print("interrupted (Ctrl-C): the stages already finished are kept and no half-built one counts as "
+              "done; run the same command again to resume", file=sys.stderr)
+        return
+    default(kind, error, trace)
+
+
 def install_logging() -> None:
+    if sys.excepthook is sys.__excepthook__:
+        sys.excepthook = _interrupted_in_one_line
     luigi_logger = logging.getLogger("luigi-interface")
     if not any(isinstance(f, CleanErrors) for f in luigi_logger.filters):
         luigi_logger.addFilter(CleanErrors())
