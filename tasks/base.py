@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import hashlib
 import logging
 import os
 import resource
 import socket
+import threading
 import time
 from pathlib import Path
 
@@ -24,7 +26,7 @@ import luigi
 from data.dataset import Dataset
 from data.io import USER_FACING_ERRORS, InputError, read_json, write_json
 from tasks.cache import (RESULT_LIBRARIES, build_folder, code_version, config_digest, files_digest, library_versions,
-                         writing_into)
+                         read_sha256, writing_into)
 from tasks.params import output_folder, shared_parameter
 from tasks.progress import Progress, terminal
 
@@ -51,9 +53,80 @@ def record_failure(run_dir: Path, stage: str, exception: BaseException) -> str |
     return message if isinstance(exception, USER_FACING_ERRORS) else None
 
 
+def folder_files(folder: Path) -> dict[str, list]:
+    """Every file a stage wrote into its folder but its record: relative path -> [bytes, sha256]
+    (the folder was just written: its files are read back from the page cache)."""
+    files = {}
+    for root, _, names in os.walk(folder):
+        for name in names:
+            path = Path(root) / name
+            relative = path.relative_to(folder).as_posix()
+            if relative != STAGE_RECORD:
+                files[relative] = [path.stat().st_size, read_sha256(path)]
+    return dict(sorted(files.items()))
+
+
+def _read_record(folder: Path) -> dict | None:
+    try:
+        record = read_json(Path(folder) / STAGE_RECORD)
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def folder_damage(folder: Path, verify: bool = False) -> list[str]:
+    """What is wrong with a stage folder ([] when whole): its stage.json (written last, inside
+    the rename) missing or unreadable, or a file it lists missing or of another size; with
+    `verify`, also a file whose bytes no longer give the digest recorded. Without `verify` it only
+    reads the record and stats the files (milliseconds), so every run can afford it."""
+    record = _read_record(folder)
+    if record is None:
+        return [f"{STAGE_RECORD} is missing or unreadable"]
+    files = record.get("files")
+    if not isinstance(files, dict):
+        return [f"{STAGE_RECORD} lists no files (a folder of an older version)"]
+    damage = []
+    for relative, (size, digest) in files.items():
+        path = Path(folder) / relative
+        try:
+            actual = path.stat().st_size
+        except OSError:
+            damage.append(f"{relative} is missing")
+            continue
+        if actual != size:
+            damage.append(f"{relative} is {actual} bytes, not {size}")
+        elif verify and read_sha256(path) != digest:
+            damage.append(f"{relative} has other contents than were written")
+    return damage
+
+
 def is_stage_folder(path: Path) -> bool:
-    """A stage folder is whole once its stage.json is there (written last, inside the rename)."""
-    return (Path(path) / STAGE_RECORD).is_file()
+    """A stage folder is whole when its stage.json is there and every file it lists is there at
+    its size (folder_damage)."""
+    return not folder_damage(path)
+
+
+def record_digest(folder: Path) -> str | None:
+    """What identifies one build of a stage folder (its stage.json's bytes: parameters, files,
+    digests and build time), or None where there is none."""
+    try:
+        return hashlib.sha256((Path(folder) / STAGE_RECORD).read_bytes()).hexdigest()[:16]
+    except OSError:
+        return None
+
+
+_checks = threading.local()   # one complete() sweep's answers per task (see Stage.complete)
+_damage_told: set[tuple[str, tuple[str, ...]]] = set()
+_verified: set[tuple[str, str | None]] = set()   # folders whose digests this process has re-read
+
+
+def tell_damage(stage: str, folder: Path, damage: list[str]) -> None:
+    """Log once per process what is wrong with a stage folder that will be rebuilt."""
+    key = (str(folder), tuple(damage))
+    if key not in _damage_told:
+        _damage_told.add(key)
+        shown = "; ".join(damage[:3]) + (f"; and {len(damage) - 3} more" if len(damage) > 3 else "")
+        log.warning("%s: %s is damaged (%s): it is rebuilt, and every stage after it", stage, folder, shown)
 
 
 class StageTarget(luigi.LocalTarget):
@@ -114,6 +187,9 @@ class Stage(luigi.Task):
                                description="dataset folder; empty: the built-in synthetic scene")
     output_root = shared_parameter(luigi.Parameter, "output", check=output_folder,
                                    description="folder that receives OUTPUT/<dataset name>/...")
+    verify = luigi.BoolParameter(default=False, significant=False,
+                                 description="re-read every file of every stage in the chain against "
+                                             "the digests in its stage.json (without it: presence and sizes)")
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
@@ -179,21 +255,57 @@ class Stage(luigi.Task):
     def input_dir(self, key: str) -> Path:
         return Path(self.input()[key].path)
 
+    def complete(self) -> bool:
+        """This stage's folder is whole, it was built from the upstream folders that are there now,
+        and those are complete too: a stage damaged or missing anywhere in the chain reruns, and so
+        does every stage after it. One sweep (the outermost call and the calls it makes) answers
+        each task once, so a chain's check stays a stat per file."""
+        outermost = getattr(_checks, "answers", None) is None
+        if outermost:
+            _checks.answers = {}
+        try:
+            if self.task_id not in _checks.answers:
+                _checks.answers[self.task_id] = self.is_current(Path(self.output().path))
+            return _checks.answers[self.task_id]
+        finally:
+            if outermost:
+                _checks.answers = None
+
+    def is_current(self, folder: Path) -> bool:
+        """See complete(): whole, built from the upstream folders as they are, those complete."""
+        verify = self.verify and (str(folder), record_digest(folder)) not in _verified
+        damage = folder_damage(folder, verify)
+        if damage:
+            if folder.is_dir():
+                tell_damage(self.stage, folder, damage)
+            return False
+        if verify:
+            _verified.add((str(folder), record_digest(folder)))
+        if not all(task.complete() for task in luigi.task.flatten(self.requires())):
+            return False
+        return _read_record(folder).get("upstream") == self.upstream_records()
+
+    def upstream_records(self) -> dict[str, str | None]:
+        """The builds of the upstream folders it reads (record_digest), by folder name."""
+        return {Path(t.path).name: record_digest(Path(t.path)) for t in luigi.task.flatten(self.input())}
+
     def run(self):
         params = self.config_params()  # once: the folder's id and its stage.json say the same
         target = Path(self.output(params).path)
         started, started_at = time.perf_counter(), time.time()
         quiet_colmap()
         claim_run_dir(self.run_dir(), self.dataset_root())
-        with build_folder(target, is_stage_folder, self.stage) as out_dir:
+        with build_folder(target, self.is_current, self.stage) as out_dir:
             if out_dir is None:
                 log.info("%s: %s was finished by another process", self.stage, target)
                 return
             log.info("%s: %s -> %s", self.stage, self.dataset_root().name, target)
+            upstream = self.upstream_records()
             summary = self.build(out_dir) or {}
             wall_seconds = time.perf_counter() - started
             seconds = wall_seconds + self.work_seconds()
             write_json(out_dir / STAGE_RECORD, {"stage": self.stage, "config_id": self.config_id(params),
+                                                 "files": folder_files(out_dir), "upstream": upstream,
                                                  "params": params, "seconds": seconds,
                                                  "wall_seconds": wall_seconds, "summary": summary,
                                                  "built": {"host": socket.gethostname(), "pid": os.getpid(),

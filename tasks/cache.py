@@ -61,6 +61,15 @@ def _stat_key(path: Path) -> tuple:
     return str(path.resolve()), st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino
 
 
+def read_sha256(path: os.PathLike) -> str:
+    """sha256 of a file's bytes, read now (no memory of an earlier read)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(_CHUNK), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def file_digest(path: os.PathLike, cache_dir: Path | None = None) -> str:
     """sha256 of a file's bytes, remembered in memory and (when given) in cache_dir."""
     path = Path(path)
@@ -75,11 +84,7 @@ def file_digest(path: os.PathLike, cache_dir: Path | None = None) -> str:
             if tuple(stored["key"]) == key:
                 _memory[key] = stored["digest"]
                 return stored["digest"]
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(_CHUNK), b""):
-            h.update(chunk)
-    digest = _memory[key] = h.hexdigest()
+    digest = _memory[key] = read_sha256(path)
     if entry is not None:
         with contextlib.suppress(OSError):  # the cache only saves time: a read-only output is fine
             entry.parent.mkdir(parents=True, exist_ok=True)

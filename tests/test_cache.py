@@ -187,7 +187,7 @@ def test_incomplete_stage_folder_is_not_done_and_is_replaced(tmp_path):
     (target / "labels").mkdir(parents=True)
     assert not StageTarget(str(target)).exists()
     with build_folder(target, is_stage_folder) as tmp:
-        (tmp / "stage.json").write_text("{}")
+        (tmp / "stage.json").write_text('{"files": {}}')
     assert is_stage_folder(target) and not (target / "labels").exists()
 
 

@@ -62,12 +62,18 @@ def dataset(small_scene, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def reference(dataset, tmp_path_factory) -> dict:
-    """An uninterrupted run's report."""
+def finished_output(dataset, tmp_path_factory) -> Path:
+    """The output folder of an uninterrupted run (not to be changed: copy it)."""
     output = tmp_path_factory.mktemp("reference")
     code, log = finish(pipeline_args(dataset, output, "--local-scheduler"), output / "log.txt")
     assert code == 0, log
-    return json.loads((output / dataset.name / "report.json").read_text())
+    return output
+
+
+@pytest.fixture(scope="module")
+def reference(dataset, finished_output) -> dict:
+    """An uninterrupted run's report."""
+    return json.loads((finished_output / dataset.name / "report.json").read_text())
 
 
 @pytest.mark.parametrize("stage, sig", [("match", signal.SIGKILL), ("mvs_block", signal.SIGKILL), ("mvs", signal.SIGKILL),
@@ -102,6 +108,72 @@ def test_stopped_mid_stage_then_rerun(dataset, reference, tmp_path, stage, sig):
     assert not list(run_dir.glob(".*.tmp-*")), "a temporary folder was left behind"
     report = json.loads((run_dir / "report.json").read_text())
     assert comparable(report) == comparable(reference)
+
+
+def _truncate(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])
+
+
+DOWNSTREAM_OF_SFM = {"sfm", "mvs_block", "mvs", "transfer", "diffusion", "mesh", "evaluate", "report"}
+
+
+@pytest.mark.parametrize("stage, damage, rebuilt", [
+    ("sfm", lambda folder, run_dir: (folder / "sparse.ply").unlink(), DOWNSTREAM_OF_SFM),
+    ("segment", lambda folder, run_dir: _truncate(sorted((folder / "labels").iterdir())[0]), None),
+    ("mvs", lambda folder, run_dir: shutil.rmtree(folder), DOWNSTREAM_OF_SFM - {"sfm", "mvs_block"}),
+    ("diffusion", lambda folder, run_dir: (_truncate(folder / "dense_labeled.ply"), (run_dir / "report.json").unlink()),
+     {"diffusion", "mesh", "evaluate", "report"}),
+    ("report", lambda folder, run_dir: (folder / "report.html").unlink(), {"report"}),
+], ids=["sfm-file-deleted", "segment-map-cut", "mvs-folder-deleted", "diffusion-ply-cut", "report-page-deleted"])
+def test_a_damaged_stage_is_rebuilt_with_every_stage_after_it(dataset, finished_output, reference, tmp_path,
+                                                              stage, damage, rebuilt):
+    """A file of a finished stage deleted or cut short, or its whole folder gone, anywhere in the
+    chain: the rerun says so, rebuilds that stage and those after it (and nothing before), and
+    its report equals an uninterrupted run's."""
+    output = tmp_path / "out"
+    shutil.copytree(finished_output, output, symlinks=True)
+    run_dir = output / dataset.name
+    before = finished_stages(run_dir)
+    [folder] = [run_dir / name for name in before if name.split("-")[0] == stage]
+    damage(folder, run_dir)
+    still_there = folder.is_dir()
+    code, log = finish(pipeline_args(dataset, output, "--local-scheduler"), tmp_path / "rerun.txt")
+    assert code == 0, log
+    if still_there:
+        assert f"{folder} is damaged" in log, log[-3000:]
+    after = finished_stages(run_dir)
+    assert set(after) == set(before), "the same folders, rebuilt in place"
+    changed = {name.split("-")[0] for name in after if after[name] != before[name]}
+    assert stage in changed
+    if rebuilt is not None:
+        assert changed == rebuilt
+    report = json.loads((run_dir / "report.json").read_text())
+    assert comparable(report) == comparable(reference)
+    assert all(Path(run_dir / p).exists() for p in report["artefacts"].values() if isinstance(p, str))
+
+
+def test_verify_rereads_the_digests(dataset, finished_output, reference, tmp_path):
+    """A file changed in place at its own size passes the cheap check; --verify finds it by its
+    digest and rebuilds from that stage on."""
+    output = tmp_path / "out"
+    shutil.copytree(finished_output, output, symlinks=True)
+    run_dir = output / dataset.name
+    before = finished_stages(run_dir)
+    [folder] = [run_dir / name for name in before if name.startswith("diffusion-")]
+    ply = folder / "dense_labeled.ply"
+    data = bytearray(ply.read_bytes())
+    data[-100] ^= 0xFF
+    ply.write_bytes(bytes(data))
+    code, log = finish(pipeline_args(dataset, output, "--local-scheduler"), tmp_path / "plain.txt")
+    assert code == 0 and finished_stages(run_dir) == before, "sizes and presence only: nothing rebuilt"
+    code, log = finish(pipeline_args(dataset, output, "--local-scheduler", "--verify"), tmp_path / "verify.txt")
+    assert code == 0, log
+    assert f"{folder} is damaged (dense_labeled.ply has other contents" in log, log[-3000:]
+    after = finished_stages(run_dir)
+    assert {name.split("-")[0] for name in after if after[name] != before[name]} == {
+        "diffusion", "mesh", "evaluate", "report"}
+    assert comparable(json.loads((run_dir / "report.json").read_text())) == comparable(reference)
 
 
 def test_two_runs_at_once_on_one_output(dataset, reference, tmp_path):

@@ -108,16 +108,19 @@ class PublishingEntry(luigi.Task):
         return self.stage_task().config_id()
 
     def complete(self) -> bool:
-        """The index carries the current id, and the results folder is this dataset's (another
-        dataset of the same name and contents would otherwise pass as done)."""
+        """The index carries the current id, the results folder is this dataset's (another
+        dataset of the same name and contents would otherwise pass as done), and the stage's
+        whole chain is complete (Stage.complete: a damaged stage anywhere reruns)."""
         path = self.index_path()
         stage = self.stage_task()
         if not path.is_file() or run_dir_owner(stage.run_dir()) != stage.dataset_root():
             return False
         try:
-            return read_json(path).get("config_id") == self.index_id()
+            if read_json(path).get("config_id") != self.index_id():
+                return False
         except (OSError, ValueError):  # a report being replaced, or the dataset gone
             return False
+        return stage.complete()
 
     def run(self):
         stage = self.stage_task()
