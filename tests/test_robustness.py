@@ -202,6 +202,21 @@ def test_two_runs_at_once_on_one_output(dataset, reference, tmp_path):
     assert not list(run_dir.glob(".*.tmp-*"))
 
 
+def test_the_same_command_twice_waits_and_both_succeed(dataset, reference, tmp_path):
+    """A cron job started twice: the second waits for the first's stages instead of being refused
+    by Luigi's lock, each stage is built once, and both exit 0 with the same report."""
+    output = tmp_path / "out"
+    first = start(pipeline_args(dataset, output, "--local-scheduler"), tmp_path / "a.txt")
+    time.sleep(1.0)
+    second = start(pipeline_args(dataset, output, "--local-scheduler"), tmp_path / "b.txt")
+    assert first.wait(300) == 0, (tmp_path / "a.txt").read_text()
+    assert second.wait(300) == 0, (tmp_path / "b.txt").read_text()
+    run_dir = output / dataset.name
+    assert all(len(list(run_dir.glob(f"{stage}-*"))) == 1 for stage in STAGES)
+    assert "finished by another process" in (tmp_path / "b.txt").read_text() + (tmp_path / "a.txt").read_text()
+    assert comparable(json.loads((run_dir / "report.json").read_text())) == comparable(reference)
+
+
 def test_luigid_with_two_workers(dataset, reference, tmp_path, luigid):
     """The same pipeline under a real central scheduler on the loopback, two worker processes."""
     output = tmp_path / "out"
