@@ -149,26 +149,45 @@ class RunDirTaken(InputError):
     """OUTPUT/<dataset name>/ belongs to another dataset of the same folder name."""
 
 
+RUN_LOCK = ".locks/run.lock"   # held shared by every process that runs stages of the dataset
+_run_locks: dict[str, object] = {}
+
+
+def hold_run_lock(run_dir: Path) -> None:
+    """Hold OUTPUT/<dataset>/.locks/run.lock shared until this process ends, so that Prune
+    (which needs it exclusive) never removes what a run in progress may still read."""
+    key = str(Path(run_dir).resolve())
+    if key in _run_locks:
+        return
+    path = Path(run_dir) / RUN_LOCK
+    with writing_into(path.parent):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(path, "a+")
+    fcntl.flock(lock, fcntl.LOCK_SH)
+    _run_locks[key] = lock
+
+
 def claim_run_dir(run_dir: Path, dataset_root: Path) -> None:
     """Make OUTPUT/<dataset name>/ this dataset's: record its absolute path there on first use
     (under a lock, so two datasets of one name cannot both take it), and refuse another dataset
-    of the same folder name while the first one still exists."""
-    if run_dir_owner(run_dir) == dataset_root:
-        return
-    with writing_into(run_dir):
-        Path(run_dir).mkdir(parents=True, exist_ok=True)
-        with open(Path(run_dir) / f".{CLAIM_FILE}.lock", "a+") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            owner = run_dir_owner(run_dir)
-            if owner == dataset_root:
-                return
-            if owner is not None and owner.is_dir():
-                raise RunDirTaken(f"{run_dir} holds the results of dataset {owner}, and {dataset_root} has the "
-                                  f"same folder name: pass another --output for {dataset_root}, or rename one of "
-                                  "the folders")
-            if owner is not None:
-                log.info("dataset %s has moved to %s: %s is now its results folder", owner, dataset_root, run_dir)
-            write_json(Path(run_dir) / CLAIM_FILE, {"dataset": str(dataset_root)})
+    of the same folder name while the first one still exists. The process holds the dataset's
+    run lock from then on (hold_run_lock)."""
+    if run_dir_owner(run_dir) != dataset_root:
+        with writing_into(run_dir):
+            Path(run_dir).mkdir(parents=True, exist_ok=True)
+            with open(Path(run_dir) / f".{CLAIM_FILE}.lock", "a+") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                owner = run_dir_owner(run_dir)
+                if owner != dataset_root:
+                    if owner is not None and owner.is_dir():
+                        raise RunDirTaken(f"{run_dir} holds the results of dataset {owner}, and {dataset_root} has "
+                                          f"the same folder name: pass another --output for {dataset_root}, or "
+                                          "rename one of the folders")
+                    if owner is not None:
+                        log.info("dataset %s has moved to %s: %s is now its results folder", owner, dataset_root,
+                                 run_dir)
+                    write_json(Path(run_dir) / CLAIM_FILE, {"dataset": str(dataset_root)})
+    hold_run_lock(run_dir)
 
 
 class Stage(luigi.Task):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import luigi
 
-from tasks.base import STAGE_RECORD, Stage, is_stage_folder, stage_record
+from tasks.base import STAGE_RECORD, Stage, is_stage_folder, record_digest, stage_record
 from tasks.ingest import IngestedImages
 
 BLOCK_IMAGES = 8  # images per block task: small enough to share a survey, large enough to amortise a task
@@ -104,6 +104,10 @@ class BlockedStage(Stage):
 
     def block_dirs(self) -> list[Path]:
         return [Path(block.output().path) for block in self.blocks()]
+
+    def upstream_records(self) -> dict[str, str | None]:
+        """Its inputs' builds and its blocks' (the folders it links its files from)."""
+        return {**super().upstream_records(), **{path.name: record_digest(path) for path in self.block_dirs()}}
 
     def work_seconds(self) -> float:
         """The blocks' seconds: the stage's work, which its own run only links and combines (with

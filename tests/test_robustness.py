@@ -315,3 +315,43 @@ def test_luigi_cfg_values_are_checked_and_reach_every_task(dataset, tmp_path):
     result = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True,
                             timeout=120, env=env)
     assert result.stdout.split() == ["3", "3"], result.stderr
+
+
+def test_prune_removes_what_no_kept_report_needs(dataset, finished_output, tmp_path):
+    """An older configuration's report and the MVS folder only it was built from are removed (its
+    size said first by --dry-run), --keep-last 2 keeps them, a dataset a run holds is left alone,
+    and the kept run reruns with nothing rebuilt."""
+    import fcntl
+    output = tmp_path / "out"
+    shutil.copytree(finished_output, output, symlinks=True)
+    run_dir = output / dataset.name
+    before = finished_stages(run_dir)
+    [sfm] = [name for name in before if name.startswith("sfm-")]
+    old_mvs, old_report = run_dir / "mvs-0123456789ab", run_dir / "report-aaaaaaaaaaaa"
+    old_mvs.mkdir()
+    (old_mvs / "dense.ply").write_bytes(b"\0" * 3_000_000)
+    (old_mvs / "stage.json").write_text(json.dumps({"files": {"dense.ply": [3_000_000, "x"]}, "upstream": {sfm: "y"},
+                                                    "built": {"finished": 1.0}}))
+    old_report.mkdir()
+    (old_report / "stage.json").write_text(json.dumps({"files": {}, "upstream": {old_mvs.name: "z"},
+                                                       "built": {"finished": 2.0}}))
+
+    def prune(*extra):
+        code, log = finish([LUIGI, "--module", "workflow", "Prune", "--output", str(output), "--local-scheduler",
+                            *extra], tmp_path / "prune.txt")
+        assert code == 0, log
+        return log
+
+    log = prune("--dry-run")
+    assert "would remove 2 (3.0 MB)" in log and old_mvs.is_dir() and old_report.is_dir()
+    prune("--keep-last", "2")
+    assert old_mvs.is_dir() and old_report.is_dir()
+    with open(run_dir / ".locks" / "run.lock", "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_SH)
+        assert "a run is in progress" in prune() and old_mvs.is_dir()
+    log = prune()
+    assert "removing 2 (3.0 MB)" in log and not old_mvs.exists() and not old_report.exists()
+    assert finished_stages(run_dir) == before
+    code, log = finish(pipeline_args(dataset, output, "--local-scheduler"), tmp_path / "rerun.txt")
+    assert code == 0, log
+    assert finished_stages(run_dir) == before, "nothing the kept report needs was removed"

@@ -15,7 +15,7 @@ from tasks.report import Report
 from tasks.registry import PIPELINE_STAGES
 from workflow.entry import CheckInputs
 from workflow.logs import install_logging
-from workflow.pipeline import BatchPipeline, CompareSemantics, DatasetRun, EvaluateSegmentation, FullPipeline
+from workflow.pipeline import BatchPipeline, CompareSemantics, DatasetRun, EvaluateSegmentation, FullPipeline, Prune
 
 install_logging()
 globals().update({stage.__name__: stage for stage in PIPELINE_STAGES})
@@ -24,5 +24,5 @@ for _key in unknown_pipeline_keys([BatchPipeline, CompareSemantics, EvaluateSegm
         "luigi.cfg [pipeline] %s is not a parameter of any task: it has no effect (a typo?)", _key)
 
 __all__ = ["BatchPipeline", "BuiltinScene", "CheckInputs", "CompareSemantics", "Comparison", "DatasetRun",
-           "Evaluate", "EvaluateSegmentation", "FullPipeline", "Report"]
+           "Evaluate", "EvaluateSegmentation", "FullPipeline", "Prune", "Report"]
 __all__ += [stage.__name__ for stage in PIPELINE_STAGES]

@@ -19,8 +19,9 @@ from tasks.cache import config_digest, tree_digest, writing_into
 from tasks.compare import COMPARISON_INDEX, Comparison, publish_comparison
 from tasks.evaluate import REPORT, publish_report
 from tasks.evaluate_segmentation import publish_segmentation_report
+from tasks.prune import prune
 from tasks.ingest import IngestedImages
-from tasks.params import ParameterError, output_parameter
+from tasks.params import ParameterError, at_least, checked, output_parameter
 from tasks.report import REPORT_HTML, ComparisonReport, Report, report_page_path
 from tasks.report.page import summary_page
 from tasks.segment import Segment
@@ -266,3 +267,29 @@ class BatchPipeline(luigi.Task):
         if failed:
             raise ReportedFailure(f"{len(failed)} of {len(rows)} datasets failed ({', '.join(failed)}): "
                                   f"see {self.summary_path()}")
+
+
+class Prune(luigi.Task):
+    """Remove the stage folders under --output that no kept result needs (tasks.prune): those the
+    published reports name, the --keep-last most recent reports of each dataset and the chains they
+    were built from stay; a dataset that a run holds is left as it is. --dry-run only says what
+    would go and how much it would free. It runs whenever it is asked to."""
+
+    output = output_parameter()
+    keep_last = checked(luigi.IntParameter, "keep_last", 1, at_least(0), "3",
+                        description="keep also the chains of this many most recent reports per dataset")
+    dry_run = luigi.BoolParameter(default=False, description="say what would be removed, remove nothing")
+    _done = False
+
+    def complete(self) -> bool:
+        return self._done
+
+    def run(self):
+        root = Path(self.output).expanduser()
+        if not root.is_dir():
+            raise InputError(f"--output {root} is not a folder of results; pass the --output your runs write to")
+        plans = prune(root, self.keep_last, self.dry_run)
+        log.info("prune: %d datasets (%d in use, left as they are), %d stage folders %s, %.1f MB",
+                 len(plans), sum(p.busy for p in plans), sum(len(p.remove) for p in plans),
+                 "would be removed" if self.dry_run else "removed", sum(p.freed for p in plans) / 1e6)
+        self._done = True
