@@ -39,13 +39,15 @@ CLAIM_FILE = "dataset.json"
 FAILURE_FILE = "failure.json"   # beside a dataset's results: the last failure, for the nightly batch
 
 
-def record_failure(run_dir: Path, stage: str, exception: BaseException) -> str | None:
+def record_failure(run_dir: Path, stage: str, exception: BaseException, dataset_root: Path | None = None) -> str | None:
     """failure.json beside the dataset's results, which the nightly batch reports (not in a
-    folder that belongs to another dataset, and never a second error when the disk is full).
+    folder that belongs to another dataset, not for a dataset folder that does not exist, which
+    has no results folder to make, and never a second error when the disk is full).
     Returns Luigi's explanation for a user's mistake or a fault of the machine (its message
     alone), None for anything else (a bug: Luigi keeps the traceback)."""
     message = f"{stage}: {exception}"
-    if not isinstance(exception, RunDirTaken):
+    missing_dataset = dataset_root is not None and not Path(dataset_root).is_dir()
+    if not isinstance(exception, RunDirTaken) and not missing_dataset:
         try:
             write_json(Path(run_dir) / FAILURE_FILE, {"stage": stage, "error": message})
         except OSError as err:

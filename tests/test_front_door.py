@@ -330,3 +330,10 @@ def test_an_output_that_is_a_file_is_refused_in_one_line(tmp_path):
     (tmp_path / "results").write_text("not a folder")
     with pytest.raises(ParameterError, match="^--output .*results.*is a file, not a folder"):
         FullPipeline(output=str(tmp_path / "results"))
+
+
+def test_a_missing_dataset_leaves_no_results_folder(tmp_path):
+    from workflow import FullPipeline
+    output = tmp_path / "out"
+    assert not run(FullPipeline(dataset=str(tmp_path / "no-such-site"), output=str(output)))
+    assert not (output / "no-such-site").exists()

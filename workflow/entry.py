@@ -76,7 +76,8 @@ class CheckInputs(luigi.Task):
             write_json(self.output().path, {"dataset": str(stage.dataset_root()), "warnings": warnings})
 
     def on_failure(self, exception):
-        return record_failure(self.dataset_stage().run_dir(), "inputs", exception) or super().on_failure(exception)
+        stage = self.dataset_stage()
+        return record_failure(stage.run_dir(), "inputs", exception, stage.dataset_root()) or super().on_failure(exception)
 
 
 class PublishingEntry(luigi.Task):
