@@ -4,8 +4,9 @@ Each view count runs `FullPipeline` with the pipeline's defaults (pairing `auto`
 30 images, retrieval beyond) in a child process of its own, after another child has rendered the
 scene, so each peak RSS (`ru_maxrss` of the run's process and of any process it waited for) is that
 run's alone. Prints per view count the seconds per image of every stage, their sum and its ratio to
-the smallest view count's, peak RSS, the pairs matched (the pairing's and SfM's after its first
-mapping; and, from ground truth, the share of truly overlapping pairs kept by both and by the
+the smallest view count's, peak RSS, how long the next run's check of the whole chain takes
+(`FullPipeline.complete()`: every stage folder's files stat'ed), the pairs matched (the pairing's
+and SfM's after its first mapping; and, from ground truth, the share of truly overlapping pairs kept by both and by the
 pairing alone, and of each image's 10 most overlapping partners), registered images and pose
 errors. With `--exhaustive-at N` it also maps that scene from every pair (`--pairing
 exhaustive`, same cached Ingest, Segment and Features) and prints the same pairing and pose
@@ -28,6 +29,7 @@ import resource
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,7 +85,10 @@ def child(args) -> dict:
         task = FullPipeline(output=str(output), segmenter=args.segmenter)
         ok = luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
         report = read_json(task.index_path()) if ok else {}
-        return {"ok": ok, "peak_rss_gib": peak_rss_gib(), "peak_stage": peak_stage(output),
+        started = time.perf_counter()
+        whole = FullPipeline(output=str(output), segmenter=args.segmenter).complete()  # the next run's check
+        return {"ok": ok and whole, "peak_rss_gib": peak_rss_gib(), "peak_stage": peak_stage(output),
+                "complete_s": time.perf_counter() - started,
                 "timings_s": report.get("timings_s", {}),
                 "matching": report.get("matching", {}), "sfm": report.get("sfm", {}),
                 "mvs_fscore": (report.get("mvs") or {}).get("fscore")}
@@ -172,13 +177,15 @@ def main(argv=None) -> int:
     print()
     print("Seconds per image per stage:")
     print()
-    print("| views | " + " | ".join(stages) + f" | total | total / {base} views' | peak RSS GiB | peak in |")
-    print("|---" * (len(stages) + 5) + "|")
+    print("| views | " + " | ".join(stages) + f" | total | total / {base} views' | peak RSS GiB | peak in "
+          "| complete() s |")
+    print("|---" * (len(stages) + 6) + "|")
     for v in args.views:
         total = sum(per_image[v].values())
         ratio = total / sum(per_image[base].values())
         print(f"| {v} | " + " | ".join(fmt(per_image[v].get(k), ".2f") for k in stages)
-              + f" | {total:.2f} | {ratio:.2f} | {runs[v]['peak_rss_gib']:.2f} | {runs[v]['peak_stage']} |")
+              + f" | {total:.2f} | {ratio:.2f} | {runs[v]['peak_rss_gib']:.2f} | {runs[v]['peak_stage']} "
+              f"| {runs[v]['complete_s']:.3f} |")
     print()
     print("Pairing and poses (pairs: the pairing's + those SfM matched after its first mapping; % of all: both over "
           "every pair; overlap kept: truly overlapping pairs matched by either, and by the pairing alone; partners "
