@@ -483,7 +483,8 @@ class Evaluate(Stage):
             write_confusion(confusion, out_dir / "pictures", title=f"{self.segmenter} on {dataset.name}")
         sfm, to_truth = sfm_block(images, sparse, truth)
         sfm.update({key: stage_record(dirs["sfm"])["summary"].get(key)
-                    for key in ("pairs_added", "registered_before_adding", "init_min_tri_angle_deg")})
+                    for key in ("pairs_added", "registered_before_adding", "init_min_tri_angle_deg", "mapper",
+                                "left_out")})
         dense_nearest = nearest_truth(dense_xyz, truth, to_truth)  # one search for its three labellings
         with self.step("views' labels checked against the truth of the dense points") as progress:
             dense_views = views_block(nearest_labels(dense_nearest, truth), dense_xyz, sparse.cameras,

@@ -1,8 +1,11 @@
-"""SfM: COLMAP incremental mapping on the verified matches, tables of the model, pose errors (pure core).
+"""SfM: COLMAP's incremental or global mapping on the verified matches, tables of the model, pose errors (pure core).
 
-- `reconstruct`: pycolmap.incremental_mapping on a database written by `tasks.match.verification.verify_matches`;
-  a known calibration (cameras with the prior-focal flag) is held fixed unless `refine_intrinsics`;
-  the largest model is kept and written (binary) to `out_dir`.
+- `reconstruct`: pycolmap.incremental_mapping (or global_mapping, GLOMAP) on a database written by
+  `tasks.match.verification.verify_matches`; a known calibration (cameras with the prior-focal flag)
+  is held fixed unless `refine_intrinsics`; the largest model is kept and written (binary) to `out_dir`.
+  `--mapper auto` maps incrementally and globally too where incremental mapping registers fewer
+  than AUTO_GLOBAL_BELOW of the photos; a final model under MIN_REGISTERED_SHARE stops the run in one
+  line, above it the photos left out are logged and listed (`left_out`, with why).
 - `pairs_to_add`: where the pairing matched only some pairs (retrieval, sequential), the images
   that did not register with every image they were not matched with, then the unmatched pairs
   the first model shows overlapping (`overlapping_views`), at most as many pairs again as the
@@ -74,10 +77,42 @@ def mapping_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: i
 RELAXED_INIT_ANGLE_DEG = 4.0
 
 
+MAPPERS = ("auto", "incremental", "global")
+# A model of fewer than this share of the photos stops the run after SfM (what is left out would be
+# most of the survey); above it the later stages run on the registered photos, and the report lists
+# the others.
+MIN_REGISTERED_SHARE = 0.25
+# `auto` maps incrementally, and globally too where incremental mapping registers fewer than this
+# share or cannot start (forward motion along a street gives no initial pair with a wide enough
+# angle: Lund street, 2 of 29), keeping the model that registers more.
+AUTO_GLOBAL_BELOW = 0.5
+
+
+def global_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: int = 1):
+    """COLMAP's GlobalPipelineOptions (GLOMAP: rotation averaging, then global positioning and
+    bundle adjustment), seeded, with intrinsics fixed when asked."""
+    import pycolmap
+    options = pycolmap.GlobalPipelineOptions()
+    options.num_threads = options.mapper.num_threads = int(num_threads)
+    if seed is not None:
+        options.random_seed = options.mapper.random_seed = int(seed)
+        options.mapper.rotation_averaging.random_seed = int(seed)
+        options.mapper.global_positioning.random_seed = int(seed)
+        options.mapper.retriangulation.random_seed = int(seed)
+    options.mapper.global_positioning.use_gpu = False
+    options.mapper.bundle_adjustment.ceres.use_gpu = False
+    if fixed_intrinsics:
+        options.mapper.bundle_adjustment.refine_focal_length = False
+        options.mapper.bundle_adjustment.refine_extra_params = False
+    return options
+
+
 def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = False,
                 seed: int | None = 0, num_threads: int = 1, min_registered: int = 2,
-                options=None, progress=None, init_min_tri_angle: float | None = None):
-    """Incremental mapping; returns the largest pycolmap.Reconstruction (also written to out_dir).
+                options=None, progress=None, init_min_tri_angle: float | None = None,
+                mapper: str = "incremental"):
+    """Incremental (or, `mapper="global"`, global) mapping; returns the largest
+    pycolmap.Reconstruction (also written to out_dir).
 
     When the database's cameras carry a known calibration (prior focal flag, as `verify_matches`
     sets from camera.txt) it is held fixed (no focal, principal point or distortion refinement)
@@ -100,9 +135,11 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
         pair_ids, inliers = db.read_two_view_geometry_num_inliers()
         id_to_name = {im.image_id: im.name for im in db.read_all_images()}
     known = bool(cameras) and all(c.has_prior_focal_length for c in cameras)
-    if options is None:
-        options = mapping_options(fixed_intrinsics=known and not refine_intrinsics,
-                                  seed=seed, num_threads=num_threads)
+    fixed = known and not refine_intrinsics
+    if options is None and mapper == "global":
+        options = global_options(fixed, seed=seed, num_threads=num_threads)
+    elif options is None:
+        options = mapping_options(fixed_intrinsics=fixed, seed=seed, num_threads=num_threads)
         if init_min_tri_angle is not None:
             options.mapper.init_min_tri_angle = float(init_min_tri_angle)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -118,9 +155,12 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
             progress(min(so_far, len(names) - 1), len(names), "")
 
     try:
-        models = pycolmap.incremental_mapping(str(database_path), str(image_dir), str(work), options,
-                                              initial_image_pair_callback=lambda: registering(2),
-                                              next_image_callback=lambda: registering(1))
+        if mapper == "global":
+            models = pycolmap.global_mapping(str(database_path), str(image_dir), str(work), options)
+        else:
+            models = pycolmap.incremental_mapping(str(database_path), str(image_dir), str(work), options,
+                                                  initial_image_pair_callback=lambda: registering(2),
+                                                  next_image_callback=lambda: registering(1))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     best = None
@@ -230,13 +270,31 @@ def overlapping_views(reconstruction, min_share: float = 0.1, max_angle_deg: flo
             for i, j in zip(*np.nonzero(np.triu(share >= min_share, k=1)))}
 
 
-def _raise_not_registered(names, registered, pair_ids, inliers, id_to_name):
+def _verified_pairs(names, pair_ids, inliers, id_to_name) -> dict[str, int]:
+    """Each image's count of verified pairs (inliers > 0) in a COLMAP database's geometries."""
     import pycolmap
     verified = {n: 0 for n in names}
     for pair_id, count in zip(pair_ids, inliers):
         if count > 0:
             for image_id in pycolmap.pair_id_to_image_pair(pair_id):
                 verified[id_to_name[image_id]] += 1
+    return verified
+
+
+def unregistered_reasons(database_path: Path, registered: set[str]) -> dict[str, str]:
+    """{image file name: why it is not in the model} for the database's images whose stems are not
+    `registered` (registered_names)."""
+    import pycolmap
+    with pycolmap.Database.open(str(database_path)) as db:
+        id_to_name = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    verified = _verified_pairs(sorted(id_to_name.values()), pair_ids, inliers, id_to_name)
+    return {name: "no verified match with another photo" if verified[name] == 0 else "matched, but not placed"
+            for name in sorted(verified) if _stem(name) not in registered}
+
+
+def _raise_not_registered(names, registered, pair_ids, inliers, id_to_name):
+    verified = _verified_pairs(names, pair_ids, inliers, id_to_name)
     lonely = [_stem(n) for n in names if verified[n] == 0]
     failed = [_stem(n) for n in names if n not in registered]
     detail = f" ({', '.join(lonely)} share no verified matches with any other image)" if lonely else ""
@@ -548,6 +606,10 @@ class SfM(Stage):
     refine_intrinsics = checked(luigi.BoolParameter, "refine_intrinsics", False, example="true",
                                 parsing=luigi.BoolParameter.EXPLICIT_PARSING,
                                             description="refine a known camera.txt calibration in SfM")
+    mapper = checked(luigi.Parameter, "mapper", "auto",
+                     lambda v: None if v in MAPPERS else f"must be one of {', '.join(MAPPERS)}", "global",
+                     description="auto: incremental mapping, and global mapping too where incremental registers "
+                                 "fewer than half the photos; incremental; global (GLOMAP)")
 
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment),
@@ -560,23 +622,15 @@ class SfM(Stage):
         shutil.copyfile(database_path(self.input_dir("match"), kind), database)
         matched = read_pairs(self.input_dir("match"))
         every_pair = len(matched["image1"]) == len(images.names) * (len(images.names) - 1) // 2
-        init_angle = None
-        try:
-            reconstruction = self.map(database, images, out_dir / MODEL_DIR, kind)
-        except InputError:
-            if every_pair:
-                raise
-            init_angle = RELAXED_INIT_ANGLE_DEG
-            log.warning("sfm: no initial pair among the pairing's pairs (views close together?); mapping again "
-                        "from a pair seen %g degrees apart or less", init_angle)
-            reconstruction = self.map(database, images, out_dir / MODEL_DIR, kind, init_angle)
+        reconstruction, mapper, init_angle = self.first_model(database, images, out_dir / MODEL_DIR, kind,
+                                                              every_pair)
         registered_first, points_first = reconstruction.num_reg_images(), reconstruction.num_points3D()
         added = self.add_pairs(database, images, kind, reconstruction, matched, every_pair, out_dir)
         write_table(out_dir / ADDED_PAIRS_TABLE, {"image1": [a for a, _ in added], "image2": [b for _, b in added],
                                                   "inliers": np.array(list(added.values()), np.int64)},
                     ADDED_PAIRS_SCHEMA)
         if any(inliers > 0 for inliers in added.values()):
-            second = self.map(database, images, out_dir / ADDED_MODEL_DIR, kind, init_angle)
+            second = self.map(database, images, out_dir / ADDED_MODEL_DIR, kind, init_angle, mapper)
             # built on every match the first had and more; as many points are not to be asked of it (the
             # added pairs merge tracks: on the facade at 48 views 27,098 points against 30,151)
             if second.num_reg_images() >= registered_first:
@@ -585,24 +639,78 @@ class SfM(Stage):
                 reconstruction = second
             else:
                 shutil.rmtree(out_dir / ADDED_MODEL_DIR)
+        left_out = unregistered_reasons(database, registered_names(reconstruction))
         database.unlink()
+        registered, total = reconstruction.num_reg_images(), len(images.names)
+        shown = ", ".join(f"{_stem(name)} ({why})" for name, why in list(left_out.items())[:8])
+        shown += f" and {len(left_out) - 8} more" if len(left_out) > 8 else ""
+        if registered < MIN_REGISTERED_SHARE * total:
+            raise InputError(f"SfM ({mapper} mapping) registered {registered} of {total} photos, fewer than "
+                             f"{MIN_REGISTERED_SHARE:.0%}, so the run stops here; left out: {shown}. Try "
+                             "--pairing exhaustive, --mapper global or incremental, a larger --max-image-size, or "
+                             "photos that overlap more (neighbours sharing well over half their view)")
+        if left_out:
+            log.warning("sfm: the model covers %d of %d photos (%s mapping); the later stages run on those; left "
+                        "out: %s", registered, total, mapper, shown)
         tables = reconstruction_tables(reconstruction, [images.path(n).name for n in images.names])
         for name, columns in tables.items():
             write_table(out_dir / f"{name}.parquet", columns)
         write_sparse_ply(reconstruction, out_dir / SPARSE_PLY)
-        registered = reconstruction.num_reg_images()
-        return {"matches": kind, "images": len(images.names), "registered": registered,
+        return {"matches": kind, "images": total, "registered": registered, "mapper": mapper,
+                "left_out": {_stem(name): why for name, why in left_out.items()},
                 "points3d": reconstruction.num_points3D(), "pairs_added": len(added),
                 "pairs_added_verified": sum(1 for inliers in added.values() if inliers > 0),
                 "registered_before_adding": registered_first, "points3d_before_adding": points_first,
                 "init_min_tri_angle_deg": init_angle}
 
+    def first_model(self, database: Path, images: IngestedImages, model_dir: Path, kind: str,
+                    every_pair: bool):
+        """The first mapping: (model, the mapper that built it, the relaxed initial angle or None).
+        Incremental mapping starts again from a closer pair where the pairing's pairs hold no
+        initial pair; with `--mapper auto` a model of fewer than AUTO_GLOBAL_BELOW of the photos
+        (or none) is mapped globally too, and the model that registers more is kept."""
+        if self.mapper == "global":
+            return self.map(database, images, model_dir, kind, mapper="global"), "global", None
+        reconstruction, failure, init_angle = None, None, None
+        try:
+            reconstruction = self.map(database, images, model_dir, kind)
+        except InputError as error:
+            failure = error
+        if failure is not None and not every_pair:
+            init_angle = RELAXED_INIT_ANGLE_DEG
+            log.warning("sfm: no initial pair among the pairing's pairs (views close together?); mapping again "
+                        "from a pair seen %g degrees apart or less", init_angle)
+            try:
+                reconstruction, failure = self.map(database, images, model_dir, kind, init_angle), None
+            except InputError as error:
+                failure = error
+        registered = reconstruction.num_reg_images() if reconstruction is not None else 0
+        if self.mapper == "auto" and registered < AUTO_GLOBAL_BELOW * len(images.names):
+            log.warning("sfm: incremental mapping registered %d of %d photos%s; mapping them globally too",
+                        registered, len(images.names), " (no initial pair: forward motion?)" if failure else "")
+            global_dir = model_dir.with_name(f"{model_dir.name}-global")
+            try:
+                other = self.map(database, images, global_dir, kind, mapper="global")
+            except InputError:
+                other = None
+            if other is not None and other.num_reg_images() > registered:
+                log.info("sfm: the global mapper registered %d of %d photos: its model is kept",
+                         other.num_reg_images(), len(images.names))
+                shutil.rmtree(model_dir, ignore_errors=True)
+                global_dir.rename(model_dir)
+                return other, "global", None
+            shutil.rmtree(global_dir, ignore_errors=True)
+        if failure is not None:
+            raise failure
+        return reconstruction, "incremental", init_angle
+
     def map(self, database: Path, images: IngestedImages, model_dir: Path, kind: str,
-            init_min_tri_angle: float | None = None):
-        """`reconstruct` into `model_dir`; `init_min_tri_angle` relaxes COLMAP's initial pair."""
-        with self.step(f"images registered on {kind} matches") as progress:
+            init_min_tri_angle: float | None = None, mapper: str = "incremental"):
+        """`reconstruct` into `model_dir` with `mapper`; `init_min_tri_angle` relaxes incremental
+        mapping's initial pair."""
+        with self.step(f"images registered on {kind} matches ({mapper} mapping)") as progress:
             return reconstruct(database, images.images_dir, model_dir, refine_intrinsics=self.refine_intrinsics,
-                               progress=progress, init_min_tri_angle=init_min_tri_angle)
+                               progress=progress, init_min_tri_angle=init_min_tri_angle, mapper=mapper)
 
     def add_pairs(self, database: Path, images: IngestedImages, kind: str, reconstruction, matched: dict,
                   every_pair: bool, out_dir: Path) -> dict:

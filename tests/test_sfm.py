@@ -1,4 +1,6 @@
 """SfM: a small real subset registers with small pose errors; clear errors; exact pose_errors."""
+import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -264,11 +266,11 @@ def test_sfm_starts_from_a_closer_initial_pair_where_the_pairing_s_pairs_hold_no
     mapped = tasks.sfm.reconstruct
     angles = []
 
-    def reconstruct(*args, init_min_tri_angle=None, **kwargs):
-        angles.append(init_min_tri_angle)
+    def reconstruct(*args, init_min_tri_angle=None, mapper="incremental", **kwargs):
+        angles.append(init_min_tri_angle if mapper == "incremental" else mapper)
         if init_min_tri_angle is None:
             raise InputError("SfM registered 0 of 6 images")
-        return mapped(*args, init_min_tri_angle=init_min_tri_angle, **kwargs)
+        return mapped(*args, init_min_tri_angle=init_min_tri_angle, mapper=mapper, **kwargs)
 
     monkeypatch.setattr(tasks.sfm, "reconstruct", reconstruct)
     task = SfM(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320,
@@ -278,9 +280,14 @@ def test_sfm_starts_from_a_closer_initial_pair_where_the_pairing_s_pairs_hold_no
     assert summary["init_min_tri_angle_deg"] == RELAXED_INIT_ANGLE_DEG and summary["registered"] == 6
     assert angles == [None, RELAXED_INIT_ANGLE_DEG, RELAXED_INIT_ANGLE_DEG]  # first, again, after adding pairs
     angles.clear()
-    exhaustive = SfM(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320)
+    exhaustive = SfM(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320,
+                     mapper="incremental")
     assert not luigi.build([exhaustive], local_scheduler=True, workers=1, log_level="CRITICAL")
     assert angles == [None]
+    angles.clear()
+    auto = SfM(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320)
+    assert not luigi.build([auto], local_scheduler=True, workers=1, log_level="CRITICAL")
+    assert angles == [None, "global"], "--mapper auto maps globally where incremental mapping cannot start"
 
 
 def test_overlapping_views_from_a_model_s_points_and_poses(tmp_path):
@@ -335,3 +342,73 @@ def test_sfm_matches_the_pairs_its_first_model_shows_overlapping(small_scene, tm
     assert 0 < summary["pairs_added_verified"] <= len(added)
     assert summary["points3d"] != summary["points3d_before_adding"]  # the second model
     assert sorted(p.name for p in Path(task.output().path).iterdir() if p.is_dir()) == ["model"]
+
+
+def _with_noise_photos(small_scene: Path, root: Path, total: int) -> Path:
+    """small_scene with noise photos added up to `total` (with label maps, for --segmenter gt)."""
+    import cv2
+    shutil.copytree(small_scene, root)
+    images = sorted((root / "images").iterdir())
+    rng = np.random.default_rng(3)
+    height, width = cv2.imread(str(images[0])).shape[:2]
+    for name in [f"noise_{k}" for k in range(total - len(images))]:
+        write_png(root / "images" / f"{name}.png", rng.integers(0, 256, (height, width, 3), dtype=np.uint8))
+        write_png(root / "labels" / f"{name}.png", np.full((height, width), 1, np.uint8))
+    return root
+
+
+def _map_two_views_only(monkeypatch) -> None:
+    """SfM's mapping keeps view_000 and view_002 of what it registers (two views alone hold no
+    initial pair at the test's size)."""
+    import tasks.sfm
+    mapped = tasks.sfm.reconstruct
+
+    def two_views(database, image_dir, out_dir, **kwargs):
+        reconstruction = mapped(database, image_dir, out_dir, **kwargs)
+        for image_id in list(reconstruction.reg_image_ids()):
+            image = reconstruction.images[image_id]
+            if Path(image.name).stem not in ("view_000", "view_002"):
+                reconstruction.deregister_frame(image.frame_id)
+        reconstruction.write(str(out_dir))
+        return reconstruction
+
+    monkeypatch.setattr(tasks.sfm, "reconstruct", two_views)
+
+
+def test_every_stage_after_sfm_runs_on_a_model_of_two_views_of_eight(small_scene, tmp_path, monkeypatch):
+    """A model of two views out of eight (the six real views mapped, four of them then taken out
+    of the model: two views alone hold no initial pair at this size, and two are noise): the later
+    stages run on the two without a traceback (the Lund street's first model, 2 of 29, failed in
+    MVS), and the report lists the six left out, and why."""
+    import luigi
+
+    from workflow import FullPipeline
+    _map_two_views_only(monkeypatch)
+    dataset = _with_noise_photos(small_scene, tmp_path / "few", total=8)
+    task = FullPipeline(dataset=str(dataset), output=str(tmp_path / "out"), segmenter="gt", max_image_size=320,
+                        mapper="incremental")
+    assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+    report = json.loads(task.index_path().read_text())
+    assert report["sfm"]["registered"] == 2 and report["sfm"]["images"] == 8
+    assert report["sfm"]["left_out"] == {"noise_0": "no verified match with another photo",
+                                         "noise_1": "no verified match with another photo",
+                                         **{f"view_00{k}": "matched, but not placed" for k in (1, 3, 4, 5)}}
+    assert report["mvs"]["dense_points"] > 0 and report["label_transfer"]["dense"]["points"] > 0
+    assert "photos left out of the model" in task.index_path().with_name("report.html").read_text()
+
+
+def test_a_model_of_too_few_photos_stops_after_sfm_in_one_line(small_scene, tmp_path, monkeypatch):
+    """Two views of nine (under MIN_REGISTERED_SHARE): the run stops after SfM, naming the count,
+    the photos left out and what to try."""
+    import luigi
+
+    from workflow import FullPipeline
+    _map_two_views_only(monkeypatch)
+    dataset = _with_noise_photos(small_scene, tmp_path / "fewer", total=9)
+    task = FullPipeline(dataset=str(dataset), output=str(tmp_path / "out"), segmenter="gt", max_image_size=320,
+                        mapper="incremental")
+    assert not luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+    failure = json.loads((tmp_path / "out" / "fewer" / "failure.json").read_text())
+    assert failure["stage"] == "sfm" and "registered 2 of 9 photos" in failure["error"]
+    assert "--mapper" in failure["error"] and "noise_0 (no verified match" in failure["error"]
+    assert not list((tmp_path / "out" / "fewer").glob("mvs-*"))

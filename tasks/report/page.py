@@ -141,7 +141,10 @@ def matching_section(matching: dict) -> str:
 
 
 def sfm_section(sfm: dict) -> str:
+    left_out = sfm.get("left_out") or {}
     rows = [["images registered", f"{fmt(sfm.get('registered'))} of {fmt(sfm.get('images'))}"],
+            ["mapper", fmt(sfm.get("mapper"))],
+            ["photos left out of the model", fmt("; ".join(f"{name}: {why}" for name, why in left_out.items()) or "none")],
             ["sparse points", fmt(sfm.get("points3d"))],
             ["pairs added after the first mapping (images it left out, pairs it shows overlapping)",
              fmt(sfm.get("pairs_added"))],
