@@ -17,22 +17,20 @@ anti-aliasing, if present) becomes unlabeled.
 Held-out split used for the shipped model `facade-deeplab`: the test.txt images listed under
 "heldout" in models/facade-deeplab.splits.json (136 of 645, pinned; never trained or tuned on),
 `heldout(stem)`. `--subset heldout` writes only those; `--subset recipe_validation` (or `validation`)
-the images of that pinned split, to choose between recipes without looking at the held-out set.
+the images of that pinned split, to choose between recipes without looking at the held-out set;
+`--subset trainable` the images training takes (in none of the three).
 """
 from __future__ import annotations
 
-import argparse
-import json
-import shutil
 import sys
-from functools import lru_cache
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from data.classes import CLASS_ID, UNLABELED
-from data.io import InputError, write_label_map
+from converters.facade_set import MODELS_DIR, FacadeSet
+from data.io import InputError
 
 # upstream colour (R, G, B) -> our class id
 COLOUR_MAP: dict[tuple[int, int, int], int] = {
@@ -46,22 +44,6 @@ COLOUR_MAP: dict[tuple[int, int, int], int] = {
     (0, 128, 0): CLASS_ID["vegetation"],
     (0, 0, 128): CLASS_ID["window"],
 }
-
-# The shipped model's pinned splits (stems): heldout, validation, recipe_validation.
-SPLITS_FILE = Path(__file__).resolve().parents[1] / "models" / "facade-deeplab.splits.json"
-
-
-@lru_cache(maxsize=1)
-def pinned_splits() -> dict[str, frozenset[str]]:
-    splits = json.loads(SPLITS_FILE.read_text())
-    return {name: frozenset(stems) for name, stems in splits.items() if isinstance(stems, list)}
-
-
-def heldout(stem: str) -> bool:
-    """True for the test.txt images held out from training and tuning of `facade-deeplab`
-    (the pinned list in models/facade-deeplab.splits.json)."""
-    return stem in pinned_splits()["heldout"]
-
 
 def colour_to_ids(rgb: np.ndarray) -> np.ndarray:
     """(h, w) uint8 class ids from an (h, w, 3) RGB colour-coded LabelMeFacade label image."""
@@ -83,6 +65,23 @@ def read_labels(path: Path) -> np.ndarray:
     return colour_to_ids(bgr[..., ::-1])
 
 
+LABELMEFACADE = FacadeSet("LabelMeFacade", MODELS_DIR / "facade-deeplab.splits.json", read_labels)
+
+
+def pinned_splits() -> dict[str, frozenset[str]]:
+    return LABELMEFACADE.pinned_splits()
+
+
+def heldout(stem: str) -> bool:
+    """True for the test.txt images held out from training and tuning of `facade-deeplab`
+    (the pinned list in models/facade-deeplab.splits.json)."""
+    return LABELMEFACADE.heldout(stem)
+
+
+def image_path(src: Path, stem: str) -> Path:
+    return LABELMEFACADE.image_path(src, stem)
+
+
 def read_split(src: Path, split: str | Path) -> list[str]:
     """Image stems listed in a split file (`images/<stem>.jpg` per line), relative to SRC or absolute."""
     path = Path(split)
@@ -96,69 +95,22 @@ def read_split(src: Path, split: str | Path) -> list[str]:
     return stems
 
 
-def all_stems(src: Path) -> list[str]:
-    return sorted(p.stem for p in (Path(src) / "images").iterdir()
-                  if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
-
-
-def image_path(src: Path, stem: str) -> Path:
-    """The image file of `stem` under src/images (any of the usual extensions)."""
-    for ext in (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG"):
-        p = Path(src) / "images" / f"{stem}{ext}"
-        if p.is_file():
-            return p
-    raise InputError(f"LabelMeFacade image {stem} is missing in {Path(src) / 'images'}")
-
-
-SUBSETS = ("all", "trainable", "heldout", "recipe_validation", "validation")
-
-
 def convert(src: Path, out: Path, split: str | Path | None = None, subset: str = "all") -> list[str]:
     """Write the dataset folder `out` from the LabelMeFacade folder `src`; return the stems written.
 
-    `split`: a split file (e.g. "test.txt"); None: every image in src/images. `subset`: "all",
-    "trainable" (images without `heldout(stem)`) or a pinned split's name (SUBSETS)."""
-    src, out = Path(src), Path(out)
-    if not (src / "images").is_dir() or not (src / "labels").is_dir():
-        raise InputError(f"{src} is not a LabelMeFacade folder: it needs images/ and labels/")
-    if subset not in SUBSETS:
-        raise ValueError(f"subset must be one of {', '.join(SUBSETS)}, got {subset!r}")
-    stems = read_split(src, split) if split else all_stems(src)
-    if subset == "trainable":
-        stems = [s for s in stems if not heldout(s)]
-    elif subset != "all":
-        stems = [s for s in stems if s in pinned_splits()[subset]]
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    (out / "labels").mkdir(parents=True, exist_ok=True)
-    for stem in stems:
-        image = image_path(src, stem)
-        label = src / "labels" / f"{stem}.png"
-        if not label.is_file():
-            raise InputError(f"LabelMeFacade label {label} is missing for image {image}")
-        ids = read_labels(label)
-        shutil.copyfile(image, out / "images" / image.name)
-        write_label_map(out / "labels" / f"{stem}.png", ids)
-    return stems
+    `split`: a split file (e.g. "test.txt"); None: every image in src/images. `subset`: one of
+    converters.facade_set.SUBSETS."""
+    LABELMEFACADE.check_folder(src)
+    stems = read_split(src, split) if split else LABELMEFACADE.all_stems(src)
+    return LABELMEFACADE.convert(src, out, LABELMEFACADE.select(stems, subset))
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description="Convert colour-coded LabelMeFacade into a dataset folder "
-                                                 "(images/, labels/ with our class ids; void -> 0).")
-    parser.add_argument("src", type=Path, help="LabelMeFacade folder (images/, labels/, train.txt, test.txt)")
-    parser.add_argument("out", type=Path, help="dataset folder to write")
-    parser.add_argument("--split", default=None, help="split file to take the images from (e.g. test.txt); "
-                                                      "default: every image")
-    parser.add_argument("--subset", choices=SUBSETS, default="all",
-                        help="heldout: only the images held out from facade-deeplab's training "
-                             "(use with --split test.txt); recipe_validation, validation: that pinned split")
-    args = parser.parse_args(argv)
-    try:
-        stems = convert(args.src, args.out, args.split, args.subset)
-    except InputError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    print(f"wrote {len(stems)} images with labels to {args.out}")
-    return 0
+    def add_split(parser):
+        parser.add_argument("--split", default=None, help="split file to take the images from (e.g. test.txt); "
+                                                          "default: every image")
+    return LABELMEFACADE.main(argv, lambda src, args: read_split(src, args.split) if args.split
+                              else LABELMEFACADE.all_stems(src), add_split)
 
 
 if __name__ == "__main__":

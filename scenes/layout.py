@@ -279,7 +279,11 @@ class _WallFrame:
 
 
 def _wall_with_openings(b: _Builder, frame: _WallFrame, a_range, z_range, openings):
-    """The wall plane minus its openings, and each opening's reveals, pane/leaf, frame, sill."""
+    """The wall plane minus its openings, and each opening's reveals, pane/leaf, frame, sill.
+
+    Classes follow the contract's one definition (../shared/CONTRACT.md, wave 3): a window is the
+    opening's glass, frame, mullion and transom; a door is its leaf and frame; reveals, sills,
+    lintels and steps are building."""
     xs = sorted({a_range[0], a_range[1], *[o[0] for o in openings], *[o[1] for o in openings]})
     zs = sorted({z_range[0], z_range[1], *[o[2] for o in openings], *[o[3] for o in openings]})
     for a0, a1 in zip(xs[:-1], xs[1:]):
@@ -300,16 +304,16 @@ def _wall_with_openings(b: _Builder, frame: _WallFrame, a_range, z_range, openin
             fw, fd = 0.07, 0.05
             for box in ((a0, a0 + fw, z0, z1), (a1 - fw, a1, z0, z1), (a0, a1, z0, z0 + fw),
                         (a0, a1, z1 - fw, z1)):
-                frame.box(b, box[0], box[1], d - fd, d, box[2], box[3], BUILDING, FRAME)
+                frame.box(b, box[0], box[1], d - fd, d, box[2], box[3], WINDOW, FRAME)
             am, zt = (a0 + a1) / 2, z0 + 0.68 * (z1 - z0)
-            frame.box(b, am - 0.03, am + 0.03, d - fd, d, z0, z1, BUILDING, FRAME)
-            frame.box(b, a0, a1, d - fd, d, zt - 0.03, zt + 0.03, BUILDING, FRAME)
+            frame.box(b, am - 0.03, am + 0.03, d - fd, d, z0, z1, WINDOW, FRAME)
+            frame.box(b, a0, a1, d - fd, d, zt - 0.03, zt + 0.03, WINDOW, FRAME)
             frame.box(b, a0 - 0.08, a1 + 0.08, -0.1, 0.0, z0 - 0.07, z0, BUILDING, STONE)  # sill
             frame.box(b, a0 - 0.15, a1 + 0.15, -0.06, 0.0, z1, z1 + 0.18, BUILDING, STONE)  # lintel
         else:
             fw, fd = 0.1, 0.06
             for box in ((a0, a0 + fw, z0, z1), (a1 - fw, a1, z0, z1), (a0, a1, z1 - fw, z1)):
-                frame.box(b, box[0], box[1], d - fd, d, box[2], box[3], BUILDING, FRAME)
+                frame.box(b, box[0], box[1], d - fd, d, box[2], box[3], DOOR, FRAME)
             frame.box(b, a0 - 0.05, a1 + 0.05, -0.3, d, 0.0, 0.05, BUILDING, STONE)       # step
             frame.box(b, a0 - 0.2, a1 + 0.2, -0.08, 0.0, z1, z1 + 0.25, BUILDING, STONE)   # lintel
 

@@ -161,6 +161,38 @@ def test_shipped_model_predicts_labels():
     assert labels.max() < NUM_CLASSES
 
 
+# The shipped model on the held-out images of each set (models/MODEL_CARD.md, scored there by
+# `python -m training.score_segmenter --subset heldout`), less HELDOUT_MARGIN: per set, pixel accuracy
+# and macro F1 over the classes it labels, and F1 of building, window and door.
+HELDOUT_MEASURED = {
+    "labelmefacade": {"accuracy": 0.8912, "macro_f1": 0.7762, "building": 0.9096, "window": 0.5723, "door": 0.4348},
+    "cmp": {"accuracy": 0.9224, "macro_f1": 0.8299, "building": 0.9535, "window": 0.8384, "door": 0.6978},
+    "artdeco": {"accuracy": 0.7815, "macro_f1": 0.8590, "building": 0.8523, "window": 0.7410, "door": 0.9125}}
+HELDOUT_MARGIN = 0.02
+
+
+@pytest.mark.parametrize("name", ["labelmefacade", "cmp", "artdeco"])
+def test_shipped_model_on_heldout_real_facades(shared_dir, name):
+    """The weights, not only the shapes: a model with random or stale weights, a broken
+    preprocessing or a wrong class order falls far below these floors."""
+    from data.io import read_rgb
+    from scoring.segmentation import confusion_matrix, segmentation_scores
+    from training.score_segmenter import SETS
+    facade_set, folder, _ = SETS[name]
+    src = shared_dir / "segmentation" / folder
+    segmenter = OnnxSegmenter(ModelConfig.load("facade-deeplab"), threads=2)
+    confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    for stem in sorted(facade_set.pinned_splits()["heldout"]):
+        image, truth = facade_set.load(src, stem)
+        labels, _ = segmenter.predict(read_rgb(image))
+        confusion += confusion_matrix(labels, truth)
+    scores = segmentation_scores(confusion, facade_set.annotated_ids)
+    got = {"accuracy": scores["accuracy"], "macro_f1": scores["f1"],
+           **{c: scores["per_class"][c]["f1"] for c in ("building", "window", "door")}}
+    measured = HELDOUT_MEASURED[name]
+    assert all(got[k] >= measured[k] - HELDOUT_MARGIN for k in measured), (got, measured)
+
+
 def test_class_offsets_take_back_a_prior_shift():
     from training.train_segmenter import class_offsets, offset_scores  # numpy-only
     rng = np.random.default_rng(0)

@@ -15,13 +15,18 @@ classifier from the rows of the matching ADE20K classes (HEAD_INIT). Its input i
 as x / 127.5 - 1 (MEAN, STD); its output is NCHW logits of our 8 classes (data.classes; class 0
 "unlabeled" is never a training target), at the input's size.
 
-Data: LabelMeFacade (`../shared/segmentation/labelmefacade`, colour codes mapped by
-converters.labelmefacade) and renders of the built-in synthetic scene with training seeds (1-999; `scenes.layout.TRAINING_SEEDS`)
-(`--synthetic DIR ...`, dataset folders written by `python -m scenes.synthetic`).
-Split (pinned in models/facade-deeplab.splits.json, `converters.labelmefacade.pinned_splits`):
-validation (checkpoint choice, class offsets) = 20 images of train.txt; recipe_validation (choosing
-between recipes) and heldout (scored once per shipped model) = images of test.txt; training = every
-other image of train.txt and test.txt. The held-out images are never read here.
+Data (training_sources), each source drawn at its own share of the samples:
+- LabelMeFacade (`../shared/segmentation/labelmefacade`, colour codes mapped by
+  converters.labelmefacade), every class; the rest of the shares;
+- CMP Facade and Paris Art-Deco (`--cmp`, `--artdeco`: converters.cmpfacade, converters.parisartdeco),
+  facades with every window and door drawn but nothing in front annotated: building / window / door
+  (and sky in Art-Deco), with what the ADE20K model is sure is a tree, car, person or pole masked
+  (mask_occluders);
+- renders of the built-in synthetic scene with training seeds (1-999; `scenes.layout.TRAINING_SEEDS`)
+  (`--synthetic DIR ...`, dataset folders written by `python -m scenes.synthetic`).
+Splits are pinned per source in models/*.splits.json (converters.facade_set): validation (logged,
+best.pt) and recipe_validation (choosing between recipes) and heldout (scored once per shipped model)
+are never trained on; the held-out images are never read here.
 
 torch is imported only in this module (a training extra: `pip install .[train]`); the pipeline
 runs the exported ONNX model with onnxruntime.
@@ -42,12 +47,18 @@ import numpy as np
 from data.classes import CLASS_ID, CLASS_NAMES, NUM_CLASSES, SCORED_CLASSES, UNLABELED
 from data.io import read_label_map, read_rgb
 from converters import labelmefacade as lmf
+from converters.cmpfacade import CMP_FACADE
+from converters.facade_set import FacadeSet
+from converters.parisartdeco import PARIS_ARTDECO
 from data.dataset import Dataset
 from scenes.layout import TRAINING_SEEDS, is_training_seed
 from training.mobilenet_deeplab import MEAN, STD
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_LMF = REPO_ROOT.parent / "shared" / "segmentation" / "labelmefacade"
+SHARED_SEGMENTATION = REPO_ROOT.parent / "shared" / "segmentation"
+DEFAULT_LMF = SHARED_SEGMENTATION / "labelmefacade"
+DEFAULT_CMP = SHARED_SEGMENTATION / "cmp-facade-base"
+DEFAULT_ARTDECO = SHARED_SEGMENTATION / "paris-artdeco"
 DEFAULT_INIT = REPO_ROOT.parent / "shared" / "models" / "deeplabv3-mnv2-ade20k" / "model.onnx"
 # Our classes' classifier rows start as the mean of these ADE20K classes' rows (ids as in the zoo's
 # labels.txt + 1): wall, building, house; windowpane; door; sky; tree, plant; road, sidewalk; car, person.
@@ -55,6 +66,15 @@ HEAD_INIT = {"building": [1, 2, 26], "window": [9], "door": [15], "sky": [3], "v
              "ground": [7, 12], "obstacle": [21, 13]}
 FOCUS_CLASSES = ("window", "door")   # classes that crops are centred on, `--focus-share` of the time
 WORK_SIDE = 512       # images are kept (and inferred) with their longest side at this size
+# Facade-only sets label what stands in front of the wall as the wall: where the ADE20K model gives
+# these of its classes (ids as in the zoo's labels.txt + 1) this probability together, the label is
+# dropped (grown by OCCLUDER_GROW_PX), so that a tree is never taught as building: tree, person,
+# plant, car, signboard, bus, truck, streetlight, pole, van, bicycle.
+ADE20K_OCCLUDERS = [5, 13, 18, 21, 44, 81, 84, 88, 94, 103, 128]
+OCCLUDER_CONFIDENCE = 0.5
+OCCLUDER_GROW_PX = 5
+# The facade-only sources, by their name in the logs and split.json.
+FACADE_ONLY = {"cmp": CMP_FACADE, "artdeco": PARIS_ARTDECO}
 SIZE_DIVISOR = 16
 
 
@@ -86,6 +106,48 @@ def load_labelmefacade(src: Path, stems: list[str]) -> list[tuple[np.ndarray, np
         ids = lmf.read_labels(Path(src) / "labels" / f"{stem}.png")
         out.append(_fit_long_side(rgb, ids))
     return out
+
+
+def load_facade_set(facade_set: FacadeSet, src: Path, stems: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(photo, class ids) at the working size for `stems` of a facade set (CMP, Art-Deco)."""
+    out = []
+    for stem in stems:
+        image, ids = facade_set.load(src, stem)
+        out.append(_fit_long_side(read_rgb(image), ids))
+    return out
+
+
+def mask_occluders(samples: list[tuple[np.ndarray, np.ndarray]], cache: Path) -> tuple[list, float]:
+    """`samples` with the labels of what stands in front of the facade set to unlabeled (see
+    OCCLUDER_CLASSES), and the share of labelled pixels dropped. The ADE20K model's occluder maps are
+    kept in `cache` (an .npz of one mask per sample), so a resumed run drops the same pixels."""
+    if cache.is_file():
+        with np.load(cache) as stored:
+            masks = [stored[f"m{i}"] for i in range(len(samples))]
+    else:
+        from tasks.segment.model import MODELS_DIR, ModelConfig, OnnxSegmenter
+        ade20k = MODELS_DIR / "deeplabv3-ade20k.json"
+        config = dict(json.loads(ade20k.read_text()), default_class="building",
+                      class_map={"obstacle": ADE20K_OCCLUDERS})   # P(obstacle) = the occluders' sum
+        segmenter = OnnxSegmenter(ModelConfig.from_dict(config, ade20k))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * OCCLUDER_GROW_PX + 1,) * 2)
+        masks = []
+        for rgb, _ in samples:
+            probabilities = segmenter.probabilities(rgb)
+            sure = probabilities.labels == CLASS_ID["obstacle"]
+            sure &= probabilities.confidence >= OCCLUDER_CONFIDENCE
+            masks.append(cv2.dilate(sure.astype(np.uint8), kernel) > 0)
+        tmp = cache.with_suffix(".tmp.npz")
+        np.savez_compressed(tmp, **{f"m{i}": m for i, m in enumerate(masks)})
+        os.replace(tmp, cache)
+    dropped = labelled = 0
+    out = []
+    for (rgb, ids), mask in zip(samples, masks):
+        valid = ids != UNLABELED
+        labelled += int(valid.sum())
+        dropped += int((valid & mask).sum())
+        out.append((rgb, np.where(mask, np.uint8(UNLABELED), ids)))
+    return out, dropped / max(labelled, 1)
 
 
 def load_dataset_folder(folder: Path) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -206,14 +268,15 @@ def predict_numpy(model, rgb: np.ndarray) -> np.ndarray:
     return predict_logits(model, rgb).argmax(0).astype(np.uint8)
 
 
-def evaluate(model, samples) -> dict:
+def evaluate(model, samples, classes=SCORED_CLASSES) -> dict:
+    """Segmentation scores over `classes` (a facade-only source: the classes it annotates)."""
     from scoring.segmentation import confusion_matrix, segmentation_scores
     model.eval()
     confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
     for rgb, labels in samples:
         confusion += confusion_matrix(predict_numpy(model, rgb), labels)
     model.train()
-    return segmentation_scores(confusion)
+    return segmentation_scores(confusion, classes)
 
 
 def offset_scores(logits: list[np.ndarray], labels: list[np.ndarray], offsets: np.ndarray) -> dict:
@@ -275,6 +338,59 @@ def soft_dice_loss(logits, labels):
 # ---------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------
+def training_sources(args, out: Path, say) -> tuple[dict[str, tuple[list, float]], dict[str, list]]:
+    """({source: (training samples, sampling share)}, {source: validation samples}).
+
+    LabelMeFacade and the synthetic renders label every class; CMP and Art-Deco label the facade only
+    (their occluders masked, see mask_occluders), so each source is drawn at its own share and none
+    swamps the others; LabelMeFacade takes what the other shares leave."""
+    train_stems, val_stems = split_labelmefacade(args.data)
+    split = {"labelmefacade": {"train": train_stems, "validation": val_stems}}
+    sources = {"labelmefacade": load_labelmefacade(args.data, train_stems)}
+    val = {"labelmefacade": load_labelmefacade(args.data, val_stems)}
+    shares = {}
+    for name, src, share in (("cmp", args.cmp, args.cmp_share), ("artdeco", args.artdeco, args.artdeco_share)):
+        facade_set = FACADE_ONLY[name]
+        if not share:
+            continue
+        facade_set.check_folder(src)
+        stems = facade_set.select(facade_set.all_stems(src), "trainable")
+        split[name] = {"train": stems, "validation": sorted(facade_set.pinned_splits()["validation"])}
+        sources[name], dropped = mask_occluders(load_facade_set(facade_set, src, stems),
+                                                out / f"occluders-{name}.npz")
+        val[name] = load_facade_set(facade_set, src, split[name]["validation"])
+        shares[name] = share
+        say(f"{facade_set.title}: {dropped * 100:.1f} % of the labelled training pixels masked as occluders")
+    if args.synthetic:
+        sources["synthetic"] = [s for folder in args.synthetic for s in load_dataset_folder(folder)]
+        shares["synthetic"] = args.synthetic_share
+    shares["labelmefacade"] = 1.0 - sum(shares.values())
+    if shares["labelmefacade"] <= 0:
+        raise SystemExit("--cmp-share, --artdeco-share and --synthetic-share leave no share for LabelMeFacade")
+    (out / "split.json").write_text(json.dumps(split, indent=1))
+    return {name: (samples, shares[name]) for name, samples in sources.items()}, val
+
+
+def validate(model, val: dict[str, list], state: dict, losses: list, say) -> dict:
+    """Scores on each source's validation images, logged and kept in state["history"]; returns
+    {"f1": the sources' mean macro F1, "per_source": their scores}."""
+    per_source = {name: evaluate(model, samples, FACADE_ONLY[name].annotated_ids if name in FACADE_ONLY
+                                 else SCORED_CLASSES)
+                  for name, samples in val.items()}
+    f1 = float(np.mean([scores["f1"] for scores in per_source.values()]))
+    state["history"].append({"step": state["step"], "minutes": state["elapsed"] / 60,
+                             "loss": float(np.mean(losses[-50:])) if losses else None, "f1": f1,
+                             "per_source": {name: {"accuracy": sc["accuracy"], "f1": sc["f1"],
+                                                   **{f"{c}_f1": sc["per_class"][c]["f1"]
+                                                      for c in ("building", "window", "door")}}
+                                            for name, sc in per_source.items()}})
+    for name, scores in per_source.items():
+        say(f"validation step {state['step']} {name}: pixel accuracy {scores['accuracy']:.4f} macro F1 "
+            f"{scores['f1']:.4f} | " + " ".join(f"{n} {v['f1']:.2f}" for n, v in scores["per_class"].items()
+                                                if v["f1"] is not None))
+    return {"f1": f1, "per_source": per_source}
+
+
 def train(args) -> int:
     import torch
     import torch.nn.functional as F
@@ -292,14 +408,11 @@ def train(args) -> int:
         log.write(line + "\n")
 
     t0 = time.perf_counter()
-    train_stems, val_stems = split_labelmefacade(args.data)
-    (out / "split.json").write_text(json.dumps({"train": train_stems, "validation": val_stems}, indent=1))
-    facade = load_labelmefacade(args.data, train_stems)
-    val = load_labelmefacade(args.data, val_stems)
-    synthetic = [s for folder in args.synthetic for s in load_dataset_folder(folder)]
-    say(f"data: {len(facade)} LabelMeFacade train, {len(val)} validation, {len(synthetic)} synthetic "
-        f"({time.perf_counter() - t0:.0f} s to load)")
-    weights = class_weights(facade + synthetic, power=args.weight_power)
+    sources, val = training_sources(args, out, say)
+    say("data: " + ", ".join(f"{name} {len(samples)} train (share {share:.2f})" for name, (samples, share)
+                             in sources.items()) + "; validation " + ", ".join(
+        f"{name} {len(samples)}" for name, samples in val.items()) + f" ({time.perf_counter() - t0:.0f} s to load)")
+    weights = class_weights([s for samples, _ in sources.values() for s in samples], power=args.weight_power)
     say("class weights: " + ", ".join(f"{CLASS_NAMES[c]} {weights[c]:.2f}" for c in SCORED_CLASSES))
 
     model = pretrained_model(args.init, args.output_stride).to(memory_format=torch.channels_last)
@@ -333,6 +446,8 @@ def train(args) -> int:
             return args.lr * (0.1 + 0.9 * progress / warm)
         return args.lr * max(0.0, 1.0 - (progress - warm) / (1 - warm)) ** 0.9 + 1e-5
 
+    pools = [samples for samples, _ in sources.values()]
+    pool_shares = np.array([share for _, share in sources.values()]) / sum(share for _, share in sources.values())
     model.train()
     tick, losses, last_val = time.perf_counter(), [], time.perf_counter()
     while True:
@@ -343,7 +458,7 @@ def train(args) -> int:
             g["lr"] = lr_at(progress) * g["lr_scale"]
         xs, ys = [], []
         for _ in range(args.batch):
-            pool = synthetic if synthetic and rng.random() < args.synthetic_share else facade
+            pool = pools[int(rng.choice(len(pools), p=pool_shares))]
             im, lb = pool[int(rng.integers(len(pool)))]
             x, y = augment(im, lb, args.crop, rng, args.focus_share)
             xs.append(x)
@@ -368,26 +483,20 @@ def train(args) -> int:
             say(f"step {state['step']} loss {np.mean(losses[-args.log_every:]):.4f} lr {lr_at(progress):.2e} "
                 f"{state['elapsed'] / 60:.1f}/{args.minutes:.0f} min")
         if now - last_val >= args.val_minutes * 60 or progress >= 1.0:
-            scores = evaluate(model, val)
-            pc = scores["per_class"]
-            state["history"].append({"step": state["step"], "minutes": state["elapsed"] / 60,
-                                     "loss": float(np.mean(losses[-50:])), "accuracy": scores["accuracy"],
-                                     "f1": scores["f1"], "window_f1": pc["window"]["f1"]})
-            say(f"validation step {state['step']}: pixel accuracy {scores['accuracy']:.4f} macro F1 "
-                f"{scores['f1']:.4f} | " + " ".join(f"{n} {v['f1']:.2f}" for n, v in pc.items() if v["f1"] is not None))
+            scores = validate(model, val, state, losses, say)
             if scores["f1"] > state["best_f1"]:
                 state["best_f1"] = scores["f1"]
                 save(out / "best.pt", scores)
                 say(f"new best macro F1 {scores['f1']:.4f}: {out / 'best.pt'}")
             save(last, scores)
             last_val = tick = time.perf_counter()  # validation time is not training time
-    scores = evaluate(model, val)
+    scores = validate(model, val, state, losses, say)
     if scores["f1"] > state["best_f1"]:
         state["best_f1"] = scores["f1"]
         save(out / "best.pt", scores)
     save(last, scores)
     say(f"done: {state['step']} steps, {state['elapsed'] / 60:.1f} min training, final validation "
-        f"accuracy {scores['accuracy']:.4f} macro F1 {scores['f1']:.4f}, best F1 {state['best_f1']:.4f}")
+        f"mean macro F1 {scores['f1']:.4f} over the sources, best {state['best_f1']:.4f}")
     return 0
 
 
@@ -508,6 +617,10 @@ def main(argv=None) -> int:
     t.add_argument("--dice-weight", type=float, default=1.0,
                    help="weight of the soft Dice loss added to the cross-entropy (0: cross-entropy only)")
     t.add_argument("--synthetic-share", type=float, default=0.12, help="share of samples from synthetic")
+    t.add_argument("--cmp", type=Path, default=DEFAULT_CMP, help="CMP Facade base folder (default ../shared/...)")
+    t.add_argument("--cmp-share", type=float, default=0.3, help="share of samples from CMP Facade (0: none)")
+    t.add_argument("--artdeco", type=Path, default=DEFAULT_ARTDECO, help="Paris Art-Deco folder (default ../shared/...)")
+    t.add_argument("--artdeco-share", type=float, default=0.12, help="share of samples from Paris Art-Deco (0: none)")
     t.add_argument("--val-minutes", type=float, default=4.0, help="validate and checkpoint this often")
     t.add_argument("--log-every", type=int, default=20)
     t.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
