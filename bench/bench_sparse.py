@@ -117,7 +117,7 @@ def run_plain(image_dir: Path, work: Path, intrinsics, num_images: int) -> dict:
 
 
 def errors(cameras, truth) -> dict:
-    from tasks.sfm import pose_errors
+    from scoring.poses import pose_errors
     if cameras is None:
         return {"registered": 0}
     if truth is None:

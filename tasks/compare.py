@@ -46,7 +46,8 @@ from tasks.mvs import DenseResult
 from tasks.params import at_least, checked
 from tasks.pictures import put_text, side_by_side
 from tasks.segment import SegmentedImages
-from tasks.sfm import SparseModel, pose_errors
+from scoring.poses import pose_errors
+from tasks.sfm import SparseModel
 
 SKY = CLASS_ID["sky"]
 HIGHLIGHT = (255, 0, 255)     # near-sky-border points in the pictures (RGB)

@@ -34,7 +34,8 @@ from tasks.mesh import MeshResult
 from tasks.mvs import DenseResult
 from tasks.pictures import matches_picture
 from tasks.segment import SegmentedImages
-from tasks.sfm import SparseModel, pose_errors, read_added_pairs
+from scoring.poses import pose_errors
+from tasks.sfm import SparseModel, read_added_pairs
 
 REPORT = "report.json"
 

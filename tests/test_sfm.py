@@ -13,8 +13,8 @@ from tasks.features import extract_folder, extract_many
 from tasks.match import match_all
 from tasks.match.verification import verify_matches
 from tasks.pairing import select_pairs
-from tasks.sfm import (SparseModel, pose_errors, read_added_pairs, reconstruct, reconstruction_tables, umeyama,
-                        write_sparse_ply)
+from scoring.poses import pose_errors, umeyama
+from tasks.sfm import SparseModel, read_added_pairs, reconstruct, reconstruction_tables, write_sparse_ply
 
 SUBSET = ["0000", "0001", "0002", "0003", "0004"]
 SIZE = 800
