@@ -104,7 +104,7 @@ def test_block_files_are_copied_where_links_cannot_be_made(tmp_path, monkeypatch
     (block / "table.parquet").write_bytes(b"t")
     with pytest.raises(RuntimeError, match="not whole"):
         link_block_files(block, tmp_path / "out", ("table.parquet",))
-    (block / "stage.json").write_text("{}")
+    (block / "stage.json").write_text('{"files": {"labels/a.png": [1, "-"], "table.parquet": [1, "-"]}}')
 
     def no_links(source, target):
         raise OSError(errno.EXDEV, "cross-device link")

@@ -121,7 +121,11 @@ class PublishingEntry(luigi.Task):
                 return False
         except (OSError, ValueError):  # a report being replaced, or the dataset gone
             return False
-        return stage.complete()
+        return self.chain_complete()
+
+    def chain_complete(self) -> bool:
+        """The stage whose results the index publishes is complete, its chain with it."""
+        return self.stage_task().complete()
 
     def run(self):
         stage = self.stage_task()

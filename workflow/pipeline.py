@@ -50,6 +50,18 @@ class FullPipeline(PublishingEntry):
         holds this page and the comparison), and the page is there."""
         return super().complete() and self.index_path().with_name(REPORT_HTML).is_file()
 
+    def chain_complete(self) -> bool:
+        """The Report and its chain; where CompareSemantics published the page of this run, the
+        Report's own folder was never built: the stages it requires, and their chains."""
+        run = self.stage_task()
+        try:
+            page_id = read_json(self.index_path()).get("page_id")
+        except (OSError, ValueError):
+            return False
+        if page_id == run.config_id():
+            return run.complete()
+        return all(task.complete() for task in luigi.task.flatten(run.requires()))
+
 
 def publish_report_and_page(run: Report, page_stage: Report, destination: Path) -> None:
     """report.json at destination: Evaluate's, its `config_id` the run's Report id, its `page_id`
