@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -28,7 +29,8 @@ from converters.labelmefacade import LABELMEFACADE, read_split
 from converters.parisartdeco import PARIS_ARTDECO
 from scoring.segmentation import segmentation_scores
 
-SHARED_SEGMENTATION = Path(__file__).resolve().parents[2] / "shared" / "segmentation"
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_SEGMENTATION = REPO_ROOT.parent / "shared" / "segmentation"
 # name -> (set, folder in ../shared/segmentation, the split files its stems come from or None: every image)
 SETS = {"labelmefacade": (LABELMEFACADE, "labelmefacade", ("train.txt", "test.txt")),
         "cmp": (CMP_FACADE, "cmp-facade-base", None),
@@ -52,12 +54,12 @@ def dataset_folder(name: str, subset: str, shared: Path, work: Path) -> Path:
 
 
 def score(dataset: Path, segmenter: str, output: Path, max_image_size: int) -> np.ndarray:
-    """The confusion matrix of `segmenter` on `dataset` from EvaluateSegmentation's report."""
-    import luigi
-    from workflow import EvaluateSegmentation
-    task = EvaluateSegmentation(dataset=str(dataset), segmenter=segmenter, output=str(output),
-                                max_image_size=max_image_size)
-    if not luigi.build([task], local_scheduler=True, log_level="WARNING"):
+    """The confusion matrix of `segmenter` on `dataset` from the report of EvaluateSegmentation,
+    run as a user runs it (its own process, from the repository root)."""
+    command = [str(Path(sys.executable).with_name("luigi")), "--module", "workflow", "EvaluateSegmentation",
+               "--dataset", str(dataset.resolve()), "--segmenter", segmenter, "--output", str(output.resolve()),
+               "--max-image-size", str(max_image_size), "--local-scheduler", "--log-level", "WARNING"]
+    if subprocess.run(command, cwd=REPO_ROOT).returncode != 0:
         raise SystemExit(f"EvaluateSegmentation failed on {dataset}; see the log above")
     report = json.loads((output / dataset.name / "segmentation_report.json").read_text())
     return np.asarray(report["segmentation"]["confusion"], np.int64)
