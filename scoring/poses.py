@@ -70,29 +70,7 @@ def _align(ce, ct, Re, Rt, threshold, max_iterations, rng):
         return s, R, t, np.ones(n, bool)
     if threshold is None:
         threshold = 0.05 * spread
-    samples = list(itertools.combinations(range(n), 3))
-    if len(samples) > max_iterations:
-        samples = [tuple(rng.choice(n, 3, replace=False)) for _ in range(max_iterations)]
-    best_inliers, best_score = None, (-1, np.inf)
-    for sample in samples:
-        idx = list(sample)
-        s, R, t = umeyama(ce[idx], ct[idx])
-        err = np.linalg.norm(s * ce @ R.T + t - ct, axis=1)
-        inliers = err < threshold
-        score = (int(inliers.sum()), float(np.minimum(err, threshold).sum()))
-        if score[0] > best_score[0] or (score[0] == best_score[0] and score[1] < best_score[1]):
-            best_inliers, best_score = inliers, score
-    inliers = best_inliers
-    if inliers.sum() < 3:
-        inliers = np.ones(n, bool)
-    for _ in range(10):  # local optimisation: refit on the inliers until they settle
-        s, R, t = umeyama(ce[inliers], ct[inliers])
-        err = np.linalg.norm(s * ce @ R.T + t - ct, axis=1)
-        new = err < threshold
-        if new.sum() < 3 or np.array_equal(new, inliers):
-            break
-        inliers = new
-    return s, R, t, inliers
+    return robust_similarity(ce, ct, threshold, max_iterations, rng)
 
 
 def pose_errors(estimated: CameraSet, truth: CameraSet, threshold: float | None = None,
@@ -139,3 +117,36 @@ def pose_errors(estimated: CameraSet, truth: CameraSet, threshold: float | None 
         "position_error_max": float(pos_err.max()) if has_positions else None,
     })
     return result
+
+
+def robust_similarity(src: np.ndarray, dst: np.ndarray, threshold: float, max_iterations: int = 2000,
+                      rng: np.random.Generator | None = None):
+    """Similarity (s, R, t, inliers) with dst ~ s R src + t, robust to outliers: `umeyama` on every
+    triple (a random `max_iterations` of them where there are more), the one with the most points
+    within `threshold` kept, then refitted on its inliers until they settle."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    ce, ct = np.asarray(src, float), np.asarray(dst, float)
+    n = len(ce)
+    samples = list(itertools.combinations(range(n), 3))
+    if len(samples) > max_iterations:
+        samples = [tuple(rng.choice(n, 3, replace=False)) for _ in range(max_iterations)]
+    best_inliers, best_score = None, (-1, np.inf)
+    for sample in samples:
+        idx = list(sample)
+        s, R, t = umeyama(ce[idx], ct[idx])
+        err = np.linalg.norm(s * ce @ R.T + t - ct, axis=1)
+        inliers = err < threshold
+        score = (int(inliers.sum()), float(np.minimum(err, threshold).sum()))
+        if score[0] > best_score[0] or (score[0] == best_score[0] and score[1] < best_score[1]):
+            best_inliers, best_score = inliers, score
+    inliers = best_inliers
+    if inliers.sum() < 3:
+        inliers = np.ones(n, bool)
+    for _ in range(10):  # local optimisation: refit on the inliers until they settle
+        s, R, t = umeyama(ce[inliers], ct[inliers])
+        err = np.linalg.norm(s * ce @ R.T + t - ct, axis=1)
+        new = err < threshold
+        if new.sum() < 3 or np.array_equal(new, inliers):
+            break
+        inliers = new
+    return s, R, t, inliers

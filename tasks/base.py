@@ -76,12 +76,13 @@ def _read_record(folder: Path) -> dict | None:
     return record if isinstance(record, dict) else None
 
 
-def folder_damage(folder: Path, verify: bool = False) -> list[str]:
+def folder_damage(folder: Path, verify: bool = False, record: dict | None = None) -> list[str]:
     """What is wrong with a stage folder ([] when whole): its stage.json (written last, inside
     the rename) missing or unreadable, or a file it lists missing or of another size; with
     `verify`, also a file whose bytes no longer give the digest recorded. Without `verify` it only
-    reads the record and stats the files (milliseconds), so every run can afford it."""
-    record = _read_record(folder)
+    reads the record (or takes the one given, as read already) and stats the files
+    (milliseconds), so every run can afford it."""
+    record = _read_record(folder) if record is None else record
     if record is None:
         return [f"{STAGE_RECORD} is missing or unreadable"]
     files = record.get("files")
@@ -295,7 +296,8 @@ class Stage(luigi.Task):
     def is_current(self, folder: Path) -> bool:
         """See complete(): whole, built from the upstream folders as they are, those complete."""
         verify = self.verify and (str(folder), record_digest(folder)) not in _verified
-        damage = folder_damage(folder, verify)
+        record = _read_record(folder)
+        damage = folder_damage(folder, verify, record)
         if damage:
             if folder.is_dir():
                 tell_damage(self.stage, folder, damage)
@@ -304,7 +306,7 @@ class Stage(luigi.Task):
             _verified.add((str(folder), record_digest(folder)))
         if not all(task.complete() for task in luigi.task.flatten(self.requires())):
             return False
-        return _read_record(folder).get("upstream") == self.upstream_records()
+        return record.get("upstream") == self.upstream_records()
 
     def upstream_records(self) -> dict[str, str | None]:
         """The builds of the upstream folders it reads (record_digest), by folder name."""

@@ -14,6 +14,9 @@
   before each tell the places apart, and weigh as much as the many facade keypoints. On a
   training street (48 views) each image's 5 most similar held 0.663 of the overlapping pairs,
   against 0.584 for one VLAD over every keypoint (10 most similar: 0.853 against 0.747).
+- "sequential+retrieval": both, for a capture taken in walking or flying order (a street walked
+  with a phone): the window holds the photos just before and after, and retrieval the places
+  that the route passes twice (a loop, a street walked both ways).
 - "auto": exhaustive up to `exhaustive_max` images, else retrieval.
 
 Evaluate scores a pairing against ground truth (`tasks.evaluate.pair_overlap`).
@@ -30,7 +33,7 @@ import scipy.sparse
 from data.classes import IGNORED_LABEL
 from tasks.gemm import RowDistances, descriptor_metric
 
-PAIRING_MODES = ("exhaustive", "sequential", "retrieval", "auto")
+PAIRING_MODES = ("exhaustive", "sequential", "retrieval", "sequential+retrieval", "auto")
 SEQUENTIAL_WINDOW = 10  # neighbours per image for sequential pairing
 
 
@@ -197,15 +200,17 @@ def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUE
     mode = resolved_mode(mode, len(names), params)
     if mode == "exhaustive":
         return list(itertools.combinations(names, 2))
-    if mode == "sequential":
+    pairs = set()
+    if mode in ("sequential", "sequential+retrieval"):
         if window < 1:
             raise ValueError(f"sequential pairing needs window >= 1, got {window}")
-        return [(names[i], names[j]) for i in range(len(names))
-                for j in range(i + 1, min(len(names), i + 1 + window))]
-    if descriptors is None:
-        raise ValueError("retrieval pairing needs the images' descriptors")
-    if len(names) < 2:
-        return []
-    described = global_descriptors({n: descriptors[n] for n in names}, params,
-                                   None if labels is None else {n: labels[n] for n in names})
-    return retrieval_pairs(names, described, params.neighbours)
+        pairs.update((names[i], names[j]) for i in range(len(names))
+                     for j in range(i + 1, min(len(names), i + 1 + window)))
+    if mode in ("retrieval", "sequential+retrieval") and len(names) >= 2:
+        if descriptors is None:
+            raise ValueError("retrieval pairing needs the images' descriptors")
+        described = global_descriptors({n: descriptors[n] for n in names}, params,
+                                       None if labels is None else {n: labels[n] for n in names})
+        pairs.update(retrieval_pairs(names, described, params.neighbours))
+    order = {name: k for k, name in enumerate(names)}
+    return sorted(pairs, key=lambda pair: (order[pair[0]], order[pair[1]]))

@@ -638,3 +638,25 @@ def test_a_view_without_a_depth_map_counts_zero_in_the_stage_figures():
     [result] = depth_maps(cameras, [image], None, None, sparse, [[]], SGBMSettings())
     figures = view_figures(result.stats)
     assert list(figures) == list(PER_VIEW_STATS) and all(value == 0 for value in figures.values())
+
+
+def test_a_camera_moving_forward_gets_depth_by_plane_sweep():
+    """A street walked forward (walls on both sides, one at the end): no pair can be rectified,
+    so the neighbours are the forward ones and their depths come from the plane sweep."""
+    rng = np.random.default_rng(3)
+    left = Plane((-4, -3, 0), (0, 0, 1), (0, 1, 0), (40, 6), _texture(rng, 1000), CLASS_ID["building"], 0.04)
+    right = Plane((4, -3, 0), (0, 0, 1), (0, 1, 0), (40, 6), _texture(rng, 1000), CLASS_ID["building"], 0.04)
+    end = Plane((-4, -3, 40), (1, 0, 0), (0, 1, 0), (8, 6), _texture(rng, 400), CLASS_ID["building"], 0.02)
+    planes = [left, right, end]
+    centres = [(0.0, 0, 0), (0.1, 0, 1.5), (0.0, 0, 3.0)]
+    cameras = _cameras(centres, [(c[0], 0, 100) for c in centres])
+    images, labels, depths = _render(cameras, planes)
+    sparse = _sparse(cameras, depths, rng)
+    nb = select_neighbours(cameras, *sparse, ViewSelection(n_neighbours=2))
+    assert sorted(nb[1]) == [0, 2]
+    res = compute_depth_map(1, nb[1], cameras, images, [None] * 3, labels, SGBMSettings(), sparse=sparse)
+    assert all(p["method"] == "plane sweep" for p in res.stats["pair_info"])
+    err, ok = _rel_depth_error(res.depth, depths[1])
+    walls = depths[1] < 30                                  # the side walls (the end wall is near the epipole)
+    assert ok[walls].mean() > 0.3, ok[walls].mean()
+    assert np.median(err) < 0.015 and np.mean(err < 0.05) > 0.95, (np.median(err), np.mean(err < 0.05))

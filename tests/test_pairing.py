@@ -225,3 +225,16 @@ def test_match_stage_pairs_by_retrieval(small_scene, tmp_path):
     assert 6 <= summary["pairs"] < 15 and summary["pairs_share"] == summary["pairs"] / 15
     assert set(pairs["image1"]) | set(pairs["image2"]) == {f"view_{i:03d}" for i in range(6)}
     assert np.all(pairs["inliers_constrained"] > 0)
+
+
+def test_sequential_and_retrieval_pairs_together():
+    """A capture in walking order that passes its start again: the window pairs the photos just
+    before and after, retrieval the same places seen at the two ends."""
+    names, descriptors, place_of = _places()
+    params = PairingParams(neighbours=4, words=32)
+    both = select_pairs(names, "sequential+retrieval", window=2, descriptors=descriptors, params=params)
+    sequential = select_pairs(names, "sequential", window=2)
+    retrieval = select_pairs(names, "retrieval", descriptors=descriptors, params=params)
+    assert set(both) == set(sequential) | set(retrieval) and len(both) == len(set(both))
+    assert set(sequential) - set(retrieval) and set(retrieval) - set(sequential)   # each adds pairs
+    assert both == sorted(both, key=lambda p: (names.index(p[0]), names.index(p[1])))

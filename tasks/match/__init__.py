@@ -455,8 +455,9 @@ class ConstrainedMatch(Stage):
     ratio_threshold = shared_parameter(luigi.FloatParameter, "ratio_threshold", check=fraction,
                                        example="0.65", description="Lowe ratio test threshold")
     pairing = shared_parameter(luigi.ChoiceParameter, "pairing", choices=PAIRING_MODES, example="auto",
-                               description="image pairs: all, a sliding window, the most similar images, or all "
-                                           "up to a set size and the most similar beyond")
+                               description="image pairs: all, a sliding window, the most similar images, the "
+                                           "window and the most similar (photos in walking order), or all up "
+                                           "to a set size and the most similar beyond")
     pairing_window = checked(luigi.IntParameter, "pairing_window", SEQUENTIAL_WINDOW, at_least(1), "10",
                              description="neighbours per image for sequential pairing")
     pairing_neighbours = checked(luigi.IntParameter, "pairing_neighbours", PairingParams.neighbours, at_least(1),
@@ -497,14 +498,15 @@ class ConstrainedMatch(Stage):
 
     def settings(self) -> PairingParams | None:
         """How "auto" and retrieval choose pairs (nothing that exhaustive or sequential pairing reads)."""
-        return PairingParams(neighbours=self.pairing_neighbours) if self.pairing in ("auto", "retrieval") else None
+        return PairingParams(neighbours=self.pairing_neighbours) if "retrieval" in self.pairing or \
+            self.pairing == "auto" else None
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
         names = images.names
         keypoints, descriptors, labels = matching_inputs(self.input_dir("features"), self.input_dir("segment"), names)
         mode = resolved_mode(self.pairing, len(names), self.settings())
-        if mode == "retrieval":
+        if "retrieval" in mode:
             log.info("match: pairing %d images by retrieval (%d most similar each, class by class)", len(names),
                      self.pairing_neighbours)
         pairs = select_pairs(names, mode, self.pairing_window, descriptors, self.settings(),

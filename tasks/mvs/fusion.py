@@ -132,6 +132,7 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
             if k == i:
                 continue
             uv, z = cameras.project(k, X)
+            uv = np.clip(np.nan_to_num(uv, nan=-1.0), -1.0, 1e9)   # points in camera k's own plane
             c = np.floor(uv[:, 0]).astype(np.int64)
             r = np.floor(uv[:, 1]).astype(np.int64)
             inside = (z > 0) & (c >= 0) & (c < Ws[k]) & (r >= 0) & (r < Hs[k])

@@ -1,8 +1,9 @@
 """View selection for dense matching: which cameras pair up, and at what depths to look.
 
 Per reference view, `select_neighbours` picks the cameras that share the most sparse points at
-a useful triangulation angle, leaving out pairs whose rectification would tilt the reference
-strongly (cameras moving forward/backward); `overlapping_views` lists the cameras fusion checks;
+a useful triangulation angle, taking pairs whose rectification would tilt the reference
+strongly (cameras moving forward/backward) only where no others are at hand;
+`overlapping_views` lists the cameras fusion checks;
 `view_points` and `depth_range` bound each view's depths by the sparse points it sees well.
 """
 from __future__ import annotations
@@ -58,6 +59,13 @@ def rectifying_rotation(cameras: CameraSet, i: int, j: int) -> tuple[np.ndarray,
     return R_rect, float(angle_deg(zi, z)), float(angle_deg(zj, z))
 
 
+def rectifiable(tilt_i: float, tilt_j: float, selection: ViewSelection = ViewSelection()) -> bool:
+    """Whether rectified stereo takes a pair whose rectification tilts the reference's optical
+    axis by tilt_i and the neighbour's by tilt_j (degrees; `rectifying_rotation`): cameras moving
+    mainly forward or backward do not, and are matched by plane sweep (`tasks.mvs.sweep`)."""
+    return tilt_i <= selection.max_tilt_deg and tilt_j <= selection.max_neighbour_tilt_deg
+
+
 def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
                       selection: ViewSelection = ViewSelection(), min_shared_points: int = 8,
                       views: list[int] | None = None) -> list[list[int] | None]:
@@ -70,9 +78,9 @@ def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
     two projection centres; only points with min_angle_deg <= angle <= max_angle_deg count, and
     at least min_shared_points of them are needed. Where fewer than n_neighbours candidates
     qualify (sparse camera sets), the rest are filled with candidates whose points lie up to
-    fallback_max_angle_deg, scored the same way. Candidates whose rectification would tilt the
-    reference's optical axis by more than max_tilt_deg, or the neighbour's by more than
-    max_neighbour_tilt_deg (cameras moving mainly forward or backward), are left out.
+    fallback_max_angle_deg, scored the same way. Candidates that rectified stereo cannot take
+    (`rectifiable`: cameras moving mainly forward or backward) come last, by the same scores,
+    only where the others are still too few: a street walked with a phone has no other pairs.
     Returns up to n_neighbours camera indices per camera (the names are `selection`'s fields).
     """
     n = len(cameras)
@@ -83,7 +91,7 @@ def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
     ideal = max(sel.ideal_angle_deg, 1e-9)
     result: list[list[int] | None] = [None] * n
     for i in (range(n) if views is None else views):
-        primary, fallback = [], []
+        primary, fallback, forward = [], [], []
         for j in range(n):
             if j == i or np.linalg.norm(C[j] - C[i]) < 1e-12:
                 continue
@@ -91,20 +99,21 @@ def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
             if len(shared) < min_shared_points:
                 continue
             _, tilt_i, tilt_j = rectifying_rotation(cameras, i, j)
-            if tilt_i > sel.max_tilt_deg or tilt_j > sel.max_neighbour_tilt_deg:
-                continue
             X = xyz[shared]
             angle = angle_deg(X - C[i], X - C[j])
             weight = np.minimum(angle / ideal, 1.0)
             ok = (angle >= sel.min_angle_deg) & (angle <= sel.max_angle_deg)
             wide = (angle >= sel.min_angle_deg) & (angle <= max(sel.fallback_max_angle_deg, sel.max_angle_deg))
-            if ok.sum() >= min_shared_points:
+            if not rectifiable(tilt_i, tilt_j, sel):
+                if wide.sum() >= min_shared_points:
+                    forward.append((float(weight[wide].sum()), j))
+            elif ok.sum() >= min_shared_points:
                 primary.append((float(weight[ok].sum()), j))
             elif wide.sum() >= min_shared_points:
                 fallback.append((float(weight[wide].sum()), j))
-        primary.sort(key=lambda s: (-s[0], s[1]))
-        fallback.sort(key=lambda s: (-s[0], s[1]))
-        result[i] = [j for _, j in (primary + fallback)[:sel.n_neighbours]]
+        ranked = [j for tier in (primary, fallback, forward)
+                  for _, j in sorted(tier, key=lambda s: (-s[0], s[1]))]
+        result[i] = ranked[:sel.n_neighbours]
     return result
 
 

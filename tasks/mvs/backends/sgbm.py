@@ -12,8 +12,10 @@ than `max_disparities` is rectified at a smaller focal length. `cv2.StereoSGBM` 
 refined to sub-pixel by Gauss-Newton steps (SGBM's own sub-pixel values lock onto integers),
 sampled back at every original reference pixel (through the distortion model) and turned into
 depth in the reference camera: rectified depth f*B/D divided by the z component of the
-rectified ray R1*K^-1*(u, v, 1). Pair depths are kept where enough pairs agree, or where one
-pair alone found the surface (marked, for fusion to confirm with one view more).
+rectified ray R1*K^-1*(u, v, 1). A pair that moves along the optical axis cannot be rectified
+(`tasks.mvs.views.rectifiable`); its depth comes from a plane sweep (`tasks.mvs.sweep`). Pair
+depths are kept where enough pairs agree, or where one pair alone found the surface (marked, for
+fusion to confirm with one view more).
 
 Masks (True = excluded) and labels act after matching: disparity is computed on the whole
 image, then a depth estimate is dropped when its reference pixel or its matched neighbour pixel
@@ -33,7 +35,8 @@ import numpy as np
 from data.cameras import CameraSet, image_rays, pixel_rays
 from data.classes import UNLABELED
 from tasks.mvs.depth import DepthResult, normals_from_depth
-from tasks.mvs.views import angle_deg, depth_range, rectifying_rotation, view_points
+from tasks.mvs.sweep import sweep_depth
+from tasks.mvs.views import angle_deg, depth_range, rectifiable, rectifying_rotation, view_points
 
 NAME = "sgbm"
 
@@ -78,6 +81,12 @@ class SGBMSettings:
     # each sampled at its own depth) stands as confirmed: surfaces that only two views see
     lone_min_ncc: float = 0.8            # (0: never)
     lone_window: int = 7
+    # pairs that rectification cannot take (cameras moving forward): plane sweep (`tasks.mvs.sweep`)
+    sweep_planes: int = 128
+    sweep_scale: float = 0.5             # of the reference's size
+    sweep_window: int = 7
+    sweep_min_ncc: float = 0.6
+    sweep_min_contrast: float = 0.3
 
 
 Settings = SGBMSettings
@@ -119,6 +128,10 @@ def _pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
     """Depth in camera i (HxW float32, NaN = none) from the rectified pair (i, j); None if skipped."""
     H, W = rays_i.shape[:2]
     R_rect, tilt_i, tilt_j = rectifying_rotation(cameras, i, j)
+    if not rectifiable(tilt_i, tilt_j):
+        depth, info = _sweep_pair_depth(i, j, cameras, images, rays_i, drange, params)
+        info["tilt_deg"] = (tilt_i, tilt_j)
+        return depth, info
     R1 = R_rect @ cameras.R[i].T                       # camera i -> rectified
     R2 = R_rect @ cameras.R[j].T
     B = float(np.linalg.norm(cameras.centers[j] - cameras.centers[i]))
@@ -212,18 +225,35 @@ def _pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
     with np.errstate(invalid="ignore", divide="ignore"):
         depth = (f * B / D) / qz
     depth[~(D > 0) | ~(qz > 0)] = np.nan
-    # triangulation angle floor: angle at the point between the two centres
-    if params.min_tri_angle_deg > 0:
-        with np.errstate(invalid="ignore"):
-            ok = np.isfinite(depth)
-            Xc = rays_i * depth[..., None]                     # in camera i
-            to_i = -Xc
-            Cj_in_i = cameras.R[i] @ (cameras.centers[j] - cameras.centers[i])
-            to_j = Cj_in_i[None, None, :] - Xc
-            ang = np.full((H, W), np.nan)
-            ang[ok] = angle_deg(to_i[ok], to_j[ok])
-            depth[ok & (ang < params.min_tri_angle_deg)] = np.nan
+    _drop_narrow_angles(depth, i, j, cameras, rays_i, params.min_tri_angle_deg)
     return depth.astype(np.float32), info
+
+
+def _sweep_pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
+                      drange: tuple[float, float], params: SGBMSettings) -> tuple[np.ndarray, dict]:
+    """Depth in camera i from a pair that moves along the optical axis, by plane sweep."""
+    t0 = time.perf_counter()
+    depth, info = sweep_depth(i, j, cameras, _gray(images[i]), _gray(images[j]), rays_i, drange,
+                              depths=params.sweep_planes, scale=params.sweep_scale, window=params.sweep_window,
+                              min_ncc=params.sweep_min_ncc, min_contrast=params.sweep_min_contrast)
+    info["sweep_s"] = time.perf_counter() - t0
+    _drop_narrow_angles(depth, i, j, cameras, rays_i, params.min_tri_angle_deg)
+    return depth, info
+
+
+def _drop_narrow_angles(depth: np.ndarray, i: int, j: int, cameras: CameraSet, rays_i: np.ndarray,
+                        min_angle_deg: float) -> None:
+    """NaN (in place) where the triangulation angle at the point between the two centres is
+    below min_angle_deg: depth there is too uncertain to keep."""
+    if min_angle_deg <= 0:
+        return
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(depth)
+        Xc = rays_i * depth[..., None]                     # in camera i
+        Cj_in_i = cameras.R[i] @ (cameras.centers[j] - cameras.centers[i])
+        ang = np.full(depth.shape, np.nan)
+        ang[ok] = angle_deg(-Xc[ok], Cj_in_i[None, :] - Xc[ok])
+        depth[ok & (ang < min_angle_deg)] = np.nan
 
 
 def refine_disparity(left: np.ndarray, right: np.ndarray, disp: np.ndarray, window: int = 7,
