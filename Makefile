@@ -2,7 +2,7 @@
 VENV ?= .venv
 ARGS ?=
 
-.PHONY: setup run test bench
+.PHONY: setup run test quick bench
 
 setup:
 	VENV=$(VENV) scripts/setup.sh
@@ -13,6 +13,9 @@ run: setup
 test:
 	VENV=$(VENV) WITH_BROWSER=1 scripts/setup.sh
 	$(VENV)/bin/python -m pytest -q $(ARGS)
+
+quick: setup
+	$(VENV)/bin/python -m pytest -q -m "not slow" $(ARGS)
 
 bench: setup
 	$(VENV)/bin/python bench/bench_label_transfer.py

@@ -5,7 +5,7 @@ Each view count runs `FullPipeline` with the pipeline's defaults (pairing `auto`
 scene, so each peak RSS (`ru_maxrss` of the run's process and of any process it waited for) is that
 run's alone. Prints per view count the seconds per image of every stage, their sum and its ratio to
 the smallest view count's, peak RSS, how long the next run's check of the whole chain takes
-(`FullPipeline.complete()`: every stage folder's files stat'ed), the pairs matched (the pairing's
+(`FullPipeline.complete()` in a fresh process: every stage folder's files stat'ed), the pairs matched (the pairing's
 and SfM's after its first mapping; and, from ground truth, the share of truly overlapping pairs kept by both and by the
 pairing alone, and of each image's 10 most overlapping partners), registered images and pose
 errors. With `--exhaustive-at N` it also maps that scene from every pair (`--pairing
@@ -85,13 +85,16 @@ def child(args) -> dict:
         task = FullPipeline(output=str(output), segmenter=args.segmenter)
         ok = luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
         report = read_json(task.index_path()) if ok else {}
-        started = time.perf_counter()
-        whole = FullPipeline(output=str(output), segmenter=args.segmenter).complete()  # the next run's check
-        return {"ok": ok and whole, "peak_rss_gib": peak_rss_gib(), "peak_stage": peak_stage(output),
-                "complete_s": time.perf_counter() - started,
+        return {"ok": ok, "peak_rss_gib": peak_rss_gib(), "peak_stage": peak_stage(output),
                 "timings_s": report.get("timings_s", {}),
                 "matching": report.get("matching", {}), "sfm": report.get("sfm", {}),
                 "mvs_fscore": (report.get("mvs") or {}).get("fscore")}
+    if args.child == "check":  # the next run's check of the chain, in a fresh process as a rerun makes it
+        from workflow import FullPipeline
+        task = FullPipeline(output=str(output), segmenter=args.segmenter)
+        started = time.perf_counter()
+        whole = task.complete()
+        return {"ok": whole, "complete_s": time.perf_counter() - started}
     from tasks.evaluate import GroundTruth, pairing_block, sfm_block
     from tasks.ingest import IngestedImages
     from tasks.match import read_pairs
@@ -149,7 +152,7 @@ def main(argv=None) -> int:
     parser.add_argument("--exhaustive-at", type=int, default=0, help="also map this view count from every pair")
     parser.add_argument("--output", default="", help="output folder to keep (default: a temporary one)")
     parser.add_argument("--json", default="", help="also write the figures to this JSON file")
-    parser.add_argument("--child", choices=["render", "pipeline", "exhaustive"], help=argparse.SUPPRESS)
+    parser.add_argument("--child", choices=["render", "pipeline", "check", "exhaustive"], help=argparse.SUPPRESS)
     parser.add_argument("--child-views", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     args.output = args.output or tempfile.mkdtemp(prefix="bench_scale_")
@@ -161,6 +164,7 @@ def main(argv=None) -> int:
     for views in args.views:
         run_child(args, "render", views)
         runs[views] = run_child(args, "pipeline", views)
+        runs[views]["complete_s"] = run_child(args, "check", views)["complete_s"]
         print(f"{views} views: {sum(runs[views]['timings_s'].values()):.0f} s, peak RSS "
               f"{runs[views]['peak_rss_gib']:.2f} GiB (reached in {runs[views]['peak_stage']})", flush=True)
     exhaustive = None

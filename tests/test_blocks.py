@@ -10,6 +10,8 @@ import pytest
 
 from data.io import read_table
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -12,6 +12,8 @@ from data.io import read_json, read_table
 from tasks.compare import sky_border_counts, sky_border_distance
 from tasks.label_transfer import TransferParams
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 SKY, BUILDING = CLASS_ID["sky"], CLASS_ID["building"]
 
 

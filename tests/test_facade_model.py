@@ -13,6 +13,8 @@ from data.classes import CLASS_ID, NUM_CLASSES, UNLABELED
 from data.io import read_label_map
 from tasks.segment.model import MODELS_DIR, ModelConfig, OnnxSegmenter
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 HAVE_TORCH = importlib.util.find_spec("torch") is not None
 
 

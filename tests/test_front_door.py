@@ -17,6 +17,8 @@ from tasks.base import RunDirTaken, claim_run_dir
 from tasks.check_inputs import check_dataset
 from tasks.params import ParameterError
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 PHOTO = np.random.default_rng(1).integers(0, 255, (120, 160, 3), dtype=np.uint8)
 
 

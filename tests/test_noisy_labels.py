@@ -10,6 +10,8 @@ import pytest
 from data.io import read_json, read_label_map
 from scenes.corruption import corrupt_dataset, corrupt_labels
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 
 def test_corruption_paints_a_third_of_the_map_wrong_and_grows_windows():
     labels = np.full((120, 160), 1, np.uint8)

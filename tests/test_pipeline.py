@@ -19,6 +19,8 @@ from data.las import LAS_CODE_OF_ID
 from data.ply import read_mesh_ply, read_ply
 from tasks.report import VIEWER_BUNDLE
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate")
 
 

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 LUIGI = str(Path(sys.executable).with_name("luigi"))
 STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate", "report")
@@ -151,6 +153,38 @@ def test_a_damaged_stage_is_rebuilt_with_every_stage_after_it(dataset, finished_
     report = json.loads((run_dir / "report.json").read_text())
     assert comparable(report) == comparable(reference)
     assert all(Path(run_dir / p).exists() for p in report["artefacts"].values() if isinstance(p, str))
+
+
+def test_a_file_cut_short_in_any_stage_folder_leaves_the_chain_incomplete(dataset, finished_output, tmp_path):
+    """Every stage folder of a finished run, blocks included: one of its files cut short makes the
+    entry task's check of the chain fail (that stage and all after it rerun, as the cases above
+    show end to end); put back, the chain is whole again. A block's file is one its stage links
+    (a block's own table, which the stage combines into one of its own, is checked where the
+    stage is rebuilt from its blocks)."""
+    from tasks.base import STAGE_RECORD, folder_damage
+    from workflow import FullPipeline
+    output = tmp_path / "out"
+    subprocess.run(["cp", "-a", str(finished_output), str(output)], check=True)   # hard links kept
+    run_dir = output / dataset.name
+    entry = dict(dataset=str(dataset), output=str(output), segmenter="gt", max_image_size=320)
+    assert FullPipeline(**entry).complete()
+    folders = sorted(p.parent for p in run_dir.glob("*-*/" + STAGE_RECORD))
+    assert {f.name.split("-")[0] for f in folders} == set(STAGES) | set(BLOCKS)
+    listed = {f.name: json.loads((f / STAGE_RECORD).read_text())["files"] for f in folders}
+    for folder in folders:
+        files = listed[folder.name]
+        kind = folder.name.split("-")[0]
+        if kind in BLOCKS:
+            [stage_files] = [v for k, v in listed.items() if k.split("-")[0] == kind.removesuffix("_block")]
+            files = {name: entry for name, entry in files.items() if name in stage_files}
+        relative = max(files, key=lambda name: files[name][0])
+        path = folder / relative
+        data = path.read_bytes()
+        path.write_bytes(data[:len(data) // 2])
+        assert folder_damage(folder) == [f"{relative} is {len(data) // 2} bytes, not {len(data)}"]
+        assert not FullPipeline(**entry).complete(), folder.name
+        path.write_bytes(data)
+        assert FullPipeline(**entry).complete(), folder.name
 
 
 def test_verify_rereads_the_digests(dataset, finished_output, reference, tmp_path):

@@ -20,6 +20,8 @@ from data.io import InputError, read_rgb
 from scoring.segmentation import confusion_matrix, segmentation_scores
 from tasks.segment.model import MODELS_DIR, NUM_CLASSES, ClassProbabilities, ClassReduction, ModelConfig, OnnxSegmenter
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 
 def tiny_onnx(path: Path, weights, bias, in_shape, out_shape, input_name="image", output_name="logits",
               nchw=False) -> Path:

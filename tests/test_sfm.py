@@ -16,6 +16,8 @@ from tasks.pairing import select_pairs
 from scoring.poses import pose_errors, umeyama
 from tasks.sfm import SparseModel, read_added_pairs, reconstruct, reconstruction_tables, write_sparse_ply
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 SUBSET = ["0000", "0001", "0002", "0003", "0004"]
 SIZE = 800
 

@@ -15,6 +15,8 @@ from data.io import read_label_map, read_rgb
 from data.ply import ply_rgb, ply_xyz, read_ply
 from scenes.synthetic import SceneConfig, generate_scene, main, raycasting_scene
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 SMALL = SceneConfig(seed=0, n_views=4, width=320, height=240)
 TINY = SceneConfig(seed=0, n_views=2, width=160, height=120)
 NAMES = [f"view_{i:03d}.png" for i in range(SMALL.n_views)]

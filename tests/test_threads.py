@@ -8,6 +8,8 @@ import pytest
 
 from tasks.threads import map_in_threads
 
+pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
+
 
 def _recording(fail_at=None):
     started, lock = [], threading.Lock()
