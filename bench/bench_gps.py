@@ -1,11 +1,12 @@
 """A geotagged capture through the default command: registered photos, the mapper, the dense
-cloud, and the registered camera centres against the photos' EXIF GPS after a similarity.
+cloud, and how the georeferenced camera centres agree with the photos' EXIF GPS.
 
 Runs `FullPipeline` with the pipeline's defaults into --output (a temporary folder unless given;
-a rerun there reuses what is finished), then fits a similarity (RANSAC, inliers within 10 m) from
-the SfM camera centres to the GPS positions in the site's UTM zone (`scoring.gps`) and prints
-the horizontal and vertical residual medians, the fitted scale, each photo's residuals with
---per-photo, and where report.html is.
+a rerun there reuses what is finished) and prints from its report.json the registered photos and
+mapper, sparse and dense points, and `georef`: the method and CRS, the horizontal and vertical
+median residuals of the camera centres against their GPS after the alignment (a similarity,
+RANSAC, `tasks.georef`), the scale, each photo's residuals with --per-photo, and where report.html
+is.
 
     .venv/bin/python bench/bench_gps.py                                   # ../shared lund-street
     .venv/bin/python bench/bench_gps.py --dataset DATASET --output OUT --per-photo
@@ -18,6 +19,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -32,11 +35,7 @@ def main() -> int:
     args = parser.parse_args()
     import luigi
 
-    from data.dataset import Dataset
-    from data.geotags import read_geotag
     from data.io import read_json
-    from scoring.gps import gps_residuals
-    from tasks.sfm import SfM, SparseModel
     from workflow import FullPipeline
 
     output = Path(args.output or tempfile.mkdtemp(prefix="bench-gps-"))
@@ -47,24 +46,22 @@ def main() -> int:
         return 1
     seconds = time.perf_counter() - started
     report = read_json(pipeline.index_path())
-    dataset = Dataset(Path(args.dataset))
-    tags = {name: read_geotag(dataset.image_path(name)) for name in dataset.image_names}
-    tags = {name: tag for name, tag in tags.items() if tag is not None}
-    model = SparseModel(Path(SfM(dataset=args.dataset, output_root=str(output)).output().path))
-    gps = gps_residuals(model.cameras, tags)
-    sfm, mvs = report["sfm"], report["mvs"]
-    print(f"dataset {args.dataset}: {len(dataset.image_names)} photos, {len(tags)} with GPS; pipeline {seconds:.0f} s")
+    sfm, mvs, georef = report["sfm"], report["mvs"], report["georef"]
+    print(f"dataset {args.dataset}: {sfm['images']} photos; pipeline {seconds:.0f} s")
     print(f"registered {sfm['registered']}/{sfm['images']} ({sfm['mapper']} mapper), {sfm['points3d']} sparse points, "
-          f"{mvs['dense_points']} dense points, {report['label_transfer']['dense'].get('points', 'n/a')} labelled")
-    if gps["gps_horizontal_median_m"] is None:
-        print("fewer than three registered photos with GPS: no residuals")
+          f"{mvs['dense_points']} dense points, {report['label_transfer']['dense']['points']} labelled")
+    residuals = georef["residuals"]
+    if georef["method"] == "none":
+        print("not georeferenced (no GPS, or fewer than three registered photos with it)")
         return 0
-    print(f"GPS after a similarity ({gps['crs']}, {gps['inliers']}/{gps['photos']} within 10 m): horizontal median "
-          f"{gps['gps_horizontal_median_m']:.2f} m, vertical median {gps['gps_vertical_median_m']:.2f} m, "
-          f"scale {gps['scale']:.3f} m per model unit")
+    print(f"georeferenced by {georef['method']} ({georef['gps_source']}) in {georef['crs']}: camera centres against "
+          f"their GPS, horizontal median {residuals['gps_horizontal_median_m']:.2f} m, vertical median "
+          f"{residuals['gps_vertical_median_m']:.2f} m; scale {georef['scale']:.3f} m per SfM unit")
     if args.per_photo:
-        for name, (h, v) in gps["per_photo"].items():
-            print(f"  {name}: {h:.2f} m horizontal, {v:.2f} m vertical")
+        for point in residuals["points"]:
+            if point["kind"] == "gps":
+                dx, dy, dz = point["error_m"]
+                print(f"  {point['name']}: {np.hypot(dx, dy):.2f} m horizontal, {abs(dz):.2f} m vertical")
     print(f"report: {Path(pipeline.index_path()).with_suffix('.html')}")
     return 0
 

@@ -30,6 +30,7 @@ LAZ_AVAILABLE = bool(laspy.LazBackend.detect_available())
 # The coordinates' span in steps stays below 2^30, half of int32's range, so that no rounding of the
 # scale or of a coordinate can push the far corner past int32.
 _MAX_STEPS = 2**30
+GEO_SCALE_M = 0.001  # a georeferenced cloud's step: millimetres
 
 
 @dataclass
@@ -43,7 +44,7 @@ class LasCloud:
 
 
 def write_las(path, xyz, rgb, labels, extra: dict[str, np.ndarray] | None = None,
-              descriptions: dict[str, str] | None = None) -> None:
+              descriptions: dict[str, str] | None = None, crs=None, offset=None) -> None:
     """Write points, RGB (uint8, stored as 16 bit: v * 257), class ids (as `LAS_CODE`) and `extra`
     per-point columns as extra bytes, each with its description (at most 32 characters) from
     `descriptions`; bool columns are stored as uint8 0/1 (extra bytes have no bool type).
@@ -54,14 +55,24 @@ def write_las(path, xyz, rgb, labels, extra: dict[str, np.ndarray] | None = None
     at most 10 * extent / 2^30; the extent is at most twice the largest coordinate M and float32
     (the PLY clouds' type) spaces numbers of size M at least M * 6e-8 apart, so rounding to the
     scale moves a point by less than a sixth of float32's spacing at M.
+
+    A georeferenced cloud (`crs`, a pyproj CRS, and `offset`: the CRS coordinates of the local
+    frame's origin) is written in the CRS, xyz + offset, with its WKT in the header, the offset as
+    the header's and millimetre steps (2^30 of them span 1,000 km).
     """
     xyz = np.asarray(xyz, np.float64)
+    if crs is not None:
+        xyz = xyz + np.asarray(offset, np.float64)
     labels = np.asarray(labels)
     if labels.size and labels.max() >= NUM_CLASSES:
         raise ValueError(f"labels hold ids outside the class table (0..{NUM_CLASSES - 1})")
     header = laspy.LasHeader(version="1.4", point_format=POINT_FORMAT)
-    header.global_encoding.wkt = True  # required for formats 6-10; there is no CRS to write (SfM's frame)
-    header.offsets, header.scales = _offset_and_scale(xyz)
+    header.global_encoding.wkt = True  # required for formats 6-10
+    if crs is None:
+        header.offsets, header.scales = _offset_and_scale(xyz)  # SfM's own frame: no CRS to write
+    else:
+        header.offsets, header.scales = np.asarray(offset, np.float64), np.full(3, GEO_SCALE_M)
+        header.add_crs(crs)
     columns = {name: np.asarray(values) for name, values in (extra or {}).items()}
     columns = {name: values.astype(np.uint8) if values.dtype == bool else values
                for name, values in columns.items()}

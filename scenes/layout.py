@@ -148,12 +148,14 @@ class SceneConfig:
     """What the built-in scene renders. `layout`: "facade", one building seen from an arc in front
     of it (every view sees most of it), or "street", `STREET_BUILDINGS` buildings side by side
     photographed from across the street in no order (each view sees ~1/10 of the street: the
-    unordered survey whose overlapping pairs retrieval must find)."""
+    unordered survey whose overlapping pairs retrieval must find). `geo`: the photos as JPEG with
+    GPS in their EXIF and a gcp_list.txt (`scenes.georef`)."""
     seed: int = 0
     n_views: int = 12
     width: int = 960
     height: int = 720
     layout: str = "facade"
+    geo: bool = False
 
 
 @dataclass(frozen=True)

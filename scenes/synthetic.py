@@ -37,6 +37,7 @@ from data.dataset import Dataset
 from data.classes import CLASS_NAMES, NUM_CLASSES
 from data.io import atomic_path, write_json, write_label_map, write_png
 from data.ply import write_ply
+from scenes import georef
 
 from scenes.layout import (  # noqa: F401 (SceneConfig is part of this module's interface)
     BARK, CAR_GLASS, CAR_PAINT, DOORWOOD, FOLIAGE, FRAME, GLASS, GROUNDMAT, GT_SPACING, KERB, METAL, PLASTER,
@@ -420,13 +421,19 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
     cams["t"] = -np.einsum("nij,nj->ni", cams["R"], cams["C"])
     K = cams["K"]
     intr = Intrinsics("PINHOLE", config.width, config.height, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-    names = [f"view_{i:03d}.png" for i in range(config.n_views)]
+    stems = [f"view_{i:03d}" for i in range(config.n_views)]
+    names = [stem + (".jpg" if config.geo else ".png") for stem in stems]
+    if config.geo:
+        tags, _ = georef.gps_fixes(cams["C"], np.random.default_rng([config.seed, 9]))
     counts = np.zeros(NUM_CLASSES, np.int64)
-    for i, name in enumerate(names):
+    for i, (stem, name) in enumerate(zip(stems, names)):
         image, labels = _render_view(shader, K, cams["R"][i], cams["C"][i], config.width, config.height,
                                      np.random.default_rng([config.seed, 1000 + i]))
-        write_png(out_dir / "images" / name, image)
-        write_label_map(out_dir / "labels" / name, labels)
+        if config.geo:
+            georef.write_geotagged_jpeg(out_dir / "images" / name, image, tags[i])
+        else:
+            write_png(out_dir / "images" / name, image)
+        write_label_map(out_dir / "labels" / f"{stem}.png", labels)
         counts += np.bincount(labels.ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES]
     with atomic_path(out_dir / "camera.txt") as tmp:
         tmp.write_text(intr.to_colmap_line() + "\n")
@@ -434,6 +441,14 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
     xyz, rgb, labels, views = _gt_points(shader, cams, config.width, config.height,
                                          np.random.default_rng([config.seed, 7]))
     write_ply(out_dir / "gt" / "points.ply", xyz, rgb, labels=labels, views=views.astype(np.uint16))
+    geo = None
+    if config.geo:
+        crs, origin = georef.site_frame()
+        points = georef.write_control_points(out_dir, cams, names, config.width, config.height, xyz, views,
+                                             shader.scene, np.random.default_rng([config.seed, 10]))
+        geo = {"crs": crs, "origin": [float(v) for v in origin], "frame": "CRS position = origin + world position",
+               "gps_sigma_m": {"horizontal_per_axis": georef.GPS_SIGMA_M[0], "vertical": georef.GPS_SIGMA_M[1]},
+               "mark_sigma_px": georef.MARK_SIGMA_PX, "control_points": points}
     bmin, bmax = (np.array(corner) for corner in geometry["bbox"])
     plans = geometry["plans"]
     centres = np.array([(plan.x0, plan.y0, 0.0) for plan in plans])
@@ -459,6 +474,7 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
         "camera_distance_m": [float(dist.min()), float(dist.max())],
         "camera_height_m": [float(cams["C"][:, 2].min()), float(cams["C"][:, 2].max())],
         "gt_points": int(len(xyz)), "gt_spacing_m": GT_SPACING,
+        **({"geo": geo} if geo else {}),
     }
     write_json(Dataset(out_dir).gt_scene_path, scene)
     return scene

@@ -31,13 +31,19 @@ class BuiltinScene(luigi.Task):
                      example="street", description="facade: one building seen from an arc; street: "
                      "buildings side by side seen from across the street, photos in no order")
 
+    geo = checked(luigi.BoolParameter, "BuiltinScene-geo", SceneConfig.geo, example="true",
+                  parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+                  description="photos as JPEG with phone-like GPS in their EXIF, and a gcp_list.txt of six "
+                              "surveyed points (three of them check points)")
+
     def scene_config(self) -> SceneConfig:
         return SceneConfig(seed=self.seed, n_views=self.views, width=self.width, height=self.height,
-                           layout=self.layout)
+                           layout=self.layout, geo=self.geo)
 
     def scene_name(self) -> str:
         layout = "" if self.layout == "facade" else f"{self.layout}-"
-        return f"synthetic-{layout}seed{self.seed}-{self.views}views-{self.width}x{self.height}"
+        geo = "-geo" if self.geo else ""
+        return f"synthetic-{layout}seed{self.seed}-{self.views}views-{self.width}x{self.height}{geo}"
 
     def dataset_root(self) -> Path:
         return (Path(self.output_root) / "builtin" / self.scene_name()).resolve()

@@ -15,6 +15,7 @@ from data.classes import NUM_CLASSES
 from data.dataset import Dataset
 from data.io import InputError, image_file_problem, read_label_map
 from tasks.evaluate import GroundTruth
+from tasks.georef import AUTO_CRS, read_inputs
 from tasks.segment import GT_SEGMENTER, segmenter_problem
 
 MIN_IMAGES = 2
@@ -92,9 +93,12 @@ def _check_labels(dataset: Dataset, sizes: dict[str, tuple[int, int]], exact: bo
                         f"{dataset.image_path(name).name}: labels must match their image's size")
 
 
-def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False) -> tuple[list[str], list[str]]:
+def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False,
+                  crs: str | None = AUTO_CRS) -> tuple[list[str], list[str]]:
     """(problems, warnings) of a dataset for a run with this segmenter; each names its file.
-    `needs_labels`: the run scores a segmenter, so labels/ is required and checked as for gt."""
+    `needs_labels`: the run scores a segmenter, so labels/ is required and checked as for gt.
+    `crs`: the georeferencing inputs (GPS, geo.txt, gcp_list.txt) are read for that output CRS
+    as SfM will read them (None: the run does not reach SfM)."""
     problems, warnings = [], []
     if not dataset.root.is_dir():
         what = "is a file, not a folder" if dataset.root.exists() else "does not exist"
@@ -127,5 +131,10 @@ def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False) 
         if orphans:
             warnings.append(f"{len(orphans)} label map(s) in {dataset.labels_dir} have no photo of their name in "
                             f"{dataset.images_dir} (e.g. {orphans[0].name}) and are not used")
+    if crs is not None and not problems:
+        try:
+            warnings += read_inputs(dataset, crs).warnings
+        except InputError as err:
+            problems.append(str(err))
     GroundTruth(dataset, warnings)  # what Evaluate will not be able to score, said now
     return problems, warnings

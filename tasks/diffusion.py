@@ -50,6 +50,7 @@ from tasks.label_transfer import (FusedLabels, LabelTransfer, LabelledClouds, fu
                                   labeled_cloud_publishes, summary, write_result)
 from tasks.mvs import MVS, DenseResult
 from tasks.params import at_least, checked
+from tasks.sfm import SfM, read_georef
 
 CHUNK_POINTS = 65_536  # points per step of the graph's build and of the anchor's addition: temporaries stay small
 
@@ -217,7 +218,7 @@ class LabelDiffusion(Stage):
                                description="weight of a point's own views against its neighbours' in diffusion")
 
     def requires(self):
-        return {"mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer)}
+        return {"mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer), "sfm": self.clone(SfM)}
 
     def settings(self) -> DiffusionParams:
         return DiffusionParams(neighbours=self.diffusion_neighbours, sure_margin=self.diffusion_sure_margin,
@@ -235,7 +236,8 @@ class LabelDiffusion(Stage):
         earlier = {name: transferred.column("dense", column) for name, column in
                    (("label_fused", "label"), ("ambiguous_fused", "ambiguous"), ("label_votes", "label_votes"),
                     ("ambiguous_votes", "ambiguous_votes"))}
-        write_result(out_dir, "dense", ply_xyz(dense), ply_rgb(dense), fused_columns(diffused, **earlier), las=True)
+        write_result(out_dir, "dense", ply_xyz(dense), ply_rgb(dense), fused_columns(diffused, **earlier), las=True,
+                     georef=read_georef(self.input_dir("sfm")))
         changed = float(np.mean(diffused.labels != earlier["label_fused"])) if len(diffused) else 0.0
         log.info("%s: %d points, %.2f %% with another label than fusion's (most of them had none)", self.stage,
                  len(diffused), 100 * changed)

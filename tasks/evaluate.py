@@ -27,6 +27,7 @@ from tasks import registry
 from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import CONFUSION_PNG, score_against_labels, segmentation_report, write_confusion
 from tasks.features import read_features
+from tasks.georef import no_georef
 from tasks.ingest import IngestedImages
 from tasks.label_transfer import LabelledClouds, LabelTransfer, TransferParams, visible_points
 from tasks.match import keypoint_labels, read_matches, read_pairs
@@ -500,6 +501,7 @@ class Evaluate(Stage):
             "matching": pairing_block(stage_record(dirs["match"])["summary"], read_pairs(dirs["match"]),
                                       read_added_pairs(dirs["sfm"]), images.names, truth),
             "sfm": sfm,
+            "georef": stage_record(dirs["sfm"])["summary"].get("georef") or no_georef(),
             "mvs": mvs_block(dense_xyz, DenseResult(dirs["mvs"]).stats(), truth, to_truth),
             "label_transfer": {
                 "sparse": transfer_block(nearest_truth(sparse.points_xyz, truth, to_truth), transferred, "sparse",

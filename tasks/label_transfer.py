@@ -58,6 +58,7 @@ from luigi.util import inherits
 from data.cameras import CameraSet, project_chunk
 from data.classes import CLASS_NAMES, NUM_CLASSES, UNLABELED
 from data.io import read_table, write_table
+from data.geotags import parse_crs
 from data.las import LAZ_AVAILABLE, LasCloud, read_las, write_las
 from data.ply import ply_rgb, ply_xyz, read_ply, write_ply
 from tasks.base import Stage, log
@@ -576,17 +577,20 @@ def fused_columns(fused: FusedLabels, **earlier) -> dict:
             "ambiguous": fused.ambiguous, "margin": fused.margin, "entropy": fused.entropy, **earlier}
 
 
-def write_result(out_dir: Path, kind: str, xyz, rgb, columns: dict, las: bool = False) -> None:
+def write_result(out_dir: Path, kind: str, xyz, rgb, columns: dict, las: bool = False,
+                 georef: dict | None = None) -> None:
     """The labelled PLY of the contract (`columns["label"]`, `["votes"]`) and the per-point table
     beside it; with `las` also the PLY's points (float32, as it stores them) as LAS, and as LAZ
-    where a LAZ backend is installed, with the table's other columns as extra bytes."""
+    where a LAZ backend is installed, with the table's other columns as extra bytes, in the CRS
+    of `georef` (the SfM folder's, `tasks.sfm.read_georef`) where the survey is georeferenced."""
     write_ply(out_dir / _labeled_ply(kind), xyz, rgb, labels=columns["label"], votes=columns["votes"])
     write_table(out_dir / _labels_table(kind), columns, pa.schema([(name, LABEL_COLUMNS[name]) for name in columns]))
     if las:
         extra = {name: values for name, values in columns.items() if name != "label"}
         for name in [_labeled_las(kind)] + ([_labeled_laz(kind)] if LAZ_AVAILABLE else []):
             write_las(out_dir / name, np.asarray(xyz, np.float32), rgb, columns["label"], extra,
-                      POINT_LABEL_DESCRIPTIONS)
+                      POINT_LABEL_DESCRIPTIONS, *((parse_crs(georef["crs"], "georef.json"), georef["offset"])
+                                                  if georef else ()))
 
 
 def write_probabilities(out_dir: Path, kind: str, probabilities: np.ndarray) -> None:

@@ -33,12 +33,14 @@ import scipy.sparse
 from luigi.util import inherits
 
 from data.cameras import CameraSet
-from data.io import InputError, column_2d, read_columns, read_table, write_table
+from data.geotags import GCP_FILE, GEO_FILE
+from data.io import InputError, column_2d, read_columns, read_json, read_table, write_json, write_table
 from data.ply import write_ply
 from tasks.base import Stage
 from tasks.params import checked, semantic_parameter
 from tasks.ingest import Ingest, IngestedImages
 from tasks.features import Features
+from tasks.georef import AUTO_CRS, check_output_crs, georeference, read_inputs
 from tasks.match import ConstrainedMatch, database_path, matching_inputs, read_pairs
 from tasks.match.verification import add_verified_matches
 from tasks.segment import Segment
@@ -417,6 +419,7 @@ def write_sparse_ply(rec, path) -> int:
 
 # ----------------------------------------------------------------------------- the Luigi task
 MODEL_DIR, SPARSE_PLY, POINTS_TABLE, TRACKS_TABLE = "model", "sparse.ply", "points.parquet", "tracks.parquet"
+GEOREF_FILE = "georef.json"  # written where the model was georeferenced
 ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it registers no fewer
 ADDED_PAIRS_TABLE = "pairs_added.parquet"  # the pairs SfM matched beyond the pairing's, with their inliers
 ADDED_PAIRS_SCHEMA = pa.schema([("image1", pa.string()), ("image2", pa.string()), ("inliers", pa.int64())])
@@ -436,6 +439,13 @@ def _registered_cameras(reconstruction) -> CameraSet:
     cameras = CameraSet.from_reconstruction(reconstruction)
     cameras.names = [_stem(n) for n in cameras.names]
     return cameras
+
+
+def read_georef(sfm_dir: Path) -> dict | None:
+    """The `georef` block of an SfM folder whose model was georeferenced (its frame is the CRS
+    minus `offset`), None where it stays in SfM's own frame."""
+    path = Path(sfm_dir) / GEOREF_FILE
+    return read_json(path) if path.is_file() else None
 
 
 @functools.lru_cache(maxsize=64)
@@ -479,6 +489,9 @@ class SfM(Stage):
     refine_intrinsics = checked(luigi.BoolParameter, "refine_intrinsics", False, example="true",
                                 parsing=luigi.BoolParameter.EXPLICIT_PARSING,
                                             description="refine a known camera.txt calibration in SfM")
+    crs = checked(luigi.Parameter, "crs", AUTO_CRS, check_output_crs, "EPSG:32633",
+                  description="the CRS of a georeferenced survey (from GPS or gcp_list.txt): auto takes the GCP "
+                              "file's where it is projected, else the site's UTM zone")
     mapper = checked(luigi.Parameter, "mapper", "auto",
                      lambda v: None if v in MAPPERS else f"must be one of {', '.join(MAPPERS)}", "global",
                      description="auto: incremental mapping, and global mapping too where incremental registers "
@@ -487,6 +500,11 @@ class SfM(Stage):
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment),
                 "match": self.clone(ConstrainedMatch)}
+
+    def dataset_inputs(self) -> list[Path]:
+        """The georeferencing files (the photos' GPS comes with them, in Ingest's id)."""
+        root = self.dataset_reader().root
+        return [root / GEO_FILE, root / GCP_FILE]
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
@@ -525,6 +543,7 @@ class SfM(Stage):
         if left_out:
             log.warning("sfm: the model covers %d of %d photos (%s mapping); the later stages run on those; left "
                         "out: %s", registered, total, mapper, shown)
+        georef = self.georeference(reconstruction, images, out_dir)
         tables = reconstruction_tables(reconstruction, [images.path(n).name for n in images.names])
         for name, columns in tables.items():
             write_table(out_dir / f"{name}.parquet", columns)
@@ -534,7 +553,30 @@ class SfM(Stage):
                 "points3d": reconstruction.num_points3D(), "pairs_added": len(added),
                 "pairs_added_verified": sum(1 for inliers in added.values() if inliers > 0),
                 "registered_before_adding": registered_first, "points3d_before_adding": points_first,
-                "init_min_tri_angle_deg": init_angle}
+                "init_min_tri_angle_deg": init_angle, "georef": georef}
+
+    def georeference(self, reconstruction, images: IngestedImages, out_dir: Path) -> dict:
+        """Bring the model (and its folder's copy) into the local metric frame of the CRS by the
+        photos' GPS or the ground control points (`tasks.georef`); returns the `georef` block."""
+        import pycolmap
+        inputs = read_inputs(self.dataset_reader(), self.crs)
+        for warning in inputs.warnings:
+            log.warning("sfm: %s", warning)
+        scale = {name: images.size(name)[0] / images.original_size(name)[0] for name in images.names}
+        similarity, georef = georeference(_registered_cameras(reconstruction), inputs, scale)
+        if similarity is None:
+            if inputs.empty:
+                log.info("sfm: no GPS and no ground control points: the model stays in SfM's own frame and scale")
+            return georef
+        reconstruction.transform(pycolmap.Sim3d(similarity.scale, pycolmap.Rotation3d(similarity.R), similarity.t))
+        reconstruction.write(str(out_dir / MODEL_DIR))
+        residuals = georef["residuals"]
+        figures = [f"{key.removesuffix('_m').replace('_', ' ')} {value:.3f} m" for key, value in residuals.items()
+                   if key != "points" and value is not None]
+        log.info("sfm: georeferenced by %s in %s (local frame = CRS - %s): %s", georef["method"], georef["crs"],
+                 " ".join(f"{v:.0f}" for v in georef["offset"]), ", ".join(figures))
+        write_json(out_dir / GEOREF_FILE, georef)
+        return georef
 
     def first_model(self, database: Path, images: IngestedImages, model_dir: Path, kind: str,
                     every_pair: bool):

@@ -154,6 +154,69 @@ def sfm_section(sfm: dict) -> str:
     return table(["structure from motion", ""], rows)
 
 
+def georef_section(georef: dict) -> str:
+    """How the survey was put in its CRS, the residuals per point, and a plan of the cameras, the
+    GPS fixes and the ground control points in CRS coordinates."""
+    if not georef or georef.get("method") in (None, "none"):
+        return ("<p>Not georeferenced: the photos carry no GPS and the dataset has no <code>gcp_list.txt</code> "
+                "or <code>geo.txt</code>; the model is in SfM's own frame and scale.</p>")
+    residuals = georef.get("residuals") or {}
+    offset = georef.get("offset") or []
+    rows = [["method", fmt(georef.get("method"))], ["CRS", fmt(georef.get("crs"))],
+            ["local frame = CRS minus", fmt(" ".join(f"{v:.0f}" for v in offset))],
+            ["positions from", fmt(georef.get("gps_source"))],
+            ["scale (m per SfM unit)", fmt(georef.get("scale"), 4)],
+            ["GPS residual, horizontal median (m)", fmt(residuals.get("gps_horizontal_median_m"), 2)],
+            ["GPS residual, vertical median (m)", fmt(residuals.get("gps_vertical_median_m"), 2)],
+            ["control points RMSE (m)", fmt(residuals.get("gcp_rmse_m"), 4)],
+            ["check points RMSE (m)", fmt(residuals.get("checkpoint_rmse_m"), 4)]]
+    out = table(["georeferencing", ""], rows)
+    control = [p for p in residuals.get("points") or [] if p.get("kind") != "gps"]
+    if control:
+        out += table(["point", "kind", "marks", "error east, north, up (m)"],
+                     [[html.escape(p["name"]), p["kind"], fmt(p.get("marks")),
+                       fmt(None if p.get("error_m") is None else " ".join(f"{e:+.3f}" for e in p["error_m"]))]
+                      for p in control])
+    return out + site_plan(georef)
+
+
+def site_plan(georef: dict, size: int = 520) -> str:
+    """An SVG plan (east right, north up) of the cameras, their GPS fixes and the control points."""
+    cameras = list((georef.get("cameras") or {}).values())
+    points = (georef.get("residuals") or {}).get("points") or []
+    everything = cameras + [p["position"] for p in points if p.get("position")]
+    if not everything:
+        return ""
+    xy = np.asarray(everything, float)[:, :2]
+    low, high = xy.min(0), xy.max(0)
+    span = max(float((high - low).max()), 1.0)
+    pad = 40
+
+    def at(p):
+        return (pad + (p[0] - low[0]) / span * (size - 2 * pad), size - pad - (p[1] - low[1]) / span * (size - 2 * pad))
+    marks = [f'<circle cx="{x:.1f}" cy="{y:.1f}" r="3" fill="#2563eb"/>' for x, y in map(at, cameras)]
+    for p in points:
+        if not p.get("position"):
+            continue
+        x, y = at(p["position"])
+        if p["kind"] == "gps":
+            marks.append(f'<path d="M{x - 3:.1f},{y - 3:.1f}L{x + 3:.1f},{y + 3:.1f}M{x - 3:.1f},{y + 3:.1f}'
+                         f'L{x + 3:.1f},{y - 3:.1f}" stroke="#888" stroke-width="1.2"/>')
+        else:
+            colour = "#dc2626" if p["kind"] == "gcp" else "#f59e0b"
+            marks.append(f'<path d="M{x:.1f},{y - 6:.1f}L{x + 5:.1f},{y + 4:.1f}L{x - 5:.1f},{y + 4:.1f}Z" '
+                         f'fill="{colour}"><title>{html.escape(p["name"])}</title></path>')
+    crs = html.escape(str(georef.get("crs")))
+    labels = (f'<text x="{pad}" y="{size - 12}" font-size="11">E {low[0]:.1f}</text>'
+              f'<text x="{size - pad}" y="{size - 12}" font-size="11" text-anchor="end">E {low[0] + span:.1f}</text>'
+              f'<text x="4" y="{size - pad}" font-size="11">N {low[1]:.1f}</text>'
+              f'<text x="4" y="{pad - 8}" font-size="11">N {low[1] + span:.1f}</text>'
+              f'<text x="{size / 2}" y="14" font-size="12" text-anchor="middle">{crs}: cameras (blue), GPS fixes '
+              '(grey), control points (red), check points (amber)</text>')
+    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{size}" height="{size}" '
+            f'style="border:1px solid #ddd;background:#fff">{labels}{"".join(marks)}</svg>')
+
+
 def mvs_section(mvs: dict) -> str:
     rows = [["dense points", fmt(mvs.get("dense_points"))],
             ["removed by mask", fmt(mvs.get("removed_by_mask_pct"), 2, " %")],
@@ -266,6 +329,7 @@ def report_page(report: dict, pictures: dict[str, str], viewer: tuple[dict, str,
         ("Segmentation", segmentation_section(report.get("segmentation") or {})),
         ("Matching: constrained against unconstrained", matching_section(report.get("matching") or {})),
         ("Structure from motion", sfm_section(report.get("sfm") or {})),
+        ("Georeferencing", georef_section(report.get("georef") or {})),
         ("Dense cloud", mvs_section(report.get("mvs") or {})),
         ("Label transfer", transfer_section(report.get("label_transfer") or {})),
         ("Timings", timings_section(report.get("timings_s") or {})),
