@@ -61,7 +61,8 @@ def main(argv=None) -> int:
     from data.ply import ply_xyz, read_ply
     from scoring.clouds import nearest_distances
     from tasks.base import stage_record
-    from tasks.evaluate import GroundTruth, mvs_block, sfm_block
+    from scoring.truth import GroundTruth
+    from tasks.evaluate import mvs_block, sfm_block
     from tasks.ingest import IngestedImages
     from tasks.mvs import MVS, DenseResult, backend_problem
     from tasks.mvs.backends import BACKENDS

@@ -95,7 +95,8 @@ def child(args) -> dict:
         started = time.perf_counter()
         whole = task.complete()
         return {"ok": whole, "complete_s": time.perf_counter() - started}
-    from tasks.evaluate import GroundTruth, pairing_block, sfm_block
+    from scoring.truth import GroundTruth
+    from tasks.evaluate import pairing_block, sfm_block
     from tasks.ingest import IngestedImages
     from tasks.match import read_pairs
     from tasks.sfm import SfM, SparseModel, read_added_pairs

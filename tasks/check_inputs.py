@@ -14,7 +14,7 @@ import cv2
 from data.classes import NUM_CLASSES
 from data.dataset import Dataset
 from data.io import InputError, image_file_problem, read_label_map
-from tasks.evaluate import GroundTruth
+from scoring.truth import GroundTruth
 from tasks.georef import AUTO_CRS, read_inputs
 from tasks.segment import GT_SEGMENTER, segmenter_problem
 

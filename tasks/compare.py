@@ -38,7 +38,8 @@ from data.io import read_json, write_json, write_png, write_table
 from data.ply import ply_rgb, ply_xyz, read_ply
 from tasks.base import Stage, stage_record
 from scoring.clouds import nearest_distances
-from tasks.evaluate import REPORT, Evaluate, GroundTruth, read_report, render_points, similarity
+from scoring.truth import GroundTruth
+from tasks.evaluate import REPORT, Evaluate, read_report, render_points, similarity
 from tasks.features import METHODS
 from tasks.label_transfer import TransferParams, visible_points
 from tasks.match import read_pairs

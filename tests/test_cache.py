@@ -120,6 +120,25 @@ def test_stage_id_follows_code_version_and_dataset_contents(tmp_path, monkeypatc
     assert changed_code != task.config_id()
 
 
+def test_georeferencing_files_reach_sfm_and_what_follows_only(tmp_path):
+    """gcp_list.txt and geo.txt are read by SfM: a change reruns SfM and every stage after it,
+    not the stages before (the photos' own GPS is in Ingest's id with their bytes)."""
+    from tasks.ingest import Ingest
+    from tasks.mvs import MVS
+    from tasks.segment import Segment
+    from tasks.sfm import SfM
+    dataset = _dataset(tmp_path / "ds")
+    stages = {cls: cls(dataset=str(dataset), output_root=str(tmp_path / "out")) for cls in (Ingest, Segment, SfM, MVS)}
+    ids = [{cls: task.config_id() for cls, task in stages.items()}]
+    for name, text in (("gcp_list.txt", "EPSG:32633\n"), ("gcp_list.txt", "EPSG:32632\n"),
+                       ("geo.txt", "EPSG:32633\nview_000.png 1 2 3\n")):
+        (dataset / name).write_text(text)
+        ids.append({cls: task.config_id() for cls, task in stages.items()})
+    for before, after in zip(ids, ids[1:]):
+        assert before[Ingest] == after[Ingest] and before[Segment] == after[Segment]
+        assert before[SfM] != after[SfM] and before[MVS] != after[MVS]
+
+
 def test_moved_dataset_keeps_its_ids(tmp_path):
     from tasks.ingest import Ingest
     dataset = _dataset(tmp_path / "site")

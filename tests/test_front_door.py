@@ -271,7 +271,7 @@ def test_scoring_a_segmenter_needs_labels(small_scene, tmp_path):
 
 @pytest.mark.parametrize("text", ['{"bbox_min": "x", "bbox_max": [1, 2, 3]}', "[1]", "", '{"bbox_min": [0, 0], "bbox_max": [1, 1]}'])
 def test_damaged_scene_json_is_a_warning(small_scene, tmp_path, text):
-    from tasks.evaluate import GroundTruth
+    from scoring.truth import GroundTruth
     dataset = _copy(small_scene, tmp_path / "site")
     (dataset / "gt" / "scene.json").write_text(text)
     warnings: list[str] = []
