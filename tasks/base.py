@@ -10,6 +10,7 @@ parameters of the stages they require (`luigi.util.inherits`) so that `clone()` 
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import fcntl
 import hashlib
@@ -118,7 +119,23 @@ def record_digest(folder: Path) -> str | None:
         return None
 
 
-_checks = threading.local()   # one complete() sweep's answers per task (see Stage.complete)
+_checks = threading.local()   # one complete() sweep's answers and ids per task (see `completeness_sweep`)
+
+
+@contextlib.contextmanager
+def completeness_sweep():
+    """One check of a chain (the outermost call opens it, the calls it makes join it): each task's
+    completeness and config id are computed once in it. A chain of 96 views asks for Ingest's id
+    through every block's inputs; without the sweep that is the 96 photos' digests (stat-cached,
+    still a resolve and a stat each) hundreds of times."""
+    if getattr(_checks, "answers", None) is not None:
+        yield
+        return
+    _checks.answers, _checks.ids = {}, {}
+    try:
+        yield
+    finally:
+        _checks.answers = _checks.ids = None
 _damage_told: set[tuple[str, tuple[str, ...]]] = set()
 _verified: set[tuple[str, str | None]] = set()   # folders whose digests this process has re-read
 
@@ -268,8 +285,16 @@ class Stage(luigi.Task):
 
     def config_id(self, params: dict | None = None) -> str:
         """Recomputed on each call (file digests are cached by their stat), so a dataset changed
-        between two builds in one process gets new ids; `params`: config_params already taken."""
-        return config_digest({"stage": self.stage, "params": self.config_params() if params is None else params})
+        between two builds in one process gets new ids, but once per completeness sweep;
+        `params`: config_params already taken."""
+        if params is not None:
+            return config_digest({"stage": self.stage, "params": params})
+        ids = getattr(_checks, "ids", None)
+        if ids is None:
+            return config_digest({"stage": self.stage, "params": self.config_params()})
+        if self.task_id not in ids:
+            ids[self.task_id] = config_digest({"stage": self.stage, "params": self.config_params()})
+        return ids[self.task_id]
 
     def output(self, params: dict | None = None) -> StageTarget:
         return StageTarget(str(self.run_dir() / f"{self.stage}-{self.config_id(params)}"))
@@ -282,16 +307,10 @@ class Stage(luigi.Task):
         and those are complete too: a stage damaged or missing anywhere in the chain reruns, and so
         does every stage after it. One sweep (the outermost call and the calls it makes) answers
         each task once, so a chain's check stays a stat per file."""
-        outermost = getattr(_checks, "answers", None) is None
-        if outermost:
-            _checks.answers = {}
-        try:
+        with completeness_sweep():
             if self.task_id not in _checks.answers:
                 _checks.answers[self.task_id] = self.is_current(Path(self.output().path))
             return _checks.answers[self.task_id]
-        finally:
-            if outermost:
-                _checks.answers = None
 
     def is_current(self, folder: Path) -> bool:
         """See complete(): whole, built from the upstream folders as they are, those complete."""

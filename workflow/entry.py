@@ -16,7 +16,7 @@ from luigi.util import inherits
 from data.dataset import Dataset
 from data.geotags import GCP_FILE, GEO_FILE
 from data.io import InputError, read_json, write_json
-from tasks.base import FAILURE_FILE, Stage, claim_run_dir, record_failure, run_dir_owner
+from tasks.base import FAILURE_FILE, Stage, claim_run_dir, completeness_sweep, record_failure, run_dir_owner
 from tasks.cache import config_digest, files_digest, writing_into
 from tasks.check_inputs import check_dataset
 from tasks.report import Report
@@ -114,16 +114,17 @@ class PublishingEntry(luigi.Task):
         """The index carries the current id, the results folder is this dataset's (another
         dataset of the same name and contents would otherwise pass as done), and the stage's
         whole chain is complete (Stage.complete: a damaged stage anywhere reruns)."""
-        path = self.index_path()
-        stage = self.stage_task()
-        if not path.is_file() or run_dir_owner(stage.run_dir()) != stage.dataset_root():
-            return False
-        try:
-            if read_json(path).get("config_id") != self.index_id():
+        with completeness_sweep():
+            path = self.index_path()
+            stage = self.stage_task()
+            if not path.is_file() or run_dir_owner(stage.run_dir()) != stage.dataset_root():
                 return False
-        except (OSError, ValueError):  # a report being replaced, or the dataset gone
-            return False
-        return self.chain_complete()
+            try:
+                if read_json(path).get("config_id") != self.index_id():
+                    return False
+            except (OSError, ValueError):  # a report being replaced, or the dataset gone
+                return False
+            return self.chain_complete()
 
     def chain_complete(self) -> bool:
         """The stage whose results the index publishes is complete, its chain with it."""
