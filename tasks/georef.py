@@ -134,6 +134,10 @@ def read_inputs(dataset: Dataset, crs: str = AUTO_CRS) -> GeorefInputs:
         gps.update(zip(listed, moved))
     inputs.gps = gps
     inputs.gps_source = " and ".join(s for s, on in (("EXIF", bool(exif)), (GEO_FILE, geo is not None)) if on)
+    no_altitude = [name for name, xyz in gps.items() if not np.isfinite(xyz[2])]
+    if no_altitude:
+        inputs.warnings.append(f"{len(no_altitude)} photo position(s) have no altitude (e.g. {no_altitude[0]}): "
+                               "the alignment leaves them out; give geo.txt a z column")
     if gps and len(gps) < len(names):
         missing = [n for n in names if n not in gps]
         inputs.warnings.append(f"{len(gps)} of {len(names)} photos carry a position (none in "

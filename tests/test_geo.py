@@ -136,7 +136,10 @@ def test_geo_txt_positions_win_over_exif(tmp_path):
     inputs = read_inputs(dataset)
     assert inputs.gps["a"] == pytest.approx((313000.5, 5154000.25, 399.5))
     assert inputs.gps["b"][0] == pytest.approx(to_crs([GeoTag(46.5191, 6.5668, 400.0)], "EPSG:32632")[0][0])
-    assert inputs.gps_source == "EXIF and geo.txt"
+    assert inputs.gps_source == "EXIF and geo.txt" and inputs.warnings == []
+    (dataset.root / "geo.txt").write_text("EPSG:32632\na.jpg 313000.5 5154000.25\n")
+    assert read_inputs(dataset).warnings == ["1 photo position(s) have no altitude (e.g. a): the alignment leaves "
+                                             "them out; give geo.txt a z column"]
     assert read_geo_txt(dataset.root / "geo.txt").crs.to_epsg() == 32632
 
 

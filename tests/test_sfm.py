@@ -209,12 +209,12 @@ def test_sfm_matches_an_image_that_did_not_register_with_the_rest(small_scene, t
     matches it with every other image, verifies those pairs into its database and maps again."""
     import luigi
 
-    import tasks.match
+    import tasks.match.stage
     from tasks.base import stage_record
     from tasks.sfm import SfM
-    chosen = tasks.match.select_pairs
+    chosen = tasks.match.stage.select_pairs
     lonely = "view_005"
-    monkeypatch.setattr(tasks.match, "select_pairs",
+    monkeypatch.setattr(tasks.match.stage, "select_pairs",
                         lambda *args, **kwargs: [p for p in chosen(*args, **kwargs) if lonely not in p])
     task = SfM(dataset=str(small_scene), output_root=str(tmp_path), segmenter="gt", max_image_size=320,
                pairing="retrieval", pairing_neighbours=2)
