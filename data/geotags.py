@@ -102,9 +102,14 @@ def parse_crs(text: str, where: str):
 
 
 def crs_name(crs) -> str:
-    """"EPSG:NNNN" where the CRS has a code, else its proj string."""
+    """"EPSG:NNNN" where the CRS has a code, else its WKT (which `parse_crs` reads back whole)."""
     code = crs.to_epsg()
-    return f"EPSG:{code}" if code else crs.to_proj4()
+    return f"EPSG:{code}" if code else crs.to_wkt()
+
+
+def in_metres(crs) -> bool:
+    """Whether a CRS is projected with metre axes (the local frame and every figure are metres)."""
+    return bool(crs.is_projected) and crs.axis_info[0].unit_name in ("metre", "meter")
 
 
 def _rows(path: Path) -> tuple[object, list[tuple[int, list[str]]]]:

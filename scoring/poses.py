@@ -7,6 +7,7 @@ benches.
 from __future__ import annotations
 
 import itertools
+import math
 from pathlib import Path
 
 import numpy as np
@@ -127,9 +128,10 @@ def robust_similarity(src: np.ndarray, dst: np.ndarray, threshold: float, max_it
     rng = np.random.default_rng(0) if rng is None else rng
     ce, ct = np.asarray(src, float), np.asarray(dst, float)
     n = len(ce)
-    samples = list(itertools.combinations(range(n), 3))
-    if len(samples) > max_iterations:
+    if math.comb(n, 3) > max_iterations:  # never list every triple of a large survey
         samples = [tuple(rng.choice(n, 3, replace=False)) for _ in range(max_iterations)]
+    else:
+        samples = list(itertools.combinations(range(n), 3))
     best_inliers, best_score = None, (-1, np.inf)
     for sample in samples:
         idx = list(sample)

@@ -6,7 +6,7 @@ frame of a coordinate reference system, from the photos' GPS and the ground cont
    output CRS, by pyproj: `--crs`, or "auto" (the GCP file's CRS where it is projected, else
    geo.txt's, else the UTM zone of the site).
 2. GPS (`gps_similarity`): a similarity from the registered camera centres to their GPS positions,
-   robust to a few wrong fixes (RANSAC over triples, inliers within GPS_INLIER_M).
+   robust to a few wrong fixes, with the model held upright by its cameras' level x axes.
 3. GCPs (`gcp_similarity`): each point triangulated from its marks (the point nearest to their
    rays), then the least-squares similarity onto the surveyed positions of the control points;
    check points are held out of the fit and scored.
@@ -23,17 +23,21 @@ import numpy as np
 
 from data.cameras import CameraSet, pixel_rays
 from data.dataset import Dataset
-from data.geotags import (GCP_FILE, GEO_FILE, GroundControl, crs_name, parse_crs, read_gcp_list, read_geo_txt,
-                          read_geotag, to_crs, utm_crs)
+from data.geotags import (GCP_FILE, GEO_FILE, GroundControl, crs_name, in_metres, parse_crs, read_gcp_list,
+                          read_geo_txt, read_geotag, to_crs, utm_crs)
 from data.io import InputError
-from scoring.poses import robust_similarity, umeyama
+from scoring.poses import umeyama
 
 log = logging.getLogger("luigi-interface")
 
 AUTO_CRS = "auto"
-GPS_INLIER_M = 15.0        # a phone's fix is good to ~5 m horizontally and ~10 m vertically
+GPS_INLIER_M = 15.0        # a fix farther off horizontally is left out of the GPS fit
+GPS_SIGMA_M = (3.0, 6.0)   # a phone's fix, per horizontal axis and vertically (the fit's weights)
+LEVEL_SIGMA_DEG = 2.0      # an upright photo's x axis, off level by about this
+RANSAC_PAIRS = 2000
 MIN_CONTROL_POINTS = 3     # a similarity needs three points off a line
 MIN_MARKS = 2              # a point is triangulated from two photos or more
+MIN_RAY_ANGLE_DEG = 1.0    # ... whose rays meet at this angle at least
 
 
 @dataclass
@@ -76,7 +80,7 @@ def check_output_crs(value: str) -> str | None:
         crs = parse_crs(value, "--crs")
     except InputError as err:
         return str(err).removeprefix("--crs: ")
-    if not crs.is_projected or crs.axis_info[0].unit_name not in ("metre", "meter"):
+    if not in_metres(crs):
         return f"{value} is not a projected CRS in metres (e.g. a UTM zone: EPSG:32633)"
     return None
 
@@ -114,11 +118,11 @@ def read_inputs(dataset: Dataset, crs: str = AUTO_CRS) -> GeorefInputs:
                              "points, or remove the file to align by GPS")
     if crs != AUTO_CRS:
         output = parse_crs(crs, "--crs")
-    elif gcps is not None and gcps.crs.is_projected:
+    elif gcps is not None and in_metres(gcps.crs):
         output = gcps.crs
-    elif geo is not None and geo.crs.is_projected:
+    elif geo is not None and in_metres(geo.crs):
         output = geo.crs
-    else:
+    else:  # a geographic CRS, or one in feet: the site's UTM zone (metres)
         anchor = _site(exif, geo, gcps)
         if anchor is None:
             return inputs
@@ -153,9 +157,9 @@ def read_inputs(dataset: Dataset, crs: str = AUTO_CRS) -> GeorefInputs:
 def _site(exif, geo, gcps) -> tuple[float, float] | None:
     """(latitude, longitude) of somewhere on the site, or None where nothing is geolocated."""
     from pyproj import Transformer
-    if exif:
-        tag = next(iter(exif.values()))
-        return tag.latitude, tag.longitude
+    if exif:  # the median: one photo's wrong fix does not move the zone
+        return (float(np.median([t.latitude for t in exif.values()])),
+                float(np.median([t.longitude for t in exif.values()])))
     for source in (gcps, geo):
         if source is None:
             continue
@@ -170,24 +174,31 @@ def _site(exif, geo, gcps) -> tuple[float, float] | None:
 def triangulate(cameras: CameraSet, marks: dict[str, tuple[float, float]], scale: dict[str, float]
                 ) -> tuple[np.ndarray | None, int]:
     """The point nearest (least squares) to the rays of its marks in the registered cameras
-    (original-photo pixels times each photo's `scale` to the model's images); (None, n) with
-    fewer than MIN_MARKS of them."""
+    (original-photo pixels times each photo's `scale` to the model's images), and how many
+    marks it used; None where fewer than MIN_MARKS are in registered photos, their rays meet at
+    less than MIN_RAY_ANGLE_DEG, or the point lies behind one of the cameras."""
     index = {name: k for k, name in enumerate(cameras.names)}
-    A, b, used = np.zeros((3, 3)), np.zeros(3), 0
-    for image, (x, y) in marks.items():
-        if image not in index:
-            continue
+    used = [image for image in marks if image in index]
+    if len(used) < MIN_MARKS:
+        return None, len(used)
+    A, b, directions = np.zeros((3, 3)), np.zeros(3), []
+    for image in used:
         k = index[image]
+        x, y = marks[image]
         ray = pixel_rays(cameras, k, np.array([[x * scale[image], y * scale[image]]]))[0]
         d = cameras.R[k].T @ ray
         d /= np.linalg.norm(d)
+        directions.append(d)
         P = np.eye(3) - np.outer(d, d)
         A += P
         b += P @ cameras.centers[k]
-        used += 1
-    if used < MIN_MARKS:
-        return None, used
-    return np.linalg.solve(A, b), used
+    spread = max(np.degrees(np.arccos(np.clip(np.dot(a, c), -1, 1))) for a in directions for c in directions)
+    if spread < MIN_RAY_ANGLE_DEG:
+        return None, len(used)
+    X = np.linalg.lstsq(A, b, rcond=None)[0]
+    if any(np.dot(X - cameras.centers[index[image]], d) <= 0 for image, d in zip(used, directions)):
+        return None, len(used)
+    return X, len(used)
 
 
 @dataclass
@@ -201,14 +212,84 @@ class Similarity:
         return self.scale * np.asarray(X, float) @ self.R.T + self.t
 
 
+def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a onto unit vector b."""
+    v, c = np.cross(a, b), float(np.dot(a, b))
+    if np.linalg.norm(v) < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    V = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + V + V @ V / (1.0 + c)
+
+
+def model_up(cameras: CameraSet) -> np.ndarray:
+    """The model's up direction from its cameras: photos are taken upright, so every camera's x
+    axis is level (up is the direction they are all perpendicular to) and its -y axis points up
+    more or less. Where the x axes are all alike (a street walked facing one way) they fix up only
+    about them, and the mean -y axis (biased by the mean pitch) gives the rest."""
+    x_axes = cameras.R[:, 0, :]
+    mean_up = -cameras.R[:, 1, :].mean(axis=0)
+    values, vectors = np.linalg.eigh(x_axes.T @ x_axes)
+    if values[1] > 0.05 * values[2]:
+        up = vectors[:, 0]
+    else:
+        along = vectors[:, 2]
+        up = mean_up - np.dot(mean_up, along) * along
+    up = up / np.linalg.norm(up)
+    return up if np.dot(up, mean_up) >= 0 else -up
+
+
 def gps_similarity(cameras: CameraSet, gps: dict[str, np.ndarray], offset: np.ndarray) -> Similarity | None:
+    """The similarity from the model to the local frame by the cameras' GPS. A phone's altitude is
+    off by metres and camera centres rarely spread much in height (along a street they lie near a
+    line), so a free 3D fit would tilt the model by tens of degrees for a few metres of residual:
+    the model is first turned upright (`model_up`), heading, scale and shift come from a RANSAC
+    over pairs of horizontal positions (inliers within GPS_INLIER_M), then a least-squares fit
+    of all seven parameters weighs the positions (GPS_SIGMA_M) against the cameras' x axes being
+    level (LEVEL_SIGMA_DEG), which holds the tilt that GPS heights cannot."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
     names = [n for n in cameras.names if n in gps and np.all(np.isfinite(gps[n]))]
     if len(names) < MIN_CONTROL_POINTS:
         return None
     index = {name: k for k, name in enumerate(cameras.names)}
-    centres = cameras.centers[[index[n] for n in names]]
-    s, R, t, _ = robust_similarity(centres, np.array([gps[n] for n in names]) - offset, GPS_INLIER_M)
-    return Similarity(float(s), R, t)
+    upright = _rotation_onto(model_up(cameras), np.array([0.0, 0.0, 1.0]))
+    centres = cameras.centers[[index[n] for n in names]] @ upright.T
+    target = np.array([gps[n] for n in names]) - offset
+    c2 = centres[:, 0] + 1j * centres[:, 1]
+    g2 = target[:, 0] + 1j * target[:, 1]
+    pairs = [(i, j) for i in range(len(names)) for j in range(i + 1, len(names))]
+    rng = np.random.default_rng(0)
+    if len(pairs) > RANSAC_PAIRS:
+        pairs = [tuple(rng.choice(len(names), 2, replace=False)) for _ in range(RANSAC_PAIRS)]
+    best = None
+    for i, j in pairs:
+        if abs(c2[j] - c2[i]) < 1e-12:
+            continue
+        z = (g2[j] - g2[i]) / (c2[j] - c2[i])               # scale and heading as one complex number
+        inliers = np.abs(z * c2 + (g2[i] - z * c2[i]) - g2) < GPS_INLIER_M
+        if best is None or inliers.sum() > best.sum():
+            best = inliers
+    if best is None or best.sum() < 2:
+        return None
+    c0, g0 = c2[best].mean(), g2[best].mean()
+    z = np.sum((g2[best] - g0) * np.conj(c2[best] - c0)) / np.sum(np.abs(c2[best] - c0) ** 2)
+    scale, heading = abs(z), np.angle(z)
+    R0 = np.array([[np.cos(heading), -np.sin(heading), 0], [np.sin(heading), np.cos(heading), 0], [0, 0, 1]]) @ upright
+    shift = g0 - z * c0
+    t0 = np.array([shift.real, shift.imag, np.median(target[best, 2] - scale * centres[best, 2])])
+    model, gps_at = cameras.centers[[index[n] for n in names]][best], target[best]
+    x_axes = cameras.R[:, 0, :]
+    sigma = np.array([GPS_SIGMA_M[0], GPS_SIGMA_M[0], GPS_SIGMA_M[1]])
+    level = np.radians(LEVEL_SIGMA_DEG)
+
+    def residuals(p):
+        R = Rotation.from_rotvec(p[:3]).as_matrix() @ R0
+        position = (np.exp(p[3]) * model @ R.T + p[4:] - gps_at) / sigma
+        return np.concatenate([position.ravel(), (x_axes @ R.T)[:, 2] / level])
+
+    fit = least_squares(residuals, np.concatenate([np.zeros(3), [np.log(scale)], t0]))
+    R = Rotation.from_rotvec(fit.x[:3]).as_matrix() @ R0
+    return Similarity(float(np.exp(fit.x[3])), R, fit.x[4:])
 
 
 def gcp_similarity(points: dict[str, np.ndarray], control: list[GroundControl], offset: np.ndarray
@@ -260,6 +341,11 @@ def georeference(cameras: CameraSet, inputs: GeorefInputs, scale: dict[str, floa
                     "georeference (%d needed); the model stays in SfM's own frame and scale", len(gps_registered),
                     len(fit), MIN_CONTROL_POINTS)
         return None, block
+    if inputs.control and len(fit) < MIN_CONTROL_POINTS:
+        lost = [p.name for p in inputs.control if not p.check and p.name not in model_points]
+        log.warning("sfm: %d control point(s) could not be triangulated (%s: marked in fewer than %d registered "
+                    "photos, or rays too close to parallel): the control points are not used", len(lost), ", ".join(lost),
+                    MIN_MARKS)
     offset = np.round(np.mean(np.asarray(anchor, float), axis=0))
     if len(fit) >= MIN_CONTROL_POINTS:
         similarity, method = gcp_similarity(model_points, inputs.control, offset), "gcp"

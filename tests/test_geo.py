@@ -53,7 +53,10 @@ def test_camera_centres_brought_onto_their_gps_by_a_similarity():
     angle = 0.7
     R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
     centres = ((true - origin) @ R.T) / 17.0 + np.array([3.0, -1.0, 2.0])
-    poses = np.stack([np.concatenate([np.eye(3), -c[:, None]], 1) for c in centres])
+    forward = np.array([1.0, 0.0, 0.0])                            # upright photos facing east
+    down = np.array([0.0, 0.0, -1.0])
+    axes = np.stack([np.cross(down, forward), down, forward]) @ R.T  # camera axes in the model frame
+    poses = np.stack([np.concatenate([axes, -(axes @ c)[:, None]], 1) for c in centres])
     names = [f"{k:02d}" for k in range(20)]
     cameras = CameraSet(names, np.repeat(np.eye(3)[None], 20, 0), np.zeros((20, 5)), poses,
                         np.full(20, 16), np.full(20, 12))
@@ -64,6 +67,8 @@ def test_camera_centres_brought_onto_their_gps_by_a_similarity():
     assert block["offset"] == [float(v) for v in np.round(gps.mean(0))]
     errors = {p["name"]: np.hypot(*p["error_m"][:2]) for p in block["residuals"]["points"]}
     assert block["residuals"]["gps_horizontal_median_m"] < 1.0 and errors["07"] > 35
+    turned = similarity.R @ R                                      # identity where the model is upright and headed
+    assert np.degrees(np.arccos(np.clip((np.trace(turned) - 1) / 2, -1, 1))) < 1.0
     aligned = similarity.apply(cameras.centers) + block["offset"]
     assert np.median(np.linalg.norm(aligned - true, axis=1)) < 0.5
     assert block["cameras"]["00"] == pytest.approx(aligned[0].tolist())

@@ -66,10 +66,16 @@ def test_gps_alone_puts_the_cameras_within_phone_accuracy(geo_scene, tmp_path):
     horizontal = float(np.median(np.hypot(errors[:, 0], errors[:, 1])))
     truth = Dataset(dataset).gt_cameras()
     true_spread = np.linalg.norm(truth.centers - truth.centers.mean(0), axis=1).mean()
-    model = SparseModel(sfm_dir).cameras.centers
+    cameras = SparseModel(sfm_dir).cameras
+    model = cameras.centers
     scale_error = np.linalg.norm(model - model.mean(0), axis=1).mean() / true_spread - 1
+    index = {name: k for k, name in enumerate(truth.names)}
+    turned = [cameras.R[k] @ truth.R[index[name]].T for k, name in enumerate(cameras.names)]
+    tilt = np.median([np.degrees(np.arccos(np.clip((np.trace(m) - 1) / 2, -1, 1))) for m in turned])
     print(f"GPS only: camera centres {horizontal:.2f} m horizontally from the truth (median), scale error "
-          f"{100 * scale_error:+.1f} %, GPS residual median {georef['residuals']['gps_horizontal_median_m']:.2f} m")
+          f"{100 * scale_error:+.1f} %, orientation {tilt:.2f} deg off, GPS residual median "
+          f"{georef['residuals']['gps_horizontal_median_m']:.2f} m")
     assert georef["method"] == "gps" and georef["residuals"]["checkpoint_rmse_m"] is None
     assert horizontal <= 2.5
     assert abs(scale_error) < 0.15
+    assert tilt < 3.0                                   # upright: the cameras' level x axes hold the tilt

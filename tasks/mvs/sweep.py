@@ -32,9 +32,14 @@ def _pinhole(cameras: CameraSet, k: int, scale: float) -> tuple[np.ndarray, tupl
 
 
 def _undistorted(cameras: CameraSet, k: int, gray: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Camera k's image resampled to the pinhole K at `size`, blurred first where that shrinks it
+    (remap has no area filter: the NCC would compare aliased patterns)."""
+    image = gray.astype(np.float32)
+    shrink = K[0, 0] / cameras.K[k][0, 0]
+    if shrink < 0.8:
+        image = cv2.GaussianBlur(image, (0, 0), 0.5 * np.sqrt(1.0 / shrink ** 2 - 1.0))
     mx, my = cv2.initUndistortRectifyMap(cameras.K_opencv(k), cameras.dist[k], np.eye(3), K, size, cv2.CV_32FC1)
-    return cv2.remap(gray.astype(np.float32), mx, my, cv2.INTER_AREA if K[0, 0] < cameras.K[k][0, 0] else
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
 
 
 def sweep_depth(i: int, j: int, cameras: CameraSet, gray_i: np.ndarray, gray_j: np.ndarray,
@@ -65,6 +70,10 @@ def sweep_depth(i: int, j: int, cameras: CameraSet, gray_i: np.ndarray, gray_j: 
     n = np.array([0.0, 0.0, 1.0])
     K_i_inv = np.linalg.inv(K_i)
     w, h = size_i
+    # depth in j of the reference pixel's point on plane d: d * (R_rel[2] . ray) + t_rel[2]; a plane
+    # behind j warps a mirrored image into the frame, so those pixels are not compared there
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    ray_z = (R_rel[2] @ (K_i_inv @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))).reshape(h, w)
     volume = np.full((depths, h, w), -1.0, np.float32)
     for k, inv_d in enumerate(inverse):
         H = K_j @ (R_rel + np.outer(t_rel, n) * inv_d) @ K_i_inv       # reference pixel -> neighbour pixel
@@ -77,7 +86,8 @@ def sweep_depth(i: int, j: int, cameras: CameraSet, gray_i: np.ndarray, gray_j: 
         cov = cv2.blur(ref * warped, box) - mean_r * mean_n
         ncc = cov / np.sqrt(np.maximum(var_r * var_n, 1e-6))
         covered = cv2.blur(inside, box) > 0.999                          # the whole window lands in j
-        volume[k] = np.where(covered & textured, ncc, -1.0)
+        in_front = ray_z / inv_d + t_rel[2] > 0
+        volume[k] = np.where(covered & textured & in_front, ncc, -1.0)
 
     best = np.argmax(volume, axis=0)
     rows, cols = np.indices((h, w))
