@@ -18,7 +18,6 @@ its holder), so it is swept away.
 """
 from __future__ import annotations
 
-import ast
 import contextlib
 import errno
 import fcntl
@@ -27,6 +26,7 @@ import importlib.metadata
 import json
 import logging
 import os
+import re
 import secrets
 import shutil
 import socket
@@ -143,15 +143,34 @@ def _module_file(name: str) -> Path | None:
     return Path(origin) if origin and origin.endswith(".py") else None
 
 
+_IMPORT_LINE = re.compile(r"^\s*(?:from\s+([A-Za-z_][\w.]*)\s+import\s+(.*)|import\s+([A-Za-z_].*))$")
+
+
 def _project_imports(source: str) -> set[str]:
-    """Project modules that a module's source imports (anywhere in it, lazy imports included)."""
+    """Project modules that a module's source imports (anywhere in it, lazy imports included).
+
+    Read line by line, not parsed (parsing and walking the project's sources took 1.3 s of every
+    fresh process's first check): an import statement's line, and for `from X import (...)` the
+    lines up to its closing parenthesis. A line in a docstring that reads like an import adds a
+    module that is not imported, which only makes ids depend on more code, never on less."""
     found = set()
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
-            found.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            found.add(node.module)
-            found.update(f"{node.module}.{alias.name}" for alias in node.names)
+    lines = [line.split("#", 1)[0] for line in source.splitlines()]
+    k = 0
+    while k < len(lines):
+        match = _IMPORT_LINE.match(lines[k])
+        k += 1
+        if not match:
+            continue
+        if match.group(1) is None:
+            found.update(part.split()[0] for part in match.group(3).split(",") if part.split())
+            continue
+        module, names = match.group(1), match.group(2)
+        while ("(" in names and ")" not in names or names.rstrip().endswith("\\")) and k < len(lines):
+            names = names.rstrip().rstrip("\\") + " " + lines[k]
+            k += 1
+        found.add(module)
+        found.update(f"{module}.{part.split()[0]}" for part in names.replace("(", " ").replace(")", " ").split(",")
+                     if part.split())
     return {name for name in found if (REPO_ROOT / name.split(".")[0] / "__init__.py").is_file()
             and _module_file(name)}
 

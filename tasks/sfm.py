@@ -36,7 +36,7 @@ from data.cameras import CameraSet
 from data.geotags import GCP_FILE, GEO_FILE
 from data.io import InputError, column_2d, read_columns, read_json, read_table, write_json, write_table
 from data.ply import write_ply
-from tasks.base import Stage
+from tasks.base import Stage, stage_record
 from tasks.params import checked, semantic_parameter
 from tasks.ingest import Ingest, IngestedImages
 from tasks.features import Features
@@ -450,11 +450,11 @@ def read_georef(sfm_dir: Path) -> dict | None:
 
 @functools.lru_cache(maxsize=64)
 def registered_views(sfm_dir: Path) -> tuple[str, ...]:
-    """The registered images of a whole SfM folder (`registered_names`, in `SparseModel.cameras`'
-    order): COLMAP's model alone, without our points and tracks tables (a third of the time at 96
-    views); read once per folder and process, as a whole stage folder never changes (its name is
-    the id of what it holds)."""
-    return tuple(_registered_cameras(_reconstruction(sfm_dir)).names)
+    """The registered images of a whole SfM folder (in `SparseModel.cameras`' order), as its
+    stage.json lists them (reading COLMAP's model took 0.3 s of a 96-view chain's check); read
+    once per folder and process, as a whole stage folder never changes (its name is the id of
+    what it holds)."""
+    return tuple(stage_record(sfm_dir)["summary"]["registered_views"])
 
 
 class SparseModel:
@@ -553,7 +553,8 @@ class SfM(Stage):
                 "points3d": reconstruction.num_points3D(), "pairs_added": len(added),
                 "pairs_added_verified": sum(1 for inliers in added.values() if inliers > 0),
                 "registered_before_adding": registered_first, "points3d_before_adding": points_first,
-                "init_min_tri_angle_deg": init_angle, "georef": georef}
+                "init_min_tri_angle_deg": init_angle, "georef": georef,
+                "registered_views": list(_registered_cameras(reconstruction).names)}
 
     def georeference(self, reconstruction, images: IngestedImages, out_dir: Path) -> dict:
         """Bring the model (and its folder's copy) into the local metric frame of the CRS by the
