@@ -15,6 +15,7 @@ figures beside the default's.
     .venv/bin/python bench/bench_scale.py                                 # 12, 48, 96 views
     .venv/bin/python bench/bench_scale.py --views 12 48 --exhaustive-at 48
     .venv/bin/python bench/bench_scale.py --layout street --views 48 --exhaustive-at 48
+    .venv/bin/python bench/bench_scale.py --views 96 --width 320 --height 240   # the chain check, quickly
 
 On the facade layout every pair of views overlaps (an arc before one building), so only the share
 of each image's closest partners says how well retrieval pairs; the street layout (buildings side
@@ -36,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.chdir(ROOT)  # luigi.cfg and models/ are found from the repository root
 
-from scenes.layout import LAYOUTS  # noqa: E402 (after the path is set)
+from scenes.layout import LAYOUTS, SceneConfig  # noqa: E402 (after the path is set)
 
 STAGE_ORDER = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "mesh",
                "evaluate")
@@ -63,7 +64,8 @@ def peak_stage(output: Path) -> str | None:
 def _configure(args, views: int) -> None:
     import luigi
     config = luigi.configuration.get_config()
-    for key, value in (("seed", args.seed), ("views", views), ("layout", args.layout)):
+    for key, value in (("seed", args.seed), ("views", views), ("layout", args.layout), ("width", args.width),
+                       ("height", args.height)):
         config.set("BuiltinScene", key, str(value))
 
 
@@ -117,7 +119,8 @@ def child(args) -> dict:
 
 def run_child(args, step: str, views: int) -> dict:
     command = [sys.executable, __file__, "--child", step, "--child-views", str(views), "--seed", str(args.seed),
-               "--layout", args.layout, "--segmenter", args.segmenter, "--output", args.output]
+               "--layout", args.layout, "--width", str(args.width), "--height", str(args.height),
+               "--segmenter", args.segmenter, "--output", args.output]
     done = subprocess.run(command, stdout=subprocess.PIPE, text=True)
     lines = done.stdout.strip().splitlines()
     if done.returncode != 0 or not lines:
@@ -149,6 +152,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="built-in scene's seed")
     parser.add_argument("--layout", choices=LAYOUTS, default="facade",
                         help="built-in scene's layout: street for an unordered survey whose pairs overlap sparsely")
+    parser.add_argument("--width", type=int, default=SceneConfig.width, help="built-in scene's image width")
+    parser.add_argument("--height", type=int, default=SceneConfig.height, help="built-in scene's image height")
     parser.add_argument("--segmenter", default="facade-deeplab")
     parser.add_argument("--exhaustive-at", type=int, default=0, help="also map this view count from every pair")
     parser.add_argument("--output", default="", help="output folder to keep (default: a temporary one)")
@@ -178,7 +183,8 @@ def main(argv=None) -> int:
     per_image = {v: {k: s / v for k, s in r["timings_s"].items()} for v, r in runs.items()}
     stages = [k for k in STAGE_ORDER if any(k in p for p in per_image.values())]
     print()
-    print(f"# bench_scale: built-in scene, {args.layout} layout, seed {args.seed}, segmenter {args.segmenter}, output {args.output}")
+    print(f"# bench_scale: built-in scene, {args.layout} layout, seed {args.seed}, {args.width}x{args.height}, "
+          f"segmenter {args.segmenter}, output {args.output}")
     print()
     print("Seconds per image per stage:")
     print()
