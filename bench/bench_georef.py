@@ -7,7 +7,8 @@ on it and on a copy without gcp_list.txt, and prints for each: the method, check
 control-point RMSE, the camera centres' horizontal and vertical median error against the true
 ones in the CRS, the scale error, and for the labelled LAS whether laspy reads the run's CRS from
 its header and how far its points lie from the true surface in CRS coordinates (median distance
-to the nearest ground-truth point, which are 2 cm apart).
+to the nearest ground-truth point, which are 2 cm apart), beside the same cloud placed by the true
+cameras (what dense matching alone leaves).
 
     .venv/bin/python bench/bench_georef.py
     .venv/bin/python bench/bench_georef.py --seed 1000 --output OUT
@@ -36,6 +37,7 @@ def figures(dataset: Path, output: Path, segmenter: str) -> dict:
     from data.dataset import Dataset
     from data.ply import ply_xyz, read_ply
     from scoring.clouds import neighbour_search
+    from scoring.poses import pose_errors
     from tasks.sfm import SfM, SparseModel, read_georef
     from workflow import FullPipeline
 
@@ -59,12 +61,19 @@ def figures(dataset: Path, output: Path, segmenter: str) -> dict:
     las = laspy.read(las_path)
     points = np.stack([las.x, las.y, las.z], axis=1)
     gt = ply_xyz(read_ply(data.gt_dir / "points.ply")) + origin
-    distance, _ = neighbour_search(gt - origin)(points - origin, 1)
+    search = neighbour_search(gt - origin)
+    distance, _ = search(points - origin, 1)
+    # the same cloud placed by the true cameras instead (a similarity from the SfM centres to the true
+    # ones): what the dense matching alone leaves, which georeferencing cannot beat
+    s, R, t = pose_errors(model, truth)["transform"]
+    local = points - np.array(georef["offset"])
+    by_truth, _ = search(s * local @ R.T + t, 1)
     return {"method": georef["method"], "crs": georef["crs"], "residuals": georef["residuals"],
             "horizontal": float(np.median(np.hypot(errors[:, 0], errors[:, 1]))),
             "vertical": float(np.median(np.abs(errors[:, 2]))), "scale_error": float(scale_error),
             "las_crs": str(las.header.parse_crs().to_epsg()), "las_points": len(points),
-            "las_to_truth_median": float(np.median(distance)), "report_georef": report.get("georef", {}).get("method")}
+            "las_to_truth_median": float(np.median(distance)), "by_truth_median": float(np.median(by_truth)),
+            "report_georef": report.get("georef", {}).get("method")}
 
 
 def main() -> int:
@@ -93,8 +102,8 @@ def main() -> int:
         print(f"  camera centres against the truth: horizontal median {f['horizontal']:.3f} m, vertical median "
               f"{f['vertical']:.3f} m, scale error {100 * f['scale_error']:+.2f} %")
         print(f"  LAS: CRS EPSG:{f['las_crs']} from its header, {f['las_points']} points, median "
-              f"{f['las_to_truth_median']:.3f} m from the true surface in CRS coordinates; report.json georef "
-              f"{f['report_georef']}")
+              f"{f['las_to_truth_median']:.3f} m from the true surface in CRS coordinates ({f['by_truth_median']:.3f} m "
+              f"placed by the true cameras instead); report.json georef {f['report_georef']}")
     return 0
 
 
