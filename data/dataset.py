@@ -13,6 +13,7 @@ import numpy as np
 
 from data.cameras import CameraSet, Intrinsics, parse_camera_line
 from data.classes import NUM_CLASSES
+from data.geotags import GCP_FILE, GEO_FILE
 from data.io import InputError, image_file_problem, read_label_map, read_rgb
 
 IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
@@ -73,6 +74,16 @@ class Dataset:
     @property
     def gt_dir(self) -> Path:
         return self.root / "gt"
+
+    @property
+    def geo_path(self) -> Path:
+        """Photo positions kept outside the photos (`data.geotags.read_geo_txt`)."""
+        return self.root / GEO_FILE
+
+    @property
+    def gcp_path(self) -> Path:
+        """Ground control points (`data.geotags.read_gcp_list`)."""
+        return self.root / GCP_FILE
 
     @cached_property
     def image_paths(self) -> list[Path]:

@@ -71,14 +71,30 @@ def utm_crs(latitude: float, longitude: float) -> str:
     return f"EPSG:{(32600 if latitude >= 0 else 32700) + zone}"
 
 
-def to_crs(tags: list[GeoTag], crs) -> np.ndarray:
-    """(N, 3) coordinates of the tags in `crs` (a pyproj CRS or what pyproj takes for one: x, y,
-    altitude; NaN altitude where a tag has none)."""
+WGS84 = "EPSG:4326"
+
+
+def transform_points(points: np.ndarray, source, target) -> np.ndarray:
+    """(N, 3) points from CRS `source` to CRS `target` (pyproj CRSs or what pyproj takes for
+    one): x and y converted, z passed through (in a geographic CRS x is the longitude)."""
     from pyproj import Transformer
-    transformer = Transformer.from_crs("EPSG:4326", crs, always_xy=True)
-    x, y = transformer.transform([t.longitude for t in tags], [t.latitude for t in tags])
-    z = [np.nan if t.altitude is None else t.altitude for t in tags]
-    return np.stack([np.asarray(x, float), np.asarray(y, float), np.asarray(z, float)], axis=1)
+    points = np.asarray(points, float).reshape(-1, 3)
+    if source == target:
+        return points
+    x, y = Transformer.from_crs(source, target, always_xy=True).transform(points[:, 0], points[:, 1])
+    return np.stack([np.asarray(x, float), np.asarray(y, float), points[:, 2]], axis=1)
+
+
+def to_crs(tags: list[GeoTag], crs) -> np.ndarray:
+    """(N, 3) coordinates of the tags in `crs` (x, y, altitude; NaN altitude where a tag has none)."""
+    lon_lat = [(t.longitude, t.latitude, np.nan if t.altitude is None else t.altitude) for t in tags]
+    return transform_points(np.array(lon_lat, float), WGS84, crs)
+
+
+def to_geotags(points: np.ndarray, crs) -> list[GeoTag]:
+    """The GeoTags (WGS84) of (N, 3) points in `crs`, z taken as the altitude."""
+    lon_lat = transform_points(points, crs, WGS84)
+    return [GeoTag(float(lat), float(lon), float(z)) for lon, lat, z in lon_lat]
 
 
 def parse_crs(text: str, where: str):
@@ -117,6 +133,9 @@ def _rows(path: Path) -> tuple[object, list[tuple[int, list[str]]]]:
         lines = Path(path).read_text(encoding="utf-8-sig").splitlines()
     except UnicodeDecodeError:
         raise InputError(f"{path} is not a text file (UTF-8): write it as plain text") from None
+    except OSError as err:
+        raise InputError(f"{path} cannot be read ({err.strerror}): give this user access to it or remove "
+                         "it") from None
     numbered = [(k, line.split("#", 1)[0].split()) for k, line in enumerate(lines, 1)]
     numbered = [(k, fields) for k, fields in numbered if fields]
     if not numbered:

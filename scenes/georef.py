@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from data.geotags import GCP_FILE, GeoTag, to_crs, utm_crs
+from data.geotags import GCP_FILE, GeoTag, to_crs, to_geotags, utm_crs
 from data.io import atomic_path
 
 SITE = GeoTag(46.5191, 6.5668, 400.0)     # where the scene's origin stands (UTM zone 32 N)
@@ -31,12 +31,6 @@ def site_frame() -> tuple[str, np.ndarray]:
     """(CRS, origin): the CRS coordinates of the world frame's origin."""
     crs = utm_crs(SITE.latitude, SITE.longitude)
     return crs, to_crs([SITE], crs)[0]
-
-
-def _to_wgs84(points: np.ndarray, crs: str) -> list[GeoTag]:
-    from pyproj import Transformer
-    lon, lat = Transformer.from_crs(crs, "EPSG:4326", always_xy=True).transform(points[:, 0], points[:, 1])
-    return [GeoTag(float(a), float(o), float(z)) for a, o, z in zip(lat, lon, points[:, 2])]
 
 
 def _dms(value: float) -> tuple[float, float, float]:
@@ -66,7 +60,7 @@ def gps_fixes(centres: np.ndarray, rng) -> tuple[list[GeoTag], np.ndarray]:
     crs, origin = site_frame()
     noise = rng.normal(0.0, 1.0, centres.shape) * np.array([GPS_SIGMA_M[0], GPS_SIGMA_M[0], GPS_SIGMA_M[1]])
     positions = origin + centres + noise
-    return _to_wgs84(positions, crs), positions
+    return to_geotags(positions, crs), positions
 
 
 def write_control_points(out_dir: Path, cams: dict, names: list[str], width: int, height: int,

@@ -23,8 +23,8 @@ import numpy as np
 
 from data.cameras import CameraSet, pixel_rays
 from data.dataset import Dataset
-from data.geotags import (GCP_FILE, GEO_FILE, GroundControl, crs_name, in_metres, parse_crs, read_gcp_list,
-                          read_geo_txt, read_geotag, to_crs, utm_crs)
+from data.geotags import (GroundControl, crs_name, in_metres, parse_crs, read_gcp_list, read_geo_txt, read_geotag,
+                          to_crs, to_geotags, transform_points, utm_crs)
 from data.io import InputError
 from scoring.poses import umeyama
 
@@ -64,14 +64,6 @@ def _photo_size(path: Path) -> tuple[int, int]:
     return width, height
 
 
-def _transform(points: np.ndarray, source, target) -> np.ndarray:
-    from pyproj import Transformer
-    if source == target:
-        return points
-    x, y = Transformer.from_crs(source, target, always_xy=True).transform(points[:, 0], points[:, 1])
-    return np.stack([np.asarray(x, float), np.asarray(y, float), points[:, 2]], axis=1)
-
-
 def check_output_crs(value: str) -> str | None:
     """The --crs parameter's check: None where pyproj knows it as a projected CRS in metres."""
     if value == AUTO_CRS:
@@ -92,22 +84,25 @@ def read_inputs(dataset: Dataset, crs: str = AUTO_CRS) -> GeorefInputs:
     names = dataset.image_names
     exif = {name: read_geotag(dataset.image_path(name)) for name in names}
     exif = {name: tag for name, tag in exif.items() if tag is not None}
-    geo_path, gcp_path = dataset.root / GEO_FILE, dataset.root / GCP_FILE
-    geo = read_geo_txt(geo_path) if geo_path.is_file() else None
-    gcps = read_gcp_list(gcp_path) if gcp_path.is_file() else None
+    geo_path, gcp_path = dataset.geo_path, dataset.gcp_path
+    geo = read_geo_txt(geo_path) if geo_path.exists() else None
+    gcps = read_gcp_list(gcp_path) if gcp_path.exists() else None
     if geo is not None:
         unknown = sorted(set(geo.positions) - set(names))
         if unknown:
             raise InputError(f"{geo_path} gives positions of {len(unknown)} image(s) not in {dataset.images_dir} "
                              f"(e.g. {unknown[0]}): fix the names or remove those lines")
     if gcps is not None:
+        sizes = {}
         for point in gcps.points:
             for image, (x, y) in point.marks.items():
                 where = f"{gcp_path} line {gcps.lines[(point.name, image)]}"
                 if image not in names:
                     raise InputError(f"{where}: image {image} is not in {dataset.images_dir}; fix the name or "
                                      "remove the line")
-                width, height = _photo_size(dataset.image_path(image))
+                if image not in sizes:
+                    sizes[image] = _photo_size(dataset.image_path(image))
+                width, height = sizes[image]
                 if not (0 <= x <= width and 0 <= y <= height):
                     raise InputError(f"{where}: mark ({x:g}, {y:g}) lies outside {dataset.image_path(image).name} "
                                      f"({width}x{height}); marks are pixels from its top-left corner")
@@ -134,10 +129,10 @@ def read_inputs(dataset: Dataset, crs: str = AUTO_CRS) -> GeorefInputs:
         gps.update(zip(exif, positions))
     if geo is not None:
         listed = list(geo.positions)
-        moved = _transform(np.array([geo.positions[n] for n in listed], float).reshape(-1, 3), geo.crs, output)
+        moved = transform_points(np.array([geo.positions[n] for n in listed], float).reshape(-1, 3), geo.crs, output)
         gps.update(zip(listed, moved))
     inputs.gps = gps
-    inputs.gps_source = " and ".join(s for s, on in (("EXIF", bool(exif)), (GEO_FILE, geo is not None)) if on)
+    inputs.gps_source = " and ".join(s for s, on in (("EXIF", bool(exif)), (geo_path.name, geo is not None)) if on)
     no_altitude = [name for name, xyz in gps.items() if not np.isfinite(xyz[2])]
     if no_altitude:
         inputs.warnings.append(f"{len(no_altitude)} photo position(s) have no altitude (e.g. {no_altitude[0]}): "
@@ -148,7 +143,7 @@ def read_inputs(dataset: Dataset, crs: str = AUTO_CRS) -> GeorefInputs:
                                f"{', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''}): the alignment "
                                "uses those")
     if gcps is not None:
-        positions = _transform(np.array([p.position for p in gcps.points], float), gcps.crs, output)
+        positions = transform_points(np.array([p.position for p in gcps.points], float), gcps.crs, output)
         inputs.control = [GroundControl(p.name, tuple(float(v) for v in xyz), p.check, p.marks)
                           for p, xyz in zip(gcps.points, positions)]
     return inputs
@@ -156,7 +151,6 @@ def read_inputs(dataset: Dataset, crs: str = AUTO_CRS) -> GeorefInputs:
 
 def _site(exif, geo, gcps) -> tuple[float, float] | None:
     """(latitude, longitude) of somewhere on the site, or None where nothing is geolocated."""
-    from pyproj import Transformer
     if exif:  # the median: one photo's wrong fix does not move the zone
         return (float(np.median([t.latitude for t in exif.values()])),
                 float(np.median([t.longitude for t in exif.values()])))
@@ -166,8 +160,8 @@ def _site(exif, geo, gcps) -> tuple[float, float] | None:
         xyz = source.points[0].position if source is gcps else next(iter(source.positions.values()), None)
         if xyz is None:
             continue
-        lon, lat = Transformer.from_crs(source.crs, "EPSG:4326", always_xy=True).transform(xyz[0], xyz[1])
-        return float(lat), float(lon)
+        [tag] = to_geotags(np.array([xyz], float), source.crs)
+        return tag.latitude, tag.longitude
     return None
 
 
@@ -212,15 +206,6 @@ class Similarity:
         return self.scale * np.asarray(X, float) @ self.R.T + self.t
 
 
-def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation taking unit vector a onto unit vector b."""
-    v, c = np.cross(a, b), float(np.dot(a, b))
-    if np.linalg.norm(v) < 1e-12:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    V = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + V + V @ V / (1.0 + c)
-
-
 def model_up(cameras: CameraSet) -> np.ndarray:
     """The model's up direction from its cameras: photos are taken upright, so every camera's x
     axis is level (up is the direction they are all perpendicular to) and its -y axis points up
@@ -248,11 +233,11 @@ def gps_similarity(cameras: CameraSet, gps: dict[str, np.ndarray], offset: np.nd
     level (LEVEL_SIGMA_DEG), which holds the tilt that GPS heights cannot."""
     from scipy.optimize import least_squares
     from scipy.spatial.transform import Rotation
-    names = [n for n in cameras.names if n in gps and np.all(np.isfinite(gps[n]))]
+    names = located(cameras, gps)
     if len(names) < MIN_CONTROL_POINTS:
         return None
     index = {name: k for k, name in enumerate(cameras.names)}
-    upright = _rotation_onto(model_up(cameras), np.array([0.0, 0.0, 1.0]))
+    upright = Rotation.align_vectors([[0.0, 0.0, 1.0]], [model_up(cameras)])[0].as_matrix()
     centres = cameras.centers[[index[n] for n in names]] @ upright.T
     target = np.array([gps[n] for n in names]) - offset
     c2 = centres[:, 0] + 1j * centres[:, 1]
@@ -290,6 +275,11 @@ def gps_similarity(cameras: CameraSet, gps: dict[str, np.ndarray], offset: np.nd
     fit = least_squares(residuals, np.concatenate([np.zeros(3), [np.log(scale)], t0]))
     R = Rotation.from_rotvec(fit.x[:3]).as_matrix() @ R0
     return Similarity(float(np.exp(fit.x[3])), R, fit.x[4:])
+
+
+def located(cameras: CameraSet, gps: dict[str, np.ndarray]) -> list[str]:
+    """The registered cameras whose photo has a whole position (x, y and altitude)."""
+    return [name for name in cameras.names if name in gps and np.all(np.isfinite(gps[name]))]
 
 
 def gcp_similarity(points: dict[str, np.ndarray], control: list[GroundControl], offset: np.ndarray
@@ -333,7 +323,7 @@ def georeference(cameras: CameraSet, inputs: GeorefInputs, scale: dict[str, floa
         if X is not None:
             model_points[point.name] = X
     fit = [p for p in inputs.control if not p.check and p.name in model_points]
-    gps_registered = [n for n in cameras.names if n in inputs.gps and np.all(np.isfinite(inputs.gps[n]))]
+    gps_registered = located(cameras, inputs.gps)
     anchor = ([p.position for p in fit] if len(fit) >= MIN_CONTROL_POINTS else
               [inputs.gps[n] for n in gps_registered])
     if len(anchor) < MIN_CONTROL_POINTS:
@@ -351,6 +341,10 @@ def georeference(cameras: CameraSet, inputs: GeorefInputs, scale: dict[str, floa
         similarity, method = gcp_similarity(model_points, inputs.control, offset), "gcp"
     else:
         similarity, method = gps_similarity(cameras, inputs.gps, offset), "gps"
+    if similarity is None:  # no two fixes within GPS_INLIER_M of one similarity
+        log.warning("sfm: the photos' positions agree with no similarity of the model (no two within %g m): the "
+                    "model stays in SfM's own frame and scale", GPS_INLIER_M)
+        return None, block
     residuals = block["residuals"]
     points = residuals["points"]
     index = {name: k for k, name in enumerate(cameras.names)}

@@ -589,7 +589,7 @@ def write_result(out_dir: Path, kind: str, xyz, rgb, columns: dict, las: bool = 
         extra = {name: values for name, values in columns.items() if name != "label"}
         for name in [_labeled_las(kind)] + ([_labeled_laz(kind)] if LAZ_AVAILABLE else []):
             write_las(out_dir / name, np.asarray(xyz, np.float32), rgb, columns["label"], extra,
-                      POINT_LABEL_DESCRIPTIONS, *((parse_crs(georef["crs"], "georef.json"), georef["offset"])
+                      POINT_LABEL_DESCRIPTIONS, *((parse_crs(georef["crs"], "the SfM stage's georef"), georef["offset"])
                                                   if georef else ()))
 
 

@@ -33,8 +33,7 @@ import scipy.sparse
 from luigi.util import inherits
 
 from data.cameras import CameraSet
-from data.geotags import GCP_FILE, GEO_FILE
-from data.io import InputError, column_2d, read_columns, read_json, read_table, write_json, write_table
+from data.io import InputError, column_2d, read_columns, read_table, write_table
 from data.ply import write_ply
 from tasks.base import Stage, stage_record
 from tasks.params import checked, semantic_parameter
@@ -419,7 +418,6 @@ def write_sparse_ply(rec, path) -> int:
 
 # ----------------------------------------------------------------------------- the Luigi task
 MODEL_DIR, SPARSE_PLY, POINTS_TABLE, TRACKS_TABLE = "model", "sparse.ply", "points.parquet", "tracks.parquet"
-GEOREF_FILE = "georef.json"  # written where the model was georeferenced
 ADDED_MODEL_DIR = "model-added"  # the mapping after pairs were added, kept where it registers no fewer
 ADDED_PAIRS_TABLE = "pairs_added.parquet"  # the pairs SfM matched beyond the pairing's, with their inliers
 ADDED_PAIRS_SCHEMA = pa.schema([("image1", pa.string()), ("image2", pa.string()), ("inliers", pa.int64())])
@@ -442,10 +440,10 @@ def _registered_cameras(reconstruction) -> CameraSet:
 
 
 def read_georef(sfm_dir: Path) -> dict | None:
-    """The `georef` block of an SfM folder whose model was georeferenced (its frame is the CRS
-    minus `offset`), None where it stays in SfM's own frame."""
-    path = Path(sfm_dir) / GEOREF_FILE
-    return read_json(path) if path.is_file() else None
+    """The `georef` block of an SfM folder (its stage.json's) where the model was georeferenced
+    (its frame is the CRS minus `offset`), None where it stays in SfM's own frame."""
+    georef = stage_record(sfm_dir)["summary"].get("georef")
+    return georef if georef and georef["method"] != "none" else None
 
 
 @functools.lru_cache(maxsize=64)
@@ -503,8 +501,8 @@ class SfM(Stage):
 
     def dataset_inputs(self) -> list[Path]:
         """The georeferencing files (the photos' GPS comes with them, in Ingest's id)."""
-        root = self.dataset_reader().root
-        return [root / GEO_FILE, root / GCP_FILE]
+        dataset = self.dataset_reader()
+        return [dataset.geo_path, dataset.gcp_path]
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
@@ -576,7 +574,6 @@ class SfM(Stage):
                    if key != "points" and value is not None]
         log.info("sfm: georeferenced by %s in %s (local frame = CRS - %s): %s", georef["method"], georef["crs"],
                  " ".join(f"{v:.0f}" for v in georef["offset"]), ", ".join(figures))
-        write_json(out_dir / GEOREF_FILE, georef)
         return georef
 
     def first_model(self, database: Path, images: IngestedImages, model_dir: Path, kind: str,

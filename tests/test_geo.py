@@ -6,25 +6,12 @@ import pytest
 
 from data.cameras import CameraSet
 from data.geotags import GeoTag, parse_crs, read_geotag, to_crs, utm_crs
+from scenes.georef import write_geotagged_jpeg
 from tasks.georef import GeorefInputs, georeference, no_georef
 
 
 def _jpeg_with_gps(path, latitude, longitude, altitude):
-    from PIL import ExifTags, Image
-    exif = Image.Exif()
-    gps = exif.get_ifd(ExifTags.IFD.GPSInfo)
-
-    def dms(value):
-        value = abs(value)
-        d, rest = int(value), (abs(value) - int(value)) * 60
-        return (float(d), float(int(rest)), round((rest - int(rest)) * 60, 4))
-    gps[ExifTags.GPS.GPSLatitudeRef] = "N" if latitude >= 0 else "S"
-    gps[ExifTags.GPS.GPSLatitude] = dms(latitude)
-    gps[ExifTags.GPS.GPSLongitudeRef] = "E" if longitude >= 0 else "W"
-    gps[ExifTags.GPS.GPSLongitude] = dms(longitude)
-    gps[ExifTags.GPS.GPSAltitudeRef] = 1 if altitude < 0 else 0
-    gps[ExifTags.GPS.GPSAltitude] = abs(altitude)
-    Image.new("RGB", (160, 120), (90, 90, 90)).save(path, exif=exif)
+    write_geotagged_jpeg(path, np.full((120, 160, 3), 90, np.uint8), GeoTag(latitude, longitude, altitude))
 
 
 def test_exif_gps_is_read_with_its_hemispheres_and_altitude_sign(tmp_path):
@@ -39,6 +26,14 @@ def test_exif_gps_is_read_with_its_hemispheres_and_altitude_sign(tmp_path):
     Image.new("RGB", (16, 12)).save(tmp_path / "none.jpg")
     assert read_geotag(tmp_path / "none.jpg") is None
     assert utm_crs(55.6982, 13.1945) == "EPSG:32633" and utm_crs(-33.86, 151.21) == "EPSG:32756"
+
+
+def test_exif_gps_of_a_real_phone_photo(shared_dir):
+    """Lund street's first photo (an iPhone 4S): 55 deg 41' 53.4" N, 13 deg 11' 43.4" E, 37 m."""
+    tag = read_geotag(shared_dir / "datasets" / "lund-street" / "images" / "01.jpg")
+    assert tag.latitude == pytest.approx(55 + 41 / 60 + 53.4 / 3600, abs=1e-9)
+    assert tag.longitude == pytest.approx(13 + 11 / 60 + 43.4 / 3600, abs=1e-9)
+    assert tag.altitude == pytest.approx(37.0)
 
 
 def test_camera_centres_brought_onto_their_gps_by_a_similarity():

@@ -14,7 +14,6 @@ import luigi
 from luigi.util import inherits
 
 from data.dataset import Dataset
-from data.geotags import GCP_FILE, GEO_FILE
 from data.io import InputError, read_json, write_json
 from tasks.base import FAILURE_FILE, Stage, claim_run_dir, completeness_sweep, record_failure, run_dir_owner
 from tasks.cache import config_digest, files_digest, writing_into
@@ -52,7 +51,7 @@ class CheckInputs(luigi.Task):
         if self.dataset:
             dataset = Dataset(stage.dataset_root())
             inputs = [p for p in (*dataset.photo_inputs(), dataset.camera_path, dataset.labels_dir, dataset.gt_dir,
-                                  dataset.root / GEO_FILE, dataset.root / GCP_FILE) if p.exists()]
+                                  dataset.geo_path, dataset.gcp_path) if p.exists()]
             contents = files_digest(dataset.root, inputs, stage.digest_cache())
         key = config_digest({"params": self.to_str_params(only_significant=True),
                              "root": str(stage.dataset_root()), "contents": contents})

@@ -43,13 +43,14 @@ def _undistorted(cameras: CameraSet, k: int, gray: np.ndarray, K: np.ndarray, si
 
 
 def sweep_depth(i: int, j: int, cameras: CameraSet, gray_i: np.ndarray, gray_j: np.ndarray,
-                rays_i: np.ndarray, depth_range: tuple[float, float], depths: int = 128,
-                scale: float = 0.5, window: int = 7, min_ncc: float = 0.6, min_contrast: float = 0.3,
-                min_std: float = 2.0) -> tuple[np.ndarray, dict]:
+                rays_i: np.ndarray, depth_range: tuple[float, float], *, depths: int, scale: float,
+                window: int, min_ncc: float, min_contrast: float, min_std: float = 2.0
+                ) -> tuple[np.ndarray, dict]:
     """Depth in camera i (HxW float32 camera z, NaN = none) from the neighbour j by plane sweep;
     `rays_i` (HxWx3, z = 1) are camera i's pixel rays, `depth_range` = (dmin, dmax) the depths to
-    sweep, `min_std` the grey-level standard deviation over the window below which a reference
-    pixel has too little texture to match."""
+    sweep, the rest as the module says (their defaults are the "sgbm" backend's settings),
+    `min_std` the grey-level standard deviation over the window below which a reference pixel has
+    too little texture to match."""
     K_i, size_i = _pinhole(cameras, i, scale)
     K_j, size_j = _pinhole(cameras, j, scale)
     ref = _undistorted(cameras, i, gray_i, K_i, size_i)
