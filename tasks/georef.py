@@ -3,7 +3,7 @@ frame of a coordinate reference system, from the photos' GPS and the ground cont
 
 1. Inputs (`read_inputs`, the same call at the front door and in SfM): the photos' EXIF GPS,
    `geo.txt` where positions sit outside the photos (its lines win), `gcp_list.txt`; all in one
-   output CRS, by pyproj: `--crs`, or "auto" (the GCP file's CRS where it is projected, else
+   output CRS, by pyproj: `--crs`, or "auto" (the GCP file's CRS where it is projected in metres, else
    geo.txt's, else the UTM zone of the site).
 2. GPS (`gps_similarity`): a similarity from the registered camera centres to their GPS positions,
    robust to a few wrong fixes, with the model held upright by its cameras' level x axes.

@@ -489,7 +489,7 @@ class SfM(Stage):
                                             description="refine a known camera.txt calibration in SfM")
     crs = checked(luigi.Parameter, "crs", AUTO_CRS, check_output_crs, "EPSG:32633",
                   description="the CRS of a georeferenced survey (from GPS or gcp_list.txt): auto takes the GCP "
-                              "file's where it is projected, else the site's UTM zone")
+                              "file's where it is projected in metres, else the site's UTM zone")
     mapper = checked(luigi.Parameter, "mapper", "auto",
                      lambda v: None if v in MAPPERS else f"must be one of {', '.join(MAPPERS)}", "global",
                      description="auto: incremental mapping, and global mapping too where incremental registers "
