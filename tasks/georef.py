@@ -334,8 +334,8 @@ def georeference(cameras: CameraSet, inputs: GeorefInputs, scale: dict[str, floa
     if inputs.control and len(fit) < MIN_CONTROL_POINTS:
         lost = [p.name for p in inputs.control if not p.check and p.name not in model_points]
         log.warning("sfm: %d control point(s) could not be triangulated (%s: marked in fewer than %d registered "
-                    "photos, or rays too close to parallel): the control points are not used", len(lost), ", ".join(lost),
-                    MIN_MARKS)
+                    "photos, or rays too close to parallel): the control points are not used", len(lost),
+                    ", ".join(lost), MIN_MARKS)
     offset = np.round(np.mean(np.asarray(anchor, float), axis=0))
     if len(fit) >= MIN_CONTROL_POINTS:
         similarity, method = gcp_similarity(model_points, inputs.control, offset), "gcp"
