@@ -47,10 +47,9 @@ from scoring.clouds import neighbour_search
 from tasks.base import Stage, log
 from tasks.cache import RESULT_LIBRARIES
 from tasks.label_transfer import (FusedLabels, LabelTransfer, LabelledClouds, fused_columns, fused_labels,
-                                  labeled_cloud_publishes, summary, write_result)
+                                  summary, write_result)
 from tasks.mvs import MVS, DenseResult
 from tasks.params import at_least, checked
-from tasks.sfm import SfM, read_georef
 
 CHUNK_POINTS = 65_536  # points per step of the graph's build and of the anchor's addition: temporaries stay small
 
@@ -199,14 +198,10 @@ def diffuse_labels(probabilities: np.ndarray, views: np.ndarray, graph: Diffusio
 
 @inherits(LabelTransfer)
 class LabelDiffusion(Stage):
-    """The dense labels diffused over the surface (module docstring): the final labelled dense
-    cloud, as PLY, table and LAS (the fused and voted labels beside them in the table).
-
-    The LAZ written beside the LAS where a LAZ backend is installed is not published, since every
-    published artefact must exist."""
+    """The dense labels diffused over the surface (module docstring), as PLY and table (the fused
+    and voted labels beside them in the table): LabelGeometry corrects them into the final ones."""
     stage = "diffusion"
-    libraries = RESULT_LIBRARIES + ("scipy", "laspy", "lazrs")  # the product, the LAS, whether a LAZ is written
-    publishes = labeled_cloud_publishes("dense", las=True)
+    libraries = RESULT_LIBRARIES + ("scipy",)  # the sparse product
     diffusion_iterations = checked(luigi.IntParameter, "diffusion_iterations", DiffusionParams.iterations, at_least(0),
                                    "20", description="label diffusion steps (0: the fused labels as they are)")
     diffusion_neighbours = checked(luigi.IntParameter, "diffusion_neighbours", DiffusionParams.neighbours, at_least(1),
@@ -218,7 +213,7 @@ class LabelDiffusion(Stage):
                                description="weight of a point's own views against its neighbours' in diffusion")
 
     def requires(self):
-        return {"mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer), "sfm": self.clone(SfM)}
+        return {"mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer)}
 
     def settings(self) -> DiffusionParams:
         return DiffusionParams(neighbours=self.diffusion_neighbours, sure_margin=self.diffusion_sure_margin,
@@ -236,8 +231,7 @@ class LabelDiffusion(Stage):
         earlier = {name: transferred.column("dense", column) for name, column in
                    (("label_fused", "label"), ("ambiguous_fused", "ambiguous"), ("label_votes", "label_votes"),
                     ("ambiguous_votes", "ambiguous_votes"))}
-        write_result(out_dir, "dense", ply_xyz(dense), ply_rgb(dense), fused_columns(diffused, **earlier), las=True,
-                     georef=read_georef(self.input_dir("sfm")))
+        write_result(out_dir, "dense", ply_xyz(dense), ply_rgb(dense), fused_columns(diffused, **earlier))
         changed = float(np.mean(diffused.labels != earlier["label_fused"])) if len(diffused) else 0.0
         log.info("%s: %d points, %.2f %% with another label than fusion's (most of them had none)", self.stage,
                  len(diffused), 100 * changed)

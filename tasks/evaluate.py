@@ -26,6 +26,7 @@ from tasks import registry
 from tasks.base import Stage, log, stage_record
 from tasks.evaluate_segmentation import CONFUSION_PNG, score_against_labels, segmentation_report, write_confusion
 from tasks.features import read_features
+from tasks.geometry import geometry_summary, offset_colours, recess_table
 from tasks.georef import no_georef
 from tasks.ingest import IngestedImages
 from tasks.label_transfer import LabelledClouds, LabelTransfer, TransferParams, visible_points
@@ -367,6 +368,19 @@ def write_pictures(images: IngestedImages, segmentation: SegmentedImages, camera
     return pictures
 
 
+def write_geometry_pictures(final: LabelledClouds, cameras: CameraSet, xyz: np.ndarray, out_dir: Path) -> dict:
+    """The dense cloud from the middle camera coloured by its offset behind the walls, and by
+    its wall (`tasks.geometry.offset_colours`); none without cameras, points or walls."""
+    if not len(cameras) or not len(xyz) or not geometry_summary(final).get("walls"):
+        return {}
+    pictures = {}
+    for key, colours in zip(("render_wall_offsets", "render_walls"), offset_colours(final)):
+        path = out_dir / "pictures" / f"{key}.png"
+        write_png(path, render_points(xyz, colours, cameras, len(cameras) // 2))
+        pictures[key] = path
+    return pictures
+
+
 def write_matches_picture(images: IngestedImages, segmentation: SegmentedImages, match_dir: Path,
                           features_dir: Path, out_dir: Path) -> dict:
     """The matches picture (`tasks.pictures.matches_picture`) of the pair where the label
@@ -409,8 +423,9 @@ class Evaluate(Stage):
         sparse = SparseModel(dirs["sfm"])
         transferred = LabelledClouds(dirs["transfer"])
         diffused = LabelledClouds(dirs["diffusion"])
+        final = LabelledClouds(dirs["geometry"])
         mesh = MeshResult(dirs["mesh"])
-        dense = diffused.cloud("dense")
+        dense = final.cloud("dense")
         dense_xyz = ply_xyz(dense)
         warnings: list[str] = []
         truth = GroundTruth(dataset, warnings)
@@ -443,10 +458,12 @@ class Evaluate(Stage):
             "label_transfer": {
                 "sparse": transfer_block(nearest_truth(sparse.points_xyz, truth, to_truth), transferred, "sparse",
                                          truth),
-                "dense": transfer_block(dense_nearest, diffused, "dense", truth),
+                "dense": transfer_block(dense_nearest, final, "dense", truth),
+                "dense_before_geometry": transfer_block(dense_nearest, diffused, "dense", truth),
                 "dense_fused": transfer_block(dense_nearest, transferred, "dense", truth),
                 "dense_votes": transfer_block(dense_nearest, transferred, "dense", truth, "label_votes", "dense_votes"),
                 "dense_views": dense_views},
+            "geometry": {**geometry_summary(final), "recess": recess_table(final)},
             "mesh": mesh_block(mesh, truth, to_truth),
             "rendered_labels": rendered_block(dataset, images, segmentation, mesh),
             "timings_s": {key: stage_record(path)["seconds"] for key, path in dirs.items()},
@@ -455,6 +472,7 @@ class Evaluate(Stage):
         artefacts = {key: dirs[cls.stage] / inner for cls in registry.PIPELINE_STAGES
                      for key, inner in cls.publishes.items()}
         artefacts.update(write_pictures(images, segmentation, sparse.cameras, dense, mesh, out_dir))
+        artefacts.update(write_geometry_pictures(final, sparse.cameras, dense_xyz, out_dir))
         artefacts.update(write_matches_picture(images, segmentation, dirs["match"], dirs["features"], out_dir))
         if confusion is not None:
             artefacts["confusion_png"] = out_dir / "pictures" / CONFUSION_PNG

@@ -555,13 +555,18 @@ class LabelledClouds:
 # The per-point tables' columns and their types (a table holds those its stage computes).
 LABEL_COLUMNS = {"label": pa.uint8(), "votes": pa.uint16(), "agreement": pa.float32(), "ambiguous": pa.bool_(),
                  "margin": pa.float32(), "entropy": pa.float32(), "label_fused": pa.uint8(),
-                 "ambiguous_fused": pa.bool_(), "label_votes": pa.uint8(), "ambiguous_votes": pa.bool_()}
+                 "ambiguous_fused": pa.bool_(), "label_votes": pa.uint8(), "ambiguous_votes": pa.bool_(),
+                 "label_diffused": pa.uint8(), "geometry_rule": pa.uint8(), "wall": pa.int16(), "offset": pa.float32(),
+                 "height": pa.float32(), "facing": pa.float32(), "verticality": pa.float32()}
 # The table's columns as LAS extra bytes: their descriptions (at most 32 characters).
 POINT_LABEL_DESCRIPTIONS = {"votes": "views that saw the point", "agreement": "winner's share (probability)",
                             "ambiguous": "1: top two tied, left unlabeled", "margin": "top minus second probability",
                             "entropy": "entropy of the classes", "label_fused": "class id before diffusion",
                             "ambiguous_fused": "1: tied before diffusion", "label_votes": "class id from voting alone",
-                            "ambiguous_votes": "1: voting alone tied"}
+                            "ambiguous_votes": "1: voting alone tied", "label_diffused": "class id before geometry",
+                            "geometry_rule": "1 free 2 reveal 3 opening", "wall": "wall index (-1: none)",
+                            "offset": "behind the wall (m or spacings)", "height": "above the ground",
+                            "facing": "|cos| normal to wall normal", "verticality": "|cos| normal to up"}
 
 
 def vote_columns(result: TransferResult) -> dict:

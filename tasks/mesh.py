@@ -7,9 +7,9 @@ from every camera.
    shape (sky, the back of the building), and goes with its faces.
 2. Labels, as the Semantic photogrammetry paper puts them on its mesh ("each pixel label is
    projected to the mesh nodes and interpolated to the faces"): each vertex takes the votes of its
-   `neighbours` nearest dense points, each weighted by that point's agreement (the winner's
-   probability after LabelDiffusion); its label is the class with the most weight (a tie leaves
-   it unlabelled, as in LabelTransfer). A face sums its three vertices' votes: the class they give
+   `neighbours` nearest dense points with LabelGeometry's final labels, each weighted by that
+   point's agreement (the winner's probability after LabelDiffusion); its label is the class with
+   the most weight (a tie leaves it unlabelled, as in LabelTransfer). A face sums its three vertices' votes: the class they give
    together (a vertex's own weights, not just its label, so a face between a sure building vertex
    and two unsure window ones is building).
 3. Labels rendered back (`render_labels`): each camera's rays through its pixel centres hit the
@@ -33,7 +33,7 @@ from data.io import read_label_map, write_label_map
 from data.ply import ply_normals, ply_rgb, ply_xyz, read_mesh_ply, read_ply, write_mesh_ply
 from scoring.clouds import neighbour_search
 from tasks.base import Stage, log
-from tasks.diffusion import LabelDiffusion
+from tasks.geometry import LabelGeometry
 from tasks.label_transfer import LabelledClouds, winning_class
 from tasks.mvs import MVS, DenseResult
 from tasks.params import between, checked
@@ -157,7 +157,7 @@ class MeshResult:
         return read_label_map(path) if path.is_file() else None
 
 
-@inherits(LabelDiffusion)
+@inherits(LabelGeometry)
 class LabeledMesh(Stage):
     """A triangle mesh of the dense surface, its vertices and faces labelled; its labels rendered
     back into every view."""
@@ -168,16 +168,16 @@ class LabeledMesh(Stage):
                          description="Poisson octree depth of the labelled mesh (one more: 4 x the faces)")
 
     def requires(self):
-        return {"mvs": self.clone(MVS), "diffusion": self.clone(LabelDiffusion), "sfm": self.clone(SfM)}
+        return {"mvs": self.clone(MVS), "geometry": self.clone(LabelGeometry), "sfm": self.clone(SfM)}
 
     def settings(self) -> MeshParams:
         return MeshParams(depth=self.mesh_depth)
 
     def build(self, out_dir: Path) -> dict:
         dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
-        diffused = LabelledClouds(self.input_dir("diffusion"))
-        mesh = labelled_mesh(ply_xyz(dense), ply_rgb(dense), ply_normals(dense), diffused.labels("dense"),
-                             diffused.column("dense", "agreement"), self.settings())
+        final = LabelledClouds(self.input_dir("geometry"))
+        mesh = labelled_mesh(ply_xyz(dense), ply_rgb(dense), ply_normals(dense), final.labels("dense"),
+                             final.column("dense", "agreement"), self.settings())
         if "skipped" in mesh.stats:
             log.warning("%s: no mesh: %s", self.stage, mesh.stats["skipped"])
         write_mesh_ply(out_dir / MESH_PLY, mesh.vertices, mesh.rgb, mesh.vertex_labels, mesh.triangles,

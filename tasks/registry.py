@@ -6,6 +6,7 @@ stage is one module in tasks/ and one line here.
 """
 from tasks.diffusion import LabelDiffusion
 from tasks.features import Features
+from tasks.geometry import LabelGeometry
 from tasks.ingest import Ingest
 from tasks.label_transfer import LabelTransfer
 from tasks.mask import Mask
@@ -25,5 +26,6 @@ PIPELINE_STAGES = (
     MVS,
     LabelTransfer,
     LabelDiffusion,
+    LabelGeometry,
     LabeledMesh,
 )

@@ -105,7 +105,7 @@ def test_compare_semantics_writes_its_files_and_baseline_shows_sky_noise(tmp_pat
     # the two runs shared every stage that does not depend on the choice
     for stage in ("ingest", "segment", "features", "match"):
         assert len(list(run_dir.glob(f"{stage}-*"))) == 1, stage
-    for stage in ("mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate"):
+    for stage in ("mask", "sfm", "mvs", "transfer", "diffusion", "geometry", "mesh", "evaluate"):
         assert len(list(run_dir.glob(f"{stage}-*"))) == 2, stage
     assert CompareSemantics(output=str(tmp_path), max_image_size=320, segmenter="gt",
                             feature_types=["opencv-sift"]).complete()

@@ -104,7 +104,7 @@ def test_ids_outside_the_class_table_are_refused(tmp_path):
 
 
 def test_the_final_dense_labels_are_written_as_las_too(tmp_path):
-    from tasks.diffusion import LabelDiffusion
+    from tasks.geometry import LabelGeometry
     from tasks.label_transfer import LabelledClouds, TransferResult, vote_columns, write_result
     xyz, rgb, labels, extra = labelled_cloud(n=300)
     result = TransferResult(labels, extra["votes"], extra["agreement"], extra["ambiguous"])
@@ -113,7 +113,7 @@ def test_the_final_dense_labels_are_written_as_las_too(tmp_path):
     write_result(tmp_path, "dense", xyz.astype(np.float64) + 1e-4, rgb, dense, las=True)  # float64 in, as MVS's
     write_result(tmp_path, "sparse", xyz, rgb, vote_columns(result))
     transferred = LabelledClouds(tmp_path)
-    assert transferred.las_path("dense") == tmp_path / LabelDiffusion.publishes["dense_labeled_las"]
+    assert transferred.las_path("dense") == tmp_path / LabelGeometry.publishes["dense_labeled_las"]
     ply = transferred.cloud("dense")
     las = laspy.read(transferred.las_path("dense"))
     assert_same_points(las, ply_xyz(ply), rgb, ply["label"], {k: v for k, v in dense.items() if k != "label"})

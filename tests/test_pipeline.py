@@ -21,7 +21,8 @@ from tasks.report import VIEWER_BUNDLE
 
 pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` leaves them out
 
-STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate")
+STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "geometry", "mesh",
+          "evaluate")
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +76,7 @@ def test_end_to_end_report(first_run):
     at_tau = {score["basis"]: score["fscore"] for score in report["mvs"]["at_tau"]}
     assert at_tau["0.25 % of the object's size"] > 0.2                          # measured 0.516 (sift: 0.323)
     assert at_tau["0.25 % of the object's size"] < at_tau["1 % of the object's size"] - 0.2
-    dense, fused = report["label_transfer"]["dense"], report["label_transfer"]["dense_fused"]
+    dense, fused = report["label_transfer"]["dense_before_geometry"], report["label_transfer"]["dense_fused"]
     assert dense["accuracy"] > 0.93 and dense["ambiguous_pct"] < 0.01            # measured 0.947, 0 (diffused)
     # diffusion labels what fusion left unlabelled or tied, loses nothing, and bleeds nothing at
     # class borders (measured: 100 against 97.4 % labelled; 0.9472 against 0.9482; at borders 0.764
@@ -83,6 +84,11 @@ def test_end_to_end_report(first_run):
     assert dense["labeled_pct"] > fused["labeled_pct"] + 2 and dense["ambiguous_pct"] <= fused["ambiguous_pct"]
     assert dense["accuracy"] > fused["accuracy"] - 0.002
     assert dense["border_accuracy"] > fused["border_accuracy"] - 0.01
+    # geometry: the facade's wall found, its windows set back behind it, and the labels it corrects
+    # better than diffusion's (measured GEOMETRY_MEASURED)
+    final, geometry = report["label_transfer"]["dense"], report["geometry"]
+    assert geometry["walls"] >= 1 and geometry["recess"]["window"]["offset_median"] > 5      # in point spacings
+    assert final["accuracy"] > dense["accuracy"] + 0.005 and final["ambiguous_pct"] <= dense["ambiguous_pct"]
     cloud = read_ply(run_dir / report["artefacts"]["dense_labeled_ply"])
     assert {"x", "y", "z", "red", "green", "blue", "label", "votes"} <= set(cloud)
     assert cloud["label"].dtype == np.uint8 and cloud["votes"].dtype == np.uint16
@@ -168,7 +174,7 @@ def test_rerun_is_cached_and_changed_mask_reruns_only_downstream(first_run):
     assert run(FullPipeline(output=str(output), max_image_size=480, mask_classes=["sky", "obstacle"]))
     after = stage_dirs(run_dir)
     for stage in STAGES:
-        expected = 2 if stage in ("mask", "mvs", "transfer", "diffusion", "mesh", "evaluate") else 1
+        expected = 2 if stage in ("mask", "mvs", "transfer", "diffusion", "geometry", "mesh", "evaluate") else 1
         assert len(after[stage]) == expected, f"{stage}: {after[stage]}"
     report = read_json(run_dir / "report.json")
     assert report["config_id"] != read_json(next(run_dir.glob(f"{before['evaluate'][0]}/report.json")))["config_id"]

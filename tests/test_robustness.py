@@ -18,7 +18,8 @@ pytestmark = pytest.mark.slow  # end-to-end runs and real data: `make quick` lea
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 LUIGI = str(Path(sys.executable).with_name("luigi"))
-STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "mesh", "evaluate", "report")
+STAGES = ("ingest", "segment", "features", "match", "mask", "sfm", "mvs", "transfer", "diffusion", "geometry", "mesh",
+          "evaluate", "report")
 BLOCKS = ("segment_block", "features_block", "mvs_block")  # the folders of stages that run in blocks
 # What differs between two runs of the same inputs: the clock, and where the dataset lies.
 RUN_SPECIFIC = ("timings_s", "dataset_path")
@@ -117,7 +118,8 @@ def _truncate(path: Path) -> None:
     path.write_bytes(data[:len(data) // 2])
 
 
-DOWNSTREAM_OF_SFM = {"sfm", "mvs_block", "mvs", "transfer", "diffusion", "mesh", "evaluate", "report"}
+DOWNSTREAM_OF_SFM = {"sfm", "mvs_block", "mvs", "transfer", "diffusion", "geometry", "mesh", "evaluate",
+                     "report"}
 
 
 @pytest.mark.parametrize("stage, damage, rebuilt", [
@@ -125,7 +127,7 @@ DOWNSTREAM_OF_SFM = {"sfm", "mvs_block", "mvs", "transfer", "diffusion", "mesh",
     ("segment", lambda folder, run_dir: _truncate(sorted((folder / "labels").iterdir())[0]), None),
     ("mvs", lambda folder, run_dir: shutil.rmtree(folder), DOWNSTREAM_OF_SFM - {"sfm", "mvs_block"}),
     ("diffusion", lambda folder, run_dir: (_truncate(folder / "dense_labeled.ply"), (run_dir / "report.json").unlink()),
-     {"diffusion", "mesh", "evaluate", "report"}),
+     {"diffusion", "geometry", "mesh", "evaluate", "report"}),
     ("report", lambda folder, run_dir: (folder / "report.html").unlink(), {"report"}),
 ], ids=["sfm-file-deleted", "segment-map-cut", "mvs-folder-deleted", "diffusion-ply-cut", "report-page-deleted"])
 def test_a_damaged_stage_is_rebuilt_with_every_stage_after_it(dataset, finished_output, reference, tmp_path,
@@ -206,7 +208,7 @@ def test_verify_rereads_the_digests(dataset, finished_output, reference, tmp_pat
     assert f"{folder} is damaged (dense_labeled.ply has other contents" in log, log[-3000:]
     after = finished_stages(run_dir)
     assert {name.split("-")[0] for name in after if after[name] != before[name]} == {
-        "diffusion", "mesh", "evaluate", "report"}
+        "diffusion", "geometry", "mesh", "evaluate", "report"}
     assert comparable(json.loads((run_dir / "report.json").read_text())) == comparable(reference)
 
 
@@ -223,7 +225,7 @@ def test_two_runs_at_once_on_one_output(dataset, reference, tmp_path):
     run_dir = output / dataset.name
     folders = {stage: sorted(p.name for p in run_dir.glob(f"{stage}-*")) for stage in STAGES}
     for stage in STAGES:
-        expected = 2 if stage in ("mask", "mvs", "transfer", "diffusion", "mesh", "evaluate", "report") else 1
+        expected = 2 if stage in ("mask", "mvs", "transfer", "diffusion", "geometry", "mesh", "evaluate", "report") else 1
         assert len(folders[stage]) == expected, folders
         assert all((run_dir / name / "stage.json").is_file() for name in folders[stage])
     # Evaluate's own reports: artefact paths relative to their folder, named by Evaluate's id

@@ -20,7 +20,7 @@ from tasks.base import Stage, log
 from tasks.cache import file_digest
 from tasks.compare import ROWS, Comparison, read_comparison
 from tasks.evaluate import Evaluate, read_report
-from tasks.diffusion import LabelDiffusion
+from tasks.geometry import LabelGeometry
 from tasks.label_transfer import LabelledClouds
 from tasks.mesh import LabeledMesh, MeshResult
 from tasks.params import at_least, checked
@@ -71,7 +71,7 @@ def comparison_html(comparison_dir: Path) -> str:
 def write_report_page(evaluate_dir: Path, labelled_dir: Path, mesh_dir: Path, sfm_dir: Path, destination: Path,
                       max_points: int, max_faces: int, published_in: Path, run_id: str,
                       comparison_dir: Path | None = None) -> dict:
-    """report.html from an Evaluate folder (figures, pictures), LabelDiffusion's labelled dense cloud,
+    """report.html from an Evaluate folder (figures, pictures), LabelGeometry's labelled dense cloud,
     LabeledMesh's mesh and SfM's cameras, with a Comparison folder's section where given; its artefact links are
     relative to `published_in`, the folder where the page is published beside report.json, and it
     names the run by `run_id` as report.json does. Returns what the page holds."""
@@ -107,7 +107,7 @@ class Report(Stage):
                                description="about the most mesh faces in report.html's viewer (decimated)")
 
     def requires(self):
-        return {"evaluate": self.clone(Evaluate), "diffusion": self.clone(LabelDiffusion),
+        return {"evaluate": self.clone(Evaluate), "geometry": self.clone(LabelGeometry),
                 "mesh": self.clone(LabeledMesh), "sfm": self.clone(SfM)}
 
     def settings(self) -> ReportSettings:
@@ -115,7 +115,7 @@ class Report(Stage):
         return ReportSettings(file_digest(VIEWER_BUNDLE, self.digest_cache()) if VIEWER_BUNDLE.is_file() else None)
 
     def build(self, out_dir: Path) -> dict:
-        return write_report_page(self.input_dir("evaluate"), self.input_dir("diffusion"), self.input_dir("mesh"),
+        return write_report_page(self.input_dir("evaluate"), self.input_dir("geometry"), self.input_dir("mesh"),
                                  self.input_dir("sfm"), out_dir / REPORT_HTML, self.report_max_points,
                                  self.report_max_faces, self.run_dir(),
                                  self.config_id(), self.input_dir("comparison") if "comparison" in self.input() else None)

@@ -259,6 +259,32 @@ def transfer_section(transfer: dict) -> str:
     return out
 
 
+def geometry_section(geometry: dict) -> str:
+    """LabelGeometry's walls, its openings' depths, what it changed and the recess of the final
+    window and door points (report.json `geometry`)."""
+    if not geometry.get("walls"):
+        return "<p>No wall was found in the dense cloud: the labels are the diffused ones.</p>"
+    unit = "m" if geometry.get("unit") == "m" else "point spacings"
+    out = (f"<p>{geometry['walls']} walls (vertical planes, mostly building), lengths in {unit}; the pictures "
+           "<code>render_wall_offsets</code> (blue in front of the wall, red behind it) and <code>render_walls</code> "
+           "show them.</p>")
+    out += table(["wall", "inlier points", "building share", "width", "height", "spread"],
+                 [[str(k), fmt(w["inliers"]), fmt(w["building_share"]), fmt(w["width"], 1), fmt(w["height"], 1),
+                   fmt(w["sigma"], 2)] for k, w in enumerate(geometry.get("walls_found") or [])])
+    depths = geometry.get("opening_depths") or {}
+    if depths:
+        out += table(["openings", "depth from", "to"], [[html.escape(name), fmt(low, 2), fmt(high, 2)]
+                                                          for name, (low, high) in depths.items()])
+    changed = geometry.get("changed") or {}
+    out += table(["correction", "points relabelled"], [[html.escape(name.replace("_", " ")), fmt(count)]
+                                                       for name, count in changed.items()])
+    recess = geometry.get("recess") or {}
+    out += table(["final class", "points on a wall", "behind the wall: p10", "median", "p90"],
+                 [[class_cell(name), fmt(r["points"]), fmt(r["offset_p10"], 2), fmt(r["offset_median"], 2),
+                   fmt(r["offset_p90"], 2)] for name, r in recess.items()])
+    return out
+
+
 def timings_section(timings: dict) -> str:
     longest = max(timings.values(), default=0) or 1
     rows = [[html.escape(stage), fmt(seconds, 1), f'<span class="bar" style="width:{int(240 * seconds / longest)}px"></span>']
@@ -332,6 +358,7 @@ def report_page(report: dict, pictures: dict[str, str], viewer: tuple[dict, str,
         ("Georeferencing", georef_section(report.get("georef") or {})),
         ("Dense cloud", mvs_section(report.get("mvs") or {})),
         ("Label transfer", transfer_section(report.get("label_transfer") or {})),
+        ("Geometry that corrects labels", geometry_section(report.get("geometry") or {})),
         ("Timings", timings_section(report.get("timings_s") or {})),
         ("Pictures", pictures_section(pictures)),
         *([("Semantics against the no-semantics baseline", comparison)] if comparison else []),
