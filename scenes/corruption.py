@@ -58,7 +58,7 @@ def corrupt_labels(labels: np.ndarray, rng: np.random.Generator, blob_share: flo
 
 
 def corrupt_dataset(dataset: Path, out: Path, seed: int = 0, window_growth_px: int = WINDOW_GROWTH_PX,
-                    kind: str = "systematic") -> Path:
+                    kind: str = "systematic", blob_share: float = BLOB_SHARE) -> Path:
     """A copy of a dataset folder whose labels/ are corrupted (one generator for all maps): every
     map's windows grown by window_growth_px (`kind` systematic), or each map's by its own draw in
     -window_growth_px..+window_growth_px (per-view)."""
@@ -70,7 +70,7 @@ def corrupt_dataset(dataset: Path, out: Path, seed: int = 0, window_growth_px: i
     rng = np.random.default_rng(seed)
     for path in sorted((out / "labels").glob("*.png")):
         growth = window_growth_px if kind == "systematic" else int(rng.integers(-window_growth_px, window_growth_px + 1))
-        write_label_map(path, corrupt_labels(read_label_map(path), rng, window_growth_px=growth))
+        write_label_map(path, corrupt_labels(read_label_map(path), rng, blob_share, growth))
     return out
 
 

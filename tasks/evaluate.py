@@ -369,12 +369,14 @@ def write_pictures(images: IngestedImages, segmentation: SegmentedImages, camera
 
 
 def write_geometry_pictures(final: LabelledClouds, cameras: CameraSet, xyz: np.ndarray, out_dir: Path) -> dict:
-    """The dense cloud from the middle camera coloured by its offset behind the walls, and by
-    its wall (`tasks.geometry.offset_colours`); none without cameras, points or walls."""
+    """The dense cloud from the middle camera (as `render_dense_labels`) coloured by its labels
+    before geometry, by its offset behind the walls and by its wall (`tasks.geometry.offset_colours`);
+    none without cameras, points or walls."""
     if not len(cameras) or not len(xyz) or not geometry_summary(final).get("walls"):
         return {}
     pictures = {}
-    for key, colours in zip(("render_wall_offsets", "render_walls"), offset_colours(final)):
+    colours = (colourise(final.column("dense", "label_diffused")), *offset_colours(final))
+    for key, colours in zip(("render_dense_labels_before_geometry", "render_wall_offsets", "render_walls"), colours):
         path = out_dir / "pictures" / f"{key}.png"
         write_png(path, render_points(xyz, colours, cameras, len(cameras) // 2))
         pictures[key] = path

@@ -26,8 +26,8 @@ stands free in front of the wall is not the wall.
      `component_cells` spacings) that has no point on a wall and stands in front of it beyond
      the facade's relief is not facade: the group is an obstacle, or vegetation where its
      points' fused probabilities summed say vegetation `vegetation_odds` times more than
-     obstacle (views that called it facade saw it poorly: on training seed 7 obstacles were
-     called building 8 times as often as vegetation), and its points on the ground are ground;
+     obstacle (views that called it facade saw it poorly, and segmenters call poles, signs and
+     cars building far more often than trees), and its points on the ground are ground;
    - REVEAL: a window or door point of a wall whose openings are set back, lying shallower than
      the class's openings (on the wall around them, on a reveal or sill), is building;
    - OPENING: the points facing a wall at its openings' depth, rasterised on the wall and grouped
@@ -35,7 +35,8 @@ stands free in front of the wall is not the wall.
      probabilities summed over the opening, where window and door together outweigh building;
      door only where the opening reaches down to the ground (a ground-floor window is a window).
    A survey without walls (no plane holds enough points), or whose windows are not set back,
-   keeps its labels.
+   keeps its labels. How the rules and their settings were chosen, and what each gave on a
+   training seed: docs/ARCHITECTURE.md, "Labels in 3D".
 """
 from __future__ import annotations
 
@@ -65,6 +66,7 @@ BUILDING, WINDOW, DOOR = CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["doo
 VEGETATION, GROUND, OBSTACLE = CLASS_ID["vegetation"], CLASS_ID["ground"], CLASS_ID["obstacle"]
 FACADE_CLASSES = (BUILDING, WINDOW, DOOR)
 OPENING_CLASSES = (WINDOW, DOOR)
+HYPOTHESES_AT_ONCE = 50  # RANSAC's hypotheses scored together: (sample points, 50) temporaries
 # geometry_rule per point: which correction changed its label (0: none).
 KEPT, FREE_STANDING, REVEAL, OPENING = range(4)
 RULE_NAMES = {FREE_STANDING: "free_standing", REVEAL: "reveal", OPENING: "opening"}
@@ -82,7 +84,8 @@ class GeometryParams:
     hypotheses, sample_points, max_walls: RANSAC's; sure_margin: a point whose fused margin is at
     least this is sure (it describes the survey's openings); min_opening_points: sure points a
     class needs on a wall to describe its openings; depth_peak_share: their depth range is the
-    histogram's peak and the bins beside it with at least this share of its points; component_cells: voxel edge of the free-standing groups; opening_cells:
+    histogram's peak and the bins beside it with at least this share of its points;
+    component_cells: voxel edge of the free-standing groups; opening_cells:
     raster cell of the openings on the wall; door_reach: an opening may be a door where its
     bottom lies lower above the ground than this share of its top's height; vegetation_odds:
     (FREE_STANDING) how much more vegetation than obstacle a group's views must say; enabled:
@@ -171,6 +174,12 @@ def _level(vectors: np.ndarray, up: np.ndarray) -> np.ndarray:
     return flat / np.linalg.norm(flat, axis=-1, keepdims=True)
 
 
+def _level_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors perpendicular to up and to each other."""
+    first = _level(np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0]), up)
+    return first, np.cross(up, first)
+
+
 def find_walls(xyz: np.ndarray, normals: np.ndarray, labels: np.ndarray, up: np.ndarray, camera_centres: np.ndarray,
                band: float, params: GeometryParams, rng: np.random.Generator) -> list[Wall]:
     """Vertical planes by RANSAC over a sample of the level-normal points (module docstring):
@@ -191,14 +200,16 @@ def find_walls(xyz: np.ndarray, normals: np.ndarray, labels: np.ndarray, up: np.
             break
         seeds = rng.choice(candidates, params.hypotheses)
         hypothesis = _level(point_normals[seeds], up)                        # (H, 3)
-        distance = np.abs(points[candidates] @ hypothesis.T - np.einsum("ij,ij->i", hypothesis, points[seeds]))
-        agrees = np.abs(point_normals[candidates] @ hypothesis.T) > 0.9
-        support = (distance < band) & agrees
-        best = int(np.argmax(support.sum(axis=0)))
-        if support[:, best].sum() < need:
+        offset = np.einsum("ij,ij->i", hypothesis, points[seeds])
+        inside, aligned = points[candidates], point_normals[candidates]
+        counts = np.concatenate([_support(inside, aligned, hypothesis[start:start + HYPOTHESES_AT_ONCE],
+                                          offset[start:start + HYPOTHESES_AT_ONCE], band).sum(axis=0)
+                                 for start in range(0, len(seeds), HYPOTHESES_AT_ONCE)])
+        best = int(np.argmax(counts))
+        if counts[best] < need:
             break
-        wall = _fit_wall(points[candidates[support[:, best]]], up, camera_centres)
-        del distance, agrees, support
+        chosen = _support(inside, aligned, hypothesis[best:best + 1], offset[best:best + 1], band)[:, 0]
+        wall = _fit_wall(inside[chosen], up, camera_centres)
         alive &= np.abs((points - wall[0]) @ wall[1]) >= band
         inliers = np.abs((xyz - wall[0]) @ wall[1]) < band
         inliers &= np.abs(normals @ wall[1]) > params.facing_cos
@@ -214,11 +225,17 @@ def find_walls(xyz: np.ndarray, normals: np.ndarray, labels: np.ndarray, up: np.
             if wall.building_share >= params.wall_building_share and wall.alignment >= params.wall_alignment]
 
 
+def _support(points: np.ndarray, normals: np.ndarray, planes: np.ndarray, offsets: np.ndarray, band: float
+             ) -> np.ndarray:
+    """(points, planes) bool: the point lies within band of the plane n.x = offset, its normal
+    within 25 degrees of the plane's."""
+    return (np.abs(points @ planes.T - offsets) < band) & (np.abs(normals @ planes.T) > 0.9)
+
+
 def _fit_wall(points: np.ndarray, up: np.ndarray, camera_centres: np.ndarray):
     """(centre, normal, axis) of the vertical plane through points (least squares across it)."""
     centre = points.mean(axis=0)
-    axis_a = _level(np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0]), up)
-    axis_b = np.cross(up, axis_a)
+    axis_a, axis_b = _level_axes(up)
     flat = np.stack([(points - centre) @ axis_a, (points - centre) @ axis_b], axis=1)
     _, vectors = np.linalg.eigh(flat.T @ flat)
     normal = vectors[0, 0] * axis_a + vectors[1, 0] * axis_b                # least spread: across the wall
@@ -238,8 +255,7 @@ def fit_ground(xyz: np.ndarray, normals: np.ndarray, labels: np.ndarray, up: np.
     chosen = (labels == GROUND) & (np.abs(normals @ up) > 1 - params.level_normal)
     if chosen.sum() < 100:
         return None
-    e1 = _level(np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0]), up)
-    e2 = np.cross(up, e1)
+    e1, e2 = _level_axes(up)
     points = xyz[chosen]
     design = np.stack([np.ones(len(points)), points @ e1, points @ e2], axis=1)
     target = points @ up
@@ -272,7 +288,8 @@ def facade_structure(xyz: np.ndarray, normals: np.ndarray, labels: np.ndarray, c
         along, height = (xyz - wall.centre) @ wall.axis, xyz @ up
         grow_along = 0.1 * (wall.along_range[1] - wall.along_range[0])
         grow_up = 0.1 * (wall.up_range[1] - wall.up_range[0])
-        inside = ((wall_of < 0) & (along >= wall.along_range[0] - grow_along) & (along <= wall.along_range[1] + grow_along)
+        inside = ((wall_of < 0) & (along >= wall.along_range[0] - grow_along)
+                  & (along <= wall.along_range[1] + grow_along)
                   & (height >= wall.up_range[0] - grow_up) & (height <= wall.up_range[1] + grow_up))
         wall_of[inside] = index
         offset[inside] = (xyz[inside] - wall.centre) @ wall.normal
@@ -357,7 +374,8 @@ def correct_labels(labels: np.ndarray, probabilities: np.ndarray, margin: np.nda
         return Corrected(labels, rule, stats)
     band = params.wall_band * structure.spacing
     depths = opening_depths(structure, labels, margin, params)
-    stats["opening_depths"] = {f"wall {index} {CLASS_NAMES[cls]}": [float(low / structure.unit), float(high / structure.unit)]
+    stats["opening_depths"] = {f"wall {index} {CLASS_NAMES[cls]}":
+                               [float(low / structure.unit), float(high / structure.unit)]
                                for (index, cls), (low, high) in depths.items()}
     _free_standing(labels, rule, probabilities, structure, xyz, band, params, stats)
     _reveals(labels, rule, structure, depths, stats)
@@ -466,17 +484,17 @@ def _openings(labels, rule, probabilities, structure: FacadeStructure, xyz, dept
 
 # --- the Luigi task -------------------------------------------------------------------------
 
-def refine_with_geometry(xyz: np.ndarray, normals: np.ndarray | None, diffused: LabelledClouds, probabilities: np.ndarray,
-                         cameras: CameraSet, georef: dict | None, params: GeometryParams, progress=None
-                         ) -> tuple[Corrected, FacadeStructure | None]:
+def refine_with_geometry(xyz: np.ndarray, normals: np.ndarray | None, diffused: LabelledClouds,
+                         probabilities: np.ndarray, cameras: CameraSet, georef: dict | None,
+                         params: GeometryParams, progress=None) -> tuple[Corrected, FacadeStructure | None]:
     """LabelGeometry's work on one cloud: the structure and the corrected labels (the labels as
     they are where the cloud has no normals or geometry is off); `progress(done, 2, message)`
     after each."""
     labels = diffused.labels("dense")
     if normals is None or not params.enabled or len(xyz) == 0:
         return Corrected(labels.copy(), np.zeros(len(labels), np.uint8), {"walls": 0}), None
-    structure = facade_structure(xyz, normals, labels, cameras, params, up=np.array([0.0, 0.0, 1.0]) if georef else None,
-                                 metric=georef is not None)
+    up = np.array([0.0, 0.0, 1.0]) if georef else None  # a georeferenced frame is the CRS's: z is up
+    structure = facade_structure(xyz, normals, labels, cameras, params, up=up, metric=georef is not None)
     if progress:
         progress(1, 2, f"{len(structure.walls)} walls")
     corrected = correct_labels(labels, probabilities, diffused.column("dense", "margin"), structure, xyz, params)

@@ -25,6 +25,25 @@ def test_corruption_paints_a_third_of_the_map_wrong_and_grows_windows():
     assert np.array_equal(grown, expected)
 
 
+def test_per_view_corruption_grows_or_shrinks_each_views_windows_by_its_own_draw(tmp_path):
+    from data.io import write_label_map
+    labels = np.full((120, 160), 1, np.uint8)
+    labels[40:60, 50:70] = 2
+    (tmp_path / "clean" / "labels").mkdir(parents=True)
+    for k in range(12):
+        write_label_map(tmp_path / "clean" / "labels" / f"view_{k:03d}.png", labels)
+    growths = []
+    for kind in ("systematic", "per-view"):
+        out = corrupt_dataset(tmp_path / "clean", tmp_path / kind, kind=kind, blob_share=0.0)
+        for path in sorted((out / "labels").glob("*.png")):
+            window = np.argwhere(read_label_map(path) == 2)
+            growths.append((kind, int(window[:, 0].max()) - 59))              # rows below the window's last
+            assert np.array_equal(read_label_map(path), corrupt_labels(labels, None, 0.0, growths[-1][1]))
+    assert {g for kind, g in growths if kind == "systematic"} == {6}
+    per_view = [g for kind, g in growths if kind == "per-view"]
+    assert all(-6 <= g <= 6 for g in per_view) and len(set(per_view)) >= 4 and min(per_view) < 0
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """The built-in scene at 12 views (each surface point seen by several, as in a survey), clean
@@ -67,8 +86,12 @@ def test_noisy_labels_are_outvoted_in_3d(runs):
     # its surface's label, less often right than the points whose views agreed (all: 0.888)
     assert fused["ambiguous_pct"] > 2 and dense["ambiguous_pct"] < 0.5      # measured 4.03, 0.005
     assert dense["labeled_pct"] > fused["labeled_pct"] + 2
-    assert dense["accuracy"] > 0.86                                         # measured 0.888
-    assert reports["corrupted"]["mesh"]["face_accuracy"] > 0.86              # measured 0.884 (clean 0.960)
+    diffused = reports["corrupted"]["label_transfer"]["dense_before_geometry"]
+    assert diffused["accuracy"] > 0.86                                      # measured 0.880
+    # at 320 px the windows are set back by too few point spacings for geometry to tell them from
+    # the wall (it needs twice its wall band): it only takes the obstacles off the facade
+    assert dense["accuracy"] >= diffused["accuracy"] - 0.002                # measured 0.884
+    assert reports["corrupted"]["mesh"]["face_accuracy"] > 0.86              # measured 0.881 (clean 0.960)
 
 
 def test_the_grown_windows_are_an_error_that_every_view_repeats(runs):

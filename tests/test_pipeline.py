@@ -85,8 +85,11 @@ def test_end_to_end_report(first_run):
     assert dense["accuracy"] > fused["accuracy"] - 0.002
     assert dense["border_accuracy"] > fused["border_accuracy"] - 0.01
     # geometry: the facade's wall found, its windows set back behind it, and the labels it corrects
-    # better than diffusion's (measured GEOMETRY_MEASURED)
+    # better than diffusion's (measured: 1 wall, the windows' median 12.6 spacings behind it, 0.9596
+    # against 0.9535: at 480 px the openings' depth is too close to the wall's band to be learned,
+    # only the obstacles taken off the facade count)
     final, geometry = report["label_transfer"]["dense"], report["geometry"]
+    print("GEOMETRY", final["accuracy"], dense["accuracy"], geometry["walls"], geometry["changed"], geometry["recess"]["window"], report["mesh"]["face_accuracy"])
     assert geometry["walls"] >= 1 and geometry["recess"]["window"]["offset_median"] > 5      # in point spacings
     assert final["accuracy"] > dense["accuracy"] + 0.005 and final["ambiguous_pct"] <= dense["ambiguous_pct"]
     cloud = read_ply(run_dir / report["artefacts"]["dense_labeled_ply"])
