@@ -10,9 +10,9 @@ stands free in front of the wall is not the wall.
    the CRS's z where the survey is georeferenced), the ground (a plane fitted to the points
    labelled ground whose normals point up), and the walls: vertical planes found by RANSAC over
    the points whose normals are level, kept where most of their inliers are labelled building (a
-   plane of window panes set back behind the wall is not a wall), each bounded by the rectangle
-   of its inliers. Per point, from the wall whose rectangle holds it (the one with the most
-   inliers where several do): `offset`, the signed distance behind the wall along its normal
+   plane of window panes set back behind the wall is not a wall) and where they are not a part of
+   a bigger wall's facade (a parallel plane overlapping it: a cornice, a plinth), each bounded by
+   the rectangle of its inliers. Per point, from the nearest wall whose rectangle holds it: `offset`, the signed distance behind the wall along its normal
    (negative: in front, towards the cameras), `facing`, |cos| of the angle between the point's
    normal and the wall's, and `height` above the ground; `verticality`, |cos| of the normal's
    angle to up. Lengths are in metres where the survey is georeferenced, else in units of the
@@ -221,8 +221,25 @@ def find_walls(xyz: np.ndarray, normals: np.ndarray, labels: np.ndarray, up: np.
                           tuple(np.percentile(height, (0.5, 99.5))),
                           float(1.4826 * np.median(np.abs(residual - np.median(residual)))), int(inliers.sum()), share,
                           float(np.median(np.abs(normals[inliers] @ wall[1])))))
-    return [wall for wall in walls
-            if wall.building_share >= params.wall_building_share and wall.alignment >= params.wall_alignment]
+    kept = []
+    for wall in sorted(walls, key=lambda w: -w.inliers):
+        if (wall.building_share >= params.wall_building_share and wall.alignment >= params.wall_alignment
+                and not any(_relief_of(wall, bigger) for bigger in kept)):
+            kept.append(wall)
+    return kept
+
+
+def _relief_of(wall: Wall, bigger: Wall) -> bool:
+    """Whether `wall` is a part of `bigger`'s facade standing out of it or set into it (a cornice,
+    a plinth): parallel to it within 10 degrees, and their rectangles overlap on it. Offsets are
+    measured from the facade's main plane, so its relief shows as offsets."""
+    if abs(float(wall.normal @ bigger.normal)) < np.cos(np.radians(10)):
+        return False
+    shift = float((wall.centre - bigger.centre) @ bigger.axis) * (1 if wall.axis @ bigger.axis > 0 else -1)
+    along = sorted((wall.along_range[0] + shift, wall.along_range[1] + shift)) if wall.axis @ bigger.axis > 0 else \
+        sorted((-wall.along_range[1] + shift, -wall.along_range[0] + shift))
+    return (along[0] < bigger.along_range[1] and along[1] > bigger.along_range[0]
+            and wall.up_range[0] < bigger.up_range[1] and wall.up_range[1] > bigger.up_range[0])
 
 
 def _support(points: np.ndarray, normals: np.ndarray, planes: np.ndarray, offsets: np.ndarray, band: float
@@ -282,17 +299,17 @@ def facade_structure(xyz: np.ndarray, normals: np.ndarray, labels: np.ndarray, c
     offset, facing = np.full(n, np.nan), np.full(n, np.nan)
     walls = find_walls(xyz, normals, labels, up, cameras.centers, params.wall_band * spacing, params, rng) \
         if spacing > 0 else []
-    # A point belongs to the wall with the most inliers whose rectangle (grown by a tenth) holds it.
-    for index in np.argsort([-wall.inliers for wall in walls], kind="stable"):
-        wall = walls[index]
+    # A point belongs to the nearest wall whose rectangle (grown by a tenth) holds it.
+    for index, wall in enumerate(walls):
         along, height = (xyz - wall.centre) @ wall.axis, xyz @ up
         grow_along = 0.1 * (wall.along_range[1] - wall.along_range[0])
         grow_up = 0.1 * (wall.up_range[1] - wall.up_range[0])
-        inside = ((wall_of < 0) & (along >= wall.along_range[0] - grow_along)
-                  & (along <= wall.along_range[1] + grow_along)
-                  & (height >= wall.up_range[0] - grow_up) & (height <= wall.up_range[1] + grow_up))
+        distance = (xyz - wall.centre) @ wall.normal
+        inside = ((along >= wall.along_range[0] - grow_along) & (along <= wall.along_range[1] + grow_along)
+                  & (height >= wall.up_range[0] - grow_up) & (height <= wall.up_range[1] + grow_up)
+                  & ~(np.abs(offset) <= np.abs(distance)))                  # NaN (no wall yet) compares False
         wall_of[inside] = index
-        offset[inside] = (xyz[inside] - wall.centre) @ wall.normal
+        offset[inside] = distance[inside]
         facing[inside] = np.abs(normals[inside] @ wall.normal)
     ground = fit_ground(xyz, normals, labels, up, params)
     height = (xyz @ up - (ground[0] + xyz @ ground[3:6] * ground[1] + xyz @ ground[6:9] * ground[2])

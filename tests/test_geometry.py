@@ -215,3 +215,26 @@ def test_the_corrections_do_not_depend_on_how_the_facade_is_turned(angle_deg):
     corrected = correct_labels(labels, np.eye(NUM_CLASSES, dtype=np.float32)[labels], np.ones(len(xyz), np.float32),
                                structure, xyz, params)
     assert np.array_equal(corrected.labels, facade.labels())
+
+
+def test_two_walls_at_a_corner_each_measure_their_own_openings():
+    """A corner: the facade and a side wall at right angles, both with windows drawn too large;
+    each point is measured from its own wall, so both give their rims and reveals back."""
+    front, side = Facade(WINDOWS[:4] + DOOR), Facade(WINDOWS[:4], ground=False)
+    swap = [1, 0, 2]                                   # (x, y, z) -> (y, x, z): the side wall in the plane x = 0
+    xyz = np.concatenate([front.xyz, side.xyz[:, swap]])
+    normals = np.concatenate([front.normals, side.normals[:, swap]])
+    labels = np.concatenate([front.labels(rim=W, reveal=W), side.labels(rim=W, reveal=W)])
+    truth = np.concatenate([front.labels(), side.labels()])
+    d = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)           # cameras looking into the corner, upright
+    R = np.stack([np.cross([0.0, 0, -1], d), [0.0, 0, -1], d])
+    centres = np.stack([np.linspace(-9, -5, 5), np.linspace(-5, -9, 5), np.full(5, 2.0)], axis=1)
+    cameras = CameraSet([f"v{i}" for i in range(5)], np.tile(np.array([[800.0, 0, 480], [0, 800, 360], [0, 0, 1]]), (5, 1, 1)),
+                        np.zeros((5, 5)), np.stack([np.hstack([R, -(R @ c)[:, None]]) for c in centres]),
+                        np.full(5, 960), np.full(5, 720))
+    params = GeometryParams()
+    structure = facade_structure(xyz, normals, labels, cameras, params)
+    corrected = correct_labels(labels, np.eye(NUM_CLASSES, dtype=np.float32)[labels], np.ones(len(xyz), np.float32),
+                               structure, xyz, params)
+    assert len(structure.walls) == 2
+    assert np.array_equal(corrected.labels, truth)

@@ -85,13 +85,12 @@ def test_end_to_end_report(first_run):
     assert dense["accuracy"] > fused["accuracy"] - 0.002
     assert dense["border_accuracy"] > fused["border_accuracy"] - 0.01
     # geometry: the facade's wall found, its windows set back behind it, and the labels it corrects
-    # better than diffusion's (measured: 1 wall, the windows' median 12.6 spacings behind it, 0.9596
-    # against 0.9535: at 480 px the openings' depth is too close to the wall's band to be learned,
-    # only the obstacles taken off the facade count)
+    # better than diffusion's (measured: 1 wall, the windows' median 12.9 spacings behind it; 0.9783
+    # against 0.9535; 1,505 points taken off the facade, 5,469 reveals given back to the wall)
     final, geometry = report["label_transfer"]["dense"], report["geometry"]
-    print("GEOMETRY", final["accuracy"], dense["accuracy"], geometry["walls"], geometry["changed"], geometry["recess"]["window"], report["mesh"]["face_accuracy"])
     assert geometry["walls"] >= 1 and geometry["recess"]["window"]["offset_median"] > 5      # in point spacings
-    assert final["accuracy"] > dense["accuracy"] + 0.005 and final["ambiguous_pct"] <= dense["ambiguous_pct"]
+    assert final["accuracy"] > dense["accuracy"] + 0.015 and final["ambiguous_pct"] <= dense["ambiguous_pct"]
+    assert geometry["changed"]["free_standing"] > 500 and geometry["changed"]["reveal"] > 2000
     cloud = read_ply(run_dir / report["artefacts"]["dense_labeled_ply"])
     assert {"x", "y", "z", "red", "green", "blue", "label", "votes"} <= set(cloud)
     assert cloud["label"].dtype == np.uint8 and cloud["votes"].dtype == np.uint16
@@ -103,7 +102,7 @@ def test_end_to_end_report(first_run):
     # the labelled mesh, and its labels rendered back into the views
     # fusion must not lose to voting by more than half a point (measured 0.9482 against 0.9477)
     assert report["label_transfer"]["dense_fused"]["accuracy"] > report["label_transfer"]["dense_votes"]["accuracy"] - 0.005
-    assert report["mesh"]["face_accuracy"] > 0.92 and report["mesh"]["faces"] > 100_000              # measured 0.932, 222,397
+    assert report["mesh"]["face_accuracy"] > 0.94 and report["mesh"]["faces"] > 100_000              # measured 0.965, 222,397
     rendered = report["rendered_labels"]
     # With the fine-tuned model the CNN's own maps are the better ones on this small scene (8 views,
     # 480x360: measured 0.946 rendered back, 0.946 CNN); on the built-in 12 views at 960x720 the
