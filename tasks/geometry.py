@@ -29,11 +29,14 @@ stands free in front of the wall is not the wall.
      obstacle (views that called it facade saw it poorly, and segmenters call poles, signs and
      cars building far more often than trees), and its points on the ground are ground;
    - REVEAL: a window or door point of a wall whose openings are set back, lying shallower than
-     the class's openings (on the wall around them, on a reveal or sill), is building;
-   - OPENING: the points facing a wall at its openings' depth, rasterised on the wall and grouped
-     into connected openings, take one class per opening: window or door by the fused
-     probabilities summed over the opening, where window and door together outweigh building;
-     door only where the opening reaches down to the ground (a ground-floor window is a window).
+     the class's openings and in none of them (on the wall around them, on a reveal or sill), is
+     building;
+   - OPENING: the window and door points facing a wall at its openings' depth, rasterised on the
+     wall and grouped into connected openings (with the points set back behind the wall that
+     those cover: a door leaf's noisy depth), take one class per opening: window or door by the
+     fused probabilities summed over the opening; door only where the opening reaches down to the
+     ground (a ground-floor window is a window). Building points there stay building: a portal's
+     archivolts step back to its door's depth, and a recessed wall is no opening.
    A survey without walls (no plane holds enough points), or whose windows are not set back,
    keeps its labels. How the rules and their settings were chosen, and what each gave on a
    training seed: docs/ARCHITECTURE.md, "Labels in 3D".
@@ -383,8 +386,7 @@ def voxel_components(xyz: np.ndarray, cell: float) -> np.ndarray:
 def correct_labels(labels: np.ndarray, probabilities: np.ndarray, margin: np.ndarray, structure: FacadeStructure,
                    xyz: np.ndarray, params: GeometryParams = GeometryParams()) -> Corrected:
     """The labels corrected by the facade's geometry (module docstring, steps 2 and 3)."""
-    given = np.asarray(labels, np.uint8)
-    labels = given.copy()
+    labels = np.asarray(labels, np.uint8).copy()
     rule = np.zeros(len(labels), np.uint8)
     stats = {"walls": len(structure.walls), "changed": {name: 0 for name in RULE_NAMES.values()}}
     if not params.enabled or not structure.walls:
@@ -395,9 +397,9 @@ def correct_labels(labels: np.ndarray, probabilities: np.ndarray, margin: np.nda
                                [float(low / structure.unit), float(high / structure.unit)]
                                for (index, cls), (low, high) in depths.items()}
     _free_standing(labels, rule, probabilities, structure, xyz, band, params, stats)
-    _reveals(labels, rule, structure, depths, stats)
-    _openings(labels, rule, probabilities, structure, xyz, depths, params)
-    rule[labels == given] = KEPT  # e.g. a pane point that REVEAL took and OPENING gave back
+    region_of = opening_regions(labels, structure, xyz, depths, params)
+    _reveals(labels, rule, structure, depths, region_of)
+    _openings(labels, rule, probabilities, structure, region_of, params)
     for code, name in RULE_NAMES.items():
         stats["changed"][name] = int(np.sum(rule == code))
     return Corrected(labels, rule, stats)
@@ -446,57 +448,70 @@ def _free_standing(labels, rule, probabilities, structure: FacadeStructure, xyz,
     rule[chosen_points] = FREE_STANDING
 
 
-def _reveals(labels, rule, structure: FacadeStructure, depths: dict, stats: dict) -> None:
-    """REVEAL (module docstring): a window or door point of a wall, shallower than that class's
-    openings there, is building."""
-    for (index, cls), (low, _) in depths.items():
-        chosen = (structure.wall == index) & (labels == cls) & (structure.offset < low)
-        labels[chosen] = BUILDING
-        rule[chosen] = REVEAL
-
-
-def _openings(labels, rule, probabilities, structure: FacadeStructure, xyz, depths: dict,
-              params: GeometryParams) -> None:
-    """OPENING (module docstring): per wall, the facing points at its openings' depth (within the
-    wall band of their range: REVEAL took the shallowest of the sure ones too) rasterised
-    on the wall (cells of `opening_cells` spacings, closed by one cell), grouped into connected
-    openings, each given one class."""
+def opening_regions(labels: np.ndarray, structure: FacadeStructure, xyz: np.ndarray, depths: dict,
+                    params: GeometryParams) -> np.ndarray:
+    """Per point, the opening it lies in on its wall (0: none; ids distinct across walls): the
+    points facing a wall at its openings' depth (within the wall band of its range) that are
+    labelled window or door, rasterised on the wall (cells of `opening_cells` spacings, closed by
+    one cell) and grouped into connected regions; then every facing window or door point set
+    back behind the wall (by twice the band) whose cell a region covers, whatever its depth (a
+    door leaf's noisy depth, a window's frame)."""
     cell = params.opening_cells * structure.spacing
     band = params.wall_band * structure.spacing
+    region_of = np.zeros(len(labels), np.int64)
+    first = 1
     for index, wall in enumerate(structure.walls):
         ranges = [depths[(index, cls)] for cls in OPENING_CLASSES if (index, cls) in depths]
         if not ranges:
             continue
         low, high = min(r[0] for r in ranges) - band, max(r[1] for r in ranges) + band
-        chosen = np.flatnonzero((structure.wall == index) & (structure.facing > params.facing_cos)
-                                & (structure.offset >= low) & (structure.offset <= high))
-        if len(chosen) == 0:
+        candidates = np.flatnonzero((structure.wall == index) & (structure.facing > params.facing_cos)
+                                    & (structure.offset > 2 * band) & np.isin(labels, OPENING_CLASSES))
+        at_depth = (structure.offset[candidates] >= low) & (structure.offset[candidates] <= high)
+        if not at_depth.any():
             continue
-        along = (xyz[chosen] - wall.centre) @ wall.axis
-        upward = xyz[chosen] @ structure.up
+        along = (xyz[candidates] - wall.centre) @ wall.axis
+        upward = xyz[candidates] @ structure.up
         col = np.floor((along - along.min()) / cell).astype(np.int64)
         row = np.floor((upward.max() - upward) / cell).astype(np.int64)
         raster = np.zeros((row.max() + 1, col.max() + 1), np.uint8)
-        raster[row, col] = 1
+        raster[row[at_depth], col[at_depth]] = 1
         raster = cv2.morphologyEx(raster, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-        _, regions = cv2.connectedComponents(raster, connectivity=8)
+        count, regions = cv2.connectedComponents(raster, connectivity=8)
         region = regions[row, col]
-        count = region.max() + 1
-        votes = np.stack([np.bincount(region, weights=probabilities[chosen, cls], minlength=count)
-                          for cls in FACADE_CLASSES], axis=1)            # (regions, building/window/door)
-        opening = votes[:, 1] + votes[:, 2] > votes[:, 0]
-        door = votes[:, 2] > votes[:, 1]
-        if structure.ground is not None:
-            height = structure.height[chosen]
-            bottom = np.full(count, np.inf)
-            top = np.full(count, -np.inf)
-            np.minimum.at(bottom, region, height)
-            np.maximum.at(top, region, height)
-            door &= bottom <= params.door_reach * top
-        new = np.where(door, DOOR, WINDOW)[region]
-        change = opening[region] & (labels[chosen] != new) & np.isin(labels[chosen], FACADE_CLASSES)
-        labels[chosen[change]] = new[change]
-        rule[chosen[change]] = OPENING
+        region_of[candidates[region > 0]] = region[region > 0] + first - 1
+        first += count - 1
+    return region_of
+
+
+def _reveals(labels, rule, structure: FacadeStructure, depths: dict, region_of: np.ndarray) -> None:
+    """REVEAL (module docstring): a window or door point of a wall, shallower than that class's
+    openings there and in none of them, is building."""
+    for (index, cls), (low, _) in depths.items():
+        chosen = (structure.wall == index) & (labels == cls) & (structure.offset < low) & (region_of == 0)
+        labels[chosen] = BUILDING
+        rule[chosen] = REVEAL
+
+
+def _openings(labels, rule, probabilities, structure: FacadeStructure, region_of: np.ndarray,
+              params: GeometryParams) -> None:
+    """OPENING (module docstring): each opening's points (`opening_regions`) take one class."""
+    chosen = np.flatnonzero(region_of)
+    if len(chosen) == 0:
+        return
+    region, count = region_of[chosen], int(region_of.max()) + 1
+    votes = [np.bincount(region, weights=probabilities[chosen, cls], minlength=count) for cls in OPENING_CLASSES]
+    door = votes[1] > votes[0]
+    if structure.ground is not None:
+        height = structure.height[chosen]
+        bottom, top = np.full(count, np.inf), np.full(count, -np.inf)
+        np.minimum.at(bottom, region, height)
+        np.maximum.at(top, region, height)
+        door &= bottom <= params.door_reach * top
+    new = np.where(door, DOOR, WINDOW)[region]
+    change = labels[chosen] != new
+    labels[chosen[change]] = new[change]
+    rule[chosen[change]] = OPENING
 
 
 # --- the Luigi task -------------------------------------------------------------------------

@@ -128,20 +128,19 @@ def test_a_ground_floor_window_called_door_is_a_window_and_the_door_stays():
     assert np.all(corrected.rule[ground_floor] == OPENING)
 
 
-def test_a_mislabelled_frame_takes_its_openings_class():
-    """Frames and mullions at the pane's depth called building (the old definition): the opening's
-    class, since its points are mostly window."""
+def test_building_at_an_openings_depth_stays_building():
+    """A portal's archivolts step back to its door's depth, a wall may be set back: building
+    points at the openings' depth, even beside a window, keep their label."""
     facade = Facade(WINDOWS + DOOR)
     labels = facade.labels()
     pane = facade.part == "window"
-    x, z = facade.xyz[:, 0], facade.xyz[:, 2]
+    x = facade.xyz[:, 0]
     centre = np.round((x - 1.6) / 2) * 2 + 1.6
     mullion = pane & (np.abs(x - centre) < 0.04)
     labels[mullion] = B
     corrected, _ = facade.correct(labels)
     assert mullion.sum() > 100
-    assert np.array_equal(corrected.labels, facade.labels())
-    assert np.all(corrected.rule[mullion] == OPENING)
+    assert np.array_equal(corrected.labels, labels) and np.all(corrected.rule == KEPT)
 
 
 def test_a_pole_called_building_in_front_of_the_wall_is_an_obstacle():
