@@ -10,10 +10,11 @@ stands free in front of the wall is not the wall.
    the CRS's z where the survey is georeferenced), the ground (a plane fitted to the points
    labelled ground whose normals point up), and the walls: vertical planes found by RANSAC over
    the points whose normals are level, kept where most of their inliers are labelled building (a
-   plane of window panes set back behind the wall is not a wall) and where they are not a part of
-   a bigger wall's facade (a parallel plane overlapping it: a cornice, a plinth), each bounded by
-   the rectangle of its inliers. Per point, from the nearest wall whose rectangle holds it: `offset`, the signed distance behind the wall along its normal
-   (negative: in front, towards the cameras), `facing`, |cos| of the angle between the point's
+   plane of window panes set back behind the wall is not a wall), each bounded by the rectangle
+   of its inliers. Per point, from the biggest wall whose rectangle holds it (or a smaller one
+   nearer to it, turned away from the bigger or where the point stands far in front of it: a
+   corner, a wing): `offset`, the signed distance behind the wall along its normal (negative: in
+   front, towards the cameras), `facing`, |cos| of the angle between the point's
    normal and the wall's, and `height` above the ground; `verticality`, |cos| of the normal's
    angle to up. Lengths are in metres where the survey is georeferenced, else in units of the
    cloud's median point spacing, so that every threshold here means the same in any survey.
@@ -69,6 +70,9 @@ BUILDING, WINDOW, DOOR = CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["doo
 VEGETATION, GROUND, OBSTACLE = CLASS_ID["vegetation"], CLASS_ID["ground"], CLASS_ID["obstacle"]
 FACADE_CLASSES = (BUILDING, WINDOW, DOOR)
 OPENING_CLASSES = (WINDOW, DOOR)
+# An opening's raster is closed across gaps this many cells high (a door's transom bar, a window's)
+# and one cell wide, so that one door or window is one region, not a stack of them.
+OPENING_GAP_CELLS = 7
 HYPOTHESES_AT_ONCE = 50  # RANSAC's hypotheses scored together: (sample points, 50) temporaries
 # geometry_rule per point: which correction changed its label (0: none).
 KEPT, FREE_STANDING, REVEAL, OPENING = range(4)
@@ -91,7 +95,9 @@ class GeometryParams:
     component_cells: voxel edge of the free-standing groups; opening_cells:
     raster cell of the openings on the wall; door_reach: an opening may be a door where its
     bottom lies lower above the ground than this share of its top's height; vegetation_odds:
-    (FREE_STANDING) how much more vegetation than obstacle a group's views must say; enabled:
+    (FREE_STANDING) how much more vegetation than obstacle a group's views must say; front_reach:
+    how far in front of a wall its own relief reaches (a point farther out is measured from a
+    smaller wall nearer to it, where one holds it); enabled:
     False keeps every label.
     """
     enabled: bool = True
@@ -110,6 +116,7 @@ class GeometryParams:
     component_cells: float = 4.0
     opening_cells: float = 3.0
     door_reach: float = 0.3
+    front_reach: float = 60.0
     vegetation_odds: float = 3.0
 
 
@@ -224,25 +231,8 @@ def find_walls(xyz: np.ndarray, normals: np.ndarray, labels: np.ndarray, up: np.
                           tuple(np.percentile(height, (0.5, 99.5))),
                           float(1.4826 * np.median(np.abs(residual - np.median(residual)))), int(inliers.sum()), share,
                           float(np.median(np.abs(normals[inliers] @ wall[1])))))
-    kept = []
-    for wall in sorted(walls, key=lambda w: -w.inliers):
-        if (wall.building_share >= params.wall_building_share and wall.alignment >= params.wall_alignment
-                and not any(_relief_of(wall, bigger) for bigger in kept)):
-            kept.append(wall)
-    return kept
-
-
-def _relief_of(wall: Wall, bigger: Wall) -> bool:
-    """Whether `wall` is a part of `bigger`'s facade standing out of it or set into it (a cornice,
-    a plinth): parallel to it within 10 degrees, and their rectangles overlap on it. Offsets are
-    measured from the facade's main plane, so its relief shows as offsets."""
-    if abs(float(wall.normal @ bigger.normal)) < np.cos(np.radians(10)):
-        return False
-    shift = float((wall.centre - bigger.centre) @ bigger.axis) * (1 if wall.axis @ bigger.axis > 0 else -1)
-    along = sorted((wall.along_range[0] + shift, wall.along_range[1] + shift)) if wall.axis @ bigger.axis > 0 else \
-        sorted((-wall.along_range[1] + shift, -wall.along_range[0] + shift))
-    return (along[0] < bigger.along_range[1] and along[1] > bigger.along_range[0]
-            and wall.up_range[0] < bigger.up_range[1] and wall.up_range[1] > bigger.up_range[0])
+    return [wall for wall in walls
+            if wall.building_share >= params.wall_building_share and wall.alignment >= params.wall_alignment]
 
 
 def _support(points: np.ndarray, normals: np.ndarray, planes: np.ndarray, offsets: np.ndarray, band: float
@@ -302,15 +292,22 @@ def facade_structure(xyz: np.ndarray, normals: np.ndarray, labels: np.ndarray, c
     offset, facing = np.full(n, np.nan), np.full(n, np.nan)
     walls = find_walls(xyz, normals, labels, up, cameras.centers, params.wall_band * spacing, params, rng) \
         if spacing > 0 else []
-    # A point belongs to the nearest wall whose rectangle (grown by a tenth) holds it.
-    for index, wall in enumerate(walls):
+    # A point belongs to the wall with the most inliers whose rectangle (grown by a tenth) holds
+    # it, unless a smaller wall that holds it is nearer and either turned away from the bigger one
+    # (a corner's other wall) or the point stands farther in front of the bigger one than a
+    # facade's relief reaches (a wing standing forward of the main front); what lies behind a
+    # wall stays with the bigger wall parallel to it (a portal's door behind its steps).
+    reach = params.front_reach * spacing
+    for index in np.argsort([-wall.inliers for wall in walls], kind="stable"):
+        wall = walls[index]
         along, height = (xyz - wall.centre) @ wall.axis, xyz @ up
         grow_along = 0.1 * (wall.along_range[1] - wall.along_range[0])
         grow_up = 0.1 * (wall.up_range[1] - wall.up_range[0])
         distance = (xyz - wall.centre) @ wall.normal
-        inside = ((along >= wall.along_range[0] - grow_along) & (along <= wall.along_range[1] + grow_along)
-                  & (height >= wall.up_range[0] - grow_up) & (height <= wall.up_range[1] + grow_up)
-                  & ~(np.abs(offset) <= np.abs(distance)))                  # NaN (no wall yet) compares False
+        turned = np.array([abs(float(other.normal @ wall.normal)) < np.cos(np.radians(10)) for other in walls] + [True])
+        free = (wall_of < 0) | (((offset < -reach) | turned[wall_of]) & (np.abs(distance) < np.abs(offset)))
+        inside = (free & (along >= wall.along_range[0] - grow_along) & (along <= wall.along_range[1] + grow_along)
+                  & (height >= wall.up_range[0] - grow_up) & (height <= wall.up_range[1] + grow_up))
         wall_of[inside] = index
         offset[inside] = distance[inside]
         facing[inside] = np.abs(normals[inside] @ wall.normal)
@@ -452,10 +449,10 @@ def opening_regions(labels: np.ndarray, structure: FacadeStructure, xyz: np.ndar
                     params: GeometryParams) -> np.ndarray:
     """Per point, the opening it lies in on its wall (0: none; ids distinct across walls): the
     points facing a wall at its openings' depth (within the wall band of its range) that are
-    labelled window or door, rasterised on the wall (cells of `opening_cells` spacings, closed by
-    one cell) and grouped into connected regions; then every facing window or door point set
-    back behind the wall (by twice the band) whose cell a region covers, whatever its depth (a
-    door leaf's noisy depth, a window's frame)."""
+    labelled window or door, rasterised on the wall (cells of `opening_cells` spacings, closed
+    across `OPENING_GAP_CELLS` up and one across) and grouped into connected regions; then every
+    facing window or door point set back behind the wall (by twice the band) whose cell a region
+    covers, whatever its depth (a door leaf's noisy depth, a window's frame)."""
     cell = params.opening_cells * structure.spacing
     band = params.wall_band * structure.spacing
     region_of = np.zeros(len(labels), np.int64)
@@ -476,7 +473,7 @@ def opening_regions(labels: np.ndarray, structure: FacadeStructure, xyz: np.ndar
         row = np.floor((upward.max() - upward) / cell).astype(np.int64)
         raster = np.zeros((row.max() + 1, col.max() + 1), np.uint8)
         raster[row[at_depth], col[at_depth]] = 1
-        raster = cv2.morphologyEx(raster, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        raster = cv2.morphologyEx(raster, cv2.MORPH_CLOSE, np.ones((OPENING_GAP_CELLS, 3), np.uint8))
         count, regions = cv2.connectedComponents(raster, connectivity=8)
         region = regions[row, col]
         region_of[candidates[region > 0]] = region[region > 0] + first - 1

@@ -45,10 +45,8 @@ NAME = "sgbm"
 class SGBMSettings:
     """Settings of the "sgbm" backend (the defaults' figures are in `tasks.mvs.core.MVSParams`).
 
-    label_check, measured on training seed 7 with the former defaults: with the shipped model it
-    keeps the dense labels right (accuracy 0.915 against 0.892 without) for 1 % of completeness;
-    with ground-truth labels it changes nothing; with label maps 30 % wrong it costs 28 % of the
-    completeness: turn it off for noisy labels (`--mvs-label-check false`).
+    label_check: what it costs and gives with noisy label maps is measured by
+    bench/bench_noisy_labels.py, and stated once, in README (`--mvs-label-check`).
     """
     # SGBM
     block_size: int = 5
