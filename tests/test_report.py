@@ -113,6 +113,21 @@ def test_report_page_says_what_the_label_maps_allow():
     assert page.count("<td>dense_views</td>") == 0, "the ceiling is not a labelling of its own"
 
 
+def test_report_page_shows_the_walls_and_what_geometry_changed():
+    geometry = {"walls": 1, "unit": "spacing", "walls_found": [{"inliers": 197428, "building_share": 0.992,
+                                                                "width": 1330.0, "height": 626.6, "sigma": 0.86}],
+                "opening_depths": {"wall 0 window": [26.0, 35.0]},
+                "changed": {"free_standing": 24564, "reveal": 25760, "opening": 0},
+                "recess": {"window": {"points": 129814, "offset_p10": 28.1, "offset_median": 31.8, "offset_p90": 33.5}}}
+    page = report_page({"geometry": geometry, "label_transfer": {
+        "dense": {"points": 10, "accuracy": 0.985}, "dense_before_geometry": {"points": 10, "accuracy": 0.954}}},
+        {}, None, None)
+    assert "point spacings" in page and "197,428" in page and "wall 0 window" in page
+    assert "reveal" in page and "25,760" in page and "31.80" in page
+    assert "<td>dense_before_geometry</td>" in page and "0.954" in page
+    assert "No wall was found" in report_page({"geometry": {"walls": 0}}, {}, None, None)
+
+
 def test_summary_page_links_reports_and_names_errors():
     rows = [{"name": "a", "status": "ok", "error": None, "report": "a/report.json", "report_html": "a/report.html"},
             {"name": "b", "status": "failed", "error": "inputs: b.jpg is cut short", "report": None}]
