@@ -585,7 +585,10 @@ class LabelGeometry(Stage):
 def recess_table(clouds: LabelledClouds) -> dict:
     """Per facade class of a LabelGeometry folder's final labels: the points on a wall and how far
     behind it they lie (median, 10th and 90th percentile, in the folder's unit): the recess of
-    windows and doors that the corrections rest on, for any reader to check."""
+    windows and doors that the corrections rest on, for any reader to check; {} where geometry
+    was off or the cloud had no normals (no cues were written)."""
+    if "unit" not in geometry_summary(clouds):
+        return {}
     labels, wall, offset = (clouds.column("dense", name) for name in ("label", "wall", "offset"))
     table = {}
     for cls in FACADE_CLASSES:

@@ -237,3 +237,22 @@ def test_two_walls_at_a_corner_each_measure_their_own_openings():
                                structure, xyz, params)
     assert len(structure.walls) == 2
     assert np.array_equal(corrected.labels, truth)
+
+
+def test_with_geometry_off_the_folder_reports_no_walls_and_no_recess(tmp_path):
+    """--label-geometry false: the labels pass as they are, no cues are written, and what reads
+    the folder (Evaluate's recess table and pictures) says there is nothing to show."""
+    from data.io import write_json
+    from tasks.base import STAGE_RECORD
+    from tasks.geometry import Corrected, geometry_summary, recess_table, refine_with_geometry
+    from tasks.label_transfer import LabelledClouds, write_result
+    facade = Facade(WINDOWS[:2])
+    labels = facade.labels(rim=W)
+    write_result(tmp_path, "dense", facade.xyz, np.zeros((len(labels), 3), np.uint8),
+                 {"label": labels, "votes": np.ones(len(labels), np.uint16), "margin": np.ones(len(labels), np.float32)})
+    clouds = LabelledClouds(tmp_path)
+    corrected, structure = refine_with_geometry(facade.xyz, facade.normals, clouds, np.eye(NUM_CLASSES)[labels],
+                                                cameras_in_front(), None, GeometryParams(enabled=False))
+    assert isinstance(corrected, Corrected) and structure is None and np.array_equal(corrected.labels, labels)
+    write_json(tmp_path / STAGE_RECORD, {"summary": {"geometry": corrected.stats}})
+    assert geometry_summary(clouds) == {"walls": 0} and recess_table(clouds) == {}

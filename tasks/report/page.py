@@ -263,7 +263,8 @@ def geometry_section(geometry: dict) -> str:
     """LabelGeometry's walls, its openings' depths, what it changed and the recess of the final
     window and door points (report.json `geometry`)."""
     if not geometry.get("walls"):
-        return "<p>No wall was found in the dense cloud: the labels are the diffused ones.</p>"
+        return ("<p>No wall was found in the dense cloud (or geometry was off, <code>--label-geometry false</code>): "
+                "the labels are the diffused ones.</p>")
     unit = "m" if geometry.get("unit") == "m" else "point spacings"
     out = (f"<p>{geometry['walls']} walls (vertical planes, mostly building), lengths in {unit}; the pictures "
            "<code>render_wall_offsets</code> (blue in front of the wall, red behind it) and <code>render_walls</code> "
