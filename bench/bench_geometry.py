@@ -44,7 +44,7 @@ def main() -> int:
         upstream = {name.split("-")[0]: run / name for name in stage_record(folders[-1])["upstream"]}
         dense = read_ply(DenseResult(upstream["mvs"]).ply_path)
         xyz, normals = ply_xyz(dense), ply_normals(dense)
-        diffused = LabelledClouds(upstream["diffusion"])
+        diffused = LabelledClouds(upstream["diffusion"]).columns("dense", ("label", "margin"))
         probabilities = LabelledClouds(upstream["transfer"]).probabilities("dense")
         cameras = SparseModel(upstream["sfm"]).cameras
         georef = read_georef(upstream["sfm"])
@@ -53,8 +53,8 @@ def main() -> int:
             if attempt == 0:
                 tracemalloc.start()
             started = time.perf_counter()
-            corrected, structure = refine_with_geometry(xyz, normals, diffused, probabilities, cameras, georef,
-                                                        GeometryParams())
+            corrected, structure = refine_with_geometry(xyz, normals, diffused["label"], diffused["margin"],
+                                                        probabilities, cameras, georef, GeometryParams())
             times.append(time.perf_counter() - started)
             if attempt == 0:
                 _, peak = tracemalloc.get_traced_memory()

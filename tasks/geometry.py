@@ -64,6 +64,7 @@ from tasks.diffusion import LabelDiffusion
 from tasks.georef import model_up
 from tasks.label_transfer import LabelTransfer, LabelledClouds, labeled_cloud_publishes, summary, write_result
 from tasks.mvs import MVS, DenseResult
+from tasks.params import checked
 from tasks.sfm import SfM, SparseModel, read_georef
 
 BUILDING, WINDOW, DOOR = CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["door"]
@@ -77,6 +78,9 @@ HYPOTHESES_AT_ONCE = 50  # RANSAC's hypotheses scored together: (sample points, 
 # geometry_rule per point: which correction changed its label (0: none).
 KEPT, FREE_STANDING, REVEAL, OPENING = range(4)
 RULE_NAMES = {FREE_STANDING: "free_standing", REVEAL: "reveal", OPENING: "opening"}
+# LabelDiffusion's columns that the final table carries on beside the corrected labels.
+DIFFUSED_COLUMNS = ("votes", "agreement", "ambiguous", "margin", "entropy", "label_fused", "ambiguous_fused",
+                    "label_votes", "ambiguous_votes")
 
 
 @dataclass(frozen=True)
@@ -513,20 +517,19 @@ def _openings(labels, rule, probabilities, structure: FacadeStructure, region_of
 
 # --- the Luigi task -------------------------------------------------------------------------
 
-def refine_with_geometry(xyz: np.ndarray, normals: np.ndarray | None, diffused: LabelledClouds,
+def refine_with_geometry(xyz: np.ndarray, normals: np.ndarray | None, labels: np.ndarray, margin: np.ndarray,
                          probabilities: np.ndarray, cameras: CameraSet, georef: dict | None,
                          params: GeometryParams, progress=None) -> tuple[Corrected, FacadeStructure | None]:
-    """LabelGeometry's work on one cloud: the structure and the corrected labels (the labels as
-    they are where the cloud has no normals or geometry is off); `progress(done, 2, message)`
-    after each."""
-    labels = diffused.labels("dense")
+    """LabelGeometry's work on one cloud (the diffused labels and their fused margin): the
+    structure and the corrected labels (the labels as they are where the cloud has no normals or
+    geometry is off); `progress(done, 2, message)` after each."""
     if normals is None or not params.enabled or len(xyz) == 0:
         return Corrected(labels.copy(), np.zeros(len(labels), np.uint8), {"walls": 0}), None
     up = np.array([0.0, 0.0, 1.0]) if georef else None  # a georeferenced frame is the CRS's: z is up
     structure = facade_structure(xyz, normals, labels, cameras, params, up=up, metric=georef is not None)
     if progress:
         progress(1, 2, f"{len(structure.walls)} walls")
-    corrected = correct_labels(labels, probabilities, diffused.column("dense", "margin"), structure, xyz, params)
+    corrected = correct_labels(labels, probabilities, margin, structure, xyz, params)
     if progress:
         progress(2, 2, "labels corrected")
     return corrected, structure
@@ -543,9 +546,10 @@ class LabelGeometry(Stage):
     stage = "geometry"
     libraries = RESULT_LIBRARIES + ("scipy", "laspy", "lazrs")  # the components, the LAS, whether a LAZ is written
     publishes = labeled_cloud_publishes("dense", las=True)
-    label_geometry = luigi.BoolParameter(default=GeometryParams.enabled, parsing=luigi.BoolParameter.EXPLICIT_PARSING,
-                                         description="correct the dense labels by the walls, openings and ground "
-                                                     "of the cloud (false: the diffused labels are final)")
+    label_geometry = checked(luigi.BoolParameter, "label_geometry", GeometryParams.enabled, example="false",
+                             parsing=luigi.BoolParameter.EXPLICIT_PARSING,
+                             description="correct the dense labels by the walls, openings and ground of the cloud "
+                                         "(false: the diffused labels are final)")
 
     def requires(self):
         return {"mvs": self.clone(MVS), "transfer": self.clone(LabelTransfer), "diffusion": self.clone(LabelDiffusion),
@@ -556,18 +560,17 @@ class LabelGeometry(Stage):
 
     def build(self, out_dir: Path) -> dict:
         dense = read_ply(DenseResult(self.input_dir("mvs")).ply_path)
-        diffused = LabelledClouds(self.input_dir("diffusion"))
+        diffused = LabelledClouds(self.input_dir("diffusion")).columns("dense", ("label",) + DIFFUSED_COLUMNS)
         georef = read_georef(self.input_dir("sfm"))
         xyz = ply_xyz(dense)
         with self.step("steps: walls, then labels") as progress:
             corrected, structure = refine_with_geometry(
-                xyz, ply_normals(dense), diffused, LabelledClouds(self.input_dir("transfer")).probabilities("dense"),
+                xyz, ply_normals(dense), diffused["label"], diffused["margin"],
+                LabelledClouds(self.input_dir("transfer")).probabilities("dense"),
                 SparseModel(self.input_dir("sfm")).cameras, georef, self.settings(), progress)
-        columns = {name: diffused.column("dense", name) for name in
-                   ("votes", "agreement", "ambiguous", "margin", "entropy", "label_fused", "ambiguous_fused",
-                    "label_votes", "ambiguous_votes")}
-        columns = {"label": corrected.labels, **columns, "label_diffused": diffused.labels("dense"),
-                   "geometry_rule": corrected.rule, **(structure.columns() if structure else {})}
+        columns = {"label": corrected.labels, **{name: diffused[name] for name in DIFFUSED_COLUMNS},
+                   "label_diffused": diffused["label"], "geometry_rule": corrected.rule,
+                   **(structure.columns() if structure else {})}
         columns["ambiguous"] = columns["ambiguous"] & (corrected.rule == KEPT)
         write_result(out_dir, "dense", xyz, ply_rgb(dense), columns, las=True, georef=georef)
         stats = corrected.stats

@@ -539,6 +539,11 @@ class LabelledClouds:
         """One column of a kind's per-point table (`LABEL_COLUMNS`)."""
         return read_table(self.dir / _labels_table(kind)).column(name).to_numpy()
 
+    def columns(self, kind: str, names) -> dict[str, np.ndarray]:
+        """Several columns of a kind's per-point table, read once."""
+        table = read_table(self.dir / _labels_table(kind))
+        return {name: table.column(name).to_numpy() for name in names}
+
     def probabilities(self, kind: str) -> np.ndarray:
         """(N, NUM_CLASSES) float32: the fused class probabilities (`write_probabilities`)."""
         table = read_table(self.dir / _probabilities_table(kind))

@@ -134,6 +134,9 @@ def test_unparsable_parameter_names_itself():
     from tasks.mask import Mask
     with pytest.raises(ParameterError, match=r"--mask-classes 'notjson': cannot be read .*e\.g\."):
         Mask.mask_classes.parse("notjson")
+    from tasks.geometry import LabelGeometry
+    with pytest.raises(ParameterError, match=r"--label-geometry 'maybe': cannot be read .*e\.g\. --label-geometry false"):
+        LabelGeometry.label_geometry.parse("maybe")
 
 
 def test_bad_input_fails_before_any_stage(small_scene, tmp_path):

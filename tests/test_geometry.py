@@ -40,7 +40,6 @@ class Facade:
 
     def __init__(self, openings, recess=0.25, pole=False, ground=True):
         pieces = []
-        inside = lambda x, z: np.zeros(len(x), bool)  # noqa: E731
         for (x0, x1, z0, z1, kind) in openings:
             pieces.append(patch((x0, x1), (z0, z1), (0, recess, 0), self.X, self.Z, -self.Y, kind))
             pieces.append(patch((0, recess), (z0, z1), (x0, 0, 0), self.Y, self.Z, self.X, "reveal"))
@@ -251,7 +250,8 @@ def test_with_geometry_off_the_folder_reports_no_walls_and_no_recess(tmp_path):
     write_result(tmp_path, "dense", facade.xyz, np.zeros((len(labels), 3), np.uint8),
                  {"label": labels, "votes": np.ones(len(labels), np.uint16), "margin": np.ones(len(labels), np.float32)})
     clouds = LabelledClouds(tmp_path)
-    corrected, structure = refine_with_geometry(facade.xyz, facade.normals, clouds, np.eye(NUM_CLASSES)[labels],
+    corrected, structure = refine_with_geometry(facade.xyz, facade.normals, clouds.labels("dense"),
+                                                clouds.column("dense", "margin"), np.eye(NUM_CLASSES)[labels],
                                                 cameras_in_front(), None, GeometryParams(enabled=False))
     assert isinstance(corrected, Corrected) and structure is None and np.array_equal(corrected.labels, labels)
     write_json(tmp_path / STAGE_RECORD, {"summary": {"geometry": corrected.stats}})
