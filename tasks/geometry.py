@@ -333,8 +333,9 @@ class Corrected:
 def opening_depths(structure: FacadeStructure, labels: np.ndarray, margin: np.ndarray, params: GeometryParams
                    ) -> dict[tuple[int, int], tuple[float, float]]:
     """Per (wall, class) of window and door: the depth range (model units) of the class's sure
-    points that face the wall and lie behind it, where enough of them do and they are set back
-    more than twice the wall band (openings flush with the wall say nothing geometry can use).
+    points that face the wall and lie behind it, where enough of them do, their peak is set back
+    more than twice the wall band (openings flush with the wall say nothing geometry can use) and
+    their range starts behind the band.
     The range is the histogram's peak (bins of a spacing) and the bins on either side of it that
     hold at least `depth_peak_share` of the peak's points: a segmenter that draws windows too
     large, and is sure of it, puts points of the wall's noisy edge among them, which percentiles
@@ -354,7 +355,7 @@ def opening_depths(structure: FacadeStructure, labels: np.ndarray, margin: np.nd
             full = counts >= params.depth_peak_share * counts[peak]
             low = peak - int(np.argmin(full[peak::-1])) + 1 if not full[:peak + 1].all() else 0
             high = peak + int(np.argmin(full[peak:])) - 1 if not full[peak:].all() else len(counts) - 1
-            if edges[low] > 2 * band:
+            if edges[peak] > 2 * band and edges[low] > band:
                 depths[(index, cls)] = (float(edges[low]), float(edges[high + 1]))
     return depths
 

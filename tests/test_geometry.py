@@ -8,7 +8,8 @@ import pytest
 
 from data.cameras import CameraSet
 from data.classes import CLASS_ID, NUM_CLASSES
-from tasks.geometry import FREE_STANDING, KEPT, OPENING, REVEAL, GeometryParams, correct_labels, facade_structure
+from tasks.geometry import (FREE_STANDING, KEPT, OPENING, REVEAL, GeometryParams, correct_labels, facade_structure,
+                            opening_depths)
 
 B, W, D, G, O, V = (CLASS_ID[c] for c in ("building", "window", "door", "ground", "obstacle", "vegetation"))
 STEP = 0.02  # metres between the points
@@ -115,6 +116,22 @@ def test_windows_drawn_too_large_give_their_rims_and_reveals_back_to_the_wall():
     assert np.array_equal(corrected.labels, facade.labels())                     # exactly the truth
     assert np.all(corrected.rule[np.isin(facade.part, ("rim", "reveal"))] == REVEAL)
     assert np.all(corrected.rule[np.isin(facade.part, ("wall", "window", "door", "ground"))] == KEPT)
+
+
+def test_shallow_windows_whose_depths_spread_towards_the_wall_still_give_their_rims_back():
+    """Windows 9 spacings deep, their depths as noisy as MVS makes them (the tail reaches 5
+    spacings, inside twice the wall band): their depth is still told from the wall's."""
+    facade = Facade(WINDOWS, recess=0.18)
+    pane = facade.part == "window"
+    facade.xyz[pane, 1] += np.random.default_rng(1).normal(0, 0.03, pane.sum())
+    corrected, structure = facade.correct(facade.labels(rim=W, reveal=W))
+    low, _ = opening_depths(structure, facade.labels(rim=W, reveal=W), np.ones(len(pane)), GeometryParams())[(0, W)]
+    band = GeometryParams().wall_band * structure.spacing
+    assert band < low <= 2 * band                    # the range starts inside twice the band
+    # the wall around each window and its reveals as far back as the windows' range begins
+    rims = (facade.part == "rim") | ((facade.part == "reveal") & (structure.offset < low))
+    assert np.all(corrected.labels[rims] == B) and np.all(corrected.rule[rims] == REVEAL)
+    assert np.mean(corrected.labels[pane] == W) > 0.99
 
 
 def test_a_ground_floor_window_called_door_is_a_window_and_the_door_stays():

@@ -13,6 +13,7 @@ import pytest
 from data.cameras import CameraSet
 from data.classes import CLASS_ID
 from tasks.mvs.backends.sgbm import SGBMSettings, compute_depth_map
+from tasks.mvs.depth import refused_by_label
 from tasks.mvs.core import PER_VIEW_STATS, MVSParams, run_mvs, view_figures
 from tasks.mvs.fusion import FusionSettings, WorldMaps, fuse_depth_maps, fuse_depth_maps_colmap
 from tasks.mvs.views import ViewSelection, depth_range, select_neighbours
@@ -274,10 +275,16 @@ def test_label_mismatch_rejects_depths(scene):
     assert on.stats["rejected_by_label"] > 0.5 * panel_ref.sum()
     assert off.stats["rejected_by_label"] == 0
     assert (off.depth[panel_ref] > 0).mean() > 0.5
-    # where one pair's labels disagree, the other pair's depth alone does not stand in (a depth
-    # that one pair alone gives is kept only where the other pairs found nothing): the panel
-    # loses its depths, the wall keeps depths both pairs agree on
-    assert (on.depth[panel_ref] > 0).mean() < 0.05
+    # where both pairs see the panel, neighbour 4 and the reference outvote neighbour 0, and pair
+    # 4's depth stands alone: kept as a lone pair's, which fusion asks one more view to confirm
+    # (unless its partner's image confirms it, `lone_min_ncc`); the wall keeps depths both pairs
+    # agree on
+    panel_kept = panel_ref & (on.depth > 0)
+    assert panel_kept.sum() > 0.9 * panel_ref.sum()
+    assert set(np.unique(on.partner[panel_kept]).tolist()) <= {-1, 0, 4}   # lone or confirmed by its image
+    assert (on.partner[panel_kept] == 0).mean() < 0.01                      # neighbour 0 only where 4 saw nothing
+    both = panel_kept & (off.depth > 0)
+    assert np.median(np.abs(on.depth[both] / off.depth[both] - 1)) < 0.005
     wall_ref = scene["labels"][2] == CLASS_ID["building"]
     assert (on.depth[wall_ref] > 0).mean() > 0.5 and (on.partner[wall_ref & (on.depth > 0)] == -1).mean() > 0.5
     # unlabeled pixels are never rejected
@@ -298,6 +305,59 @@ def test_fusion_requires_agreeing_views(scene):
     # exact depths: every point lies on a plane and duplicates are merged (fewer points than pixels)
     assert len(cloud) < 0.6 * sum((dd > 0).sum() for dd in scene["depths"])
     assert cloud.stats["rejected_by_views"] >= 900
+
+
+def test_the_label_check_refuses_a_class_unless_the_other_views_outvote_the_reference():
+    B, W, D = CLASS_ID["building"], CLASS_ID["window"], CLASS_ID["door"]
+    reference = np.array([B, B, W, 0, B], np.uint8)
+    observations = [(np.array([0, 1, 2, 3, 4]), np.array([B, W, B, W, W], np.uint8)),
+                    (np.array([0, 1, 2, 4]), np.array([B, B, B, D], np.uint8)),
+                    (np.array([1, 2]), np.array([B, B], np.uint8))]
+    refused = refused_by_label(reference, observations)
+    # item 1: one window against three buildings; item 2: three buildings outvote the reference's
+    # window; item 3: the reference is unlabelled; item 4: window and door, one each, tie the reference
+    assert [r.tolist() for r in refused] == [[False, True, False, False, True], [False, False, False, True],
+                                             [False, False]]
+
+
+def test_a_reference_wrong_in_a_blob_keeps_its_depths_where_its_neighbours_agree(scene):
+    """Per-view label noise: the reference's map is wrong in a stripe its four neighbours get right."""
+    cams = scene["cameras"]
+    labels = [lab.copy() for lab in scene["labels"]]
+    stripe = np.zeros(labels[2].shape, bool)
+    stripe[:, 100:180] = True
+    labels[2][stripe] = CLASS_ID["vegetation"]
+    sparse = (scene["xyz"], scene["point_index"], scene["camera_index"])
+    args = (2, [0, 1, 3, 4], cams, scene["images"], None)
+    clean = compute_depth_map(*args, scene["labels"], SGBMSettings(), sparse=sparse)
+    noisy = compute_depth_map(*args, labels, SGBMSettings(), sparse=sparse)
+    assert (noisy.depth[stripe] > 0).mean() >= 0.97 * (clean.depth[stripe] > 0).mean() > 0.5
+    # one neighbour against the reference is a tie: the depth is left to fusion, where more views vote
+    lone = compute_depth_map(2, [1], cams, scene["images"], None, labels, SGBMSettings(), sparse=sparse)
+    assert (lone.depth[stripe] > 0).mean() > 0.9 and lone.stats["rejected_by_label"] == 0
+
+
+def test_fusion_outvotes_each_views_own_wrong_stripe(scene):
+    """Every view wrong in a stripe of its own: each keeps the support of the views that are right."""
+    cams = scene["cameras"]
+    normals = [np.zeros(d.shape + (3,), np.float32) for d in scene["depths"]]
+    settings = FusionSettings(min_views=4)
+    clean = fuse_depth_maps(cams, scene["depths"], normals, scene["images"], scene["labels"], settings)
+    labels = [lab.copy() for lab in scene["labels"]]
+    for k, lab in enumerate(labels):
+        lab[:, k * lab.shape[1] // 5:(k + 1) * lab.shape[1] // 5] = CLASS_ID["vegetation"]
+    noisy = fuse_depth_maps(cams, scene["depths"], normals, scene["images"], labels, settings)
+    assert noisy.stats["rejected_by_label"] > 0
+    # as many points as the clean maps give (a refused view's pixels are consumed, not points again)
+    assert 0.97 * len(clean) <= len(noisy) <= 1.03 * len(clean)
+    assert noisy.support.min() >= 4
+    # two views alone, their labels apart in a stripe: a tie, and fusion refuses it
+    two = [[1], [0]] + [[]] * (len(cams) - 2)
+    pair = fuse_depth_maps(cams, scene["depths"], normals, scene["images"], labels, FusionSettings(min_views=2),
+                           candidates=two)
+    free = fuse_depth_maps(cams, scene["depths"], normals, scene["images"], labels,
+                           FusionSettings(min_views=2, label_check=False), candidates=two)
+    assert pair.stats["rejected_by_label"] > 0 and len(pair) < 0.7 * len(free)
 
 
 def test_world_maps_are_the_whole_maps_rows_with_rays_once_per_camera(scene):

@@ -113,7 +113,8 @@ class MVS(BlockedStage):
                              description="longest image side for dense stereo (0: as ingested)")
     mvs_label_check = checked(luigi.BoolParameter, "mvs_label_check", SGBMSettings.label_check, example="false",
                               parsing=luigi.BoolParameter.EXPLICIT_PARSING,
-                              description="reject depths whose labels disagree between views")
+                              description="reject depths whose labels disagree between views, unless more views agree "
+                                          "with the other label")
     mvs_min_views = checked(luigi.IntParameter, "mvs_min_views", FusionSettings.min_views, at_least(1), "3",
                             description="views (the source included) that must agree on a dense point")
     mvs_fusion = checked(luigi.ChoiceParameter, "mvs_fusion", FusionSettings.method, choices=FUSION_METHODS,

@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from data.classes import NUM_CLASSES, UNLABELED
+
 
 @dataclass
 class DepthResult:
@@ -18,6 +20,36 @@ class DepthResult:
     stats: dict = field(default_factory=dict)
     # int16 HxW: for a depth that one stereo pair alone gave, that pair's other camera; -1 otherwise
     partner: np.ndarray | None = None
+
+
+def refused_by_label(reference: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]],
+                     refuse_ties: bool = True) -> list[np.ndarray]:
+    """The label check: which of the other views' observations of the reference's items it refuses.
+
+    `reference`: the reference view's class per item (a pixel, a point); `observations`: per other
+    view, (items, class there), items unique within one view. An observation is refused where it
+    and the reference are both labelled and differ, unless the other views outvote the reference:
+    more observations share its class than share the reference's, the reference counting once
+    (as many: refused with `refuse_ties`). A view whose map is wrong in a blob then loses its own
+    observations there, not every other view's of the same surface too (bench/bench_noisy_labels.py
+    measures what that keeps).
+    """
+    labelled = lambda classes: np.where(classes < NUM_CLASSES, classes, UNLABELED).astype(np.intp)
+    reference = labelled(np.asarray(reference))
+    votes = np.zeros((len(reference), NUM_CLASSES), np.uint16)
+    votes[np.arange(len(reference)), reference] = 1
+    observed = []
+    for items, classes in observations:
+        classes = labelled(np.asarray(classes))
+        votes[items, classes] += 1
+        observed.append(classes)
+    refused = []
+    for (items, _), classes in zip(observations, observed):
+        own, theirs = votes[items, reference[items]], votes[items, classes]
+        outvoted = theirs <= own if refuse_ties else theirs < own
+        refused.append((reference[items] != UNLABELED) & (classes != UNLABELED) & (classes != reference[items])
+                       & outvoted)
+    return refused
 
 
 def normals_from_depth(depth: np.ndarray, rays: np.ndarray, window: int = 5) -> np.ndarray:

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from data.cameras import CameraSet, image_rays
-from data.classes import UNLABELED
 from tasks.mvs.colmap_workspace import write_workspace
+from tasks.mvs.depth import refused_by_label
 
 FUSION_METHODS = ("own", "colmap")
 
@@ -29,7 +29,7 @@ class FusionSettings:
     depth_tol: float = 0.015             # relative depth consistency when reprojecting
     normal_deg: float = 0.0              # max normal disagreement (0: not checked)
     min_views: int = 2                   # views (the source included) that must agree
-    label_check: bool = True             # labelled views with another class do not support a point
+    label_check: bool = True             # labelled views with another class do not support a point, unless they outvote it
     stride: int = 1                      # take every k-th pixel of each depth map as a source
     max_views: int = 20                  # views checked per source view (those sharing most sparse points)
 
@@ -84,10 +84,10 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
     `stride`-th pixel) is back-projected and reprojected into every other view. A view
     supports it when the depth it holds at the reprojected pixel is within depth_tol
     (relative) of the reprojected depth (and, with label_check, its label there agrees when
-    both are labelled; with normal_deg > 0, its normal agrees). A point is kept when
+    both are labelled, or the supporting views outvote the source's label: `refused_by_label`; with normal_deg > 0, its normal agrees). A point is kept when
     1 + supporting views >= min_views; its position, colour and normal are the means over the
-    source and supporting observations, and the supporting pixels are consumed so that they do
-    not start points of their own. `candidates[i]` limits the views checked for view i (all
+    source and supporting observations, and the pixels whose depth agrees (supporting or refused
+    by label) are consumed so that they do not start points of their own. `candidates[i]` limits the views checked for view i (all
     others when None; `overlapping_views` gives those that share sparse points). `partners[i]`
     (the backends' `DepthResult.partner`, None: none) marks depths that one stereo pair alone
     gave: such a point needs one supporting view more, and the lone depth of its own partner from
@@ -127,7 +127,7 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
         li = labels[i].reshape(-1)[idx] if (labels is not None and labels[i] is not None) else None
         # the pair's other camera for a depth one pair alone gave, -1 otherwise (None: not known)
         lone_i = partners[i].reshape(-1)[idx] if (partners is not None and partners[i] is not None) else None
-        consumed = []
+        supports = []                                          # (view, source items, its pixels) that agree
         for k in (range(n) if candidates is None else candidates[i]):
             if k == i:
                 continue
@@ -149,25 +149,30 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
                 # the two lone depths of one stereo pair, each from the other, are one measurement
                 same_pair = (lone_i[sel] == k) & (partners[k].reshape(-1)[pix] == i)
                 ok &= ~same_pair
-            if params.label_check and li is not None and labels[k] is not None:
-                lk = labels[k].reshape(-1)[pix]
-                bad = ok & (li[sel] != UNLABELED) & (lk != UNLABELED) & (li[sel] != lk)
-                stats["rejected_by_label"] += int(bad.sum())
-                ok &= ~bad
             sel, pix = sel[ok], pix[ok]
-            if len(sel) == 0:
-                continue
+            if len(sel):
+                supports.append((k, sel, pix))
+        agreeing = supports                                     # the label check refuses some; all are consumed
+        if params.label_check and li is not None:
+            supports = list(supports)
+            labelled = [s for s, (k, _, _) in enumerate(supports) if labels[k] is not None]
+            refused = refused_by_label(li, [(supports[s][1], labels[supports[s][0]].reshape(-1)[supports[s][2]])
+                                            for s in labelled])
+            for s, bad in zip(labelled, refused):
+                k, sel, pix = supports[s]
+                supports[s] = (k, sel[~bad], pix[~bad])
+                stats["rejected_by_label"] += int(bad.sum())
+        for k, sel, pix in supports:
             acc[sel] += world.points(k, pix)
             col[sel] += images[k].reshape(-1, 3)[pix]
             if nrm is not None:
                 nrm[sel] += world.normals(k, pix)
             count[sel] += 1
-            consumed.append((k, sel, pix))
         need = params.min_views if lone_i is None else params.min_views + (lone_i >= 0)  # lone: one view more
         keep = count >= need
         stats["rejected_by_views"] += int((~keep).sum())
         used[i].reshape(-1)[idx] = True
-        for k, sel, pix in consumed:
+        for k, sel, pix in agreeing:
             used[k].reshape(-1)[pix[keep[sel]]] = True
         cnt = count[keep, None].astype(np.float64)
         out_xyz.append((acc[keep] / cnt).astype(np.float32))

@@ -20,8 +20,9 @@ fusion to confirm with one view more).
 Masks (True = excluded) and labels act after matching: disparity is computed on the whole
 image, then a depth estimate is dropped when its reference pixel or its matched neighbour pixel
 is masked (counted as removed by mask), or, with `label_check`, when the class at the reference
-pixel and the class at the matched neighbour pixel are both labelled and differ (counted as
-rejected by label).
+pixel and the class at the matched neighbour pixel are both labelled and differ and more of the
+pairs agree with the reference's class there than with the neighbour's (counted as rejected by
+label; a tie is left to fusion, where every view that sees the point votes).
 """
 from __future__ import annotations
 
@@ -33,8 +34,7 @@ import cv2
 import numpy as np
 
 from data.cameras import CameraSet, image_rays, pixel_rays
-from data.classes import UNLABELED
-from tasks.mvs.depth import DepthResult, normals_from_depth
+from tasks.mvs.depth import DepthResult, normals_from_depth, refused_by_label
 from tasks.mvs.sweep import sweep_depth
 from tasks.mvs.views import angle_deg, depth_range, rectifiable, rectifying_rotation, view_points
 
@@ -71,7 +71,7 @@ class SGBMSettings:
     pair_depth_tol: float = 0.01         # relative depth agreement between neighbour pairs
     min_consistent_pairs: int = 2        # pairs that must agree (capped per pixel, see compute_depth_map)
     min_tri_angle_deg: float = 1.0       # per-pixel triangulation angle floor
-    label_check: bool = True             # drop depths whose labels differ between the two views
+    label_check: bool = True             # drop depths whose labels differ between the two views (votes: refused_by_label)
     clip_depth_range: bool = True        # drop depths outside the view's sparse depth range
     neighbour_mask_check: bool = True    # also drop depths whose match lands in the neighbour's mask
     normal_window: int = 5
@@ -301,11 +301,12 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
     and converted to depth in camera i; then, per pair, estimates are dropped in this order:
     the reference pixel is masked (removed by mask); the matched point falls outside the
     neighbour's image; the matched neighbour pixel is masked (neighbour_mask_check; removed by
-    mask); the class at the reference pixel and the class at the matched neighbour pixel are both
-    labelled and differ (label_check); the depth lies outside the view's sparse depth range
-    (clip_depth_range). Of the remaining per-pair depths, a pixel keeps the mean of those within
+    mask); the depth lies outside the view's sparse depth range (clip_depth_range); the class at
+    the reference pixel and the class at the matched neighbour pixel are both labelled and differ,
+    and more of the pairs' matched classes agree with the reference's than with the neighbour's
+    (label_check, `refused_by_label`; a tie is left to fusion). Of the remaining per-pair depths, a pixel keeps the mean of those within
     pair_depth_tol of their median when at least min(min_consistent_pairs, pairs with an estimate
-    there; all pairs computed where a pair's labels disagreed) agree. A depth that one pair alone
+    there) agree (a pair the label check refused no longer counts: the pairs left there decide). A depth that one pair alone
     gave (surfaces that only one neighbour matches: ground seen past a corner, walls at an angle)
     is kept with that neighbour in `partner`, so that fusion asks one more view to confirm it and
     does not count the neighbour's own lone depth from the same pair
@@ -343,7 +344,7 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
              "depth_pixels": 0, "masked_pixels": int(mask_i.sum()) if mask_i is not None else 0,
              "depth_range": None if depth_range_i is None else tuple(depth_range_i), "pair_info": []}
     estimates, paired = [], []
-    disputed = np.zeros((H, W), bool)                      # a pair's labels disagreed here
+    observations = []                                      # (pair, reference pixels, class matched there)
     for j in neighbours:
         depth, info = _pair_depth(i, j, cameras, images, rays, depth_range_i, points, params)
         stats["pair_info"].append(info)
@@ -374,23 +375,26 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
             stats["removed_by_mask_neighbour"] += int(m_nb.sum())
             drop |= m_nb
         stats["removed_by_mask"] = stats["removed_by_mask_reference"] + stats["removed_by_mask_neighbour"]
-        if params.label_check and label_i is not None and labels[j] is not None:
-            li = label_i.reshape(-1)[idx]
-            lj = labels[j][rj, cj]
-            bad = (li != UNLABELED) & (lj != UNLABELED) & (li != lj) & ~drop
-            stats["rejected_by_label"] += int(bad.sum())
-            disputed.reshape(-1)[idx[bad]] = True
-            drop |= bad
         if params.clip_depth_range and depth_range_i is not None:
             dz = depth.reshape(-1)[idx]
             out_of_range = ((dz < depth_range_i[0]) | (dz > depth_range_i[1])) & ~drop
             stats["rejected_by_range"] += int(out_of_range.sum())
             drop |= out_of_range
+        if params.label_check and label_i is not None and labels[j] is not None:
+            observations.append((len(estimates), idx[~drop], labels[j][rj[~drop], cj[~drop]]))
         flat = depth.reshape(-1)
         flat[idx[drop]] = np.nan
         estimates.append(depth)
         paired.append(j)
 
+    if observations:
+        # a tie (one pair against the reference) is left to fusion, where every view that sees
+        # the point votes: refused here, the depth would be lost before they could
+        refused = refused_by_label(label_i.reshape(-1), [(pixels, classes) for _, pixels, classes in observations],
+                                   refuse_ties=False)
+        for (p, pixels, _), bad in zip(observations, refused):
+            estimates[p].reshape(-1)[pixels[bad]] = np.nan
+            stats["rejected_by_label"] += int(bad.sum())
     out = np.zeros((H, W), dtype=np.float32)
     partner = None
     if estimates:
@@ -408,10 +412,8 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
             agree = np.abs(sub - med[None]) <= params.pair_depth_tol * med[None]
         n_agree = agree.sum(axis=0)
         # pairs that must agree, capped at the pairs holding an estimate at this pixel: a surface
-        # that one neighbour alone matches keeps that pair's depth, marked as lone for fusion;
-        # not where a pair's labels disagreed (the label check drops such depths)
-        need = max(1, params.min_consistent_pairs)
-        need = np.where(disputed[any_est], min(need, len(estimates)), np.minimum(need, n_est[any_est]))
+        # that one neighbour alone matches keeps that pair's depth, marked as lone for fusion
+        need = np.minimum(max(1, params.min_consistent_pairs), n_est[any_est])
         keep = n_agree >= need
         mean = np.where(agree, sub, 0).sum(axis=0) / np.maximum(n_agree, 1)
         vals = np.where(keep, mean, 0).astype(np.float32)
