@@ -37,7 +37,10 @@ stands free in front of the wall is not the wall.
      those cover: a door leaf's noisy depth), take one class per opening: window or door by the
      fused probabilities summed over the opening; door only where the opening reaches down to the
      ground (a ground-floor window is a window). Building points there stay building: a portal's
-     archivolts step back to its door's depth, and a recessed wall is no opening.
+     archivolts step back to its door's depth, and a recessed wall is no opening;
+   - ON_GROUND: a building, window or door point on the ground (within the band of its plane,
+     facing up) and not on a wall (in front of the wall's band, or on none) is ground: a
+     segmenter sure that the strip of pavement at a wall's foot is the wall.
    A survey without walls (no plane holds enough points), or whose windows are not set back,
    keeps its labels. How the rules and their settings were chosen, and what each gave on a
    training seed: docs/ARCHITECTURE.md, "Labels in 3D".
@@ -76,8 +79,8 @@ OPENING_CLASSES = (WINDOW, DOOR)
 OPENING_GAP_CELLS = 7
 HYPOTHESES_AT_ONCE = 50  # RANSAC's hypotheses scored together: (sample points, 50) temporaries
 # geometry_rule per point: which correction changed its label (0: none).
-KEPT, FREE_STANDING, REVEAL, OPENING = range(4)
-RULE_NAMES = {FREE_STANDING: "free_standing", REVEAL: "reveal", OPENING: "opening"}
+KEPT, FREE_STANDING, REVEAL, OPENING, ON_GROUND = range(5)
+RULE_NAMES = {FREE_STANDING: "free_standing", REVEAL: "reveal", OPENING: "opening", ON_GROUND: "ground"}
 # LabelDiffusion's columns that the final table carries on beside the corrected labels.
 DIFFUSED_COLUMNS = ("votes", "agreement", "ambiguous", "margin", "entropy", "label_fused", "ambiguous_fused",
                     "label_votes", "ambiguous_votes")
@@ -402,6 +405,7 @@ def correct_labels(labels: np.ndarray, probabilities: np.ndarray, margin: np.nda
     region_of = opening_regions(labels, structure, xyz, depths, params)
     _reveals(labels, rule, structure, depths, region_of)
     _openings(labels, rule, probabilities, structure, region_of, params)
+    _ground(labels, rule, structure, band, params)
     for code, name in RULE_NAMES.items():
         stats["changed"][name] = int(np.sum(rule == code))
     return Corrected(labels, rule, stats)
@@ -444,9 +448,7 @@ def _free_standing(labels, rule, probabilities, structure: FacadeStructure, xyz,
     summed = [np.bincount(group, weights=probabilities[chosen_points, cls], minlength=len(touches))
               for cls in (OBSTACLE, VEGETATION)]
     labels[chosen_points] = np.where(summed[1] > params.vegetation_odds * summed[0], VEGETATION, OBSTACLE)[group]
-    on_ground = ((np.abs(structure.height[chosen_points]) < band)
-                 & (structure.verticality[chosen_points] > 1 - params.level_normal))
-    labels[chosen_points[on_ground]] = GROUND
+    labels[chosen_points[on_ground(structure, band, params)[chosen_points]]] = GROUND
     rule[chosen_points] = FREE_STANDING
 
 
@@ -514,6 +516,22 @@ def _openings(labels, rule, probabilities, structure: FacadeStructure, region_of
     change = labels[chosen] != new
     labels[chosen[change]] = new[change]
     rule[chosen[change]] = OPENING
+
+
+def on_ground(structure: FacadeStructure, band: float, params: GeometryParams) -> np.ndarray:
+    """Per point: on the ground, within the band of its plane and facing up (False where no
+    ground was found)."""
+    with np.errstate(invalid="ignore"):  # height is NaN without ground
+        return (np.abs(structure.height) < band) & (structure.verticality > 1 - params.level_normal)
+
+
+def _ground(labels, rule, structure: FacadeStructure, band: float, params: GeometryParams) -> None:
+    """ON_GROUND (module docstring): a facade point on the ground, not on a wall, is ground."""
+    with np.errstate(invalid="ignore"):  # offset is NaN off every wall
+        off_wall = ~(structure.offset >= -band)
+    chosen = on_ground(structure, band, params) & off_wall & np.isin(labels, FACADE_CLASSES)
+    labels[chosen] = GROUND
+    rule[chosen] = ON_GROUND
 
 
 # --- the Luigi task -------------------------------------------------------------------------

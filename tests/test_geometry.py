@@ -8,8 +8,8 @@ import pytest
 
 from data.cameras import CameraSet
 from data.classes import CLASS_ID, NUM_CLASSES
-from tasks.geometry import (FREE_STANDING, KEPT, OPENING, REVEAL, GeometryParams, correct_labels, facade_structure,
-                            opening_depths)
+from tasks.geometry import (FREE_STANDING, KEPT, ON_GROUND, OPENING, REVEAL, GeometryParams, correct_labels,
+                            facade_structure, opening_depths)
 
 B, W, D, G, O, V = (CLASS_ID[c] for c in ("building", "window", "door", "ground", "obstacle", "vegetation"))
 STEP = 0.02  # metres between the points
@@ -174,6 +174,24 @@ def test_a_pole_called_building_in_front_of_the_wall_is_an_obstacle():
     probabilities[pole, V], probabilities[pole, O] = 0.25, 0.05
     corrected, _ = facade.correct(labels, probabilities)
     assert np.all(corrected.labels[pole] == V)
+
+
+def test_the_pavement_at_the_walls_foot_called_wall_is_ground():
+    """A segmenter sure that the strip in front of the wall is wall: the strip lies on the ground
+    and faces up, in front of the wall; within the wall's band (where the wall's own foot would
+    be) it is left as it is, and so is everything else."""
+    facade = Facade(WINDOWS + DOOR)
+    labels = facade.labels()
+    x, y = facade.xyz[:, 0], facade.xyz[:, 1]
+    strip = (facade.part == "ground") & (y > -0.6) & (x > 0.5) & (x < 9.5)
+    labels[strip] = B
+    corrected, structure = facade.correct(labels)
+    in_front = strip & (y < -GeometryParams().wall_band * structure.spacing)
+    assert in_front.sum() > 0.85 * strip.sum()
+    expected = facade.labels()
+    expected[strip & ~in_front] = B
+    assert np.array_equal(corrected.labels, expected)
+    assert np.all(corrected.rule[in_front] == ON_GROUND) and np.all(corrected.rule[~in_front] == KEPT)
 
 
 def test_openings_flush_with_the_wall_leave_the_labels_alone():

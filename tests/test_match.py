@@ -244,7 +244,7 @@ def test_a_subset_keeps_the_verified_model_where_it_accepts_most_of_it_else_is_v
     subset = {("b", "a"): np.vstack([true[::2], wrong[:60:2]])[:, ::-1], ("a", "c"): true[:30]}
     table, apart = verify_subset(tmp_path / "sub.db", images, kps, subset, tmp_path / "all.db", intr)
     assert apart == 1 and table["matches"] == [180, 30] and table["config"] == ["CALIBRATED", "CALIBRATED"]
-    alone = verify_matches(tmp_path / "alone.db", images, kps, {("a", "b"): subset[("b", "a")][:, ::-1]}, intr)
+    verify_matches(tmp_path / "alone.db", images, kps, {("a", "b"): subset[("b", "a")][:, ::-1]}, intr)  # writes alone.db
 
     def inliers(path, pair):
         with pycolmap.Database.open(str(tmp_path / path)) as db:
