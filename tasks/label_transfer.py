@@ -569,7 +569,7 @@ POINT_LABEL_DESCRIPTIONS = {"votes": "views that saw the point", "agreement": "w
                             "entropy": "entropy of the classes", "label_fused": "class id before diffusion",
                             "ambiguous_fused": "1: tied before diffusion", "label_votes": "class id from voting alone",
                             "ambiguous_votes": "1: voting alone tied", "label_diffused": "class id before geometry",
-                            "geometry_rule": "1 free 2 reveal 3 opening 4 ground", "wall": "wall index (-1: none)",
+                            "geometry_rule": "1 free 2 reveal 3 open 4 ground", "wall": "wall index (-1: none)",
                             "offset": "behind the wall (m or spacings)", "height": "above the ground",
                             "facing": "|cos| normal to wall normal", "verticality": "|cos| normal to up"}
 

@@ -120,3 +120,10 @@ def test_the_final_dense_labels_are_written_as_las_too(tmp_path):
     assert transferred.las_path("dense").with_suffix(".laz").is_file() == LAZ_AVAILABLE
     assert not transferred.las_path("sparse").exists(), "the contract's LAS is of the dense cloud only"
     np.testing.assert_array_equal(transferred.las("dense").labels, transferred.labels("dense"))
+
+
+def test_every_column_description_fits_las_extra_bytes():
+    """LAS keeps an extra dimension's description in 32 bytes: a longer one fails the stage's write."""
+    from tasks.label_transfer import LABEL_COLUMNS, POINT_LABEL_DESCRIPTIONS
+    assert set(POINT_LABEL_DESCRIPTIONS) == set(LABEL_COLUMNS) - {"label"}
+    assert all(len(text.encode()) <= 32 for text in POINT_LABEL_DESCRIPTIONS.values())
