@@ -22,6 +22,12 @@ class DepthResult:
     partner: np.ndarray | None = None
 
 
+def _class_ids(classes) -> np.ndarray:
+    """Class ids as indices, unlabelled where out of the class table."""
+    classes = np.asarray(classes)
+    return np.where(classes < NUM_CLASSES, classes, UNLABELED).astype(np.intp)
+
+
 def refused_by_label(reference: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]],
                      refuse_ties: bool = True) -> list[np.ndarray]:
     """The label check: which of the other views' observations of the reference's items it refuses.
@@ -34,13 +40,12 @@ def refused_by_label(reference: np.ndarray, observations: list[tuple[np.ndarray,
     observations there, not every other view's of the same surface too (bench/bench_noisy_labels.py
     measures what that keeps).
     """
-    labelled = lambda classes: np.where(classes < NUM_CLASSES, classes, UNLABELED).astype(np.intp)
-    reference = labelled(np.asarray(reference))
+    reference = _class_ids(reference)
     votes = np.zeros((len(reference), NUM_CLASSES), np.uint16)
     votes[np.arange(len(reference)), reference] = 1
     observed = []
     for items, classes in observations:
-        classes = labelled(np.asarray(classes))
+        classes = _class_ids(classes)
         votes[items, classes] += 1
         observed.append(classes)
     refused = []

@@ -29,7 +29,7 @@ class FusionSettings:
     depth_tol: float = 0.015             # relative depth consistency when reprojecting
     normal_deg: float = 0.0              # max normal disagreement (0: not checked)
     min_views: int = 2                   # views (the source included) that must agree
-    label_check: bool = True             # labelled views with another class do not support a point, unless they outvote it
+    label_check: bool = True             # labelled views with another class do not support a point, unless outvoting it
     stride: int = 1                      # take every k-th pixel of each depth map as a source
     max_views: int = 20                  # views checked per source view (those sharing most sparse points)
 
@@ -80,18 +80,19 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
                     partners=None) -> DenseCloud:
     """Merge depth maps into one cloud by multi-view consistency.
 
-    Views are visited in order; each not-yet-consumed depth pixel of a view (every
-    `stride`-th pixel) is back-projected and reprojected into every other view. A view
-    supports it when the depth it holds at the reprojected pixel is within depth_tol
-    (relative) of the reprojected depth (and, with label_check, its label there agrees when
-    both are labelled, or the supporting views outvote the source's label: `refused_by_label`; with normal_deg > 0, its normal agrees). A point is kept when
-    1 + supporting views >= min_views; its position, colour and normal are the means over the
-    source and supporting observations, and the pixels whose depth agrees (supporting or refused
-    by label) are consumed so that they do not start points of their own. `candidates[i]` limits the views checked for view i (all
-    others when None; `overlapping_views` gives those that share sparse points). `partners[i]`
-    (the backends' `DepthResult.partner`, None: none) marks depths that one stereo pair alone
-    gave: such a point needs one supporting view more, and the lone depth of its own partner from
-    the same pair does not support it (the two are one measurement, wrong together).
+    Views are visited in order; each not-yet-consumed depth pixel of a view (every `stride`-th
+    pixel) is back-projected and reprojected into every other view. A view supports it when the
+    depth it holds at the reprojected pixel is within depth_tol (relative) of the reprojected
+    depth (and, with label_check, its label there agrees when both are labelled, or the supporting
+    views outvote the source's label: `refused_by_label`; with normal_deg > 0, its normal agrees).
+    A point is kept when 1 + supporting views >= min_views; its position, colour and normal are
+    the means over the source and supporting observations, and the pixels whose depth agrees
+    (supporting or refused by label) are consumed so that they do not start points of their own.
+    `candidates[i]` limits the views checked for view i (all others when None; `overlapping_views`
+    gives those that share sparse points). `partners[i]` (the backends' `DepthResult.partner`,
+    None: none) marks depths that one stereo pair alone gave: such a point needs one supporting
+    view more, and the lone depth of its own partner from the same pair does not support it (the
+    two are one measurement, wrong together).
 
     stats: source_pixels, kept, rejected_by_views, rejected_by_label (supports refused by
     label), points, seconds.

@@ -71,7 +71,7 @@ class SGBMSettings:
     pair_depth_tol: float = 0.01         # relative depth agreement between neighbour pairs
     min_consistent_pairs: int = 2        # pairs that must agree (capped per pixel, see compute_depth_map)
     min_tri_angle_deg: float = 1.0       # per-pixel triangulation angle floor
-    label_check: bool = True             # drop depths whose labels differ between the two views (votes: refused_by_label)
+    label_check: bool = True             # drop depths whose labels differ, unless outvoted (refused_by_label)
     clip_depth_range: bool = True        # drop depths outside the view's sparse depth range
     neighbour_mask_check: bool = True    # also drop depths whose match lands in the neighbour's mask
     normal_window: int = 5
@@ -298,20 +298,21 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
     point_index, camera_index)`, see `view_points`): percentiles of their rectified disparities,
     widened by depth_margin. Without sparse points, `depth_range_i` = (dmin, dmax) is applied at
     sample rays over the whole image (wider). Each pair's disparity is computed on the whole image
-    and converted to depth in camera i; then, per pair, estimates are dropped in this order:
-    the reference pixel is masked (removed by mask); the matched point falls outside the
-    neighbour's image; the matched neighbour pixel is masked (neighbour_mask_check; removed by
-    mask); the depth lies outside the view's sparse depth range (clip_depth_range); the class at
-    the reference pixel and the class at the matched neighbour pixel are both labelled and differ,
-    and more of the pairs' matched classes agree with the reference's than with the neighbour's
-    (label_check, `refused_by_label`; a tie is left to fusion). Of the remaining per-pair depths, a pixel keeps the mean of those within
-    pair_depth_tol of their median when at least min(min_consistent_pairs, pairs with an estimate
-    there) agree (a pair the label check refused no longer counts: the pairs left there decide). A depth that one pair alone
-    gave (surfaces that only one neighbour matches: ground seen past a corner, walls at an angle)
-    is kept with that neighbour in `partner`, so that fusion asks one more view to confirm it and
-    does not count the neighbour's own lone depth from the same pair
-    (`tasks.mvs.fusion.fuse_depth_maps`) unless the neighbour's image confirms it photometrically
-    (`lone_min_ncc`, `_verify_lone`): then it stands like a depth two pairs agree on.
+    and converted to depth in camera i; then, per pair, estimates are dropped in this order: the
+    reference pixel is masked (removed by mask); the matched point falls outside the neighbour's
+    image; the matched neighbour pixel is masked (neighbour_mask_check; removed by mask); the
+    depth lies outside the view's sparse depth range (clip_depth_range); the class at the
+    reference pixel and the class at the matched neighbour pixel are both labelled and differ, and
+    more of the pairs' matched classes agree with the reference's than with the neighbour's
+    (label_check, `refused_by_label`; a tie is left to fusion). Of the remaining per-pair depths,
+    a pixel keeps the mean of those within pair_depth_tol of their median when at least
+    min(min_consistent_pairs, pairs with an estimate there) agree (a pair the label check refused
+    no longer counts: the pairs left there decide). A depth that one pair alone gave (surfaces
+    that only one neighbour matches: ground seen past a corner, walls at an angle) is kept with
+    that neighbour in `partner`, so that fusion asks one more view to confirm it and does not
+    count the neighbour's own lone depth from the same pair (`tasks.mvs.fusion.fuse_depth_maps`)
+    unless the neighbour's image confirms it photometrically (`lone_min_ncc`, `_verify_lone`):
+    then it stands like a depth two pairs agree on.
 
     stats: pairs; valid (per-pair depth estimates at reference pixels, before any of the drops
     above, i.e. disparity computed on the whole image); removed_by_mask =
