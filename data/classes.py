@@ -39,7 +39,12 @@ def class_ids(names) -> list[int]:
     return ids
 
 
+def known_ids(labels) -> np.ndarray:
+    """Class ids with those outside the class table made unlabeled."""
+    labels = np.asarray(labels)
+    return np.where(labels < NUM_CLASSES, labels, UNLABELED)
+
+
 def colourise(label_map: np.ndarray) -> np.ndarray:
     """RGB picture of a label map in the contract's colours (ids out of range become unlabeled)."""
-    labels = np.where(label_map < NUM_CLASSES, label_map, UNLABELED)
-    return PALETTE[labels]
+    return PALETTE[known_ids(label_map)]

@@ -56,7 +56,7 @@ import pyarrow as pa
 from luigi.util import inherits
 
 from data.cameras import CameraSet, project_chunk
-from data.classes import CLASS_NAMES, NUM_CLASSES, UNLABELED
+from data.classes import CLASS_NAMES, NUM_CLASSES, UNLABELED, known_ids
 from data.io import read_table, write_table
 from data.geotags import parse_crs
 from data.las import LAZ_AVAILABLE, LasCloud, read_las, write_las
@@ -142,8 +142,7 @@ def _check_maps(cameras: CameraSet, label_maps, confidences, params: TransferPar
                 raise ValueError(f"label map {i} ({cameras.names[i]}) holds values outside 0..255")
             labels = labels.astype(np.uint8)
         if labels.size and labels.max() >= NUM_CLASSES:
-            # Ids outside the class table (e.g. 255 = "void") are unlabeled, as in colourise.
-            labels = np.where(labels < NUM_CLASSES, labels, np.uint8(UNLABELED))
+            labels = known_ids(labels)  # e.g. 255 = "void"
         maps.append(np.ascontiguousarray(labels))
         if use_conf:
             conf = np.ascontiguousarray(confidences[i], dtype=np.float32)

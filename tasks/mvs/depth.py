@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from data.classes import NUM_CLASSES, UNLABELED
+from data.classes import NUM_CLASSES, UNLABELED, known_ids
 
 
 @dataclass
@@ -20,12 +20,6 @@ class DepthResult:
     stats: dict = field(default_factory=dict)
     # int16 HxW: for a depth that one stereo pair alone gave, that pair's other camera; -1 otherwise
     partner: np.ndarray | None = None
-
-
-def _class_ids(classes) -> np.ndarray:
-    """Class ids as indices, unlabelled where out of the class table."""
-    classes = np.asarray(classes)
-    return np.where(classes < NUM_CLASSES, classes, UNLABELED).astype(np.intp)
 
 
 def refused_by_label(reference: np.ndarray, observations: list[tuple[np.ndarray, np.ndarray]],
@@ -40,20 +34,20 @@ def refused_by_label(reference: np.ndarray, observations: list[tuple[np.ndarray,
     observations there, not every other view's of the same surface too (bench/bench_noisy_labels.py
     measures what that keeps).
     """
-    reference = _class_ids(reference)
+    reference = known_ids(reference)
     votes = np.zeros((len(reference), NUM_CLASSES), np.uint16)
     votes[np.arange(len(reference)), reference] = 1
     observed = []
     for items, classes in observations:
-        classes = _class_ids(classes)
+        classes = known_ids(classes)
         votes[items, classes] += 1
         observed.append(classes)
     refused = []
     for (items, _), classes in zip(observations, observed):
         own, theirs = votes[items, reference[items]], votes[items, classes]
-        outvoted = theirs <= own if refuse_ties else theirs < own
+        reference_holds = theirs <= own if refuse_ties else theirs < own
         refused.append((reference[items] != UNLABELED) & (classes != UNLABELED) & (classes != reference[items])
-                       & outvoted)
+                       & reference_holds)
     return refused
 
 
