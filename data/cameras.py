@@ -135,6 +135,10 @@ class CameraSet:
         """Projection centres in world coordinates, C = -R^T t."""
         return -np.einsum("nji,nj->ni", self.R, self.t)
 
+    def world_from_cam(self, i: int) -> np.ndarray:
+        """Camera i's 3x4 world-from-camera pose [R^T | C]: camera-frame points to world ones."""
+        return np.concatenate([self.R[i].T, self.centers[i][:, None]], axis=1)
+
     def K_opencv(self, i: int) -> np.ndarray:
         K = self.K[i].copy()
         K[:2, 2] -= 0.5

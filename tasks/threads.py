@@ -2,9 +2,12 @@
 from __future__ import annotations
 
 import itertools
+import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterable, Iterator
+
+CORES = os.cpu_count() or 1  # what the steps below size their threads by
 
 
 def map_in_threads(function: Callable, items: Iterable, threads: int) -> Iterator:

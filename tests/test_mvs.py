@@ -179,6 +179,89 @@ def test_neighbours_prefer_wide_enough_baselines():
     assert dmin == pytest.approx(10.0, rel=1e-6) and dmax == pytest.approx(10.0, rel=1e-6)
 
 
+def test_a_neighbour_from_the_other_side_replaces_the_last_of_one_side():
+    """Where the best neighbours all lie on one side of the reference, the last gives way to the
+    best on the other side (a surface hidden from one side is seen from the other); a reference
+    with candidates on one side only keeps its best."""
+    # x positions on a line 10 m before a wall: the reference at 0, three to its right, one close on its left
+    centres = [(0.0, 0, 0), (1.0, 0, 0), (2.0, 0, 0), (3.0, 0, 0), (-0.8, 0, 0)]
+    cameras = _cameras(centres, [(0, 0, 10)] * len(centres))
+    rng = np.random.default_rng(3)
+    xyz = np.stack([rng.uniform(-3, 3, 500), rng.uniform(-2, 2, 500), np.full(500, 10.0)], 1)
+    point_index = np.tile(np.arange(500), len(centres))
+    camera_index = np.repeat(np.arange(len(centres)), 500)
+    selection = ViewSelection(n_neighbours=3, min_angle_deg=2.0, max_angle_deg=40.0, ideal_angle_deg=15.0)
+    nb = select_neighbours(cameras, xyz, point_index, camera_index, selection)
+    # by score (wider is better up to 15 degrees): 3, 2, 1, then the left one at 4.6 degrees
+    assert nb[0] == [3, 2, 4]
+    # camera 3 (the right end) has every candidate on its left: its best three (2, 1 m away, scores least)
+    assert sorted(nb[3]) == [0, 1, 4]
+
+
+def test_the_triangulation_angle_floor_drops_what_the_angle_says():
+    """`_drop_narrow_angles` drops exactly the depths whose angle at the point between the two
+    centres, computed from the vectors themselves, is below the floor."""
+    from data.cameras import image_rays
+    from tasks.mvs.backends.sgbm import _drop_narrow_angles
+    from tasks.mvs.views import angle_deg
+    cameras = _cameras([(0.0, 0, 0), (0.7, 0.2, -0.3)], [(0, 0, 10), (0, 0, 10)])
+    rays = image_rays(cameras, 0, H, W)
+    rng = np.random.default_rng(5)
+    depth = rng.uniform(1.0, 60.0, (H, W))
+    depth[rng.random((H, W)) < 0.2] = np.nan
+    X = rays * depth[..., None]
+    C = cameras.R[0] @ (cameras.centers[1] - cameras.centers[0])
+    angle = angle_deg(-X.reshape(-1, 3), C - X.reshape(-1, 3)).reshape(H, W)
+    for floor in (1.0, 3.0):
+        dropped = depth.copy()
+        _drop_narrow_angles(dropped, 0, 1, cameras, rays, floor)
+        near_floor = np.abs(angle - floor) < 1e-6               # rounding may decide these either way
+        expected = np.isnan(depth) | (angle < floor)
+        assert 0.05 < np.mean(expected & ~np.isnan(depth)) < 0.95
+        np.testing.assert_array_equal(np.isnan(dropped)[~near_floor], expected[~near_floor])
+
+
+def test_masked_pixels_are_not_matched_and_the_rest_is_as_before(scene):
+    """A pair's canvas holds the reference's unmasked pixels: masking the top half of the image
+    leaves those rows out of SGBM's canvas, gives them no depth, counts them as removed by mask,
+    and leaves the depths of the unmasked rows (nearly) as the unmasked image gives them."""
+    cams = scene["cameras"]
+    sparse = (scene["xyz"], scene["point_index"], scene["camera_index"])
+    masks = [None] * len(cams)
+    masks[2] = np.zeros((H, W), bool)
+    masks[2][:H // 2] = True
+    whole = compute_depth_map(2, [1, 3], cams, scene["images"], None, None, SGBMSettings(), sparse=sparse)
+    half = compute_depth_map(2, [1, 3], cams, scene["images"], masks, None, SGBMSettings(), sparse=sparse)
+    for full_pair, masked_pair in zip(whole.stats["pair_info"], half.stats["pair_info"]):
+        assert masked_pair["canvas"][1] < 0.6 * full_pair["canvas"][1]       # rows
+    assert not half.depth[:H // 2].any()
+    assert half.stats["removed_by_mask_reference"] == 2 * masks[2].sum()    # each pair's masked pixels
+    both = (whole.depth[H // 2:] > 0) & (half.depth[H // 2:] > 0)
+    assert both.mean() > 0.6
+    assert both.sum() > 0.97 * (whole.depth[H // 2:] > 0).sum()
+    rel = np.abs(half.depth[H // 2:][both] - whole.depth[H // 2:][both]) / whole.depth[H // 2:][both]
+    assert np.mean(rel < 0.002) > 0.99
+
+
+def test_threads_change_nothing(scene, monkeypatch):
+    """Depth maps computed several views at once, and fusion checking several views at once, give
+    what one at a time gives, bit for bit."""
+    import tasks.mvs.backends.sgbm as sgbm
+    import tasks.mvs.fusion as fusion
+    sparse = (scene["xyz"], scene["point_index"], scene["camera_index"])
+    params = MVSParams(max_image_size=200)
+    run = lambda: run_mvs(scene["cameras"], scene["images"], None, scene["labels"], *sparse, params)
+    monkeypatch.setattr(sgbm, "VIEW_THREADS", 3)
+    monkeypatch.setattr(fusion, "FUSION_THREADS", 3)
+    threaded = run()
+    monkeypatch.setattr(sgbm, "VIEW_THREADS", 1)
+    monkeypatch.setattr(fusion, "FUSION_THREADS", 1)
+    alone = run()
+    assert len(alone) > 10_000
+    for field in ("xyz", "rgb", "normals", "support"):
+        np.testing.assert_array_equal(getattr(threaded, field), getattr(alone, field))
+
+
 def test_depth_map_lies_on_the_planes(scene):
     cams = scene["cameras"]
     params = SGBMSettings()
@@ -369,11 +452,12 @@ def test_world_maps_are_the_whole_maps_rows_with_rays_once_per_camera(scene):
     normals = [rng.normal(size=d.shape + (3,)).astype(np.float32) for d in depths]
     world = WorldMaps(cams, depths, normals)
     for k in range(len(cams)):
-        whole = ((image_rays(cams, k, H, W) * depths[k][..., None] - cams.t[k]) @ cams.R[k]).astype(np.float32)
+        whole = (image_rays(cams, k, H, W) * depths[k][..., None] - cams.t[k]) @ cams.R[k]
         pixels = rng.choice(H * W, 500, replace=False)
-        np.testing.assert_array_equal(world.points(k, pixels), whole.reshape(-1, 3)[pixels])
-        np.testing.assert_array_equal(world.normals(k, pixels),
-                                      (normals[k] @ cams.R[k]).astype(np.float32).reshape(-1, 3)[pixels])
+        # the same float64 arithmetic, in another order (cv2.transform: R^T x - R^T t)
+        np.testing.assert_allclose(world.points(k, pixels), whole.reshape(-1, 3)[pixels], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(world.normals(k, pixels), (normals[k] @ cams.R[k]).reshape(-1, 3)[pixels],
+                                   rtol=1e-12, atol=1e-12)
     assert len(world._rays) == 1  # one camera shared by every view
     other = CameraSet(cams.names, cams.K.copy(), cams.dist.copy(),
                       cams.cam_from_world, cams.widths, cams.heights)

@@ -70,7 +70,8 @@ def test_end_to_end_report(first_run):
     assert report["matching"]["pairs_added_by_sfm"] == 0 and report["matching"]["pairs_matched_share"] == 1.0
     assert report["matching"]["overlapping_pairs_kept"] == report["matching"]["closest_partners_kept"] == 1.0
     assert report["mvs"]["dense_points"] > 190_000                                # measured 238,629
-    assert 4 < report["mvs"]["removed_by_mask_pct"] < 12                          # measured 8.7: the sky
+    # every pair's masked reference pixels (the sky, not matched) against its estimates: measured 28.9
+    assert 20 < report["mvs"]["removed_by_mask_pct"] < 40
     assert report["mvs"]["fscore"] > 0.75                                         # measured 0.851 at 1 %
     assert set(report["mvs"]["per_class"]) >= {"building", "window", "ground"}
     at_tau = {score["basis"]: score["fscore"] for score in report["mvs"]["at_tau"]}

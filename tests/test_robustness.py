@@ -345,12 +345,12 @@ def test_luigi_cfg_values_are_checked_and_reach_every_task(dataset, tmp_path):
     assert result.returncode != 0 and "Traceback" not in result.stderr, result.stderr
     assert "luigi.cfg [pipeline] max_image_size = -5: must be positive" in result.stderr
     assert "[pipeline] mvs_neighbour is not a parameter of any task" in result.stderr
-    config.write_text("[pipeline]\nmvs_neighbours = 3\n")
+    config.write_text("[pipeline]\nmvs_neighbours = 4\n")  # not the default (3)
     probe = ("import workflow; t = workflow.FullPipeline(); "
              "print(t.mvs_neighbours, t.stage_task().requires()['evaluate'].requires()['mvs'].mvs_neighbours)")
     result = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True,
                             timeout=120, env=env)
-    assert result.stdout.split() == ["3", "3"], result.stderr
+    assert result.stdout.split() == ["4", "4"], result.stderr
 
 
 def test_prune_removes_what_no_kept_report_needs(dataset, finished_output, tmp_path):

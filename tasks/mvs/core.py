@@ -11,6 +11,7 @@ centre at (0.5, 0.5), OpenCV distortion); masks True = excluded; labels uint8 cl
 """
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -32,30 +33,8 @@ Progress = Callable[[int, int, str], None]
 @dataclass(frozen=True)
 class MVSParams:
     """Everything dense matching computes with: resolution, view selection, the backend and its
-    settings (`depth`, that backend's Settings), fusion.
-
-    Defaults chosen on training seeds 7 and 3 of the synthetic scene (12 views, 960x720,
-    `--segmenter gt`, sky masked, SfM cameras; F-score at tau = 1 % of the object's size, "off"
-    = farther than 10 tau from the truth, not counting real ground beyond the scene's box):
-    - former (2 neighbours, both agreeing, full SGBM): seed 7 F 0.771, completeness 0.628
-      (ground 0.293), 22 s; seed 3 F 0.859, completeness 0.754, 0.006 % off;
-    - 4 neighbours, 2 agreeing, rows stretched 2x, SGBM 3-way: seed 7 F 0.904, completeness
-      0.824, 43 s (alone, 4 neighbours gave F 0.861, the stretch 0.828; full SGBM 0.899 in
-      twice the time);
-    - and a depth that one neighbour alone matches kept for fusion to confirm with one view
-      more (`sgbm.compute_depth_map`, `fusion.fuse_depth_maps`): seed 7 F 0.923, completeness
-      0.857, 0.02 % off; seed 3 F 0.917, 0.848, 0.09 % off (accepting such depths without the
-      extra view: seed 3 0.929 complete but 1.6 % off, below the ground);
-    - and uniqueness ratio 5, fusion depth tolerance 1.5 %: seed 7 F 0.925, completeness 0.862,
-      0.03 % off; seed 3 F 0.928, 0.867, 0.18 % off;
-    - and a lone depth that its partner's image confirms (NCC >= 0.8 over 7x7) standing like
-      one two pairs agree on, so that surfaces only two views see fill in (the defaults): seed 7
-      F 0.944, completeness 0.896, 0.04 % off; seed 3 F 0.949, 0.906, 0.27 % off (NCC >= 0.9:
-      seed 3 0.884, 0.19 % off).
-    Tried and not kept: 6 neighbours and stretch 3 (within 0.005, slower), block 7 (0.02 less
-    complete on seed 3); filling holes from the plane of the same-label depths around them (no
-    gain: what was missed was ground 20-30 m away that only 2-3 views see past the building, not
-    small holes).
+    settings (`depth`, that backend's Settings), fusion. How the defaults were chosen, with the
+    figures and the command: docs/ARCHITECTURE.md, "Dense matching".
     """
     max_image_size: int = 1024           # stereo runs on images downscaled to this longest side (0: as given)
     views: ViewSelection = field(default_factory=ViewSelection)
@@ -84,6 +63,7 @@ class ViewArrays(Sequence):
     def __init__(self, count: int, load: Callable[[int], dict], capacity: int | None = None):
         self.count, self.load, self.capacity = int(count), load, capacity
         self._held: OrderedDict[int, dict] = OrderedDict()
+        self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return self.count
@@ -91,15 +71,16 @@ class ViewArrays(Sequence):
     def __getitem__(self, k: int) -> dict:
         if not 0 <= k < self.count:
             raise IndexError(k)
-        if k in self._held:
-            self._held.move_to_end(k)
-            return self._held[k]
-        arrays = self.load(k)
-        self._held[k] = arrays
-        if self.capacity is not None:
-            while len(self._held) > max(self.capacity, 1):
-                self._held.popitem(last=False)
-        return arrays
+        with self._lock:  # depth maps are computed in threads (one load per view, not one per thread)
+            if k in self._held:
+                self._held.move_to_end(k)
+                return self._held[k]
+            arrays = self.load(k)
+            self._held[k] = arrays
+            if self.capacity is not None:
+                while len(self._held) > max(self.capacity, 1):
+                    self._held.popitem(last=False)
+            return arrays
 
     def column(self, key: str) -> "Sequence":
         return _Column(self, key)

@@ -14,13 +14,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from data.cameras import CameraSet, image_rays
+from data.cameras import CameraSet, image_rays, project_chunk
 from tasks.mvs.colmap_workspace import write_workspace
 from tasks.mvs.depth import refused_by_label
+from tasks.threads import CORES, map_in_threads
 
 FUSION_METHODS = ("own", "colmap")
+# views checked at once for a source view's points (numpy and OpenCV release the GIL on such arrays)
+FUSION_THREADS = min(CORES, 4)
 
 
 @dataclass(frozen=True)
@@ -66,13 +70,19 @@ class WorldMaps:
         return self._rays[key]
 
     def points(self, k: int, pixels: np.ndarray) -> np.ndarray:
-        """float32 (len(pixels), 3) world points of view k's flat pixel indices."""
+        """float64 (len(pixels), 3) world points of view k's flat pixel indices."""
         camera_points = self.rays(k)[pixels] * self.depths[k].reshape(-1)[pixels, None]
-        return ((camera_points - self.cameras.t[k]) @ self.cameras.R[k]).astype(np.float32)
+        return _transform(camera_points, self.cameras.world_from_cam(k))
 
     def normals(self, k: int, pixels: np.ndarray) -> np.ndarray:
-        """float32 (len(pixels), 3) world normals of view k's flat pixel indices."""
-        return (self.camera_normals[k].reshape(-1, 3)[pixels] @ self.cameras.R[k]).astype(np.float32)
+        """float64 (len(pixels), 3) world normals of view k's flat pixel indices."""
+        return _transform(self.camera_normals[k].reshape(-1, 3)[pixels].astype(np.float64), self.cameras.R[k].T)
+
+
+def _transform(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """`matrix` (3x3 or 3x4) applied to (N, 3) float64 rows: `cv2.transform`, several times faster
+    than numpy's matmul on such rows, without BLAS threads (see `data.cameras.project_chunk`)."""
+    return cv2.transform(np.ascontiguousarray(points).reshape(-1, 1, 3), matrix).reshape(-1, 3)
 
 
 def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
@@ -120,29 +130,28 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
         if len(idx) == 0:
             continue
         stats["source_pixels"] += len(idx)
-        X = world.points(i, idx).astype(np.float64)
+        X = world.points(i, idx)
+        X_rows = X.reshape(-1, 1, 3)
         acc = X.copy()
         col = images[i].reshape(-1, 3)[idx].astype(np.float64)
-        nrm = world.normals(i, idx).astype(np.float64) if normals is not None else None
+        nrm = world.normals(i, idx) if normals is not None else None
         count = np.ones(len(idx), dtype=np.int64)
         li = labels[i].reshape(-1)[idx] if (labels is not None and labels[i] is not None) else None
         # the pair's other camera for a depth one pair alone gave, -1 otherwise (None: not known)
         lone_i = partners[i].reshape(-1)[idx] if (partners is not None and partners[i] is not None) else None
-        supports = []                                          # (view, source items, its pixels) that agree
-        for k in (range(n) if candidates is None else candidates[i]):
-            if k == i:
-                continue
-            uv, z = cameras.project(k, X)
-            uv = np.clip(np.nan_to_num(uv, nan=-1.0), -1.0, 1e9)   # points in camera k's own plane
-            c = np.floor(uv[:, 0]).astype(np.int64)
-            r = np.floor(uv[:, 1]).astype(np.int64)
-            inside = (z > 0) & (c >= 0) & (c < Ws[k]) & (r >= 0) & (r < Hs[k])
-            if not inside.any():
-                continue
-            sel = np.flatnonzero(inside)
-            pix = r[sel] * Ws[k] + c[sel]
+
+        def support_of(k: int):
+            """(k, source items, view k's pixels) where view k holds a consistent depth, or None."""
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                u, v, z = project_chunk(X_rows, cameras.projection(k))
+            # NaN (a point in camera k's own plane) compares false: outside
+            sel = np.flatnonzero((z > 0) & (u >= 0) & (u < Ws[k]) & (v >= 0) & (v < Hs[k]))
+            if not len(sel):
+                return None
+            z = z[sel]
+            pix = v[sel].astype(np.int64) * Ws[k] + u[sel].astype(np.int64)   # floor: both are >= 0
             dk = depths[k].reshape(-1)[pix]
-            ok = (dk > 0) & (np.abs(dk - z[sel]) <= params.depth_tol * z[sel])
+            ok = (dk > 0) & (np.abs(dk - z) <= params.depth_tol * z)
             if cos_tol is not None and normals is not None:
                 nk = world.normals(k, pix)
                 ok &= np.sum(nk * nrm[sel], axis=1) >= cos_tol
@@ -150,9 +159,10 @@ def fuse_depth_maps(cameras: CameraSet, depths, normals, images, labels=None,
                 # the two lone depths of one stereo pair, each from the other, are one measurement
                 same_pair = (lone_i[sel] == k) & (partners[k].reshape(-1)[pix] == i)
                 ok &= ~same_pair
-            sel, pix = sel[ok], pix[ok]
-            if len(sel):
-                supports.append((k, sel, pix))
+            return (k, sel[ok], pix[ok]) if ok.any() else None
+
+        others = [k for k in (range(n) if candidates is None else candidates[i]) if k != i]
+        supports = [s for s in map_in_threads(support_of, others, FUSION_THREADS) if s is not None]
         agreeing = supports                                     # the label check refuses some; all are consumed
         if params.label_check and li is not None:
             supports = list(supports)

@@ -18,7 +18,7 @@ from data.cameras import CameraSet
 @dataclass(frozen=True)
 class ViewSelection:
     """Which neighbours each depth map is matched against (see `select_neighbours`)."""
-    n_neighbours: int = 4
+    n_neighbours: int = 3
     min_angle_deg: float = 2.0           # triangulation angle of shared sparse points
     max_angle_deg: float = 20.0
     ideal_angle_deg: float = 6.0         # angles below this count proportionally less
@@ -81,6 +81,10 @@ def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
     fallback_max_angle_deg, scored the same way. Candidates that rectified stereo cannot take
     (`rectifiable`: cameras moving mainly forward or backward) come last, by the same scores,
     only where the others are still too few: a street walked with a phone has no other pairs.
+    Where the chosen all lie on one side of the reference (in its image plane) and a rectifiable
+    candidate lies on the other, the last chosen gives way to the best of those: a surface that
+    one side's views cannot see past an edge is seen from the other, and a fourth neighbour on the
+    same side added little (docs/ARCHITECTURE.md, "Dense matching").
     Returns up to n_neighbours camera indices per camera (the names are `selection`'s fields).
     """
     n = len(cameras)
@@ -113,8 +117,22 @@ def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
                 fallback.append((float(weight[wide].sum()), j))
         ranked = [j for tier in (primary, fallback, forward)
                   for _, j in sorted(tier, key=lambda s: (-s[0], s[1]))]
-        result[i] = ranked[:sel.n_neighbours]
+        chosen = ranked[:sel.n_neighbours]
+        beside = [j for _, j in sorted(primary + fallback, key=lambda s: (-s[0], s[1])) if j not in chosen]
+        if len(chosen) >= 2 and beside:
+            side = _baseline_side(cameras, i, chosen[0])
+            if all(_baseline_side(cameras, i, j) @ side > 0 for j in chosen):
+                other = next((j for j in beside if _baseline_side(cameras, i, j) @ side < 0), None)
+                if other is not None:
+                    chosen[-1] = other
+        result[i] = chosen
     return result
+
+
+def _baseline_side(cameras: CameraSet, i: int, j: int) -> np.ndarray:
+    """The unit direction, in camera i's image plane, from camera i towards camera j."""
+    toward = (cameras.R[i] @ (cameras.centers[j] - cameras.centers[i]))[:2]
+    return toward / max(float(np.linalg.norm(toward)), 1e-12)
 
 
 def overlapping_views(n_cameras: int, point_index, camera_index, max_views: int = 20,

@@ -17,12 +17,14 @@ rectified ray R1*K^-1*(u, v, 1). A pair that moves along the optical axis cannot
 depths are kept where enough pairs agree, or where one pair alone found the surface (marked, for
 fusion to confirm with one view more).
 
-Masks (True = excluded) and labels act after matching: disparity is computed on the whole
-image, then a depth estimate is dropped when its reference pixel or its matched neighbour pixel
-is masked (counted as removed by mask), or, with `label_check`, when the class at the reference
-pixel and the class at the matched neighbour pixel are both labelled and differ and more of the
-pairs agree with the reference's class there than with the neighbour's (counted as rejected by
-label; a tie is left to fusion, where every view that sees the point votes).
+Masks (True = excluded): a pair's canvas holds the reference's unmasked pixels (and the rows
+where the neighbour's image lies), so that SGBM does not match the sky; a masked reference pixel
+gets no depth, and an estimate whose matched neighbour pixel is masked is dropped (both counted
+as removed by mask). Labels act after matching: with `label_check`, an estimate is dropped when
+the class at the reference pixel and the class at the matched neighbour pixel are both labelled
+and differ and more of the pairs agree with the reference's class there than with the
+neighbour's (counted as rejected by label; a tie is left to fusion, where every view that sees
+the point votes).
 """
 from __future__ import annotations
 
@@ -33,17 +35,25 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from data.cameras import CameraSet, image_rays, pixel_rays
+from data.cameras import CameraSet, image_rays, pixel_rays, project_chunk
 from tasks.mvs.depth import DepthResult, normals_from_depth, refused_by_label
 from tasks.mvs.sweep import sweep_depth
-from tasks.mvs.views import angle_deg, depth_range, rectifiable, rectifying_rotation, view_points
+from tasks.mvs.views import depth_range, rectifiable, rectifying_rotation, view_points
+from tasks.threads import CORES, map_in_threads
 
 NAME = "sgbm"
+# depth maps computed at once: SGBM runs in OpenCV's threads, but a view's other steps (rectifying,
+# refining, checking) in one, so two views keep two cores busy (bench/bench_mvs.py); more cores
+# take more views, each holding its pairs' canvases
+VIEW_THREADS = min(CORES, 8)
+# rectified pixels kept around the reference's unmasked ones (`_pair_depth`'s canvas)
+CANVAS_MARGIN = 16
 
 
 @dataclass(frozen=True)
 class SGBMSettings:
-    """Settings of the "sgbm" backend (the defaults' figures are in `tasks.mvs.core.MVSParams`).
+    """Settings of the "sgbm" backend (how the defaults were chosen: docs/ARCHITECTURE.md, "Dense
+    matching").
 
     label_check: what it costs and gives with noisy label maps is measured by
     bench/bench_noisy_labels.py, and stated once, in README (`--mvs-label-check`).
@@ -122,8 +132,9 @@ def _gray(image: np.ndarray) -> np.ndarray:
 
 def _pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
                 drange: tuple[float, float] | None, points: np.ndarray | None,
-                params: SGBMSettings) -> tuple[np.ndarray | None, dict]:
-    """Depth in camera i (HxW float32, NaN = none) from the rectified pair (i, j); None if skipped."""
+                params: SGBMSettings, mask_i: np.ndarray | None = None) -> tuple[np.ndarray | None, dict]:
+    """Depth in camera i (HxW float32, NaN = none) from the rectified pair (i, j); None if skipped.
+    `mask_i` (True = excluded): pixels of camera i that need no depth."""
     H, W = rays_i.shape[:2]
     R_rect, tilt_i, tilt_j = rectifying_rotation(cameras, i, j)
     if not rectifiable(tilt_i, tilt_j):
@@ -168,17 +179,36 @@ def _pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
     offset = 1.0 - D_lo                                 # SGBM disparity d = D + offset, d >= 1
     pad = num + params.block_size                       # SGBM leaves the first num columns invalid
 
-    # Rectified canvas of the reference image.
+    # Rectified canvas: the reference's unmasked pixels (SGBM costs per canvas pixel, and masked
+    # ones would be dropped), within the rows where the neighbour's image lies too, grown by
+    # CANVAS_MARGIN px so that SGBM's paths reach the kept pixels as over the whole canvas.
     border = pixel_rays(cameras, i, _border_uv(W, H)) @ R1.T
     if np.any(border[:, 2] <= 1e-6):
         info["skipped"] = "reference border behind the rectified camera"
         return None, info
+    q = rays_i @ R1.T                                    # (H, W, 3): every reference pixel, rectified
+    qz = q[..., 2]
     fy = f * params.vertical_stretch                    # rows may be stretched: slanted ground
-    bx, by = f * border[:, 0] / border[:, 2], fy * border[:, 1] / border[:, 2]
+    kept = q if mask_i is None else q[~mask_i]
+    if not len(kept):
+        info["skipped"] = "reference wholly masked"
+        return None, info
+    kept = kept.reshape(-1, 3)
+    bx, by = f * kept[:, 0] / kept[:, 2], fy * kept[:, 1] / kept[:, 2]
+    ymin, ymax = by.min(), by.max()
+    border_j = pixel_rays(cameras, j, _border_uv(int(cameras.widths[j]), int(cameras.heights[j]))) @ R2.T
+    if np.all(border_j[:, 2] > 1e-6):                   # else the neighbour's rows are unbounded
+        rows_j = fy * border_j[:, 1] / border_j[:, 2]
+        ymin, ymax = max(ymin, rows_j.min()), min(ymax, rows_j.max())
+    margin = CANVAS_MARGIN
     # keep the canvas bounded (at most twice the image size along either axis)
-    xmin, xmax = max(bx.min(), -2.0 * W * scale), min(bx.max(), 2.0 * W * scale)
-    ymin = max(by.min(), -2.0 * H * scale * params.vertical_stretch)
-    ymax = min(by.max(), 2.0 * H * scale * params.vertical_stretch)
+    xmin, xmax = max(bx.min() - margin, -2.0 * W * scale), min(bx.max() + margin, 2.0 * W * scale)
+    ymin, ymax = ymin - margin, ymax + margin
+    ymin = max(ymin, -2.0 * H * scale * params.vertical_stretch)
+    ymax = min(ymax, 2.0 * H * scale * params.vertical_stretch)
+    if ymax - ymin < 2 * margin + 1:
+        info["skipped"] = "the neighbour sees none of the reference's rows"
+        return None, info
 
     cx1 = -xmin + pad
     cy = -ymin
@@ -212,8 +242,6 @@ def _pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
         info["refine_s"] = time.perf_counter() - t0
 
     # Sample at every original reference pixel.
-    q = rays_i @ R1.T                                    # (H, W, 3)
-    qz = q[..., 2]
     ur = (f * q[..., 0] / qz + cx1 - 0.5).astype(np.float32)
     vr = (fy * q[..., 1] / qz + cy - 0.5).astype(np.float32)
     d_lin = cv2.remap(disp, ur, vr, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
@@ -242,16 +270,19 @@ def _sweep_pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.nda
 def _drop_narrow_angles(depth: np.ndarray, i: int, j: int, cameras: CameraSet, rays_i: np.ndarray,
                         min_angle_deg: float) -> None:
     """NaN (in place) where the triangulation angle at the point between the two centres is
-    below min_angle_deg: depth there is too uncertain to keep."""
+    below min_angle_deg: depth there is too uncertain to keep.
+
+    With X = d r the point on ray r at depth d (camera i at the origin) and C camera j's centre,
+    the angle's cosine is (X.X - X.C) / (|X| |C - X|): per pixel, from d, r.r and r.C alone."""
     if min_angle_deg <= 0:
         return
+    c = cameras.R[i] @ (cameras.centers[j] - cameras.centers[i])          # camera j's centre in camera i
+    rc = (rays_i[..., 0] * c[0] + rays_i[..., 1] * c[1] + rays_i[..., 2] * c[2]).astype(np.float32)
+    rr = np.einsum("hwk,hwk->hw", rays_i, rays_i).astype(np.float32)
     with np.errstate(invalid="ignore"):
-        ok = np.isfinite(depth)
-        Xc = rays_i * depth[..., None]                     # in camera i
-        Cj_in_i = cameras.R[i] @ (cameras.centers[j] - cameras.centers[i])
-        ang = np.full(depth.shape, np.nan)
-        ang[ok] = angle_deg(-Xc[ok], Cj_in_i[None, :] - Xc[ok])
-        depth[ok & (ang < min_angle_deg)] = np.nan
+        xx, xc = depth * depth * rr, depth * rc
+        cosine = (xx - xc) / np.sqrt(xx * np.maximum(float(c @ c) - 2.0 * xc + xx, 0.0))
+        depth[cosine > math.cos(math.radians(min_angle_deg))] = np.nan
 
 
 def refine_disparity(left: np.ndarray, right: np.ndarray, disp: np.ndarray, window: int = 7,
@@ -278,10 +309,10 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disp: np.ndarray, wind
     d = d0.copy()
     k = (window, window)
     den = None
+    image_and_gradient = cv2.merge([R, gR])              # one remap samples both
     for _ in range(iterations):
-        mx = xs - d
-        Rw = cv2.remap(R, mx, ys, cv2.INTER_LINEAR)
-        gw = cv2.remap(gR, mx, ys, cv2.INTER_LINEAR)
+        sampled = cv2.remap(image_and_gradient, xs - d, ys, cv2.INTER_LINEAR)
+        Rw, gw = sampled[..., 0], sampled[..., 1]
         num = cv2.boxFilter((L - Rw) * gw, -1, k, normalize=False)
         den = cv2.boxFilter(gw * gw, -1, k, normalize=False)
         d -= np.clip(num / np.maximum(den, 1e-6), -0.5, 0.5)   # d(residual)/dd = +R'(x - d)
@@ -297,10 +328,11 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
     Each pair's disparity range comes from the sparse points camera i sees (`sparse = (xyz,
     point_index, camera_index)`, see `view_points`): percentiles of their rectified disparities,
     widened by depth_margin. Without sparse points, `depth_range_i` = (dmin, dmax) is applied at
-    sample rays over the whole image (wider). Each pair's disparity is computed on the whole image
-    and converted to depth in camera i; then, per pair, estimates are dropped in this order: the
-    reference pixel is masked (removed by mask); the matched point falls outside the neighbour's
-    image; the matched neighbour pixel is masked (neighbour_mask_check; removed by mask); the
+    sample rays over the whole image (wider). Each pair's disparity is computed where camera i is
+    not masked (the rectified canvas holds its unmasked pixels and the rows the neighbour sees,
+    `_pair_depth`) and converted to depth in camera i; masked pixels get none (removed by mask).
+    Then, per pair, estimates are dropped in this order: the matched point falls outside the
+    neighbour's image; the matched neighbour pixel is masked (neighbour_mask_check; removed by mask); the
     depth lies outside the view's sparse depth range (clip_depth_range); the class at the
     reference pixel and the class at the matched neighbour pixel are both labelled and differ, and
     more of the pairs' matched classes agree with the reference's than with the neighbour's
@@ -314,10 +346,10 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
     unless the neighbour's image confirms it photometrically (`lone_min_ncc`, `_verify_lone`):
     then it stands like a depth two pairs agree on.
 
-    stats: pairs; valid (per-pair depth estimates at reference pixels, before any of the drops
-    above, i.e. disparity computed on the whole image); removed_by_mask =
-    removed_by_mask_reference + removed_by_mask_neighbour; removed_by_mask_pct = 100 *
-    removed_by_mask / valid; rejected_outside; rejected_by_label; rejected_by_range;
+    stats: pairs; valid (per-pair depth estimates at reference pixels before any of the drops
+    above, each masked reference pixel counting as one that the mask removed:
+    removed_by_mask_reference); removed_by_mask = removed_by_mask_reference +
+    removed_by_mask_neighbour; removed_by_mask_pct = 100 * removed_by_mask / valid; rejected_outside; rejected_by_label; rejected_by_range;
     rejected_by_agreement (pixels with estimates whose pairs do not agree); lone_pair_pixels (kept
     from one pair); lone_pair_confirmed (of those, confirmed by NCC); depth_pixels (kept);
     masked_pixels; depth_range; seconds; pair_info (per pair: tilt, disparity window, scale,
@@ -347,30 +379,27 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
     estimates, paired = [], []
     observations = []                                      # (pair, reference pixels, class matched there)
     for j in neighbours:
-        depth, info = _pair_depth(i, j, cameras, images, rays, depth_range_i, points, params)
+        depth, info = _pair_depth(i, j, cameras, images, rays, depth_range_i, points, params, mask_i)
         stats["pair_info"].append(info)
         if depth is None:
             continue
         stats["pairs"] += 1
         ok = np.isfinite(depth)
+        if mask_i is not None:                               # not matched: each one an estimate the mask removed
+            depth[mask_i] = np.nan
+            ok &= ~mask_i
+            stats["removed_by_mask_reference"] += stats["masked_pixels"]
+            stats["valid"] += stats["masked_pixels"]
         stats["valid"] += int(ok.sum())
         # matched pixel in the neighbour: project the 3D point
         idx = np.flatnonzero(ok)
-        Xc = rays.reshape(-1, 3)[idx] * depth.reshape(-1)[idx, None]
-        Xw = (Xc - cameras.t[i]) @ cameras.R[i]               # R^T (Xc - t)
-        uv, z = cameras.project(j, Xw)
-        cj = np.floor(uv[:, 0]).astype(np.int64)
-        rj = np.floor(uv[:, 1]).astype(np.int64)
+        u, v, z = _project_from(cameras, i, j, rays.reshape(-1, 3)[idx] * depth.reshape(-1)[idx, None])
         Hj, Wj = images[j].shape[:2]
-        inside = (z > 0) & (cj >= 0) & (cj < Wj) & (rj >= 0) & (rj < Hj)
-        cj, rj = np.clip(cj, 0, Wj - 1), np.clip(rj, 0, Hj - 1)
-        drop = np.zeros(len(idx), dtype=bool)
-        if mask_i is not None:
-            drop = mask_i.reshape(-1)[idx].copy()
-            stats["removed_by_mask_reference"] += int(drop.sum())
-        outside = ~inside & ~drop                            # matched outside the neighbour's image
-        stats["rejected_outside"] += int(outside.sum())
-        drop |= outside
+        inside = (z > 0) & (u >= 0) & (u < Wj) & (v >= 0) & (v < Hj)   # NaN compares false: outside
+        cj = np.clip(np.nan_to_num(u, nan=0.0), 0, Wj - 1).astype(np.int64)   # floor where inside
+        rj = np.clip(np.nan_to_num(v, nan=0.0), 0, Hj - 1).astype(np.int64)
+        drop = ~inside                                       # matched outside the neighbour's image
+        stats["rejected_outside"] += int(drop.sum())
         if params.neighbour_mask_check and masks is not None and masks[j] is not None:
             m_nb = masks[j][rj, cj] & ~drop
             stats["removed_by_mask_neighbour"] += int(m_nb.sum())
@@ -403,13 +432,13 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
         n_est = np.sum(np.isfinite(stack), axis=0)
         any_est = n_est > 0
         sub = stack[:, any_est]
+        # the median of each pixel's estimates (NaN sorts last; numpy's nanmedian over so few
+        # values per pixel takes masked arrays, several times slower)
+        ordered = np.sort(sub, axis=0)
+        count = n_est[any_est]
+        med = 0.5 * (np.take_along_axis(ordered, ((count - 1) // 2)[None], 0)[0]
+                     + np.take_along_axis(ordered, (count // 2)[None], 0)[0])
         with np.errstate(invalid="ignore"):
-            if len(estimates) == 1:
-                med = sub[0]
-            elif len(estimates) == 2:
-                med = np.nanmean(sub, axis=0)
-            else:
-                med = np.nanmedian(sub, axis=0)
             agree = np.abs(sub - med[None]) <= params.pair_depth_tol * med[None]
         n_agree = agree.sum(axis=0)
         # pairs that must agree, capped at the pairs holding an estimate at this pixel: a surface
@@ -446,49 +475,72 @@ def _verify_lone(i: int, depth: np.ndarray, partner: np.ndarray, cameras: Camera
     depth (the centre's where it has none or one more than 5 % away), projected into the partner
     and sampled there; the patch stands when the normalised cross-correlation of the two samplings
     is at least min_ncc: a wrong depth samples another patch. Returns how many stood.
+
+    The partner is sampled once per pixel at the pixel's own depth (the patches overlap), and per
+    patch only where the centre's depth stands in.
     """
-    lone = np.flatnonzero((partner.reshape(-1) >= 0) & (depth.reshape(-1) > 0))
+    flat_partner, flat_depth = partner.reshape(-1), depth.reshape(-1)
+    lone = np.flatnonzero((flat_partner >= 0) & (flat_depth > 0))
     if not len(lone):
         return 0
     H, W = depth.shape
-    gi = _gray(images[i]).astype(np.float32)
-    grays = {}
-    r0, c0 = np.divmod(lone, W)
-    d0 = depth.reshape(-1)[lone]
-    js = partner.reshape(-1)[lone]
-    flat_depth, flat_rays = depth.reshape(-1), rays.reshape(-1, 3)
+    gray_i = _gray(images[i]).astype(np.float32).reshape(-1)
+    flat_rays = rays.reshape(-1, 3)
     h = window // 2
-    ref, nb = [], []
-    for dr in range(-h, h + 1):
-        for dc in range(-h, h + 1):
-            r, c = np.clip(r0 + dr, 0, H - 1), np.clip(c0 + dc, 0, W - 1)
-            q = r * W + c
-            dq = flat_depth[q]
-            dq = np.where((dq > 0) & (np.abs(dq - d0) < 0.05 * d0), dq, d0)
-            Xw = (flat_rays[q] * dq[:, None] - cameras.t[i]) @ cameras.R[i]
-            ref.append(gi[r, c])
-            vals = np.zeros(len(lone), np.float32)
-            for j in np.unique(js):
-                sel = js == j
-                if j not in grays:
-                    grays[j] = _gray(images[j]).astype(np.float32)
-                uv, _ = cameras.project(int(j), Xw[sel])
-                m = len(uv)
-                rows = -(-m // 1024)
-                mx = np.zeros(rows * 1024, np.float32)
-                my = np.zeros(rows * 1024, np.float32)
-                mx[:m], my[:m] = uv[:, 0] - 0.5, uv[:, 1] - 0.5
-                sampled = cv2.remap(grays[j], mx.reshape(rows, 1024), my.reshape(rows, 1024), cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_REPLICATE)
-                vals[sel] = sampled.reshape(-1)[:m]
-            nb.append(vals)
-    a, b = np.stack(ref), np.stack(nb)
-    a = a - a.mean(0)
-    b = b - b.mean(0)
-    ncc = (a * b).sum(0) / np.sqrt(np.maximum((a * a).sum(0) * (b * b).sum(0), 1e-6))
-    ok = ncc >= min_ncc
-    partner.reshape(-1)[lone[ok]] = -1
-    return int(ok.sum())
+    stood = np.zeros(len(lone), bool)
+    for j in np.unique(flat_partner[lone]):
+        of_j = flat_partner[lone] == j
+        centres = lone[of_j]
+        gray_j = _gray(images[j]).astype(np.float32)
+        patches = np.zeros((H, W), np.uint8)
+        patches.reshape(-1)[centres] = 1
+        patches = cv2.dilate(patches, np.ones((window, window), np.uint8)).reshape(-1).astype(bool)
+        with_depth = np.flatnonzero(patches & (flat_depth > 0))
+        at_own_depth = np.zeros(H * W, np.float32)
+        at_own_depth[with_depth] = _sample_partner(gray_j, cameras, i, int(j),
+                                                   flat_rays[with_depth] * flat_depth[with_depth, None])
+        r0, c0 = np.divmod(centres, W)
+        d0 = flat_depth[centres]
+        ref, nb = [], []
+        for dr in range(-h, h + 1):
+            for dc in range(-h, h + 1):
+                q = np.clip(r0 + dr, 0, H - 1) * W + np.clip(c0 + dc, 0, W - 1)
+                dq = flat_depth[q]
+                at_centre = ~((dq > 0) & (np.abs(dq - d0) < 0.05 * d0))
+                vals = at_own_depth[q]
+                vals[at_centre] = _sample_partner(gray_j, cameras, i, int(j),
+                                                  flat_rays[q[at_centre]] * d0[at_centre, None])
+                ref.append(gray_i[q])
+                nb.append(vals)
+        a, b = np.stack(ref), np.stack(nb)
+        a = a - a.mean(0)
+        b = b - b.mean(0)
+        ncc = (a * b).sum(0) / np.sqrt(np.maximum((a * a).sum(0) * (b * b).sum(0), 1e-6))
+        stood[of_j] = ncc >= min_ncc
+    flat_partner[lone[stood]] = -1
+    return int(stood.sum())
+
+
+def _project_from(cameras: CameraSet, i: int, j: int, points_i: np.ndarray):
+    """(u, v, depth) in camera j of points (N, 3) given in camera i's frame: one `project_chunk`
+    with camera i's world-from-camera pose folded into camera j's projection."""
+    matrix, dist, K = cameras.projection(j)
+    folded = matrix[:, :3] @ cameras.world_from_cam(i) + np.concatenate([np.zeros((3, 3)), matrix[:, 3:]], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        return project_chunk(np.ascontiguousarray(points_i, dtype=np.float64).reshape(-1, 1, 3), (folded, dist, K))
+
+
+def _sample_partner(gray_j: np.ndarray, cameras: CameraSet, i: int, j: int, points_i: np.ndarray) -> np.ndarray:
+    """Camera j's image (bilinear, border replicated) where it sees `points_i` (N, 3, camera i's frame)."""
+    u, v, _ = _project_from(cameras, i, j, points_i)
+    m = len(u)
+    rows = max(1, -(-m // 1024))
+    mx = np.zeros(rows * 1024, np.float32)
+    my = np.zeros(rows * 1024, np.float32)
+    mx[:m], my[:m] = u - 0.5, v - 0.5
+    sampled = cv2.remap(gray_j, mx.reshape(rows, 1024), my.reshape(rows, 1024), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+    return sampled.reshape(-1)[:m]
 
 
 def depth_maps(cameras: CameraSet, images, masks, labels, sparse, neighbours: list[list[int]],
@@ -496,11 +548,11 @@ def depth_maps(cameras: CameraSet, images, masks, labels, sparse, neighbours: li
     """The backend's entry: a depth map per camera of `views` (None: every camera) against its
     neighbours (`compute_depth_map`), in that order; an empty one where a camera has no neighbour
     or sees no well-triangulated sparse point. Each view reads only its own and its neighbours'
-    images, masks and labels (sequences indexed by camera). `progress(done, total, message)`
-    after each view."""
+    images, masks and labels (sequences indexed by camera), and VIEW_THREADS views are computed
+    at once. `progress(done, total, message)` after each view."""
     views = list(range(len(cameras))) if views is None else list(views)
-    results = []
-    for done, i in enumerate(views, 1):
+
+    def one_view(i: int) -> DepthResult:
         H, W = int(cameras.heights[i]), int(cameras.widths[i])
         try:
             drange = depth_range(cameras, i, *sparse, settings.depth_percentiles, settings.depth_margin,
@@ -508,13 +560,15 @@ def depth_maps(cameras: CameraSet, images, masks, labels, sparse, neighbours: li
         except ValueError:
             drange = None
         if drange is None or not neighbours[i]:
-            res = DepthResult(np.zeros((H, W), np.float32), np.zeros((H, W, 3), np.float32),
-                              {"pairs": 0, "valid": 0, "removed_by_mask": 0, "rejected_by_label": 0,
-                               "depth_pixels": 0, "seconds": 0.0})
-        else:
-            res = compute_depth_map(i, neighbours[i], cameras, images, masks, labels, settings,
-                                    depth_range_i=drange, sparse=sparse)
-        results.append(res)
+            return DepthResult(np.zeros((H, W), np.float32), np.zeros((H, W, 3), np.float32),
+                               {"pairs": 0, "valid": 0, "removed_by_mask": 0, "rejected_by_label": 0,
+                                "depth_pixels": 0, "seconds": 0.0})
+        return compute_depth_map(i, neighbours[i], cameras, images, masks, labels, settings,
+                                 depth_range_i=drange, sparse=sparse)
+
+    results = []
+    for done, (i, result) in enumerate(zip(views, map_in_threads(one_view, views, VIEW_THREADS)), 1):
+        results.append(result)
         if progress is not None:
-            progress(done, len(views), f"depth map {cameras.names[i]}: {res.stats['depth_pixels']} px")
+            progress(done, len(views), f"depth map {cameras.names[i]}: {result.stats['depth_pixels']} px")
     return results
