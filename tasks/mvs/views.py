@@ -115,10 +115,11 @@ def select_neighbours(cameras: CameraSet, sparse_xyz, point_index, camera_index,
                 primary.append((float(weight[ok].sum()), j))
             elif wide.sum() >= min_shared_points:
                 fallback.append((float(weight[wide].sum()), j))
-        ranked = [j for tier in (primary, fallback, forward)
-                  for _, j in sorted(tier, key=lambda s: (-s[0], s[1]))]
-        chosen = ranked[:sel.n_neighbours]
-        beside = [j for _, j in sorted(primary + fallback, key=lambda s: (-s[0], s[1])) if j not in chosen]
+        def best_first(tier):
+            return [j for _, j in sorted(tier, key=lambda s: (-s[0], s[1]))]
+        rectifiable_ranked = best_first(primary) + best_first(fallback)
+        chosen = (rectifiable_ranked + best_first(forward))[:sel.n_neighbours]
+        beside = [j for j in rectifiable_ranked if j not in chosen]
         if len(chosen) >= 2 and beside:
             side = _baseline_side(cameras, i, chosen[0])
             if all(_baseline_side(cameras, i, j) @ side > 0 for j in chosen):

@@ -384,12 +384,11 @@ def compute_depth_map(i: int, neighbours: list[int], cameras: CameraSet, images,
         if depth is None:
             continue
         stats["pairs"] += 1
-        ok = np.isfinite(depth)
         if mask_i is not None:                               # not matched: each one an estimate the mask removed
             depth[mask_i] = np.nan
-            ok &= ~mask_i
             stats["removed_by_mask_reference"] += stats["masked_pixels"]
             stats["valid"] += stats["masked_pixels"]
+        ok = np.isfinite(depth)
         stats["valid"] += int(ok.sum())
         # matched pixel in the neighbour: project the 3D point
         idx = np.flatnonzero(ok)
