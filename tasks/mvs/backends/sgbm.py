@@ -29,6 +29,7 @@ the point votes).
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -46,6 +47,9 @@ NAME = "sgbm"
 # refining, checking) in one, so two views keep two cores busy (bench/bench_mvs.py); more cores
 # take more views, each holding its pairs' canvases
 VIEW_THREADS = min(CORES, 8)
+# SGBM runs in OpenCV's own threads: one view's call at a time (the other views' steps go on
+# beside it), so that no two calls share OpenCV's pool (a rerun's report once differed with two)
+_SGBM_ONE_AT_A_TIME = threading.Lock()
 # rectified pixels kept around the reference's unmasked ones (`_pair_depth`'s canvas)
 CANVAS_MARGIN = 16
 
@@ -230,7 +234,8 @@ def _pair_depth(i: int, j: int, cameras: CameraSet, images, rays_i: np.ndarray,
     right = cv2.remap(g2, m2x, m2y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
     t0 = time.perf_counter()
-    raw = _sgbm(params, num, 1).compute(left, right)
+    with _SGBM_ONE_AT_A_TIME:
+        raw = _sgbm(params, num, 1).compute(left, right)
     info["sgbm_s"] = time.perf_counter() - t0
     info["num_disparities"] = num
     info["canvas"] = (width, height)
