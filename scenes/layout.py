@@ -149,7 +149,8 @@ class SceneConfig:
     of it (every view sees most of it), or "street", `STREET_BUILDINGS` buildings side by side
     photographed from across the street in no order (each view sees ~1/10 of the street: the
     unordered survey whose overlapping pairs retrieval must find). `geo`: the photos as JPEG with
-    GPS in their EXIF and a gcp_list.txt (`scenes.georef`)."""
+    GPS in their EXIF and, on the facade, a gcp_list.txt (`scenes.georef`; a street's photos
+    share no points that most of them see)."""
     seed: int = 0
     n_views: int = 12
     width: int = 960

@@ -444,8 +444,10 @@ def generate_scene(out_dir: Path, config: SceneConfig = SceneConfig()) -> dict:
     geo = None
     if config.geo:
         crs, origin = georef.site_frame()
-        points = georef.write_control_points(out_dir, cams, names, config.width, config.height, xyz, views,
-                                             shader.scene, np.random.default_rng([config.seed, 10]))
+        # a street's photos share no point that most of them see, where a surveyor's targets stand
+        points = [] if config.layout == "street" else georef.write_control_points(
+            out_dir, cams, names, config.width, config.height, xyz, views, shader.scene,
+            np.random.default_rng([config.seed, 10]))
         geo = {"crs": crs, "origin": [float(v) for v in origin], "frame": "CRS position = origin + world position",
                "gps_sigma_m": {"horizontal_per_axis": georef.GPS_SIGMA_M[0], "vertical": georef.GPS_SIGMA_M[1]},
                "mark_sigma_px": georef.MARK_SIGMA_PX, "control_points": points}

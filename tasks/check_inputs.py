@@ -94,11 +94,12 @@ def _check_labels(dataset: Dataset, sizes: dict[str, tuple[int, int]], exact: bo
 
 
 def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False,
-                  crs: str | None = AUTO_CRS) -> tuple[list[str], list[str]]:
+                  crs: str | None = AUTO_CRS, pairing: str = "auto") -> tuple[list[str], list[str]]:
     """(problems, warnings) of a dataset for a run with this segmenter; each names its file.
     `needs_labels`: the run scores a segmenter, so labels/ is required and checked as for gt.
     `crs`: the georeferencing inputs (GPS, geo.txt, gcp_list.txt) are read for that output CRS
-    as SfM will read them (None: the run does not reach SfM)."""
+    as SfM will read them (None: the run does not reach SfM); `pairing` "spatial" needs two
+    photos with a position."""
     problems, warnings = [], []
     if not dataset.root.is_dir():
         what = "is a file, not a folder" if dataset.root.exists() else "does not exist"
@@ -133,8 +134,14 @@ def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False,
                             f"{dataset.images_dir} (e.g. {orphans[0].name}) and are not used")
     if crs is not None and not problems:
         try:
-            warnings += read_inputs(dataset, crs).warnings
+            inputs = read_inputs(dataset, crs)
         except InputError as err:
             problems.append(str(err))
+        else:
+            warnings += inputs.warnings
+            if pairing == "spatial" and len(inputs.gps) < 2:
+                problems.append(f"--pairing spatial: {len(inputs.gps)} photo(s) in {dataset.images_dir} carry a "
+                                f"position (EXIF GPS or {dataset.geo_path.name}); spatial pairing needs two or more: "
+                                "use --pairing retrieval, or give the photos positions")
     GroundTruth(dataset, warnings)  # what Evaluate will not be able to score, said now
     return problems, warnings

@@ -17,7 +17,12 @@
 - "sequential+retrieval": both, for a capture taken in walking or flying order (a street walked
   with a phone): the window holds the photos just before and after, and retrieval the places
   that the route passes twice (a loop, a street walked both ways).
-- "auto": exhaustive up to `exhaustive_max` images, else retrieval.
+- "spatial": each photo with its `spatial_neighbours` nearest by position (EXIF GPS or geo.txt,
+  horizontally, as COLMAP's spatial matcher by default: a phone's altitude is metres off), joined
+  with retrieval's pairs (a photo without a position is paired by retrieval alone; two photos
+  side by side may face apart, and retrieval finds the far photos of the same facade).
+- "auto": exhaustive up to `exhaustive_max` images, else spatial where photos carry positions,
+  else retrieval.
 
 Evaluate scores a pairing against ground truth (`tasks.evaluate.pair_overlap`).
 """
@@ -29,11 +34,12 @@ from typing import Mapping
 
 import numpy as np
 import scipy.sparse
+import scipy.spatial
 
 from data.classes import IGNORED_LABEL
 from tasks.gemm import RowDistances, descriptor_metric
 
-PAIRING_MODES = ("exhaustive", "sequential", "retrieval", "sequential+retrieval", "auto")
+PAIRING_MODES = ("exhaustive", "sequential", "retrieval", "sequential+retrieval", "spatial", "auto")
 SEQUENTIAL_WINDOW = 10  # neighbours per image for sequential pairing
 
 
@@ -44,6 +50,7 @@ class PairingParams:
     exhaustive_max: "auto" matches every pair up to this many images, and retrieves beyond.
     neighbours: most similar images paired with each image (pairs are the union over images, so an
       image may end with more).
+    spatial_neighbours: nearest images by position paired with each positioned image ("spatial").
     words: VLAD vocabulary size (each class's, where retrieval describes class by class).
     sample_per_image, sample_total: local descriptors per image that a vocabulary is clustered
       from, fewer where the images together would give more than `sample_total` (the clustering's
@@ -54,6 +61,7 @@ class PairingParams:
     """
     exhaustive_max: int = 30
     neighbours: int = 5
+    spatial_neighbours: int = 10
     words: int = 64
     sample_per_image: int = 1000
     sample_total: int = 100_000
@@ -61,7 +69,7 @@ class PairingParams:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("neighbours", "exhaustive_max", "words", "sample_per_image", "sample_total"):
+        for name in ("neighbours", "spatial_neighbours", "exhaustive_max", "words", "sample_per_image", "sample_total"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         if int(self.iterations) < 0:
@@ -178,26 +186,50 @@ def retrieval_pairs(names: list[str], global_desc: np.ndarray, neighbours: int) 
     return [(names[i], names[j]) for i, j in sorted(chosen)]
 
 
-def resolved_mode(mode: str, n_images: int, params: PairingParams = PairingParams()) -> str:
-    """The mode that pairs `n_images` ("auto" becomes exhaustive or retrieval)."""
+def spatial_pairs(names: list[str], positions: Mapping[str, np.ndarray], neighbours: int) -> list[tuple[str, str]]:
+    """Each image of `names` with a position with its `neighbours` nearest positioned others by
+    horizontal distance (x, y of a metric CRS): the union as pairs (earlier, later) in the order
+    of `names`."""
+    located = [k for k, name in enumerate(names) if name in positions]
+    if len(located) < 2:
+        return []
+    xy = np.array([np.asarray(positions[names[k]], float)[:2] for k in located])
+    k = min(neighbours, len(located) - 1)
+    _, nearest = scipy.spatial.cKDTree(xy).query(xy, k=k + 1)
+    chosen = set()
+    for row, others in enumerate(np.atleast_2d(nearest)):
+        i = located[row]
+        chosen.update((min(i, located[j]), max(i, located[j])) for j in others if j != row)
+    return [(names[i], names[j]) for i, j in sorted(chosen)]
+
+
+def resolved_mode(mode: str, n_images: int, params: PairingParams = PairingParams(), positioned: int = 0) -> str:
+    """The mode that pairs `n_images`, `positioned` of them with a position ("auto" becomes
+    exhaustive, spatial or retrieval)."""
     if mode not in PAIRING_MODES:
         raise ValueError(f"unknown pairing mode {mode!r}; use one of {', '.join(PAIRING_MODES)}")
     if mode == "auto":
-        return "exhaustive" if n_images <= params.exhaustive_max else "retrieval"
+        if n_images <= params.exhaustive_max:
+            return "exhaustive"
+        return "spatial" if positioned >= 2 else "retrieval"
     return mode
 
 
 def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUENTIAL_WINDOW,
                  descriptors: Mapping[str, np.ndarray] | None = None,
                  params: PairingParams = PairingParams(),
-                 labels: Mapping[str, np.ndarray] | None = None) -> list[tuple[str, str]]:
-    """Image pairs to match, (earlier, later) in the order of `names`. Retrieval (and "auto" above
-    `params.exhaustive_max` images) needs every image's local `descriptors`, and describes the
-    images class by class where each keypoint's label is given (`global_descriptors`)."""
+                 labels: Mapping[str, np.ndarray] | None = None,
+                 positions: Mapping[str, np.ndarray] | None = None) -> list[tuple[str, str]]:
+    """Image pairs to match, (earlier, later) in the order of `names`. Retrieval (and "spatial",
+    and "auto" above `params.exhaustive_max` images) needs every image's local `descriptors`, and
+    describes the images class by class where each keypoint's label is given
+    (`global_descriptors`); "spatial" needs `positions` (image name -> x, y, z in metres) of two
+    images or more."""
     names = list(names)
     if len(set(names)) != len(names):
         raise ValueError("image names must be unique")
-    mode = resolved_mode(mode, len(names), params)
+    positions = {} if positions is None else {n: positions[n] for n in names if n in positions}
+    mode = resolved_mode(mode, len(names), params, len(positions))
     if mode == "exhaustive":
         return list(itertools.combinations(names, 2))
     pairs = set()
@@ -206,7 +238,11 @@ def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUE
             raise ValueError(f"sequential pairing needs window >= 1, got {window}")
         pairs.update((names[i], names[j]) for i in range(len(names))
                      for j in range(i + 1, min(len(names), i + 1 + window)))
-    if mode in ("retrieval", "sequential+retrieval") and len(names) >= 2:
+    if mode == "spatial":
+        if len(positions) < 2:
+            raise ValueError(f"spatial pairing needs the positions of two images or more, got {len(positions)}")
+        pairs.update(spatial_pairs(names, positions, params.spatial_neighbours))
+    if mode in ("retrieval", "sequential+retrieval", "spatial") and len(names) >= 2:
         if descriptors is None:
             raise ValueError("retrieval pairing needs the images' descriptors")
         described = global_descriptors({n: descriptors[n] for n in names}, params,

@@ -1,8 +1,10 @@
-"""SfM: COLMAP's incremental or global mapping on the verified matches, tables of the model, pose errors (pure core).
+"""SfM: COLMAP's incremental, global or hierarchical mapping on the verified matches, tables of the
+model, pose errors (pure core).
 
-- `reconstruct`: pycolmap.incremental_mapping (or global_mapping, GLOMAP) on a database written by
-  `tasks.match.verification.verify_matches`; a known calibration (cameras with the prior-focal flag)
-  is held fixed unless `refine_intrinsics`; the largest model is kept and written (binary) to `out_dir`.
+- `reconstruct`: pycolmap.incremental_mapping (or global_mapping, GLOMAP; or hierarchical_mapping)
+  on a database written by `tasks.match.verification.verify_matches`; a known calibration
+  (cameras with the prior-focal flag) is held fixed unless `refine_intrinsics`; the largest model
+  is kept and written (binary) to `out_dir`.
   `--mapper auto` maps incrementally and globally too where incremental mapping registers fewer
   than AUTO_GLOBAL_BELOW of the photos; a final model under MIN_REGISTERED_SHARE stops the run in one
   line, above it the photos left out are logged and listed (`left_out`, with why).
@@ -76,7 +78,7 @@ def mapping_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: i
 RELAXED_INIT_ANGLE_DEG = 4.0
 
 
-MAPPERS = ("auto", "incremental", "global")
+MAPPERS = ("auto", "incremental", "global", "hierarchical")
 # A model of fewer than this share of the photos stops the run after SfM (what is left out would be
 # most of the survey); above it the later stages run on the registered photos, and the report lists
 # the others.
@@ -106,12 +108,30 @@ def global_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: in
     return options
 
 
+def hierarchical_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: int = 1,
+                         init_min_tri_angle: float | None = None):
+    """COLMAP's HierarchicalPipelineOptions: the images clustered into overlapping leaves of at
+    most `clustering_options.leaf_max_num_images` (COLMAP's 500: a smaller survey is one leaf,
+    mapped as incremental mapping maps it), each mapped incrementally with `mapping_options`,
+    one leaf at a time (as one thread: the same model on every run), the leaves merged."""
+    import pycolmap
+    options = pycolmap.HierarchicalPipelineOptions()
+    incremental = mapping_options(fixed_intrinsics, seed=seed, num_threads=num_threads)
+    if init_min_tri_angle is not None:
+        incremental.mapper.init_min_tri_angle = float(init_min_tri_angle)
+    incremental.ba_refine_sensor_from_rig = False  # one camera a photo: no rig to refine (COLMAP warns of it)
+    incremental.num_threads = -1  # COLMAP ignores (and warns of) a leaf's own count: `num_threads` is the budget
+    options.incremental_options = incremental
+    options.num_workers, options.num_threads = 1, int(num_threads)
+    return options
+
+
 def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = False,
                 seed: int | None = 0, num_threads: int = 1, min_registered: int = 2,
                 options=None, progress=None, init_min_tri_angle: float | None = None,
                 mapper: str = "incremental"):
-    """Incremental (or, `mapper="global"`, global) mapping; returns the largest
-    pycolmap.Reconstruction (also written to out_dir).
+    """Incremental (or, `mapper="global"`, global; `"hierarchical"`, hierarchical) mapping;
+    returns the largest pycolmap.Reconstruction (also written to out_dir).
 
     When the database's cameras carry a known calibration (prior focal flag, as `verify_matches`
     sets from camera.txt) it is held fixed (no focal, principal point or distortion refinement)
@@ -137,6 +157,8 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
     fixed = known and not refine_intrinsics
     if options is None and mapper == "global":
         options = global_options(fixed, seed=seed, num_threads=num_threads)
+    elif options is None and mapper == "hierarchical":
+        options = hierarchical_options(fixed, seed=seed, num_threads=num_threads, init_min_tri_angle=init_min_tri_angle)
     elif options is None:
         options = mapping_options(fixed_intrinsics=fixed, seed=seed, num_threads=num_threads)
         if init_min_tri_angle is not None:
@@ -156,6 +178,9 @@ def reconstruct(database_path, image_dir, out_dir, refine_intrinsics: bool = Fal
     try:
         if mapper == "global":
             models = pycolmap.global_mapping(str(database_path), str(image_dir), str(work), options)
+        elif mapper == "hierarchical":
+            options.image_path = str(image_dir)
+            models = pycolmap.hierarchical_mapping(str(database_path), str(image_dir), str(work), options)
         else:
             models = pycolmap.incremental_mapping(str(database_path), str(image_dir), str(work), options,
                                                   initial_image_pair_callback=lambda: registering(2),
@@ -493,7 +518,8 @@ class SfM(Stage):
     mapper = checked(luigi.Parameter, "mapper", "auto",
                      lambda v: None if v in MAPPERS else f"must be one of {', '.join(MAPPERS)}", "global",
                      description="auto: incremental mapping, and global mapping too where incremental registers "
-                                 "fewer than half the photos; incremental; global (GLOMAP)")
+                                 "fewer than half the photos; incremental; global (GLOMAP); hierarchical (leaves "
+                                 "of up to 500 photos mapped incrementally, then merged)")
 
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment),
@@ -582,8 +608,8 @@ class SfM(Stage):
         Incremental mapping starts again from a closer pair where the pairing's pairs hold no
         initial pair; with `--mapper auto` a model of fewer than AUTO_GLOBAL_BELOW of the photos
         (or none) is mapped globally too, and the model that registers more is kept."""
-        if self.mapper == "global":
-            return self.map(database, images, model_dir, kind, mapper="global"), "global", None
+        if self.mapper in ("global", "hierarchical"):
+            return self.map(database, images, model_dir, kind, mapper=self.mapper), self.mapper, None
         reconstruction, failure, init_angle = None, None, None
         try:
             reconstruction = self.map(database, images, model_dir, kind)

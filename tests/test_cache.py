@@ -139,6 +139,23 @@ def test_georeferencing_files_reach_sfm_and_what_follows_only(tmp_path):
         assert before[SfM] != after[SfM] and before[MVS] != after[MVS]
 
 
+def test_geo_txt_reaches_matching_only_where_the_pairing_reads_positions(tmp_path):
+    """Spatial pairing (and auto above its exhaustive set size) pairs by the photos' positions:
+    a geo.txt change reruns ConstrainedMatch there; exhaustive pairing, and auto on a set it
+    matches whole, read no position, so matching stays as it is (SfM reruns either way)."""
+    from tasks.match import ConstrainedMatch
+    from tasks.pairing import PairingParams
+    small, large = _dataset(tmp_path / "small"), _dataset(tmp_path / "large", PairingParams.exhaustive_max + 1)
+    stages = {(root.name, pairing): ConstrainedMatch(dataset=str(root), output_root=str(tmp_path / "out"),
+                                                     pairing=pairing)
+              for root in (small, large) for pairing in ("spatial", "exhaustive", "auto")}
+    before = {key: task.config_id() for key, task in stages.items()}
+    for root in (small, large):
+        (root / "geo.txt").write_text("EPSG:32633\n0000.png 1 2 3\n0001.png 4 5 6\n")
+    changed = {key for key, task in stages.items() if task.config_id() != before[key]}
+    assert changed == {("small", "spatial"), ("large", "spatial"), ("large", "auto")}
+
+
 def test_moved_dataset_keeps_its_ids(tmp_path):
     from tasks.ingest import Ingest
     dataset = _dataset(tmp_path / "site")

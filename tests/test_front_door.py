@@ -96,6 +96,16 @@ def test_check_dataset_names_every_problem(small_scene, tmp_path):
     assert "view_002.png holds values [200]" in text
 
 
+def test_spatial_pairing_needs_photos_with_positions(small_scene, tmp_path):
+    """--pairing spatial on photos without GPS is refused before any stage, naming the flag and
+    what to do; with a geo.txt giving two positions it passes."""
+    dataset = _copy(small_scene, tmp_path / "site")
+    problems, _ = check_dataset(Dataset(dataset), "gt", pairing="spatial")
+    assert len(problems) == 1 and "--pairing spatial: 0 photo(s)" in problems[0] and "--pairing retrieval" in problems[0]
+    (dataset / "geo.txt").write_text("EPSG:32633\nview_000.png 500000 5000000 10\nview_001.png 500004 5000000 10\n")
+    assert check_dataset(Dataset(dataset), "gt", pairing="spatial")[0] == []
+
+
 def test_labels_only_for_scoring_are_warnings(small_scene, tmp_path):
     dataset = _copy(small_scene, tmp_path / "site")
     write_png(dataset / "labels" / "view_002.png", np.full((10, 10), 9, np.uint8))

@@ -1,4 +1,5 @@
 """Pairing: exhaustive, sequential, retrieval by VLAD, and the ground truth that scores it."""
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -8,7 +9,8 @@ from data.classes import CLASS_ID, IGNORED_LABEL
 from data.io import read_label_map
 from tasks.evaluate import PairOverlap, pair_overlap
 from tasks.match import ignoring, keypoint_labels
-from tasks.pairing import PairingParams, global_descriptors, resolved_mode, retrieval_pairs, select_pairs, vlad, vocabulary
+from tasks.pairing import (PairingParams, global_descriptors, resolved_mode, retrieval_pairs, select_pairs, spatial_pairs,
+                           vlad, vocabulary)
 
 
 def test_exhaustive_and_sequential_pairs():
@@ -238,3 +240,35 @@ def test_sequential_and_retrieval_pairs_together():
     assert set(both) == set(sequential) | set(retrieval) and len(both) == len(set(both))
     assert set(sequential) - set(retrieval) and set(retrieval) - set(sequential)   # each adds pairs
     assert both == sorted(both, key=lambda p: (names.index(p[0]), names.index(p[1])))
+
+
+def test_spatial_pairs_are_the_nearest_by_horizontal_position():
+    """Photos along a line 1 m apart, altitudes off by metres (a phone's): each photo's nearest are
+    its neighbours on the line; a photo without a position gets none."""
+    names = [f"p{i}" for i in range(6)]
+    altitude = [0.0, 9.0, -7.0, 4.0, -3.0, 8.0]
+    positions = {n: np.array([float(i), 0.0, altitude[i]]) for i, n in enumerate(names[:5])}
+    assert spatial_pairs(names, positions, 1) == [("p0", "p1"), ("p1", "p2"), ("p2", "p3"), ("p3", "p4")]
+    # each photo's two nearest: the ends reach two along the line, the others one either side
+    assert spatial_pairs(names, positions, 2) == [("p0", "p1"), ("p0", "p2"), ("p1", "p2"), ("p2", "p3"),
+                                                  ("p2", "p4"), ("p3", "p4")]
+    assert spatial_pairs(names, positions, 10) == [(a, b) for a, b in itertools.combinations(names[:5], 2)]
+    assert spatial_pairs(names, {"p0": positions["p0"]}, 3) == []
+
+
+def test_spatial_pairing_joins_retrieval_and_auto_takes_it_where_photos_carry_positions():
+    """Two places, their photos listed in turn: the positions pair each photo with the photos beside
+    it, retrieval those that look alike; auto above its set size pairs by position where two photos
+    or more carry one, by retrieval alone where none does."""
+    names, descriptors, place_of = _places(n_places=2, per_place=4)
+    positions = {n: np.array([100.0 * place_of[n] + k, 0.0, 0.0]) for k, n in enumerate(names)}
+    params = PairingParams(neighbours=2, spatial_neighbours=1, words=16, exhaustive_max=len(names) - 1)
+    spatial = select_pairs(names, "spatial", descriptors=descriptors, params=params, positions=positions)
+    retrieval = select_pairs(names, "retrieval", descriptors=descriptors, params=params)
+    assert set(spatial) == set(retrieval) | set(spatial_pairs(names, positions, 1))
+    assert resolved_mode("auto", len(names), params, positioned=len(names)) == "spatial"
+    assert resolved_mode("auto", len(names), params, positioned=0) == "retrieval"
+    assert select_pairs(names, "auto", descriptors=descriptors, params=params, positions=positions) == spatial
+    assert select_pairs(names, "auto", descriptors=descriptors, params=params) == retrieval
+    with pytest.raises(ValueError, match="positions of two images"):
+        select_pairs(names, "spatial", descriptors=descriptors, params=params, positions={names[0]: positions[names[0]]})

@@ -254,6 +254,25 @@ def _write_text_model(folder: Path, poses: dict, points: np.ndarray, observers: 
     (folder / "points3D.txt").write_text("\n".join(tracks) + "\n")
 
 
+@pytest.mark.parametrize("mapper", ["global", "hierarchical"])
+def test_other_mappers_register_the_subset_as_accurately_and_repeat(herzjesu, tmp_path, mapper):
+    """Global and hierarchical mapping on the same verified matches: every image, poses within
+    the incremental test's bounds, and the same model on a second run (a cached result must
+    equal a fresh one)."""
+    w, h = herzjesu["size"]
+    intr = herzjesu["dataset"].intrinsics.scaled(w, h)
+    verify_matches(tmp_path / "database.db", herzjesu["images"], herzjesu["keypoints"], herzjesu["matches"], intr)
+    runs = [reconstruct(tmp_path / "database.db", herzjesu["image_dir"], tmp_path / f"sparse{k}", mapper=mapper)
+            for k in range(2)]
+    err = pose_errors(CameraSet.from_reconstruction(runs[0]), herzjesu["dataset"].gt_cameras())
+    assert err["registered"] == len(SUBSET), err
+    assert err["rotation_error_deg_median"] < 0.3, err
+    assert err["position_error_median"] < 0.02, err
+    poses = [CameraSet.from_reconstruction(run) for run in runs]
+    assert poses[0].names == poses[1].names
+    np.testing.assert_array_equal(poses[0].cam_from_world, poses[1].cam_from_world)
+
+
 def test_sfm_starts_from_a_closer_initial_pair_where_the_pairing_s_pairs_hold_none(small_scene, tmp_path,
                                                                                    monkeypatch):
     """Retrieval on a dense capture pairs only views close together, and COLMAP finds no initial

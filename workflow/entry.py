@@ -66,7 +66,7 @@ class CheckInputs(luigi.Task):
             problems, warnings = [], []
         else:
             problems, warnings = check_dataset(Dataset(stage.dataset_root()), self.segmenter, self.needs_labels,
-                                               None if self.needs_labels else self.crs)
+                                               None if self.needs_labels else self.crs, self.pairing)
         for warning in warnings:
             log.warning("inputs: %s", warning)
         if problems:

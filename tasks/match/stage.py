@@ -13,10 +13,11 @@ import pyarrow.compute as pc
 from luigi.util import inherits
 
 from data.classes import class_ids
-from data.io import read_columns, read_table, write_table
+from data.io import InputError, read_columns, read_table, write_table
 from tasks.base import Stage, log
 from tasks.params import ParameterError, at_least, checked, fraction, known_classes, shared_parameter
 from tasks.features import SIFT_METHODS, Features, read_features
+from tasks.georef import read_inputs
 from tasks.ingest import Ingest, IngestedImages
 from tasks.match.matching import (MATCH_KINDS, MATCHER_CHOICES, RATIO_SCOPES, ignoring, keypoint_labels, match_all,
                                   resolved_matcher)
@@ -129,12 +130,17 @@ class ConstrainedMatch(Stage):
                                        example="0.65", description="Lowe ratio test threshold")
     pairing = shared_parameter(luigi.ChoiceParameter, "pairing", choices=PAIRING_MODES, example="auto",
                                description="image pairs: all, a sliding window, the most similar images, the "
-                                           "window and the most similar (photos in walking order), or all up "
-                                           "to a set size and the most similar beyond")
+                                           "window and the most similar (photos in walking order), the nearest "
+                                           "by GPS and the most similar, or all up to a set size and beyond it "
+                                           "the nearest and most similar (the most similar alone without GPS)")
     pairing_window = checked(luigi.IntParameter, "pairing_window", SEQUENTIAL_WINDOW, at_least(1), "10",
                              description="neighbours per image for sequential pairing")
     pairing_neighbours = checked(luigi.IntParameter, "pairing_neighbours", PairingParams.neighbours, at_least(1),
                                  "5", description="most similar images paired with each image in retrieval pairing")
+    pairing_spatial_neighbours = checked(luigi.IntParameter, "pairing_spatial_neighbours",
+                                         PairingParams.spatial_neighbours, at_least(1), "10",
+                                         description="nearest images by position paired with each image in "
+                                                     "spatial pairing")
     matcher = checked(luigi.ChoiceParameter, "matcher", "auto", choices=MATCHER_CHOICES, example="exact",
                       description="auto: colmap for SIFT with --ratio-scope all, else exact; exact: brute-force "
                                   "nearest neighbours; colmap: COLMAP's own CPU SIFT matcher (its index search, as "
@@ -170,20 +176,50 @@ class ConstrainedMatch(Stage):
         return resolved_matcher(self.matcher, self.feature_type, self.ratio_scope)
 
     def settings(self) -> PairingParams | None:
-        """How "auto" and retrieval choose pairs (nothing that exhaustive or sequential pairing reads)."""
-        return PairingParams(neighbours=self.pairing_neighbours) if "retrieval" in self.pairing or \
-            self.pairing == "auto" else None
+        """How "auto", retrieval and spatial pairing choose pairs (nothing that exhaustive or
+        sequential pairing reads)."""
+        if "retrieval" in self.pairing or self.pairing in ("spatial", "auto"):
+            return PairingParams(neighbours=self.pairing_neighbours,
+                                 spatial_neighbours=self.pairing_spatial_neighbours)
+        return None
+
+    def reads_positions(self) -> bool:
+        """Whether the pairing may pair by the photos' positions: spatial, or auto above the
+        exhaustive set size."""
+        return self.pairing == "spatial" or (
+            self.pairing == "auto" and len(self.dataset_reader().photo_inputs()) > PairingParams.exhaustive_max)
+
+    def dataset_inputs(self) -> list[Path]:
+        """geo.txt where the pairing may read positions (EXIF GPS comes with the photos, in Ingest's id)."""
+        return [self.dataset_reader().geo_path] if self.reads_positions() else []
+
+    def positions(self, names: list[str]) -> dict[str, np.ndarray]:
+        """The photos' positions in metres (EXIF GPS or geo.txt, `tasks.georef.read_inputs`) where
+        the pairing may read them; InputError for --pairing spatial where no two photos have one."""
+        if not self.reads_positions():
+            return {}
+        known = set(names)
+        positions = {n: xyz for n, xyz in read_inputs(self.dataset_reader()).gps.items() if n in known}
+        if self.pairing == "spatial" and len(positions) < 2:
+            raise InputError(f"--pairing spatial: {len(positions)} of the {len(names)} photos carry a position (EXIF "
+                             f"GPS or {self.dataset_reader().geo_path.name}); spatial pairing needs two or more: "
+                             "use --pairing retrieval, or give the photos positions")
+        return positions
 
     def build(self, out_dir: Path) -> dict:
         images = IngestedImages(self.input_dir("ingest"))
         names = images.names
         keypoints, descriptors, labels = matching_inputs(self.input_dir("features"), self.input_dir("segment"), names)
-        mode = resolved_mode(self.pairing, len(names), self.settings())
-        if "retrieval" in mode:
+        positions = self.positions(names)
+        mode = resolved_mode(self.pairing, len(names), self.settings(), len(positions))
+        if mode == "spatial":
+            log.info("match: pairing %d images by position (%d of them located, %d nearest each) and by retrieval",
+                     len(names), len(positions), self.pairing_spatial_neighbours)
+        if "retrieval" in mode or mode == "spatial":
             log.info("match: pairing %d images by retrieval (%d most similar each, class by class)", len(names),
                      self.pairing_neighbours)
         pairs = select_pairs(names, mode, self.pairing_window, descriptors, self.settings(),
-                             ignoring(labels, class_ids(self.unmatched_classes)))
+                             ignoring(labels, class_ids(self.unmatched_classes)), positions)
         image_rows = [{"name": n, "width": images.size(n)[0], "height": images.size(n)[1],
                        "file": images.path(n).name} for n in names]
         log.info("match: constrained and unconstrained matching of %d pairs (%s matcher)", len(pairs),
@@ -208,5 +244,5 @@ class ConstrainedMatch(Stage):
                                                          matches["constrained"], images.intrinsics, progress=progress)
         rows = pair_table(verified)
         write_table(out_dir / PAIRS_TABLE, rows)
-        return {"pairing": mode, "matcher": self.resolved_matcher(), "constrained_pairs_verified_apart": verified_apart,
-                **matching_summary(rows, len(names))}
+        return {"pairing": mode, "located_images": len(positions), "matcher": self.resolved_matcher(),
+                "constrained_pairs_verified_apart": verified_apart, **matching_summary(rows, len(names))}

@@ -125,7 +125,8 @@ def matching_section(matching: dict) -> str:
     rows = [[kind, fmt(matching.get(f"good_matches_{kind}")), fmt(matching.get(f"inliers_{kind}")),
              fmt(matching.get(f"inlier_ratio_{kind}")), fmt(matching.get(f"inlier_ratio_same_model_{kind}"))]
             for kind in ("unconstrained", "constrained")]
-    pairing = (f"<p>Pairing {fmt(matching.get('pairing'))}: {fmt(matching.get('pairs'))} pairs matched "
+    located = f" ({matching['located_images']} photos by position)" if matching.get("located_images") else ""
+    pairing = (f"<p>Pairing {fmt(matching.get('pairing'))}{located}: {fmt(matching.get('pairs'))} pairs matched "
                f"({fmt(matching.get('matcher'))} matcher), then {fmt(matching.get('pairs_added_by_sfm'))} more by SfM "
                f"after its first mapping: {share(matching.get('pairs_matched_share'))} of all pairs")
     if matching.get("pairs_overlapping") is not None:
