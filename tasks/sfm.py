@@ -5,9 +5,10 @@ model, pose errors (pure core).
   on a database written by `tasks.match.verification.verify_matches`; a known calibration
   (cameras with the prior-focal flag) is held fixed unless `refine_intrinsics`; the largest model
   is kept and written (binary) to `out_dir`.
-  `--mapper auto` maps incrementally and globally too where incremental mapping registers fewer
-  than AUTO_GLOBAL_BELOW of the photos; a final model under MIN_REGISTERED_SHARE stops the run in one
-  line, above it the photos left out are logged and listed (`left_out`, with why).
+  `--mapper auto` maps globally from AUTO_GLOBAL_FROM photos up, incrementally below, and with
+  the other mapper too where the first registers fewer than AUTO_OTHER_BELOW of the photos; a
+  final model under MIN_REGISTERED_SHARE stops the run in one line, above it the photos left out
+  are logged and listed (`left_out`, with why).
 - `pairs_to_add`: where the pairing matched only some pairs (retrieval, sequential), the images
   that did not register with every image they were not matched with, then the unmatched pairs
   the first model shows overlapping (`overlapping_views`), at most as many pairs again as the
@@ -83,10 +84,14 @@ MAPPERS = ("auto", "incremental", "global", "hierarchical")
 # most of the survey); above it the later stages run on the registered photos, and the report lists
 # the others.
 MIN_REGISTERED_SHARE = 0.25
-# `auto` maps incrementally, and globally too where incremental mapping registers fewer than this
-# share or cannot start (forward motion along a street gives no initial pair with a wide enough
+# `auto` maps globally from this many photos up (bench_scale's street, same matches: at 240 views
+# the global mapper as fast as incremental mapping and its poses closer; at 48 it took twice as
+# long: docs/ARCHITECTURE.md, "Mapping"), incrementally below.
+AUTO_GLOBAL_FROM = 240
+# ... and with the other mapper too where the first registers fewer than this share or cannot start
+# (forward motion along a street gives incremental mapping no initial pair with a wide enough
 # angle: Lund street, 2 of 29), keeping the model that registers more.
-AUTO_GLOBAL_BELOW = 0.5
+AUTO_OTHER_BELOW = 0.5
 
 
 def global_options(fixed_intrinsics: bool, seed: int | None = 0, num_threads: int = 1):
@@ -517,9 +522,10 @@ class SfM(Stage):
                               "file's where it is projected in metres, else the site's UTM zone")
     mapper = checked(luigi.Parameter, "mapper", "auto",
                      lambda v: None if v in MAPPERS else f"must be one of {', '.join(MAPPERS)}", "global",
-                     description="auto: incremental mapping, and global mapping too where incremental registers "
-                                 "fewer than half the photos; incremental; global (GLOMAP); hierarchical (leaves "
-                                 "of up to 500 photos mapped incrementally, then merged)")
+                     description="auto: incremental mapping below 240 photos, global from 240 up, and the other "
+                                 "one too where the first registers fewer than half the photos; incremental; global "
+                                 "(GLOMAP); hierarchical (leaves of up to 500 photos mapped incrementally, then "
+                                 "merged)")
 
     def requires(self):
         return {"ingest": self.clone(Ingest), "features": self.clone(Features), "segment": self.clone(Segment),
@@ -605,43 +611,57 @@ class SfM(Stage):
     def first_model(self, database: Path, images: IngestedImages, model_dir: Path, kind: str,
                     every_pair: bool):
         """The first mapping: (model, the mapper that built it, the relaxed initial angle or None).
-        Incremental mapping starts again from a closer pair where the pairing's pairs hold no
-        initial pair; with `--mapper auto` a model of fewer than AUTO_GLOBAL_BELOW of the photos
-        (or none) is mapped globally too, and the model that registers more is kept."""
+        `--mapper auto` maps globally first from AUTO_GLOBAL_FROM photos up, incrementally below;
+        where that model holds fewer than AUTO_OTHER_BELOW of the photos (or none), the other
+        mapper maps them too, and the model that registers more is kept."""
         if self.mapper in ("global", "hierarchical"):
             return self.map(database, images, model_dir, kind, mapper=self.mapper), self.mapper, None
-        reconstruction, failure, init_angle = None, None, None
+        total = len(images.names)
+        order = ["incremental"]
+        if self.mapper == "auto":
+            order = ["global", "incremental"] if total >= AUTO_GLOBAL_FROM else ["incremental", "global"]
+        best, first_failure = None, None
+        for k, mapper in enumerate(order):
+            registered = best[0].num_reg_images() if best else 0
+            into = model_dir
+            if k:
+                if registered >= AUTO_OTHER_BELOW * total:
+                    break
+                log.warning("sfm: %s mapping registered %d of %d photos%s; mapping them %s too", order[0], registered,
+                            total, " (no initial pair: forward motion?)" if first_failure else "",
+                            "globally" if mapper == "global" else "incrementally")
+                into = model_dir.with_name(f"{model_dir.name}-{mapper}")
+            model, failure, init_angle = self.map_first(mapper, database, images, into, kind, every_pair)
+            first_failure = failure if k == 0 else first_failure
+            if model is not None and model.num_reg_images() > registered:
+                if k:
+                    log.info("sfm: the %s mapper registered %d of %d photos: its model is kept", mapper,
+                             model.num_reg_images(), total)
+                    shutil.rmtree(model_dir, ignore_errors=True)
+                    into.rename(model_dir)
+                best = (model, mapper, init_angle)
+            elif k:
+                shutil.rmtree(into, ignore_errors=True)
+        if best is None:
+            raise first_failure
+        return best
+
+    def map_first(self, mapper: str, database: Path, images: IngestedImages, model_dir: Path, kind: str,
+                  every_pair: bool):
+        """One first mapping: (model or None, its InputError or None, the relaxed initial angle or
+        None). Incremental mapping starts again from a closer pair where the pairing's pairs
+        (not every pair) hold no initial pair."""
         try:
-            reconstruction = self.map(database, images, model_dir, kind)
+            return self.map(database, images, model_dir, kind, mapper=mapper), None, None
         except InputError as error:
-            failure = error
-        if failure is not None and not every_pair:
-            init_angle = RELAXED_INIT_ANGLE_DEG
-            log.warning("sfm: no initial pair among the pairing's pairs (views close together?); mapping again "
-                        "from a pair seen %g degrees apart or less", init_angle)
-            try:
-                reconstruction, failure = self.map(database, images, model_dir, kind, init_angle), None
-            except InputError as error:
-                failure = error
-        registered = reconstruction.num_reg_images() if reconstruction is not None else 0
-        if self.mapper == "auto" and registered < AUTO_GLOBAL_BELOW * len(images.names):
-            log.warning("sfm: incremental mapping registered %d of %d photos%s; mapping them globally too",
-                        registered, len(images.names), " (no initial pair: forward motion?)" if failure else "")
-            global_dir = model_dir.with_name(f"{model_dir.name}-global")
-            try:
-                other = self.map(database, images, global_dir, kind, mapper="global")
-            except InputError:
-                other = None
-            if other is not None and other.num_reg_images() > registered:
-                log.info("sfm: the global mapper registered %d of %d photos: its model is kept",
-                         other.num_reg_images(), len(images.names))
-                shutil.rmtree(model_dir, ignore_errors=True)
-                global_dir.rename(model_dir)
-                return other, "global", None
-            shutil.rmtree(global_dir, ignore_errors=True)
-        if failure is not None:
-            raise failure
-        return reconstruction, "incremental", init_angle
+            if mapper != "incremental" or every_pair:
+                return None, error, None
+        log.warning("sfm: no initial pair among the pairing's pairs (views close together?); mapping again "
+                    "from a pair seen %g degrees apart or less", RELAXED_INIT_ANGLE_DEG)
+        try:
+            return self.map(database, images, model_dir, kind, RELAXED_INIT_ANGLE_DEG), None, RELAXED_INIT_ANGLE_DEG
+        except InputError as error:
+            return None, error, None
 
     def map(self, database: Path, images: IngestedImages, model_dir: Path, kind: str,
             init_min_tri_angle: float | None = None, mapper: str = "incremental"):

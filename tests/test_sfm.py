@@ -311,6 +311,37 @@ def test_sfm_starts_from_a_closer_initial_pair_where_the_pairing_s_pairs_hold_no
     assert angles == [None, "global"], "--mapper auto maps globally where incremental mapping cannot start"
 
 
+def test_auto_maps_a_large_set_globally_and_incrementally_where_that_fails(small_scene, tmp_path, monkeypatch):
+    """From AUTO_GLOBAL_FROM photos up `--mapper auto` maps globally (here the bound is made the
+    scene's 6 photos); where the global mapper registers none, incremental mapping maps them too
+    and its model is kept."""
+    import luigi
+
+    import tasks.sfm
+    from tasks.base import stage_record
+    from tasks.sfm import SfM
+    mapped = tasks.sfm.reconstruct
+    calls, failing = [], set()
+
+    def reconstruct(*args, mapper="incremental", **kwargs):
+        calls.append(mapper)
+        if mapper in failing:
+            raise InputError("SfM registered 0 of 6 images")
+        return mapped(*args, mapper=mapper, **kwargs)
+
+    monkeypatch.setattr(tasks.sfm, "reconstruct", reconstruct)
+    monkeypatch.setattr(tasks.sfm, "AUTO_GLOBAL_FROM", 6)
+    for fails, expected_calls, kept in ((set(), ["global"], "global"),
+                                        ({"global"}, ["global", "incremental"], "incremental")):
+        calls.clear()
+        failing.clear()
+        failing.update(fails)
+        task = SfM(dataset=str(small_scene), output_root=str(tmp_path / kept), segmenter="gt", max_image_size=320)
+        assert luigi.build([task], local_scheduler=True, workers=1, log_level="WARNING")
+        summary = stage_record(task.output().path)["summary"]
+        assert calls == expected_calls and summary["mapper"] == kept and summary["registered"] == 6
+
+
 def test_overlapping_views_from_a_model_s_points_and_poses(tmp_path):
     """A wall at 5 m seen by a and b, 2.1 m apart (each sees 5 m of it: half of a's points lie in
     b's frame); c, 5 m further, sees only the wall's last 0.5 m; d stands behind the wall looking
