@@ -215,6 +215,8 @@ def main(argv=None) -> int:
             parser.error(f"--sparse {run}: give PAIRING/MAPPER, e.g. spatial/auto")
     if not args.views and not args.sparse_at:
         parser.error("nothing to run: give --views, --sparse-at or both")
+    if any(k < 1 for k in args.spatial_sweep):
+        parser.error("--spatial-sweep: neighbour counts are 1 or more")
     if args.spatial_sweep and not (args.geo and (args.sparse_at or args.child)):
         parser.error("--spatial-sweep needs --geo (the photos' GPS) and --sparse-at (the view count)")
     if args.child:

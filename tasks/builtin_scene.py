@@ -33,8 +33,8 @@ class BuiltinScene(luigi.Task):
 
     geo = checked(luigi.BoolParameter, "BuiltinScene-geo", SceneConfig.geo, example="true",
                   parsing=luigi.BoolParameter.EXPLICIT_PARSING,
-                  description="photos as JPEG with phone-like GPS in their EXIF, and a gcp_list.txt of six "
-                              "surveyed points (three of them check points)")
+                  description="photos as JPEG with phone-like GPS in their EXIF, and on the facade a "
+                              "gcp_list.txt of six surveyed points (three of them check points)")
 
     def scene_config(self) -> SceneConfig:
         return SceneConfig(seed=self.seed, n_views=self.views, width=self.width, height=self.height,

@@ -186,20 +186,30 @@ def retrieval_pairs(names: list[str], global_desc: np.ndarray, neighbours: int) 
     return [(names[i], names[j]) for i, j in sorted(chosen)]
 
 
+def located(positions: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The positions whose horizontal coordinates are finite (a geographic geo.txt line out of
+    range transforms to infinity): the photos pairing by position can place."""
+    return {name: xyz for name, xyz in positions.items() if np.all(np.isfinite(np.asarray(xyz, float)[:2]))}
+
+
 def spatial_pairs(names: list[str], positions: Mapping[str, np.ndarray], neighbours: int) -> list[tuple[str, str]]:
     """Each image of `names` with a position with its `neighbours` nearest positioned others by
-    horizontal distance (x, y of a metric CRS): the union as pairs (earlier, later) in the order
-    of `names`."""
-    located = [k for k, name in enumerate(names) if name in positions]
-    if len(located) < 2:
+    horizontal distance (x, y of a metric CRS; one that is not finite counts as none, `located`):
+    the union as pairs (earlier, later) in the order of `names`. Among photos at one spot any are
+    nearest (retrieval's pairs, joined, pair them by what they see)."""
+    if neighbours < 1:
+        raise ValueError(f"spatial pairing needs neighbours >= 1, got {neighbours}")
+    positions = located(positions)
+    placed = [k for k, name in enumerate(names) if name in positions]
+    if len(placed) < 2:
         return []
-    xy = np.array([np.asarray(positions[names[k]], float)[:2] for k in located])
-    k = min(neighbours, len(located) - 1)
+    xy = np.array([np.asarray(positions[names[k]], float)[:2] for k in placed])
+    k = min(neighbours, len(placed) - 1)
     _, nearest = scipy.spatial.cKDTree(xy).query(xy, k=k + 1)
     chosen = set()
     for row, others in enumerate(np.atleast_2d(nearest)):
-        i = located[row]
-        chosen.update((min(i, located[j]), max(i, located[j])) for j in others if j != row)
+        i = placed[row]
+        chosen.update((min(i, placed[j]), max(i, placed[j])) for j in others if j != row)
     return [(names[i], names[j]) for i, j in sorted(chosen)]
 
 
@@ -228,7 +238,7 @@ def select_pairs(names: list[str], mode: str = "exhaustive", window: int = SEQUE
     names = list(names)
     if len(set(names)) != len(names):
         raise ValueError("image names must be unique")
-    positions = {} if positions is None else {n: positions[n] for n in names if n in positions}
+    positions = {} if positions is None else located({n: positions[n] for n in names if n in positions})
     mode = resolved_mode(mode, len(names), params, len(positions))
     if mode == "exhaustive":
         return list(itertools.combinations(names, 2))

@@ -614,10 +614,8 @@ class SfM(Stage):
         `--mapper auto` maps globally first from AUTO_GLOBAL_FROM photos up, incrementally below;
         where that model holds fewer than AUTO_OTHER_BELOW of the photos (or none), the other
         mapper maps them too, and the model that registers more is kept."""
-        if self.mapper in ("global", "hierarchical"):
-            return self.map(database, images, model_dir, kind, mapper=self.mapper), self.mapper, None
         total = len(images.names)
-        order = ["incremental"]
+        order = [self.mapper]
         if self.mapper == "auto":
             order = ["global", "incremental"] if total >= AUTO_GLOBAL_FROM else ["incremental", "global"]
         best, first_failure = None, None
@@ -627,9 +625,9 @@ class SfM(Stage):
             if k:
                 if registered >= AUTO_OTHER_BELOW * total:
                     break
+                hint = " (no initial pair: forward motion?)" if first_failure and order[0] == "incremental" else ""
                 log.warning("sfm: %s mapping registered %d of %d photos%s; mapping them %s too", order[0], registered,
-                            total, " (no initial pair: forward motion?)" if first_failure else "",
-                            "globally" if mapper == "global" else "incrementally")
+                            total, hint, "globally" if mapper == "global" else "incrementally")
                 into = model_dir.with_name(f"{model_dir.name}-{mapper}")
             model, failure, init_angle = self.map_first(mapper, database, images, into, kind, every_pair)
             first_failure = failure if k == 0 else first_failure
@@ -649,17 +647,18 @@ class SfM(Stage):
     def map_first(self, mapper: str, database: Path, images: IngestedImages, model_dir: Path, kind: str,
                   every_pair: bool):
         """One first mapping: (model or None, its InputError or None, the relaxed initial angle or
-        None). Incremental mapping starts again from a closer pair where the pairing's pairs
-        (not every pair) hold no initial pair."""
+        None). Incremental mapping (and hierarchical, whose leaves map incrementally) starts again
+        from a closer pair where the pairing's pairs (not every pair) hold no initial pair."""
         try:
             return self.map(database, images, model_dir, kind, mapper=mapper), None, None
         except InputError as error:
-            if mapper != "incremental" or every_pair:
+            if mapper == "global" or every_pair:
                 return None, error, None
         log.warning("sfm: no initial pair among the pairing's pairs (views close together?); mapping again "
                     "from a pair seen %g degrees apart or less", RELAXED_INIT_ANGLE_DEG)
         try:
-            return self.map(database, images, model_dir, kind, RELAXED_INIT_ANGLE_DEG), None, RELAXED_INIT_ANGLE_DEG
+            return (self.map(database, images, model_dir, kind, RELAXED_INIT_ANGLE_DEG, mapper), None,
+                    RELAXED_INIT_ANGLE_DEG)
         except InputError as error:
             return None, error, None
 

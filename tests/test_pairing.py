@@ -254,6 +254,10 @@ def test_spatial_pairs_are_the_nearest_by_horizontal_position():
                                                   ("p2", "p4"), ("p3", "p4")]
     assert spatial_pairs(names, positions, 10) == [(a, b) for a, b in itertools.combinations(names[:5], 2)]
     assert spatial_pairs(names, {"p0": positions["p0"]}, 3) == []
+    # a position that is not finite (a geographic geo.txt line out of range) counts as none
+    assert spatial_pairs(names, {**positions, "p2": np.array([np.inf, 0.0, 0.0])}, 1) == [("p0", "p1"), ("p3", "p4")]
+    with pytest.raises(ValueError, match="neighbours >= 1"):
+        spatial_pairs(names, positions, 0)
 
 
 def test_spatial_pairing_joins_retrieval_and_auto_takes_it_where_photos_carry_positions():

@@ -125,7 +125,7 @@ def matching_section(matching: dict) -> str:
     rows = [[kind, fmt(matching.get(f"good_matches_{kind}")), fmt(matching.get(f"inliers_{kind}")),
              fmt(matching.get(f"inlier_ratio_{kind}")), fmt(matching.get(f"inlier_ratio_same_model_{kind}"))]
             for kind in ("unconstrained", "constrained")]
-    located = f" ({matching['located_images']} photos by position)" if matching.get("located_images") else ""
+    located = f" ({matching['located_images']} photos by position)" if matching.get("pairing") == "spatial" else ""
     pairing = (f"<p>Pairing {fmt(matching.get('pairing'))}{located}: {fmt(matching.get('pairs'))} pairs matched "
                f"({fmt(matching.get('matcher'))} matcher), then {fmt(matching.get('pairs_added_by_sfm'))} more by SfM "
                f"after its first mapping: {share(matching.get('pairs_matched_share'))} of all pairs")
