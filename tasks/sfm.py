@@ -84,13 +84,10 @@ MAPPERS = ("auto", "incremental", "global", "hierarchical")
 # most of the survey); above it the later stages run on the registered photos, and the report lists
 # the others.
 MIN_REGISTERED_SHARE = 0.25
-# `auto` maps globally from this many photos up (bench_scale's street, same matches: at 240 views
-# the global mapper as fast as incremental mapping and its poses closer; at 48 it took twice as
-# long: docs/ARCHITECTURE.md, "Mapping"), incrementally below.
+# `auto` maps globally from this many photos up, incrementally below (docs/ARCHITECTURE.md, "Mapping").
 AUTO_GLOBAL_FROM = 240
 # ... and with the other mapper too where the first registers fewer than this share or cannot start
-# (forward motion along a street gives incremental mapping no initial pair with a wide enough
-# angle: Lund street, 2 of 29), keeping the model that registers more.
+# (forward motion gives incremental mapping no initial pair: Lund street), keeping the larger model.
 AUTO_OTHER_BELOW = 0.5
 
 
