@@ -183,7 +183,8 @@ def pairing_line(label: str, views: int, r: dict) -> str:
             f"{share('pairs_matched_share')} | "
             f"{share('overlapping_pairs_kept')} | {share('overlapping_pairs_kept_by_pairing')} | "
             f"{share('closest_partners_kept')} | {r['timings_s'].get('match', 0):.1f} | "
-            f"{s.get('mapper')} | {fmt(r['timings_s'].get('sfm'), '.1f')} | {s.get('registered')}/{s.get('images')} | {fmt(s.get('rotation_error_deg_median'), '.4f')} | "
+            f"{s.get('mapper')} | {fmt(r['timings_s'].get('sfm'), '.1f')} | {s.get('registered')}/{s.get('images')} | "
+            f"{fmt(s.get('rotation_error_deg_median'), '.4f')} | "
             f"{fmt(s.get('position_error_median'), '.4f')} |")
 
 

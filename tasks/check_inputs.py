@@ -16,7 +16,7 @@ from data.dataset import Dataset
 from data.io import InputError, image_file_problem, read_label_map
 from scoring.truth import GroundTruth
 from tasks.georef import AUTO_CRS, read_inputs
-from tasks.pairing import located
+from tasks.pairing import located, spatial_problem
 from tasks.segment import GT_SEGMENTER, segmenter_problem
 
 MIN_IMAGES = 2
@@ -140,9 +140,9 @@ def check_dataset(dataset: Dataset, segmenter: str, needs_labels: bool = False,
             problems.append(str(err))
         else:
             warnings += inputs.warnings
-            if pairing == "spatial" and len(located(inputs.gps)) < 2:
-                problems.append(f"--pairing spatial: {len(located(inputs.gps))} photo(s) in {dataset.images_dir} carry a "
-                                f"position (EXIF GPS or {dataset.geo_path.name}); spatial pairing needs two or more: "
-                                "use --pairing retrieval, or give the photos positions")
+            problem = spatial_problem(len(located(inputs.gps)), f"in {dataset.images_dir}") if pairing == "spatial" \
+                else None
+            if problem:
+                problems.append(problem)
     GroundTruth(dataset, warnings)  # what Evaluate will not be able to score, said now
     return problems, warnings

@@ -192,6 +192,15 @@ def located(positions: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {name: xyz for name, xyz in positions.items() if np.all(np.isfinite(np.asarray(xyz, float)[:2]))}
 
 
+def spatial_problem(located_count: int, source: str) -> str | None:
+    """Why --pairing spatial cannot pair photos of which `located_count` carry a position
+    (`source`: where positions come from), or None where it can."""
+    if located_count >= 2:
+        return None
+    return (f"--pairing spatial: {located_count} photo(s) {source} carry a position (EXIF GPS or geo.txt); spatial "
+            "pairing needs two or more: use --pairing retrieval, or give the photos positions")
+
+
 def spatial_pairs(names: list[str], positions: Mapping[str, np.ndarray], neighbours: int) -> list[tuple[str, str]]:
     """Each image of `names` with a position with its `neighbours` nearest positioned others by
     horizontal distance (x, y of a metric CRS; one that is not finite counts as none, `located`):

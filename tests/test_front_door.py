@@ -102,8 +102,14 @@ def test_spatial_pairing_needs_photos_with_positions(small_scene, tmp_path):
     dataset = _copy(small_scene, tmp_path / "site")
     problems, _ = check_dataset(Dataset(dataset), "gt", pairing="spatial")
     assert len(problems) == 1 and "--pairing spatial: 0 photo(s)" in problems[0] and "--pairing retrieval" in problems[0]
+    from tasks.match import ConstrainedMatch
+    stage = ConstrainedMatch(dataset=str(dataset), output_root=str(tmp_path / "out"), pairing="spatial")
+    names = Dataset(dataset).image_names
+    with pytest.raises(InputError, match=r"--pairing spatial: 0 photo\(s\) of the 6 carry a position"):
+        stage.positions(names)  # the stage says the same where the front door does not run (the built-in scene)
     (dataset / "geo.txt").write_text("EPSG:32633\nview_000.png 500000 5000000 10\nview_001.png 500004 5000000 10\n")
     assert check_dataset(Dataset(dataset), "gt", pairing="spatial")[0] == []
+    assert sorted(stage.positions(names)) == ["view_000", "view_001"]
 
 
 def test_labels_only_for_scoring_are_warnings(small_scene, tmp_path):

@@ -22,7 +22,8 @@ from tasks.ingest import Ingest, IngestedImages
 from tasks.match.matching import (MATCH_KINDS, MATCHER_CHOICES, RATIO_SCOPES, ignoring, keypoint_labels, match_all,
                                   resolved_matcher)
 from tasks.match.verification import match_keys, verify_matches, verify_subset
-from tasks.pairing import PAIRING_MODES, SEQUENTIAL_WINDOW, PairingParams, located, resolved_mode, select_pairs
+from tasks.pairing import (PAIRING_MODES, SEQUENTIAL_WINDOW, PairingParams, located, resolved_mode, select_pairs,
+                           spatial_problem)
 from tasks.segment import Segment, SegmentedImages
 
 MATCHES_SCHEMA = pa.schema([("image1", pa.string()), ("image2", pa.string()),
@@ -200,10 +201,9 @@ class ConstrainedMatch(Stage):
             return {}
         known = set(names)
         positions = located({n: xyz for n, xyz in read_inputs(self.dataset_reader()).gps.items() if n in known})
-        if self.pairing == "spatial" and len(positions) < 2:
-            raise InputError(f"--pairing spatial: {len(positions)} of the {len(names)} photos carry a position (EXIF "
-                             f"GPS or {self.dataset_reader().geo_path.name}); spatial pairing needs two or more: "
-                             "use --pairing retrieval, or give the photos positions")
+        problem = spatial_problem(len(positions), f"of the {len(names)}") if self.pairing == "spatial" else None
+        if problem:
+            raise InputError(problem)
         return positions
 
     def build(self, out_dir: Path) -> dict:
